@@ -1,0 +1,94 @@
+"""DRR rendering through the compiled core (Siddon exact path, trilinear ray-march).
+
+A pixel ``img[v, u]`` is the line integral of attenuation along the ray from the source
+to pixel centre ``(u, v)`` inside the volume box. Rendering releases the GIL and runs
+in parallel over detector rows (``RAYON_NUM_THREADS`` sets the thread count).
+"""
+
+from __future__ import annotations
+
+from typing import Literal, Sequence
+
+import numpy as np
+
+from . import _core
+from .geometry import Pose, Projector, as_pose_array
+from .volume import Volume
+
+__all__ = ["render_drr", "render_drr_labels"]
+
+
+def _check(volume: Volume, projector: Projector) -> None:
+    if not isinstance(volume, Volume):
+        raise ValueError(f"volume: expected a kneereg.Volume, got {type(volume).__name__}")
+    if not isinstance(projector, Projector):
+        raise ValueError(f"projector: expected a kneereg.Projector, got {type(projector).__name__}")
+
+
+def render_drr(
+    volume: Volume,
+    pose: Pose | np.ndarray | Sequence[Pose],
+    projector: Projector,
+    method: Literal["siddon", "trilinear"] = "siddon",
+    step: float | None = None,
+) -> np.ndarray:
+    """Render DRRs of ``volume`` seen under ``pose`` by ``projector``.
+
+    Args:
+        volume: the attenuation grid (1/mm) in the bone frame.
+        pose: bone -> camera; a :class:`Pose`, a ``(4, 4)`` array, a ``(B, 4, 4)``
+            array or a list of poses.
+        projector: detector geometry.
+        method: ``"siddon"`` (exact path lengths) or ``"trilinear"`` (midpoint samples of
+            the trilinear interpolant every ``step`` mm; default half the finest spacing).
+
+    Returns:
+        ``(H, W)`` float32 for one pose, ``(B, H, W)`` for a batch.
+
+    Example:
+        >>> vol = Volume(np.full((32, 32, 32), 0.02, np.float32), spacing=2.0)
+        >>> img = render_drr(vol, Pose.canonical_view(0.0), Projector(shape=(64, 64)))
+        >>> img.shape
+        (64, 64)
+    """
+    _check(volume, projector)
+    poses, batched = as_pose_array(pose)
+    out = _core.render_drr(*volume.core_args(), poses, *projector.core_args(), method=method, step=step)
+    return out if batched else out[0]
+
+
+def render_drr_labels(
+    volume: Volume,
+    label_map: np.ndarray,
+    labels: Sequence[int],
+    pose: Pose | np.ndarray | Sequence[Pose],
+    projector: Projector,
+) -> np.ndarray:
+    """One Siddon DRR per label in one traversal.
+
+    Channel ``c`` integrates ``volume`` over the voxels where ``label_map == labels[c]``;
+    with a volume of ones it is each label's path length (a soft bone mask).
+
+    Args:
+        label_map: ``(I, J, K)`` integer labels (0..255), the volume's shape.
+        labels: the label values to render, distinct.
+
+    Returns:
+        ``(L, H, W)`` float32 for one pose, ``(B, L, H, W)`` for a batch.
+    """
+    _check(volume, projector)
+    lm = np.asarray(label_map)
+    if lm.shape != volume.shape:
+        raise ValueError(f"label_map: expected the volume's shape {volume.shape}, got {lm.shape}")
+    if not (np.issubdtype(lm.dtype, np.integer) or lm.dtype == bool):
+        raise ValueError(f"label_map: expected integer labels, got dtype {lm.dtype}")
+    if lm.dtype != np.uint8:
+        if lm.size and (lm.min() < 0 or lm.max() > 255):
+            raise ValueError(f"label_map: expected values in 0..255, got range [{lm.min()}, {lm.max()}]")
+        lm = lm.astype(np.uint8)
+    labs = [int(x) for x in labels]
+    if not labs or any(not 0 <= x <= 255 for x in labs):
+        raise ValueError(f"labels: expected a non-empty list of values in 0..255, got {labels!r}")
+    poses, batched = as_pose_array(pose)
+    out = _core.render_drr_labels(volume.data, np.ascontiguousarray(lm), labs, tuple(volume.spacing), tuple(volume.origin), poses, *projector.core_args())
+    return out if batched else out[0]

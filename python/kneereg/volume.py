@@ -1,0 +1,81 @@
+"""The :class:`Volume`: a float32 attenuation grid placed in the bone frame."""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import numpy as np
+
+__all__ = ["Volume"]
+
+
+class Volume:
+    """A dense ``(I, J, K)`` float32 grid with spacing and origin (DESIGN.md "Bone frame").
+
+    Voxel ``(i, j, k)`` has its centre at ``origin + (i, j, k) * spacing`` (mm) and covers
+    +-half a spacing around it. A C-contiguous float32 array is used as is (no copy);
+    anything else is converted once.
+
+    Args:
+        data: ``(I, J, K)`` attenuation (1/mm), finite.
+        spacing: voxel size ``(s0, s1, s2)`` mm, or one number for isotropic voxels.
+        origin: bone-frame position of voxel (0, 0, 0)'s centre; default centres the
+            volume on 0.
+
+    Example:
+        >>> v = Volume(np.ones((4, 4, 4), np.float32), spacing=2.0)
+        >>> v.origin
+        array([-3., -3., -3.])
+    """
+
+    __slots__ = ("data", "spacing", "origin")
+
+    def __init__(self, data: np.ndarray, spacing: float | Sequence[float] = 1.0, origin: Sequence[float] | np.ndarray | None = None):
+        arr = np.asarray(data)
+        if arr.ndim != 3:
+            raise ValueError(f"data: expected a 3-D (I, J, K) array, got shape {arr.shape}")
+        if arr.size == 0:
+            raise ValueError(f"data: expected a non-empty volume, got shape {arr.shape}")
+        if not (np.issubdtype(arr.dtype, np.floating) or np.issubdtype(arr.dtype, np.integer) or arr.dtype == bool):
+            raise ValueError(f"data: expected a real-valued array, got dtype {arr.dtype}")
+        arr = np.ascontiguousarray(arr, dtype=np.float32)
+        if not np.isfinite(arr).all():
+            raise ValueError("data: contains NaN or inf; expected finite attenuation values")
+        sp = np.broadcast_to(np.asarray(spacing, dtype=np.float64), (3,)).copy()
+        if not (np.isfinite(sp).all() and (sp > 0).all()):
+            raise ValueError(f"spacing: expected three finite values > 0 mm, got {spacing!r}")
+        if origin is None:
+            org = -(np.asarray(arr.shape, dtype=np.float64) - 1) / 2 * sp
+        else:
+            org = np.asarray(origin, dtype=np.float64).reshape(-1)
+            if org.shape != (3,) or not np.isfinite(org).all():
+                raise ValueError(f"origin: expected three finite values (mm), got {origin!r}")
+        self.data = arr
+        self.spacing = sp
+        self.origin = org
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        return self.data.shape  # type: ignore[return-value]
+
+    @property
+    def extent(self) -> np.ndarray:
+        """Physical size of the volume box (mm) per axis."""
+        return np.asarray(self.shape) * self.spacing
+
+    @property
+    def centre(self) -> np.ndarray:
+        """Bone-frame position (mm) of the volume box's centre."""
+        return self.origin + (np.asarray(self.shape) - 1) / 2 * self.spacing
+
+    def voxel_to_bone(self) -> np.ndarray:
+        """(4, 4) matrix from voxel indices ``(i, j, k, 1)`` to bone-frame mm."""
+        m = np.diag([*self.spacing, 1.0])
+        m[:3, 3] = self.origin
+        return m
+
+    def core_args(self) -> tuple[np.ndarray, tuple[float, float, float], tuple[float, float, float]]:
+        return self.data, tuple(self.spacing), tuple(self.origin)  # type: ignore[return-value]
+
+    def __repr__(self) -> str:
+        return f"Volume(shape={self.shape}, spacing={tuple(self.spacing)}, origin={tuple(np.round(self.origin, 3))})"

@@ -1,0 +1,430 @@
+//! Digitally reconstructed radiographs: Siddon's exact radiological path (Jacobs'
+//! incremental form) and a trilinear ray-march.
+//!
+//! A DRR pixel `img[v, u]` is the line integral of the volume along the segment of
+//! the ray from the source (camera origin) to the detector point of pixel centre
+//! `(u, v)` that lies inside the volume box (attenuation/mm x mm). Rays are traced in
+//! continuous voxel-index space, where the box is `[0, n]` per axis (voxel `i` covers
+//! `[i, i + 1)` there: centres shifted by +0.5), and lengths are scaled back to mm.
+
+use crate::error::{Error, Result};
+use crate::geometry::{Pose, Projector};
+use crate::volume::VolumeView;
+use nalgebra::Vector3;
+use rayon::prelude::*;
+
+/// Which line-integral estimator to use.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Method {
+    /// Exact path lengths through constant voxels.
+    Siddon,
+    /// Midpoint-rule samples of the trilinear interpolant, about `step` mm apart.
+    Trilinear { step: f64 },
+}
+
+/// One ray in shifted voxel-index space, clipped to the box.
+struct Ray {
+    /// Entry point and direction per unit parameter (index units).
+    p0: Vector3<f64>,
+    dir: Vector3<f64>,
+    /// Parameter interval inside the box (a in [0, 1] spans source to detector).
+    a_min: f64,
+    a_max: f64,
+    /// Physical length (mm) per unit parameter.
+    length: f64,
+}
+
+/// Per-pose constants: the source and the detector mapping in bone-frame terms.
+struct RayFrame {
+    source: Vector3<f64>,
+    r_inv: nalgebra::Matrix3<f64>,
+    t: Vector3<f64>,
+}
+
+impl RayFrame {
+    fn new(pose: &Pose) -> Self {
+        let r_inv = pose.r.transpose();
+        RayFrame {
+            source: -(r_inv * pose.t),
+            r_inv,
+            t: pose.t,
+        }
+    }
+
+    /// The ray of pixel `(u, v)` clipped to the volume box, or `None` if it misses.
+    fn ray(&self, vol: &VolumeView, proj: &Projector, u: f64, v: f64) -> Option<Ray> {
+        let det = self.r_inv * (proj.detector_point(u, v) - self.t);
+        let d = det - self.source;
+        let mut p0 = Vector3::zeros();
+        let mut dir = Vector3::zeros();
+        let (mut a_min, mut a_max) = (0.0f64, 1.0f64);
+        for a in 0..3 {
+            let s = vol.spacing[a];
+            p0[a] = (self.source[a] - vol.origin[a]) / s + 0.5;
+            dir[a] = d[a] / s;
+            let n = vol.shape[a] as f64;
+            if dir[a].abs() < 1e-300 {
+                if p0[a] < 0.0 || p0[a] > n {
+                    return None;
+                }
+            } else {
+                let t0 = -p0[a] / dir[a];
+                let t1 = (n - p0[a]) / dir[a];
+                a_min = a_min.max(t0.min(t1));
+                a_max = a_max.min(t0.max(t1));
+            }
+        }
+        (a_min < a_max).then(|| Ray {
+            p0,
+            dir,
+            a_min,
+            a_max,
+            length: d.norm(),
+        })
+    }
+}
+
+/// Visit every voxel the ray crosses with its path length in mm (Jacobs et al.
+/// 1998: parametric plane crossings advanced incrementally, one comparison per step).
+#[inline]
+fn siddon(vol: &VolumeView, ray: &Ray, mut visit: impl FnMut(usize, f64)) {
+    let n = vol.shape;
+    let mut idx = [0i64; 3];
+    let mut next = [f64::INFINITY; 3];
+    let mut delta = [f64::INFINITY; 3];
+    let mut step = [0i64; 3];
+    // Locate the entry voxel from the midpoint of a tiny step inside the box, which
+    // is robust to the entry point sitting exactly on a boundary plane.
+    let a_probe = ray.a_min + 1e-9 * (ray.a_max - ray.a_min);
+    for a in 0..3 {
+        let x = ray.p0[a] + a_probe * ray.dir[a];
+        let i = (x.floor() as i64).clamp(0, n[a] as i64 - 1);
+        idx[a] = i;
+        if ray.dir[a] > 0.0 {
+            step[a] = 1;
+            delta[a] = 1.0 / ray.dir[a];
+            next[a] = (i as f64 + 1.0 - ray.p0[a]) / ray.dir[a];
+        } else if ray.dir[a] < 0.0 {
+            step[a] = -1;
+            delta[a] = -1.0 / ray.dir[a];
+            next[a] = (i as f64 - ray.p0[a]) / ray.dir[a];
+        }
+    }
+    let (s1, s2) = ((n[1] * n[2]) as i64, n[2] as i64);
+    let mut a_cur = ray.a_min;
+    while a_cur < ray.a_max {
+        let m = if next[0] <= next[1] && next[0] <= next[2] {
+            0
+        } else if next[1] <= next[2] {
+            1
+        } else {
+            2
+        };
+        let a_end = next[m].min(ray.a_max);
+        if a_end > a_cur {
+            visit(
+                (idx[0] * s1 + idx[1] * s2 + idx[2]) as usize,
+                (a_end - a_cur) * ray.length,
+            );
+        }
+        a_cur = a_end;
+        idx[m] += step[m];
+        next[m] += delta[m];
+        if idx[m] < 0 || idx[m] >= n[m] as i64 {
+            break;
+        }
+    }
+}
+
+/// Line integral of the trilinear interpolant by the midpoint rule with
+/// `ceil(L / step)` equal sub-segments (exact for piecewise-constant-along-ray values).
+#[inline]
+fn trilinear_march(vol: &VolumeView, ray: &Ray, step: f64) -> f64 {
+    let seg = (ray.a_max - ray.a_min) * ray.length;
+    let count = (seg / step).ceil().max(1.0);
+    let da = (ray.a_max - ray.a_min) / count;
+    let offset = Vector3::new(0.5, 0.5, 0.5);
+    let mut acc = 0.0f64;
+    for s in 0..count as usize {
+        let a = ray.a_min + (s as f64 + 0.5) * da;
+        acc += vol.trilinear(&(ray.p0 + ray.dir * a - offset)) as f64;
+    }
+    acc * da * ray.length
+}
+
+fn check_method(method: Method, vol: &VolumeView) -> Result<()> {
+    if let Method::Trilinear { step } = method {
+        if !(step.is_finite() && step > 0.0) {
+            return Err(Error::Invalid {
+                name: "step",
+                expected: "a finite step > 0 mm".into(),
+                actual: format!("{step}"),
+            });
+        }
+        // Guard against a step so small a single image would take forever.
+        let diag = (0..3)
+            .map(|a| (vol.shape[a] as f64 * vol.spacing[a]).powi(2))
+            .sum::<f64>()
+            .sqrt();
+        if diag / step > 1e6 {
+            return Err(Error::Invalid {
+                name: "step",
+                expected: format!("at least {:.3e} mm for this volume", diag / 1e6),
+                actual: format!("{step}"),
+            });
+        }
+    }
+    Ok(())
+}
+
+/// Render `poses.len()` DRRs into `out`, laid out `(B, H, W)` row-major.
+pub fn render(
+    vol: &VolumeView,
+    poses: &[Pose],
+    proj: &Projector,
+    method: Method,
+    out: &mut [f32],
+) -> Result<()> {
+    check_method(method, vol)?;
+    let (h, w) = (proj.height, proj.width);
+    if out.len() != poses.len() * h * w {
+        return Err(Error::Shape {
+            name: "out",
+            expected: format!("{} values", poses.len() * h * w),
+            actual: format!("{}", out.len()),
+        });
+    }
+    let frames: Vec<RayFrame> = poses.iter().map(RayFrame::new).collect();
+    // One task per detector row: W rays of ~100 voxel steps each is enough work to
+    // amortise rayon's scheduling while leaving many tasks for load balance
+    // (rows through the bone are far costlier than rows in air).
+    out.par_chunks_mut(w).enumerate().for_each(|(row, line)| {
+        let (b, v) = (row / h, row % h);
+        let frame = &frames[b];
+        for (u, px) in line.iter_mut().enumerate() {
+            *px = match frame.ray(vol, proj, u as f64, v as f64) {
+                None => 0.0,
+                Some(ray) => match method {
+                    Method::Siddon => {
+                        let mut acc = 0.0f64;
+                        siddon(vol, &ray, |i, len| acc += vol.data[i] as f64 * len);
+                        acc as f32
+                    }
+                    Method::Trilinear { step } => trilinear_march(vol, &ray, step) as f32,
+                },
+            };
+        }
+    });
+    Ok(())
+}
+
+/// Render one Siddon DRR per label in `labels` in a single traversal: channel `c`
+/// integrates the volume over voxels whose `label_map` value is `labels[c]`.
+/// `out` is laid out `(B, L, H, W)`.
+pub fn render_labels(
+    vol: &VolumeView,
+    label_map: &[u8],
+    labels: &[u8],
+    poses: &[Pose],
+    proj: &Projector,
+    out: &mut [f32],
+) -> Result<()> {
+    if label_map.len() != vol.data.len() {
+        return Err(Error::Shape {
+            name: "label_map",
+            expected: format!("the volume's shape {:?}", vol.shape),
+            actual: format!("{} values", label_map.len()),
+        });
+    }
+    let nl = labels.len();
+    if nl == 0 {
+        return Err(Error::Invalid {
+            name: "labels",
+            expected: "at least one label".into(),
+            actual: "[]".into(),
+        });
+    }
+    let mut lut = [usize::MAX; 256];
+    for (c, &l) in labels.iter().enumerate() {
+        if lut[l as usize] != usize::MAX {
+            return Err(Error::Invalid {
+                name: "labels",
+                expected: "distinct label values".into(),
+                actual: format!("{labels:?}"),
+            });
+        }
+        lut[l as usize] = c;
+    }
+    let (h, w) = (proj.height, proj.width);
+    let npix = h * w;
+    if out.len() != poses.len() * nl * npix {
+        return Err(Error::Shape {
+            name: "out",
+            expected: format!("{} values", poses.len() * nl * npix),
+            actual: format!("{}", out.len()),
+        });
+    }
+    let frames: Vec<RayFrame> = poses.iter().map(RayFrame::new).collect();
+    // Pixel-major scratch (B, H, W, L) so each row task owns a contiguous chunk;
+    // transposed to (B, L, H, W) afterwards (cheap next to the traversal).
+    let mut scratch = vec![0f32; out.len()];
+    scratch
+        .par_chunks_mut(w * nl)
+        .enumerate()
+        .for_each(|(row, line)| {
+            let (b, v) = (row / h, row % h);
+            let frame = &frames[b];
+            let mut acc = vec![0f64; nl];
+            for u in 0..w {
+                let Some(ray) = frame.ray(vol, proj, u as f64, v as f64) else {
+                    continue;
+                };
+                acc.iter_mut().for_each(|a| *a = 0.0);
+                siddon(vol, &ray, |i, len| {
+                    let c = lut[label_map[i] as usize];
+                    if c != usize::MAX {
+                        acc[c] += vol.data[i] as f64 * len;
+                    }
+                });
+                for c in 0..nl {
+                    line[u * nl + c] = acc[c] as f32;
+                }
+            }
+        });
+    out.par_chunks_mut(nl * npix)
+        .zip(scratch.par_chunks(nl * npix))
+        .for_each(|(dst, src)| {
+            for p in 0..npix {
+                for c in 0..nl {
+                    dst[c * npix + p] = src[p * nl + c];
+                }
+            }
+        });
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use approx::assert_relative_eq;
+
+    fn projector(n: usize) -> Projector {
+        Projector::new(1000.0, (1.6, 1.6), (n, n), None).unwrap()
+    }
+
+    /// Chord length of the ray source->det through the axis-aligned box [lo, hi].
+    fn box_chord(src: Vector3<f64>, det: Vector3<f64>, lo: Vector3<f64>, hi: Vector3<f64>) -> f64 {
+        let d = det - src;
+        let (mut t0, mut t1) = (0.0f64, 1.0f64);
+        for a in 0..3 {
+            if d[a].abs() < 1e-15 {
+                if src[a] < lo[a] || src[a] > hi[a] {
+                    return 0.0;
+                }
+                continue;
+            }
+            let (p, q) = ((lo[a] - src[a]) / d[a], (hi[a] - src[a]) / d[a]);
+            t0 = t0.max(p.min(q));
+            t1 = t1.min(p.max(q));
+        }
+        (t1 - t0).max(0.0) * d.norm()
+    }
+
+    #[test]
+    fn siddon_uniform_box_equals_chord_length() {
+        // a 3 x 4 x 5 mm-spaced box, uniform mu, under an oblique pose
+        let shape = [10, 12, 9];
+        let spacing = [3.0, 4.0, 5.0];
+        let data = vec![0.02f32; 10 * 12 * 9];
+        let vol = VolumeView::new(&data, shape, spacing, [-13.5, -22.0, -20.0]).unwrap();
+        let pose =
+            Pose::from_axis_angle(Vector3::new(0.4, -0.7, 0.2), Vector3::new(3.0, -4.0, 700.0));
+        let proj = projector(32);
+        let mut img = vec![0f32; 32 * 32];
+        render(&vol, &[pose], &proj, Method::Siddon, &mut img).unwrap();
+        let inv = pose.inverse();
+        let lo = Vector3::new(-15.0, -24.0, -22.5);
+        let hi = lo + Vector3::new(30.0, 48.0, 45.0);
+        let mut hit = 0;
+        for v in 0..32 {
+            for u in 0..32 {
+                let det = inv.apply(&proj.detector_point(u as f64, v as f64));
+                let want = 0.02 * box_chord(inv.t, det, lo, hi);
+                assert_relative_eq!(
+                    img[v * 32 + u] as f64,
+                    want,
+                    epsilon = 1e-4,
+                    max_relative = 1e-5
+                );
+                hit += (want > 0.0) as usize;
+            }
+        }
+        assert!(hit > 100, "the box must cover part of the image ({hit} px)");
+        // trilinear with the clamped-edge interpolant is exact on a uniform box too
+        let mut tri = vec![0f32; 32 * 32];
+        render(
+            &vol,
+            &[pose],
+            &proj,
+            Method::Trilinear { step: 0.7 },
+            &mut tri,
+        )
+        .unwrap();
+        for (a, b) in tri.iter().zip(&img) {
+            assert_relative_eq!(*a, *b, epsilon = 1e-4, max_relative = 1e-5);
+        }
+    }
+
+    #[test]
+    fn rays_missing_the_volume_are_zero_and_batches_match() {
+        let data = vec![1.0f32; 8];
+        let vol = VolumeView::new(&data, [2, 2, 2], [1.0; 3], [-0.5; 3]).unwrap();
+        let far = Pose::from_axis_angle(Vector3::zeros(), Vector3::new(5000.0, 0.0, 700.0));
+        let near = Pose::from_axis_angle(Vector3::zeros(), Vector3::new(0.0, 0.0, 700.0));
+        let proj = projector(8);
+        let mut out = vec![0f32; 2 * 64];
+        render(&vol, &[far, near], &proj, Method::Siddon, &mut out).unwrap();
+        assert!(out[..64].iter().all(|&x| x == 0.0));
+        assert!(out[64..].iter().any(|&x| x > 0.0));
+        let mut single = vec![0f32; 64];
+        render(&vol, &[near], &proj, Method::Siddon, &mut single).unwrap();
+        assert_eq!(&out[64..], &single[..]);
+    }
+
+    #[test]
+    fn label_channels_sum_to_the_full_drr() {
+        let shape = [6, 6, 6];
+        let data: Vec<f32> = (0..216).map(|i| (i % 7) as f32 * 0.01).collect();
+        let labels: Vec<u8> = (0..216).map(|i| (i % 3) as u8).collect();
+        let vol = VolumeView::new(&data, shape, [2.0; 3], [-5.0; 3]).unwrap();
+        let pose = Pose::canonical_view(0.3, 700.0);
+        let proj = projector(16);
+        let mut full = vec![0f32; 256];
+        render(&vol, &[pose], &proj, Method::Siddon, &mut full).unwrap();
+        let mut per = vec![0f32; 3 * 256];
+        render_labels(&vol, &labels, &[0, 1, 2], &[pose], &proj, &mut per).unwrap();
+        for p in 0..256 {
+            let s = per[p] + per[256 + p] + per[512 + p];
+            assert_relative_eq!(s, full[p], epsilon = 1e-5, max_relative = 1e-5);
+        }
+        assert!(render_labels(&vol, &labels, &[1, 1], &[pose], &proj, &mut per).is_err());
+    }
+
+    #[test]
+    fn rejects_bad_step() {
+        let data = vec![1.0f32; 8];
+        let vol = VolumeView::new(&data, [2, 2, 2], [1.0; 3], [0.0; 3]).unwrap();
+        let mut out = vec![0f32; 16];
+        let pose = Pose::canonical_view(0.0, 700.0);
+        for step in [0.0, -1.0, f64::NAN, 1e-9] {
+            assert!(render(
+                &vol,
+                &[pose],
+                &projector(4),
+                Method::Trilinear { step },
+                &mut out
+            )
+            .is_err());
+        }
+    }
+}

@@ -1,0 +1,126 @@
+//! Bindings for the DRR renderers.
+
+use super::{contiguous, poses_from_array, projector};
+use crate::drr::{self, Method};
+use crate::error::Error;
+use crate::volume::VolumeView;
+use numpy::ndarray::{ArrayD, IxDyn};
+use numpy::{IntoPyArray, PyArrayDyn, PyReadonlyArrayDyn, PyUntypedArrayMethods};
+use pyo3::prelude::*;
+
+/// Borrow a `(I, J, K)` float32 volume with its grid, validated.
+pub(crate) fn volume_view<'a>(
+    data: &'a PyReadonlyArrayDyn<'_, f32>,
+    spacing: (f64, f64, f64),
+    origin: (f64, f64, f64),
+) -> PyResult<VolumeView<'a>> {
+    let shape = data.shape();
+    if shape.len() != 3 {
+        return Err(Error::Shape {
+            name: "volume",
+            expected: "(I, J, K)".into(),
+            actual: format!("{shape:?}"),
+        }
+        .into());
+    }
+    let view = VolumeView::new(
+        contiguous("volume", data)?,
+        [shape[0], shape[1], shape[2]],
+        [spacing.0, spacing.1, spacing.2],
+        [origin.0, origin.1, origin.2],
+    )?;
+    view.check_values()?;
+    Ok(view)
+}
+
+fn method(name: &str, step: Option<f64>, spacing: (f64, f64, f64)) -> PyResult<Method> {
+    match (name, step) {
+        ("siddon", None) => Ok(Method::Siddon),
+        ("siddon", Some(_)) => Err(Error::Invalid {
+            name: "step",
+            expected: "None for method='siddon' (it is exact)".into(),
+            actual: format!("{step:?}"),
+        }
+        .into()),
+        // Default step: half the finest voxel spacing (Nyquist for the interpolant).
+        ("trilinear", s) => Ok(Method::Trilinear {
+            step: s.unwrap_or(0.5 * spacing.0.min(spacing.1).min(spacing.2)),
+        }),
+        (other, _) => Err(Error::Invalid {
+            name: "method",
+            expected: "'siddon' or 'trilinear'".into(),
+            actual: format!("'{other}'"),
+        }
+        .into()),
+    }
+}
+
+/// DRRs of `volume` under each pose: `(B, H, W)` float32.
+#[pyfunction]
+#[pyo3(signature = (volume, spacing, origin, poses, sdd, pixel_spacing, shape, principal_point, method="siddon", step=None))]
+#[allow(clippy::too_many_arguments)]
+fn render_drr<'py>(
+    py: Python<'py>,
+    volume: PyReadonlyArrayDyn<'py, f32>,
+    spacing: (f64, f64, f64),
+    origin: (f64, f64, f64),
+    poses: PyReadonlyArrayDyn<'py, f64>,
+    sdd: f64,
+    pixel_spacing: (f64, f64),
+    shape: (usize, usize),
+    principal_point: (f64, f64),
+    method: &str,
+    step: Option<f64>,
+) -> PyResult<Bound<'py, PyArrayDyn<f32>>> {
+    let vol = volume_view(&volume, spacing, origin)?;
+    let (poses, _) = poses_from_array(&poses)?;
+    let proj = projector(sdd, pixel_spacing, shape, principal_point)?;
+    let m = self::method(method, step, spacing)?;
+    let mut out = vec![0f32; poses.len() * proj.n_pixels()];
+    py.detach(|| drr::render(&vol, &poses, &proj, m, &mut out))?;
+    let arr = ArrayD::from_shape_vec(IxDyn(&[poses.len(), shape.0, shape.1]), out)
+        .map_err(|e| pyo3::exceptions::PyRuntimeError::new_err(e.to_string()))?;
+    Ok(arr.into_pyarray(py))
+}
+
+/// One Siddon DRR per label: `(B, L, H, W)` float32.
+#[pyfunction]
+#[pyo3(signature = (volume, label_map, labels, spacing, origin, poses, sdd, pixel_spacing, shape, principal_point))]
+#[allow(clippy::too_many_arguments)]
+fn render_drr_labels<'py>(
+    py: Python<'py>,
+    volume: PyReadonlyArrayDyn<'py, f32>,
+    label_map: PyReadonlyArrayDyn<'py, u8>,
+    labels: Vec<u8>,
+    spacing: (f64, f64, f64),
+    origin: (f64, f64, f64),
+    poses: PyReadonlyArrayDyn<'py, f64>,
+    sdd: f64,
+    pixel_spacing: (f64, f64),
+    shape: (usize, usize),
+    principal_point: (f64, f64),
+) -> PyResult<Bound<'py, PyArrayDyn<f32>>> {
+    let vol = volume_view(&volume, spacing, origin)?;
+    if label_map.shape() != volume.shape() {
+        return Err(Error::Shape {
+            name: "label_map",
+            expected: format!("the volume's shape {:?}", volume.shape()),
+            actual: format!("{:?}", label_map.shape()),
+        }
+        .into());
+    }
+    let lm = contiguous("label_map", &label_map)?;
+    let (poses, _) = poses_from_array(&poses)?;
+    let proj = projector(sdd, pixel_spacing, shape, principal_point)?;
+    let mut out = vec![0f32; poses.len() * labels.len() * proj.n_pixels()];
+    py.detach(|| drr::render_labels(&vol, lm, &labels, &poses, &proj, &mut out))?;
+    let arr = ArrayD::from_shape_vec(IxDyn(&[poses.len(), labels.len(), shape.0, shape.1]), out)
+        .map_err(|e| pyo3::exceptions::PyRuntimeError::new_err(e.to_string()))?;
+    Ok(arr.into_pyarray(py))
+}
+
+pub(crate) fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_function(wrap_pyfunction!(render_drr, m)?)?;
+    m.add_function(wrap_pyfunction!(render_drr_labels, m)?)?;
+    Ok(())
+}

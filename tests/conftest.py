@@ -1,0 +1,37 @@
+import numpy as np
+import pytest
+
+import kneereg
+
+
+@pytest.fixture
+def projector() -> kneereg.Projector:
+    return kneereg.Projector(sdd=1000.0, pixel_spacing=(1.6, 1.6), shape=(64, 64))
+
+
+@pytest.fixture
+def oblique_pose() -> kneereg.Pose:
+    return kneereg.Pose.from_axis_angle([0.35, -0.6, 0.25], [4.0, -3.0, 700.0])
+
+
+def box_chord(src: np.ndarray, det: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """Chord length (mm) of segments src->det[k] through the box [lo, hi] (slab method)."""
+    d = det - src  # (N, 3)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t0 = (lo - src) / d
+        t1 = (hi - src) / d
+    tmin = np.nanmax(np.where(np.isfinite(t0), np.minimum(t0, t1), -np.inf), axis=1)
+    tmax = np.nanmin(np.where(np.isfinite(t0), np.maximum(t0, t1), np.inf), axis=1)
+    tmin, tmax = np.clip(tmin, 0, 1), np.clip(tmax, 0, 1)
+    return np.clip(tmax - tmin, 0, None) * np.linalg.norm(d, axis=1)
+
+
+def pixel_rays(pose: kneereg.Pose, projector: kneereg.Projector) -> tuple[np.ndarray, np.ndarray]:
+    """Source (3,) and detector points (H*W, 3) of every pixel, in the bone frame."""
+    h, w = projector.shape
+    v, u = np.mgrid[0:h, 0:w]
+    cu, cv = projector.principal_point
+    du, dv = projector.pixel_spacing
+    det_c = np.stack([(u.ravel() - cu) * du, (v.ravel() - cv) * dv, np.full(h * w, projector.sdd)], 1)
+    inv = pose.inverse()
+    return inv.t, inv.apply(det_c)

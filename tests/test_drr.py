@@ -1,0 +1,182 @@
+"""DRR renderer against closed forms (uniform box, sphere) and its own invariances."""
+
+import threading
+
+import numpy as np
+import pytest
+
+import kneereg
+from conftest import box_chord, pixel_rays
+
+
+def test_siddon_uniform_box_equals_mu_times_chord(projector, oblique_pose):
+    mu = 0.021
+    vol = kneereg.Volume(np.full((20, 15, 30), mu, np.float32), spacing=(2.0, 3.0, 1.5), origin=(-19.0, -20.0, -22.0))
+    img = kneereg.render_drr(vol, oblique_pose, projector)
+    lo = vol.origin - vol.spacing / 2
+    hi = lo + vol.extent
+    src, det = pixel_rays(oblique_pose, projector)
+    want = mu * box_chord(src, det, lo, hi).reshape(projector.shape)
+    assert (want > 0).sum() > 500
+    np.testing.assert_allclose(img, want, rtol=1e-5, atol=1e-5)
+    tri = kneereg.render_drr(vol, oblique_pose, projector, method="trilinear", step=0.5)
+    np.testing.assert_allclose(tri, want, rtol=1e-5, atol=1e-5)
+
+
+def test_sphere_within_discretization(projector):
+    # 1 mm voxels, radius 25 mm: chord = 2 sqrt(r^2 - d^2), d = distance ray-centre
+    n, r, mu = 64, 25.0, 0.02
+    c = (np.arange(n) - (n - 1) / 2)
+    x, y, z = np.meshgrid(c, c, c, indexing="ij")
+    vol = kneereg.Volume((x**2 + y**2 + z**2 <= r**2).astype(np.float32) * mu, spacing=1.0)
+    pose = kneereg.Pose.from_axis_angle([0.2, 0.4, -0.1], [3.0, 2.0, 700.0])
+    src, det = pixel_rays(pose, projector)
+    d = det - src
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    # distance from the sphere centre (bone origin) to each ray
+    along = -(src @ d.T)
+    closest = src + along[:, None] * d
+    dist = np.linalg.norm(closest, axis=1)
+    want = (mu * 2 * np.sqrt(np.clip(r**2 - dist**2, 0, None))).reshape(projector.shape)
+    for method in ("siddon", "trilinear"):
+        img = kneereg.render_drr(vol, pose, projector, method=method)
+        inner = dist.reshape(projector.shape) < r - 2  # away from the staircase rim
+        err = np.abs(img - want)[inner]
+        # a voxelised surface sits within half a voxel diagonal (0.87 mm) of the true
+        # one, so each chord is off by at most ~2 x 0.87 mm / cos(incidence)
+        assert np.median(err / want[inner]) < 0.015, (method, np.median(err / want[inner]))
+        assert err.max() < mu * 3.5, (method, err.max() / mu)
+        # total "mass" in the image matches to discretization: sum of chords ~ volume
+        assert abs(img.sum() / want.sum() - 1) < 0.02
+
+
+def test_translation_and_rotation_consistency(projector, oblique_pose):
+    rng = np.random.default_rng(0)
+    data = rng.random((16, 20, 24), dtype=np.float32) * 0.03
+    vol = kneereg.Volume(data, spacing=(1.5, 1.2, 1.0))
+    # shifting the volume by delta in the bone frame == shifting the pose by R delta
+    delta = np.array([3.0, -2.0, 5.0])
+    moved = kneereg.Volume(data, vol.spacing, vol.origin + delta)
+    shifted_pose = kneereg.Pose(oblique_pose.R, oblique_pose.t - oblique_pose.R @ delta)
+    np.testing.assert_allclose(kneereg.render_drr(moved, shifted_pose, projector), kneereg.render_drr(vol, oblique_pose, projector), rtol=1e-4, atol=1e-5)
+    # rotating the array 90 deg about axis 2 with the inverse rotation in the pose
+    rot = np.ascontiguousarray(np.rot90(data, k=1, axes=(0, 1)))  # new[i, j] = old[j, n0-1-i]
+    rvol = kneereg.Volume(rot, (vol.spacing[1], vol.spacing[0], vol.spacing[2]))
+    # bone point of new voxel (i, j) equals Rz(90) applied to the old voxel's point
+    Rz = np.array([[0.0, -1.0, 0], [1.0, 0, 0], [0, 0, 1.0]])
+    pose2 = kneereg.Pose(oblique_pose.R @ Rz.T, oblique_pose.t)
+    np.testing.assert_allclose(kneereg.render_drr(rvol, pose2, projector), kneereg.render_drr(vol, oblique_pose, projector), rtol=1e-4, atol=1e-5)
+
+
+def test_empty_volume_and_missing_rays_are_zero(projector, oblique_pose):
+    vol = kneereg.Volume(np.zeros((8, 8, 8), np.float32))
+    assert not kneereg.render_drr(vol, oblique_pose, projector).any()
+    ones = kneereg.Volume(np.ones((8, 8, 8), np.float32))
+    far = kneereg.Pose(np.eye(3), [1000.0, 0.0, 700.0])
+    assert not kneereg.render_drr(ones, far, projector).any()
+    behind = kneereg.Pose(np.eye(3), [0.0, 0.0, -700.0])  # volume behind the source
+    assert not kneereg.render_drr(ones, behind, projector).any()
+
+
+def test_siddon_and_trilinear_agree_on_smooth_volume(projector, oblique_pose):
+    c = np.linspace(-1, 1, 48)
+    x, y, z = np.meshgrid(c, c, c, indexing="ij")
+    data = (0.03 * np.exp(-((x - 0.1) ** 2 / 0.2 + y**2 / 0.3 + (z + 0.2) ** 2 / 0.15))).astype(np.float32)
+    vol = kneereg.Volume(data, spacing=1.5)
+    s = kneereg.render_drr(vol, oblique_pose, projector, method="siddon")
+    t = kneereg.render_drr(vol, oblique_pose, projector, method="trilinear", step=0.25)
+    # stated tolerance: 1.5% of the peak (piecewise-constant vs trilinear interpolant)
+    assert np.abs(s - t).max() < 0.015 * s.max()
+
+
+def test_batch_equals_singles_and_label_channels(projector):
+    rng = np.random.default_rng(1)
+    data = rng.random((12, 12, 12), dtype=np.float32)
+    labels = rng.integers(0, 3, (12, 12, 12)).astype(np.uint8)
+    vol = kneereg.Volume(data, 2.0)
+    poses = [kneereg.Pose.canonical_view(a, 650.0) for a in (0.0, 45.0, 90.0)]
+    batch = kneereg.render_drr(vol, poses, projector)
+    assert batch.shape == (3, 64, 64) and batch.dtype == np.float32
+    for p, img in zip(poses, batch):
+        np.testing.assert_array_equal(img, kneereg.render_drr(vol, p, projector))
+    per = kneereg.render_drr_labels(vol, labels, [1, 2], poses, projector)
+    assert per.shape == (3, 2, 64, 64)
+    masked = kneereg.Volume(np.where(labels == 2, data, 0).astype(np.float32), 2.0)
+    np.testing.assert_allclose(per[:, 1], kneereg.render_drr(masked, poses, projector), rtol=1e-5, atol=1e-6)
+
+
+def test_volume_is_not_copied():
+    data = np.ones((4, 4, 4), np.float32)
+    assert kneereg.Volume(data).data is data
+
+
+def test_gil_is_released(projector):
+    vol = kneereg.Volume(np.ones((160, 160, 160), np.float32) * 0.01)
+    poses = [kneereg.Pose.canonical_view(a, 700.0) for a in range(12)]
+    big = kneereg.Projector(shape=(256, 256))
+    done = threading.Event()
+    ticks = 0
+
+    def work():
+        kneereg.render_drr(vol, poses, big)
+        done.set()
+
+    t = threading.Thread(target=work)
+    t.start()
+    while not done.is_set():
+        ticks += 1
+    t.join()
+    # with the GIL held for the whole render this loop could not run in between
+    assert ticks > 1000
+
+
+@pytest.mark.parametrize(
+    "make, match",
+    [
+        (lambda: kneereg.Volume(np.ones((4, 4)), 1.0), "3-D"),
+        (lambda: kneereg.Volume(np.ones((0, 4, 4)), 1.0), "non-empty"),
+        (lambda: kneereg.Volume(np.full((2, 2, 2), np.nan), 1.0), "NaN"),
+        (lambda: kneereg.Volume(np.ones((2, 2, 2)), (1.0, 0.0, 1.0)), "spacing"),
+        (lambda: kneereg.Volume(np.ones((2, 2, 2), complex), 1.0), "dtype"),
+        (lambda: kneereg.Projector(sdd=0), "sdd"),
+        (lambda: kneereg.Projector(sdd=float("nan")), "sdd"),
+        (lambda: kneereg.Projector(shape=(0, 4)), "shape"),
+        (lambda: kneereg.Projector(pixel_spacing=(-1, 1)), "pixel_spacing"),
+        (lambda: kneereg.Pose(np.diag([1.0, 1.0, 1.1]), [0, 0, 0]), "rotation"),
+        (lambda: kneereg.Pose(np.diag([1.0, 1.0, -1.0]), [0, 0, 0]), "rotation"),
+        (lambda: kneereg.Pose(np.eye(3), [0, np.inf, 0]), "finite"),
+    ],
+)
+def test_bad_inputs_raise_value_error(make, match):
+    with pytest.raises(ValueError, match=match):
+        make()
+
+
+def test_bad_render_arguments(projector):
+    vol = kneereg.Volume(np.ones((4, 4, 4), np.float32))
+    pose = kneereg.Pose.canonical_view(0.0)
+    with pytest.raises(ValueError, match="method"):
+        kneereg.render_drr(vol, pose, projector, method="cubic")
+    with pytest.raises(ValueError, match="step"):
+        kneereg.render_drr(vol, pose, projector, method="trilinear", step=0.0)
+    with pytest.raises(ValueError, match="pose"):
+        kneereg.render_drr(vol, np.eye(3), projector)
+    bad = np.eye(4)
+    bad[0, 0] = 2.0
+    with pytest.raises(ValueError, match="rotation"):
+        kneereg.render_drr(vol, bad, projector)
+    nan = np.eye(4)
+    nan[0, 3] = np.nan
+    with pytest.raises(ValueError, match="non-finite|NaN"):
+        kneereg.render_drr(vol, nan, projector)
+    with pytest.raises(ValueError, match="Volume"):
+        kneereg.render_drr(np.ones((4, 4, 4), np.float32), pose, projector)
+    # the compiled core itself rejects non-contiguous and NaN volumes
+    from kneereg import _core
+
+    with pytest.raises(ValueError, match="contiguous"):
+        _core.render_drr(np.ones((4, 4, 8), np.float32)[:, :, ::2], (1.0,) * 3, (0.0,) * 3, pose.matrix[None], *projector.core_args())
+    with pytest.raises(ValueError, match="non-finite"):
+        _core.render_drr(np.full((4, 4, 4), np.nan, np.float32), (1.0,) * 3, (0.0,) * 3, pose.matrix[None], *projector.core_args())
+    with pytest.raises(TypeError):
+        _core.render_drr(np.ones((4, 4, 4), np.float64), (1.0,) * 3, (0.0,) * 3, pose.matrix[None], *projector.core_args())
