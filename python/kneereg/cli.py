@@ -15,16 +15,23 @@ from .geometry import DEFAULT_PIXEL_SPACING, DEFAULT_SDD, DEFAULT_SHAPE, DEFAULT
 
 def add_projector_args(p: argparse.ArgumentParser) -> None:
     """Detector options shared by every command that images (DESIGN.md defaults)."""
-    g = p.add_argument_group("projector")
-    g.add_argument("--sdd", type=float, default=DEFAULT_SDD, help="source-to-detector distance, mm (default %(default)s)")
-    g.add_argument("--pixel-spacing", type=float, nargs="+", default=list(DEFAULT_PIXEL_SPACING), metavar="MM", help="pixel spacing du [dv], mm (default 1.6)")
-    g.add_argument("--shape", type=int, nargs=2, default=list(DEFAULT_SHAPE), metavar=("H", "W"), help="detector rows and columns (default 128 128)")
+    g = p.add_argument_group("projector (defaults: DESIGN.md; a DICOM radiograph's own tags when omitted)")
+    g.add_argument("--sdd", type=float, default=None, help=f"source-to-detector distance, mm (default {DEFAULT_SDD})")
+    g.add_argument("--pixel-spacing", type=float, nargs="+", default=None, metavar="MM", help=f"pixel spacing du [dv], mm (default {DEFAULT_PIXEL_SPACING[0]})")
+    g.add_argument("--shape", type=int, nargs=2, default=None, metavar=("H", "W"), help=f"detector rows and columns (default {DEFAULT_SHAPE[0]} {DEFAULT_SHAPE[1]}; for register: the image's)")
     g.add_argument("--principal-point", type=float, nargs=2, default=None, metavar=("CU", "CV"), help="principal point, pixels (default the detector centre)")
 
 
-def projector_from_args(a: argparse.Namespace) -> Projector:
-    ps = a.pixel_spacing if len(a.pixel_spacing) == 2 else a.pixel_spacing * 2
-    return Projector(a.sdd, tuple(ps), tuple(a.shape), None if a.principal_point is None else tuple(a.principal_point))
+def projector_given(a: argparse.Namespace) -> bool:
+    return any(getattr(a, k) is not None for k in ("sdd", "pixel_spacing", "shape", "principal_point"))
+
+
+def projector_from_args(a: argparse.Namespace, shape: tuple[int, int] | None = None) -> Projector:
+    """The projector the options describe (``shape`` fills an omitted ``--shape``)."""
+    ps = a.pixel_spacing or list(DEFAULT_PIXEL_SPACING)
+    ps = ps if len(ps) == 2 else ps * 2
+    sh = tuple(a.shape) if a.shape else (shape or DEFAULT_SHAPE)
+    return Projector(a.sdd or DEFAULT_SDD, tuple(ps), sh, None if a.principal_point is None else tuple(a.principal_point))
 
 
 def read_pose_json(path: str | Path) -> np.ndarray:
@@ -102,10 +109,101 @@ def _add_render(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_render_main)
 
 
+def _parse_label_values(items: list[str] | None) -> dict[str, int] | None:
+    if not items:
+        return None
+    out: dict[str, int] = {}
+    for it in items:
+        name, _, val = it.partition("=")
+        if not val.strip().lstrip("-").isdigit():
+            raise ValueError(f"--label {it!r}: expected name=value, e.g. femur=12")
+        out[name.strip().lower()] = int(val)
+    base = {"femur": 1, "tibia": 2, "fibula": 3, "patella": 4}
+    return {**base, **out}
+
+
+def _register_main(a: argparse.Namespace) -> int:
+    from .io.atomic import atomic_path
+    from .io.ct import load_ct
+    from .io.xray import read_radiograph
+    from .register import Registrar, default_model_path
+
+    if len(a.view_pose or []) != len(a.xray) - 1:
+        raise ValueError(f"--view-pose: expected {len(a.xray) - 1} file(s) for {len(a.xray)} radiographs, got {len(a.view_pose or [])}")
+    ct = load_ct(a.ct, a.labels)
+    rads = []
+    for path in a.xray:
+        # given options win; else a DICOM's tags, else DESIGN.md defaults at the image's shape
+        rads.append(read_radiograph(path, (lambda shape: projector_from_args(a, shape)) if projector_given(a) else None))
+    reg = Registrar(a.model or default_model_path(a.bone), n_points=a.points, matching=a.matching, threshold_px=a.threshold, cache_dir=a.cache_dir)
+    prepared = reg.prepare_arrays(ct.hu, ct.labels, ct.spacing, ct.origin, a.bone, label_values=_parse_label_values(a.label))
+    view_poses = [read_pose_json(v) for v in (a.view_pose or [])]
+    out = reg.register([r.image for r in rads], [r.projector for r in rads], prepared, view_poses=view_poses)
+    doc: dict = {
+        "success": out.success,
+        "reason": out.reason,
+        "bone": a.bone,
+        "frame": "CT world (mm, NIfTI/DICOM affine as nibabel reports it) -> camera of the first radiograph; Xc = R Xw + t",
+        "ct": str(a.ct),
+        "radiographs": [str(x) for x in a.xray],
+        "projectors": [r.projector.to_dict() for r in rads],
+        "model_id": reg.model_id,
+        "timings_ms": out.timings_ms,
+        "inliers": [int(np.sum(i)) for i in out.inliers],
+        "matches": [int(len(m["uv"])) for m in out.matches],
+    }
+    if out.success and out.pose_ct is not None:
+        world = out.pose_world(ct.bone_to_world)
+        wp = Pose.from_matrix(world)
+        doc.update(
+            matrix=world.tolist(),
+            euler_zxy_deg=wp.euler_zxy(degrees=True).tolist(),
+            rotation_vector_rad=wp.rotvec.tolist(),
+            covariance=None if out.covariance is None else np.asarray(out.covariance).tolist(),
+            covariance_order="rotation vector (rad, camera frame) then translation (mm, camera frame)",
+            std_rotation_deg=None if out.std_rotation_deg is None else np.asarray(out.std_rotation_deg).tolist(),
+            std_translation_mm=None if out.std_translation_mm is None else np.asarray(out.std_translation_mm).tolist(),
+        )
+    with atomic_path(a.out) as tmp:
+        tmp.write_text(json.dumps(doc, indent=2))
+    print(f"{'registered' if out.success else 'FAILED'}: {out.reason}; wrote {a.out}")
+    if out.success and a.overlay:
+        import cv2
+
+        from .drr import render_drr
+        from .viz import silhouette_overlay
+
+        mask = render_drr(prepared.bone.volume, out.pose, rads[0].projector) > 0
+        with atomic_path(a.overlay) as tmp:
+            cv2.imwrite(str(tmp), silhouette_overlay(rads[0].image, mask)[..., ::-1])
+        print(f"wrote {a.overlay}")
+    return 0 if out.success else 1
+
+
+def _add_register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("register", help="register a CT bone to one or two radiographs (no initial pose)")
+    p.add_argument("--ct", required=True, help="CT: .nii/.nii.gz or DICOM series directory (HU)")
+    p.add_argument("--labels", required=True, help="segmentation on the CT's grid")
+    p.add_argument("--bone", default="femur", help="femur | tibia | fibula | patella (default femur)")
+    p.add_argument("--label", action="append", metavar="NAME=VALUE", help="map a bone to your label value, e.g. --label femur=12")
+    p.add_argument("--xray", action="append", required=True, help="radiograph: .png/.tif (8/16 bit), .npy (line integrals) or DICOM DX/CR; repeat for a second view")
+    p.add_argument("--view-pose", action="append", help="JSON 4x4 from the first view's camera to the next view's camera")
+    p.add_argument("--model", help="checkpoint (default: the shipped model for --bone)")
+    p.add_argument("--points", type=int, default=4096, help="CT points matched against (default %(default)s)")
+    p.add_argument("--matching", choices=["top1", "mutual"], default="top1")
+    p.add_argument("--threshold", type=float, default=3.0, help="RANSAC inlier threshold, px")
+    p.add_argument("--cache-dir", default=None, help="cache CT features here (keyed by content hash)")
+    p.add_argument("--out", required=True, help="pose JSON")
+    p.add_argument("--overlay", help="PNG of the projected bone silhouette over the first radiograph")
+    add_projector_args(p)
+    p.set_defaults(func=_register_main)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="kneereg", description="Init-free 2D/3D registration of knee bones.")
     sub = parser.add_subparsers(dest="command", required=True)
     _add_render(sub)
+    _add_register(sub)
     for module, fn in _SUBCOMMANDS:
         try:
             mod = __import__(f"kneereg.{module}", fromlist=[fn])
@@ -118,7 +216,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 # (module, function adding the subparser): each command lives beside its code.
-_SUBCOMMANDS: list[tuple[str, str]] = []
+_SUBCOMMANDS: list[tuple[str, str]] = [
+    ("evaluate", "add_evaluate_parser"),
+    ("evaluate", "add_demo_parser"),
+]
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -1,0 +1,94 @@
+"""Figures: embeddings as RGB, silhouette overlays, multi-panel case figures."""
+
+from __future__ import annotations
+
+import os
+from typing import Sequence
+
+import numpy as np
+
+__all__ = ["embedding_rgb", "silhouette_overlay", "save_case_figure"]
+
+
+def embedding_rgb(features: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
+    """Project ``(d, H, W)`` features to RGB by PCA over the masked pixels.
+
+    Returns ``(H, W, 3)`` float in [0, 1], black outside ``mask``.
+    """
+    f = np.asarray(features, dtype=np.float64)
+    if f.ndim != 3:
+        raise ValueError(f"features: expected (d, H, W), got shape {f.shape}")
+    d, h, w = f.shape
+    m = np.ones((h, w), bool) if mask is None else np.asarray(mask, bool)
+    x = f.reshape(d, -1).T  # (H*W, d)
+    sel = x[m.ravel()]
+    out = np.zeros((h * w, 3))
+    if len(sel) >= 3:
+        mu = sel.mean(0)
+        _, _, vt = np.linalg.svd(sel - mu, full_matrices=False)
+        comps = vt[: min(3, len(vt))]
+        y = (x - mu) @ comps.T  # (H*W, k)
+        lo, hi = np.percentile(y[m.ravel()], [2, 98], axis=0)
+        y = np.clip((y - lo) / np.maximum(hi - lo, 1e-12), 0, 1)
+        out[:, : y.shape[1]] = y
+    out[~m.ravel()] = 0
+    return out.reshape(h, w, 3)
+
+
+def _normalise(img: np.ndarray) -> np.ndarray:
+    a = np.asarray(img, dtype=np.float64)
+    lo, hi = np.percentile(a, [1, 99.5])
+    return np.clip((a - lo) / max(hi - lo, 1e-12), 0, 1)
+
+
+def _edges(mask: np.ndarray) -> np.ndarray:
+    m = np.asarray(mask, bool)
+    inner = m.copy()
+    inner[1:] &= m[:-1]
+    inner[:-1] &= m[1:]
+    inner[:, 1:] &= m[:, :-1]
+    inner[:, :-1] &= m[:, 1:]
+    return m & ~inner
+
+
+def silhouette_overlay(image: np.ndarray, estimate_mask: np.ndarray, truth_mask: np.ndarray | None = None) -> np.ndarray:
+    """Grey ``image`` with the estimate's silhouette outline in red and the truth's in
+    green: ``(H, W, 3)`` uint8."""
+    g = _normalise(image)
+    rgb = np.stack([g, g, g], -1)
+    if truth_mask is not None:
+        rgb[_edges(truth_mask)] = (0.1, 0.9, 0.2)
+    rgb[_edges(estimate_mask)] = (1.0, 0.15, 0.1)
+    return (rgb * 255).round().astype(np.uint8)
+
+
+def save_case_figure(path: str | os.PathLike, rows: Sequence[dict], title: str = "") -> None:
+    """A grid with one row per case: input, embedding RGB, silhouette overlay.
+
+    Each row dict holds ``image`` (H, W), ``embedding`` (H, W, 3), ``overlay``
+    (H, W, 3) uint8 and ``label`` (str). Written atomically as PNG.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from .io.atomic import atomic_path
+
+    fig, axes = plt.subplots(len(rows), 3, figsize=(7.5, 2.6 * len(rows)), squeeze=False)
+    for r, row in enumerate(rows):
+        for c, (key, name) in enumerate((("image", "input DRR"), ("embedding", "2-D embedding (PCA)"), ("overlay", "estimate (red) vs truth (green)"))):
+            ax = axes[r, c]
+            data = row[key]
+            ax.imshow(_normalise(data) if data.ndim == 2 else data, cmap="gray" if data.ndim == 2 else None)
+            ax.set_xticks([])
+            ax.set_yticks([])
+            if r == 0:
+                ax.set_title(name, fontsize=9)
+        axes[r, 0].set_ylabel(row.get("label", ""), fontsize=8)
+    if title:
+        fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    with atomic_path(path, suffix=".png") as tmp:
+        fig.savefig(tmp, dpi=110)
+    plt.close(fig)
