@@ -9,10 +9,12 @@ from ._core import __version__
 from .drr import render_drr, render_drr_labels
 from .geometry import Pose, Projector, canonical_view, sample_training_pose
 from .labels import positive_sets, project_points, sample_points
+from .pnp import PnPResult, solve_pnp, solve_pnp_multiview
 from .volume import Volume
 
 __all__ = [
     "__version__",
+    "PnPResult",
     "Pose",
     "Projector",
     "Volume",
@@ -23,4 +25,6 @@ __all__ = [
     "render_drr_labels",
     "sample_points",
     "sample_training_pose",
+    "solve_pnp",
+    "solve_pnp_multiview",
 ]
