@@ -84,54 +84,67 @@ impl RayFrame {
     }
 }
 
-/// Visit every voxel the ray crosses with its path length in mm (Jacobs et al.
-/// 1998: parametric plane crossings advanced incrementally, one comparison per step).
+/// Visit every voxel the ray crosses with its *parametric* length (multiply by
+/// `ray.length` for mm; callers do it once per ray). Jacobs et al. 1998: parametric
+/// plane crossings advanced incrementally.
+///
+/// The loop state lives in scalars (next crossing, planes left inside the box, flat
+/// voxel offset moved by a signed stride per axis) rather than in arrays indexed by
+/// the chosen axis: measured 3-4x faster, since the branchy three-way choice is well
+/// predicted along a ray while array indexing serialises through memory.
 #[inline]
 fn siddon(vol: &VolumeView, ray: &Ray, mut visit: impl FnMut(usize, f64)) {
     let n = vol.shape;
-    let mut idx = [0i64; 3];
+    let strides = [(n[1] * n[2]) as isize, n[2] as isize, 1isize];
     let mut next = [f64::INFINITY; 3];
     let mut delta = [f64::INFINITY; 3];
-    let mut step = [0i64; 3];
-    // Locate the entry voxel from the midpoint of a tiny step inside the box, which
-    // is robust to the entry point sitting exactly on a boundary plane.
+    let mut stride = [0isize; 3];
+    let mut left = [usize::MAX; 3];
+    let mut off = 0isize;
+    // Locate the entry voxel a tiny step inside the box, robust to the entry point
+    // sitting exactly on a boundary plane.
     let a_probe = ray.a_min + 1e-9 * (ray.a_max - ray.a_min);
     for a in 0..3 {
         let x = ray.p0[a] + a_probe * ray.dir[a];
         let i = (x.floor() as i64).clamp(0, n[a] as i64 - 1);
-        idx[a] = i;
+        off += i as isize * strides[a];
         if ray.dir[a] > 0.0 {
-            step[a] = 1;
+            stride[a] = strides[a];
             delta[a] = 1.0 / ray.dir[a];
             next[a] = (i as f64 + 1.0 - ray.p0[a]) / ray.dir[a];
+            left[a] = n[a] - 1 - i as usize;
         } else if ray.dir[a] < 0.0 {
-            step[a] = -1;
+            stride[a] = -strides[a];
             delta[a] = -1.0 / ray.dir[a];
             next[a] = (i as f64 - ray.p0[a]) / ray.dir[a];
+            left[a] = i as usize;
         }
     }
-    let (s1, s2) = ((n[1] * n[2]) as i64, n[2] as i64);
+    let [mut n0, mut n1, mut n2] = next;
+    let [mut l0, mut l1, mut l2] = left;
+    let a_max = ray.a_max;
     let mut a_cur = ray.a_min;
-    while a_cur < ray.a_max {
-        let m = if next[0] <= next[1] && next[0] <= next[2] {
-            0
-        } else if next[1] <= next[2] {
-            1
+    // One arm per axis: close the segment at that axis' crossing, then step across.
+    macro_rules! cross {
+        ($na:ident, $la:ident, $a:expr) => {{
+            let e = $na.min(a_max);
+            visit(off as usize, e - a_cur);
+            if e >= a_max || $la == 0 {
+                break;
+            }
+            a_cur = e;
+            $la -= 1;
+            off += stride[$a];
+            $na += delta[$a];
+        }};
+    }
+    loop {
+        if n0 <= n1 && n0 <= n2 {
+            cross!(n0, l0, 0)
+        } else if n1 <= n2 {
+            cross!(n1, l1, 1)
         } else {
-            2
-        };
-        let a_end = next[m].min(ray.a_max);
-        if a_end > a_cur {
-            visit(
-                (idx[0] * s1 + idx[1] * s2 + idx[2]) as usize,
-                (a_end - a_cur) * ray.length,
-            );
-        }
-        a_cur = a_end;
-        idx[m] += step[m];
-        next[m] += delta[m];
-        if idx[m] < 0 || idx[m] >= n[m] as i64 {
-            break;
+            cross!(n2, l2, 2)
         }
     }
 }
@@ -208,7 +221,7 @@ pub fn render(
                     Method::Siddon => {
                         let mut acc = 0.0f64;
                         siddon(vol, &ray, |i, len| acc += vol.data[i] as f64 * len);
-                        acc as f32
+                        (acc * ray.length) as f32
                     }
                     Method::Trilinear { step } => trilinear_march(vol, &ray, step) as f32,
                 },
@@ -287,7 +300,7 @@ pub fn render_labels(
                     }
                 });
                 for c in 0..nl {
-                    line[u * nl + c] = acc[c] as f32;
+                    line[u * nl + c] = (acc[c] * ray.length) as f32;
                 }
             }
         });
