@@ -6,6 +6,7 @@ Wire into the main CLI with::
     add_synth_parser(subparsers)   # sets func=synth_main
 
     kneereg synth --patients 200 --out cohort/ [--seed S] [--spacing 1.0] [--no-soft-tissue]
+    kneereg synth --source llp26 --out llp26/   # 26 real-anatomy knees (needs kneereg[llp26], MPL-2.0)
 """
 
 from __future__ import annotations
@@ -23,12 +24,20 @@ def add_synth_parser(subparsers: Any) -> argparse.ArgumentParser:
         help="write a procedural knee cohort (ct.nii.gz, labels.nii.gz, landmarks.json per patient)",
         description="Generate procedural knee CTs with femur/tibia/fibula/patella labels and landmarks.",
     )
-    p.add_argument("--patients", type=int, required=True, help="number of patients (> 0)")
+    p.add_argument(
+        "--source",
+        choices=("procedural", "llp26"),
+        default="procedural",
+        help="procedural phantoms, or the 26 real LLP26 bone shapes (optional package musculoskeletal-models, MPL-2.0)",
+    )
+    p.add_argument(
+        "--patients", type=int, default=None, help="number of patients (> 0; required for procedural, llp26 default 26 = one per subject)"
+    )
     p.add_argument("--out", required=True, help="output folder (created if missing)")
     p.add_argument("--seed", type=int, default=0, help="cohort seed (default 0)")
     p.add_argument("--spacing", type=float, default=1.0, help="voxel size in mm (default 1.0)")
     p.add_argument("--no-soft-tissue", action="store_true", help="bones in air: no muscle, fat or skin")
-    p.add_argument("--held-out", type=float, default=0.2, help="share of patients held out (default 0.2)")
+    p.add_argument("--held-out", type=float, default=0.2, help="share of patients held out (default 0.2; procedural only, llp26 splits by subject)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=synth_main)
     return p
@@ -38,6 +47,9 @@ def synth_main(args: argparse.Namespace) -> int:
     """Run ``synth`` from parsed arguments; returns the exit code."""
     from .cohort import write_cohort
 
+    if args.source == "procedural" and args.patients is None:
+        print("kneereg synth: --patients is required for --source procedural", file=sys.stderr)
+        return 2
     t0 = time.perf_counter()
     meta = write_cohort(
         args.out,
@@ -47,6 +59,7 @@ def synth_main(args: argparse.Namespace) -> int:
         soft_tissue=not args.no_soft_tissue,
         progress=not args.quiet,
         held_out=args.held_out,
+        source=args.source,
     )
     dt = time.perf_counter() - t0
     n_train, n_held = len(meta["split"]["train"]), len(meta["split"]["held_out"])

@@ -84,27 +84,36 @@ def save_patient(knee: Knee, patient_dir: str | os.PathLike[str]) -> None:
 
 def write_cohort(
     out_dir: str | os.PathLike[str],
-    n_patients: int,
+    n_patients: int | None,
     seed: int = 0,
     spacing: float = 1.0,
     soft_tissue: bool = True,
     progress: bool = True,
     held_out: float = 0.2,
+    source: str = "procedural",
 ) -> dict[str, Any]:
     """Generate ``n_patients`` knees into ``out_dir`` and write ``cohort.json``.
 
     Args:
         out_dir: created if missing; existing patient folders are overwritten.
-        n_patients: > 0.
+        n_patients: > 0 (``source='llp26'``: None means one knee per subject, 26).
         seed: cohort seed (int >= 0); patient i uses ``patient_seed(seed, i)``.
         spacing: voxel size, mm (> 0).
         soft_tissue: muscle/fat/skin around the bones.
         progress: tqdm progress bar.
-        held_out: share of patients (the last ones) in the held-out split, 0..1.
+        held_out: share of patients (the last ones) in the held-out split, 0..1
+            (procedural only; LLP26 splits by subject).
+        source: 'procedural' (``make_knee``) or 'llp26' (``make_llp26_knee``).
 
     Returns:
         The cohort.json content (dict).
     """
+    if source not in ("procedural", "llp26"):
+        raise ValueError(f"source must be 'procedural' or 'llp26', got {source!r}")
+    if source == "llp26" and n_patients is None:
+        from .llp26 import N_SUBJECTS
+
+        n_patients = N_SUBJECTS
     if isinstance(n_patients, bool) or not isinstance(n_patients, (int, np.integer)) or n_patients <= 0:
         raise ValueError(f"n_patients must be a positive int, got {n_patients!r}")
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
@@ -123,23 +132,46 @@ def write_cohort(
         from tqdm.auto import tqdm
 
         iterator = tqdm(iterator, desc="synth knees", unit="patient")
+    if source == "llp26":
+        from . import llp26
+
+        subjects = [i % llp26.N_SUBJECTS for i in range(n_patients)]
+        held = [names[i] for i in range(n_patients) if subjects[i] in llp26.LLP26_HELD_OUT]
+        split = {"train": [nm for nm in names if nm not in held], "held_out": held}
+    else:
+        split = {"train": names[: n_patients - n_held], "held_out": names[n_patients - n_held :]}
     for i in iterator:
         pseed = patient_seed(seed, i)
-        params = KneeParams.sample(pseed)
-        knee = make_knee(params, spacing=float(spacing), soft_tissue=soft_tissue)
+        knee: Knee
+        if source == "llp26":
+            knee = llp26.make_llp26_knee(subjects[i], spacing=float(spacing), soft_tissue=soft_tissue, seed=pseed)
+            params = knee.params
+        else:
+            params = KneeParams.sample(pseed)
+            knee = make_knee(params, spacing=float(spacing), soft_tissue=soft_tissue)
         save_patient(knee, out / names[i])
-        patients.append({"name": names[i], "seed": pseed, "shape": list(knee.hu.shape), "params": params.to_dict()})
+        entry = {"name": names[i], "seed": pseed, "shape": list(knee.hu.shape), "params": params.to_dict()}
+        if source == "llp26":
+            entry.update(subject=subjects[i], llp26=getattr(knee, "info", {}))
+        patients.append(entry)
     meta = {
         "format": COHORT_FORMAT,
-        "source": "procedural",
+        "source": source,
         "seed": int(seed),
         "n_patients": int(n_patients),
         "spacing_mm": float(spacing),
         "soft_tissue": bool(soft_tissue),
         "labels": {"1": "femur", "2": "tibia", "3": "fibula", "4": "patella"},
-        "split": {"train": names[: n_patients - n_held], "held_out": names[n_patients - n_held :]},
+        "split": split,
         "patients": patients,
     }
+    if source == "llp26":
+        meta["llp26"] = {
+            "package": llp26.LLP26_PACKAGE,
+            "license": llp26.LLP26_LICENSE,
+            "license_file": "LICENSES/LLP26-MPL-2.0.txt",
+            "subject_split": {"train": list(llp26.LLP26_TRAIN), "held_out": list(llp26.LLP26_HELD_OUT)},
+        }
     _write_json(out / "cohort.json", meta)
     return meta
 
