@@ -106,7 +106,7 @@ def register_diffdrr(
         centre = (volume.origin + idx * volume.spacing).T @ w / w.sum()
     c = np.asarray(centre, dtype=np.float64)
     # DiffDRR rotates about its world origin: make that the bone centroid
-    shifted = Volume(volume.data, volume.spacing, volume.origin - c)
+    shifted = Volume(volume.data, tuple(volume.spacing), volume.origin - c)
     start = init_pose @ _translate(c)  # shifted bone frame -> camera
     drr, pose_rt = to_diffdrr(shifted, start, projector)
     rot, xyz = pose_rt.convert("euler_angles", "ZXY")

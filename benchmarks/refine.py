@@ -1,0 +1,108 @@
+"""Intensity refinement: kneereg ``refine_pose`` vs DiffDRR NCC + Adam, same cases.
+
+    python benchmarks/refine.py [--cases 3] [--delta 10] [--spacing 2.0] [--threads 2]
+
+One process renders the same procedural femur (``make_knee(0)``, bone contrast against
+water, :func:`kneereg.refine.bone_contrast`) and registers it from the same starts
+(truth perturbed by ``delta`` deg about a random axis and ``delta`` mm in a random
+direction) to the clean DRR of the truth (paper detector: 128x128, 1.6 mm, sdd 1000 mm,
+sod 700 mm), with
+
+* kneereg: :func:`kneereg.refine.refine_pose` (gradient NCC, coarse to fine LM);
+* DiffDRR 0.6.1: :func:`kneereg.baselines.diffdrr_registration.register_diffdrr` (NCC,
+  Adam 0.1 rad / 5 mm, Euler ZXY, stop at NCC > 0.999 or 250 steps).
+
+Prints median wall time per registration, the ratio DiffDRR / kneereg and the final
+mTRE of each, and writes ``benchmarks/results/refine.md``. Thread counts
+(``RAYON_NUM_THREADS``, ``OMP_NUM_THREADS``, torch) are set before anything is imported.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--cases", type=int, default=3)
+    p.add_argument("--delta", type=float, default=10.0, help="start offset, deg and mm")
+    p.add_argument("--spacing", type=float, default=2.0, help="phantom voxel size, mm")
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--repeat-kneereg", type=int, default=3, help="timed repeats of each kneereg run (median)")
+    p.add_argument("--out", default=str(HERE / "results" / "refine.md"))
+    a = p.parse_args(argv)
+    for var in ("RAYON_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ[var] = str(a.threads)
+
+    import numpy as np
+    import torch
+
+    torch.set_num_threads(a.threads)
+    import kneereg
+    from kneereg.baselines.diffdrr_registration import register_diffdrr
+    from kneereg.capture import CaptureConfig, _truth, perturb_pose
+    from kneereg.io.ct import hu_to_mu
+    from kneereg.metrics import pose_errors
+    from kneereg.phantom import make_knee
+    from kneereg.refine import bone_contrast, refine_pose
+
+    knee = make_knee(0, spacing=a.spacing)
+    mu = hu_to_mu(knee.hu)
+    bone = bone_contrast(kneereg.Volume(np.where(knee.labels == 1, mu, 0), knee.spacing, knee.origin))
+    pts = kneereg.sample_points(bone, 2000, seed=0)
+    idx = np.argwhere(bone.data > 0)
+    centre = (bone.origin + idx * bone.spacing).T @ bone.data[tuple(idx.T)] / bone.data[tuple(idx.T)].sum()
+    proj = kneereg.Projector()
+    cfg = CaptureConfig()
+    rng = np.random.default_rng(1)
+    rows = []
+    for case in range(a.cases):
+        truth = _truth(rng, centre, cfg)
+        start = perturb_pose(truth, a.delta, centre, rng)
+        img = kneereg.render_drr(bone, truth, proj)
+        times = []
+        for _ in range(a.repeat_kneereg):
+            t0 = time.perf_counter()
+            kr = refine_pose(img, bone, start, proj)
+            times.append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        dr = register_diffdrr(img, bone, start, proj, centre=centre)
+        td = time.perf_counter() - t0
+        row = dict(case=case, start=pose_errors(pts, start, truth).mtre, k_time=float(np.median(times)), k_mtre=pose_errors(pts, kr.pose, truth).mtre,
+                   k_renders=kr.renders, d_time=td, d_mtre=pose_errors(pts, dr.pose, truth).mtre, d_steps=dr.steps)
+        rows.append(row)
+        print(f"case {case}: start mTRE {row['start']:.1f} mm | kneereg {row['k_time']:.3f} s, mTRE {row['k_mtre']:.3f} mm, {kr.renders} DRRs "
+              f"| DiffDRR {td:.1f} s ({dr.steps} steps), mTRE {row['d_mtre']:.3f} mm | ratio {td / row['k_time']:.0f}x", flush=True)
+    kt = float(np.median([r["k_time"] for r in rows]))
+    dt = float(np.median([r["d_time"] for r in rows]))
+    lines = [
+        "# Refinement: kneereg vs DiffDRR (same cases, same process)",
+        "",
+        f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs visible, {a.threads} threads; femur at {a.spacing} mm, "
+        f"128x128 px detector, start offset {a.delta:g} deg / {a.delta:g} mm, {a.cases} cases, clean DRR.",
+        "",
+        "| method | median time (s) | median final mTRE (mm) | work |",
+        "|---|---|---|---|",
+        f"| kneereg refine_pose | {kt:.3f} | {np.median([r['k_mtre'] for r in rows]):.3f} | {np.median([r['k_renders'] for r in rows]):.0f} DRRs |",
+        f"| DiffDRR NCC + Adam | {dt:.2f} | {np.median([r['d_mtre'] for r in rows]):.3f} | {np.median([r['d_steps'] for r in rows]):.0f} steps |",
+        "",
+        f"Speed ratio DiffDRR / kneereg: **{dt / kt:.0f}x** (median times).",
+        "",
+    ]
+    text = "\n".join(lines)
+    print(text)
+    out = Path(a.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

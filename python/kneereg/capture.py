@@ -1,0 +1,389 @@
+"""The capture-range study: how far from the truth may an iterative registration start?
+
+Protocol (issue 7; DESIGN.md "Metrics"):
+
+* **Cases.** One procedural knee (``kneereg.phantom.make_knee(patient_seed)``); the
+  bone (femur by default) is registered. Per trial a true pose is drawn: an azimuth
+  uniform in ``+-azimuth_deg`` about the long axis from the AP view, a tilt of up to
+  ``tilt_deg`` about a random detector-parallel axis, the bone centroid on the
+  optical axis at ``sod`` mm plus an in-plane shift of up to ``shift_mm``.
+* **Starts.** The truth perturbed by ``Delta`` in {2, 5, 10, 20, 40, 80}: a rotation of
+  ``Delta`` degrees about a uniformly random axis through the bone centroid, and a
+  translation of ``Delta`` mm in a uniformly random direction (camera frame).
+  The same truth and start are used for every method and condition of a trial.
+* **Conditions.**
+  ``clean``: the image is the DRR of the very bone volume the methods register.
+  ``realistic``: a radiograph of the *whole* knee -- all four bones and soft tissue
+  (``hu_to_mu`` of the full phantom CT) -- through :func:`realistic_radiograph`:
+  photon counts ``N = photons * exp(-L)`` of the Siddon line integral ``L``, a
+  Gaussian detector blur of ``blur_px`` pixels, Poisson noise, the log transform
+  ``-log(N / photons)``, then a display mapping ``(L / max L) ** gamma`` -- a
+  nonlinear, monotone intensity map no affine similarity undoes exactly.
+* **Bone volume** (what every method renders): the bone's attenuation in excess of
+  water inside its label (:func:`kneereg.refine.bone_contrast`) -- its contrast against
+  soft tissue. The same volume goes to kneereg and DiffDRR.
+* **Methods.** ``kneereg``: :func:`kneereg.refine.refine_pose` from the start.
+  ``diffdrr``: :func:`kneereg.baselines.diffdrr_registration.register_diffdrr` (NCC +
+  Adam, Euler ZXY, lr 0.1 rad / 5 mm, stop at NCC > 0.999 or 250 steps, rotation
+  about the bone centroid). ``global``: a ``global_solver(image, projector) -> Pose``
+  callable (the lead wires :class:`kneereg.register.Registrar`) followed by
+  ``refine_pose``; it needs no start, so it is reported once per condition (Delta
+  "-").
+* **Metrics.** mTRE over ``n_points`` density-sampled bone points
+  (:func:`kneereg.metrics.pose_errors`); success = mTRE < 5 mm. A kneereg result
+  that fell back (``success=False``) is scored at the pose it returned -- the start --
+  so fallbacks count as failures unless the start already was within 5 mm.
+  Reported per method, condition and Delta: success rate, median mTRE, median time.
+
+Run ``kneereg evaluate --capture-range`` (wired by the CLI) or
+``python -m kneereg.capture --help``; writes ``results/capture_range.{md,png,json}``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+import numpy as np
+from scipy import ndimage
+
+from .drr import render_drr
+from .geometry import Pose, Projector, rotation_matrix
+from .io.ct import MU_WATER, hu_to_mu
+from .labels import sample_points
+from .metrics import SUCCESS_MM, pose_errors
+from .refine import bone_contrast, refine_pose
+from .volume import Volume
+
+__all__ = [
+    "CaptureConfig",
+    "add_capture_args",
+    "capture_main",
+    "perturb_pose",
+    "realistic_radiograph",
+    "run_capture_study",
+    "summarize_capture",
+]
+
+GlobalSolver = Callable[..., Pose]
+BONE_LABELS = {"femur": 1, "tibia": 2, "fibula": 3, "patella": 4}
+
+
+@dataclass
+class CaptureConfig:
+    """Settings of :func:`run_capture_study`.
+
+    Defaults: kneereg ~2 min on 2 idle cores (6 trials x 6 Deltas x 2 conditions, ~1 s
+    each); DiffDRR dominates (1 trial at 3 Deltas x 2 conditions, 20 s to several
+    minutes each: 250 steps at ~0.4-4 s a step depending on load).
+    """
+
+    deltas: tuple[float, ...] = (2, 5, 10, 20, 40, 80)  # start offsets: deg and mm
+    trials: int = 6  # kneereg trials per Delta and condition
+    trials_diffdrr: int = 1  # DiffDRR trials per Delta and condition (~20-90 s each)
+    deltas_diffdrr: tuple[float, ...] | None = (5, 20, 40)  # Deltas DiffDRR runs at (None: all)
+    trials_global: int = 6  # global + refine trials per condition
+    methods: tuple[str, ...] = ("kneereg", "diffdrr", "global")  # those available run
+    conditions: tuple[str, ...] = ("clean", "realistic")
+    seed: int = 0  # poses, perturbations, noise
+    patient_seed: int = 0  # make_knee seed
+    spacing: float = 2.0  # phantom voxel size, mm
+    bone: str = "femur"
+    projector: Projector = field(default_factory=Projector)  # paper detector 128^2, 1.6 mm
+    sod: float = 700.0  # source to bone centroid, mm
+    azimuth_deg: float = 60.0  # true pose: azimuth range about the long axis
+    tilt_deg: float = 10.0  # true pose: out-of-axis tilt
+    shift_mm: float = 10.0  # true pose: in-plane shift
+    photons: float = 2e4  # realistic: unattenuated photons per pixel
+    blur_px: float = 1.0  # realistic: detector blur (Gaussian sigma, pixels)
+    gamma: float = 0.6  # realistic: display mapping exponent
+    n_points: int = 2000  # mTRE points
+    refine: dict[str, Any] = field(default_factory=dict)  # extra refine_pose kwargs
+    diffdrr_max_steps: int = 250
+    diffdrr_patience: int | None = None  # stall stop (not the protocol); None = off
+    threads: int | None = None  # torch threads for DiffDRR (None: leave as is)
+    out_dir: str = "results"
+    verbose: bool = True
+
+
+def perturb_pose(truth: Pose, delta: float, centre: np.ndarray, rng: np.random.Generator) -> Pose:
+    """``truth`` rotated by ``delta`` degrees about a random axis through the bone-frame
+    point ``centre`` and translated by ``delta`` mm in a random direction (camera frame)."""
+    axis = rng.normal(size=3)
+    axis /= np.linalg.norm(axis)
+    direction = rng.normal(size=3)
+    direction /= np.linalg.norm(direction)
+    Rd = rotation_matrix(axis * np.deg2rad(delta))
+    c_cam = truth.R @ centre + truth.t
+    R = Rd @ truth.R
+    return Pose(R, c_cam + delta * direction - R @ centre)
+
+
+def realistic_radiograph(
+    knee: Volume,
+    pose: Pose,
+    projector: Projector,
+    rng: np.random.Generator,
+    photons: float = 2e4,
+    blur_px: float = 1.0,
+    gamma: float = 0.6,
+) -> np.ndarray:
+    """A degraded radiograph of the whole ``knee`` (attenuation, all tissues).
+
+    ``N = photons * exp(-L)`` (Siddon line integral ``L``), Gaussian blur ``blur_px``,
+    Poisson noise, ``L' = -log(N / photons)``, output ``(L' / max L') ** gamma`` in
+    [0, 1]. Returns ``(H, W)`` float32.
+    """
+    L = render_drr(knee, pose, projector).astype(np.float64)  # (H, W)
+    counts = ndimage.gaussian_filter(photons * np.exp(-L), blur_px) if blur_px > 0 else photons * np.exp(-L)
+    counts = np.maximum(rng.poisson(counts), 1)
+    Ln = -np.log(counts / photons)
+    return (np.clip(Ln / Ln.max(), 0, 1) ** gamma).astype(np.float32)
+
+
+def _truth(rng: np.random.Generator, centre: np.ndarray, cfg: CaptureConfig) -> Pose:
+    base = Pose.canonical_view(rng.uniform(-cfg.azimuth_deg, cfg.azimuth_deg), 0.0)
+    phi = rng.uniform(0, 2 * np.pi)
+    tilt = rotation_matrix(np.array([np.cos(phi), np.sin(phi), 0.0]) * np.deg2rad(rng.uniform(0, cfg.tilt_deg)))
+    R = tilt @ base.R
+    shift = np.array([*rng.uniform(-cfg.shift_mm, cfg.shift_mm, 2), cfg.sod])
+    return Pose(R, shift - R @ centre)
+
+
+def _methods(cfg: CaptureConfig, global_solver: GlobalSolver | None) -> list[str]:
+    out = []
+    for m in cfg.methods:
+        if m == "diffdrr":
+            try:
+                from .baselines import diffdrr_registration  # noqa: F401
+            except ImportError as e:
+                if cfg.verbose:
+                    print(f"[capture] skipping diffdrr: {e}")
+                continue
+        if m == "global" and global_solver is None:
+            continue
+        if m not in ("kneereg", "diffdrr", "global"):
+            raise ValueError(f"methods: unknown method {m!r}; expected kneereg, diffdrr, global")
+        out.append(m)
+    return out
+
+
+def run_capture_study(cfg: CaptureConfig | None = None, global_solver: GlobalSolver | None = None) -> dict:
+    """Run the study; returns ``{"config", "rows", "summary"}`` (see the module doc).
+
+    ``rows``: one dict per (method, condition, Delta, trial) with ``mtre`` (mm), ``time``
+    (s), ``success`` (mTRE < 5 mm), ``start_mtre`` and method details. ``summary``: one
+    dict per (method, condition, Delta) with ``n``, ``sr``, ``median_mtre``,
+    ``median_time``.
+    """
+    cfg = cfg or CaptureConfig()
+    from .phantom import make_knee
+
+    if cfg.bone not in BONE_LABELS:
+        raise ValueError(f"bone: expected one of {sorted(BONE_LABELS)}, got {cfg.bone!r}")
+    if cfg.threads:
+        import torch
+
+        torch.set_num_threads(cfg.threads)
+    methods = _methods(cfg, global_solver)
+    knee = make_knee(cfg.patient_seed, spacing=cfg.spacing)
+    mu = hu_to_mu(knee.hu)
+    knee_vol = Volume(mu, knee.spacing, knee.origin)
+    bone_mu = Volume(np.where(knee.labels == BONE_LABELS[cfg.bone], mu, 0), knee.spacing, knee.origin)
+    bone = bone_contrast(bone_mu, MU_WATER)
+    points = sample_points(bone, cfg.n_points, seed=cfg.seed)
+    assert isinstance(points, np.ndarray)  # no label map: points only
+    centre = (bone.origin + np.argwhere(bone.data > 0) * bone.spacing).T @ bone.data[bone.data > 0] / bone.data.sum()
+    proj = cfg.projector
+    rng = np.random.default_rng(cfg.seed)
+    rows: list[dict] = []
+
+    def log(msg: str) -> None:
+        if cfg.verbose:
+            print(msg, flush=True)
+
+    def record(method: str, cond: str, delta: float | None, trial: int, truth: Pose, start: Pose | None, pose: Pose, dt: float, **extra: Any) -> None:
+        e = pose_errors(points, pose, truth)
+        row = dict(method=method, condition=cond, delta=delta, trial=trial, mtre=e.mtre, depth=e.depth, in_plane=e.in_plane,
+                   rotation_deg=e.rotation_deg, time=dt, success=bool(e.mtre < SUCCESS_MM),
+                   start_mtre=None if start is None else pose_errors(points, start, truth).mtre, **extra)
+        rows.append(row)
+        log(f"[capture] {cond:9s} {method:8s} delta={delta!s:>4} trial={trial} mTRE={e.mtre:8.2f} mm  time={dt:6.2f} s")
+
+    def images(truth: Pose, noise_rng: np.random.Generator) -> dict[str, np.ndarray]:
+        out = {}
+        if "clean" in cfg.conditions:
+            out["clean"] = render_drr(bone, truth, proj)
+        if "realistic" in cfg.conditions:
+            out["realistic"] = realistic_radiograph(knee_vol, truth, proj, noise_rng, cfg.photons, cfg.blur_px, cfg.gamma)
+        return out
+
+    n_max = max(cfg.trials, cfg.trials_diffdrr if "diffdrr" in methods else 0)
+    for delta in cfg.deltas:
+        for trial in range(n_max):
+            truth = _truth(rng, centre, cfg)
+            start = perturb_pose(truth, float(delta), centre, rng)
+            ims = images(truth, np.random.default_rng(rng.integers(2**63)))
+            for cond, img in ims.items():
+                if "kneereg" in methods and trial < cfg.trials:
+                    t0 = time.perf_counter()
+                    res = refine_pose(img, bone, start, proj, **cfg.refine)
+                    record("kneereg", cond, delta, trial, truth, start, res.pose, time.perf_counter() - t0,
+                           reported_success=res.success, reason=res.reason)
+                if "diffdrr" in methods and trial < cfg.trials_diffdrr and (cfg.deltas_diffdrr is None or delta in cfg.deltas_diffdrr):
+                    from .baselines.diffdrr_registration import register_diffdrr
+
+                    t0 = time.perf_counter()
+                    dres = register_diffdrr(img, bone, start, proj, max_steps=cfg.diffdrr_max_steps, centre=centre, patience=cfg.diffdrr_patience)
+                    record("diffdrr", cond, delta, trial, truth, start, dres.pose, time.perf_counter() - t0,
+                           steps=dres.steps, converged=dres.converged)
+    if "global" in methods:
+        assert global_solver is not None
+        for trial in range(cfg.trials_global):
+            truth = _truth(rng, centre, cfg)
+            for cond, img in images(truth, np.random.default_rng(rng.integers(2**63))).items():
+                t0 = time.perf_counter()
+                g = global_solver(img, proj)
+                res = refine_pose(img, bone, g, proj, **cfg.refine)
+                record("global", cond, None, trial, truth, None, res.pose, time.perf_counter() - t0,
+                       reported_success=res.success, reason=res.reason, global_mtre=pose_errors(points, g, truth).mtre)
+    cfg_dict = asdict(cfg)
+    cfg_dict["projector"] = proj.to_dict()
+    return {"config": cfg_dict, "rows": rows, "summary": summarize_capture(rows)}
+
+
+def summarize_capture(rows: Sequence[dict]) -> list[dict]:
+    """Per (method, condition, Delta): ``n``, ``sr``, ``median_mtre``, ``median_time``."""
+    keys = sorted({(r["method"], r["condition"], r["delta"]) for r in rows}, key=lambda k: (k[1], k[0], -1 if k[2] is None else k[2]))
+    out = []
+    for m, c, d in keys:
+        sel = [r for r in rows if (r["method"], r["condition"], r["delta"]) == (m, c, d)]
+        out.append(dict(method=m, condition=c, delta=d, n=len(sel), sr=float(np.mean([r["success"] for r in sel])),
+                        median_mtre=float(np.median([r["mtre"] for r in sel])), median_time=float(np.median([r["time"] for r in sel]))))
+    return out
+
+
+def _markdown(result: dict) -> str:
+    cfg = result["config"]
+    lines = [
+        "# Capture range: kneereg refinement vs DiffDRR",
+        "",
+        f"Procedural knee seed {cfg['patient_seed']}, {cfg['bone']} at {cfg['spacing']} mm, detector "
+        f"{cfg['projector']['shape'][0]}x{cfg['projector']['shape'][1]} px, {cfg['projector']['pixel_spacing'][0]} mm, "
+        f"sdd {cfg['projector']['sdd']} mm, sod {cfg['sod']} mm. Start = truth rotated Delta deg about a random axis "
+        f"and shifted Delta mm in a random direction. Success = mTRE < {SUCCESS_MM} mm. Times on the machine that ran "
+        "it (wall clock, shared 2-core CPU). See `kneereg.capture` for the protocol.",
+        "",
+        "| condition | method | Delta | n | success rate | median mTRE (mm) | median time (s) |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for s in result["summary"]:
+        d = "-" if s["delta"] is None else f"{s['delta']:g}"
+        lines.append(f"| {s['condition']} | {s['method']} | {d} | {s['n']} | {100 * s['sr']:.0f}% | {s['median_mtre']:.2f} | {s['median_time']:.2f} |")
+    return "\n".join(lines) + "\n"
+
+
+def _plot(result: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import matplotlib.ticker
+
+    conds = sorted({s["condition"] for s in result["summary"]}, key=["clean", "realistic"].index)
+    fig, axes = plt.subplots(1, len(conds), figsize=(5.5 * len(conds), 4), squeeze=False, sharey=True)
+    styles = {"kneereg": ("C0", "o"), "diffdrr": ("C1", "s"), "global": ("C2", "^")}
+    for ax, cond in zip(axes[0], conds):
+        for m in ("kneereg", "diffdrr", "global"):
+            sel = [s for s in result["summary"] if s["method"] == m and s["condition"] == cond]
+            if not sel:
+                continue
+            col, mk = styles[m]
+            if m == "global":
+                ax.axhline(100 * sel[0]["sr"], color=col, ls="--", label=f"kneereg global + refine (no start, n={sel[0]['n']})")
+                continue
+            d = [s["delta"] for s in sel]
+            ax.plot(d, [100 * s["sr"] for s in sel], marker=mk, color=col, label=f"{m} (n={'/'.join(sorted({str(s['n']) for s in sel}))})")
+        ax.set_xscale("log")
+        ax.xaxis.set_minor_locator(matplotlib.ticker.NullLocator())  # only the Delta ticks
+        ax.set_xticks(result["config"]["deltas"])
+        ax.set_xticklabels([f"{x:g}" for x in result["config"]["deltas"]])
+        ax.set_xlabel("start offset Delta (deg and mm)")
+        ax.set_title(f"{cond} radiograph")
+        ax.set_ylim(-5, 105)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8, loc="lower left")
+    axes[0][0].set_ylabel(f"success rate (%), mTRE < {SUCCESS_MM:g} mm")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def write_capture_results(result: dict, out_dir: str | Path = "results") -> dict[str, Path]:
+    """Write ``capture_range.md``, ``capture_range.png`` and ``capture_range.json``."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = {"md": out / "capture_range.md", "png": out / "capture_range.png", "json": out / "capture_range.json"}
+    paths["md"].write_text(_markdown(result))
+    paths["json"].write_text(json.dumps(result, indent=1, default=str))
+    try:
+        _plot(result, paths["png"])
+    except ImportError:  # matplotlib is a dev extra
+        del paths["png"]
+    return paths
+
+
+def add_capture_args(p: argparse.ArgumentParser) -> None:
+    """The capture-study options (for ``kneereg evaluate --capture-range``)."""
+    d = CaptureConfig()
+    g = p.add_argument_group("capture range")
+    g.add_argument("--deltas", type=float, nargs="+", default=list(d.deltas), help="start offsets, deg and mm (default %(default)s)")
+    g.add_argument("--trials", type=int, default=d.trials, help="kneereg trials per Delta and condition (default %(default)s)")
+    g.add_argument("--trials-diffdrr", type=int, default=d.trials_diffdrr, help="DiffDRR trials per Delta and condition (default %(default)s)")
+    g.add_argument("--deltas-diffdrr", type=float, nargs="+", default=list(d.deltas_diffdrr or d.deltas), help="Deltas DiffDRR runs at (default %(default)s)")
+    g.add_argument("--trials-global", type=int, default=d.trials_global, help="global + refine trials per condition (default %(default)s)")
+    g.add_argument("--methods", nargs="+", default=list(d.methods), choices=["kneereg", "diffdrr", "global"], help="methods to run")
+    g.add_argument("--conditions", nargs="+", default=list(d.conditions), choices=["clean", "realistic"])
+    g.add_argument("--seed", type=int, default=d.seed)
+    g.add_argument("--patient-seed", type=int, default=d.patient_seed)
+    g.add_argument("--spacing", type=float, default=d.spacing, help="phantom voxel size, mm (default %(default)s)")
+    g.add_argument("--bone", default=d.bone, choices=sorted(BONE_LABELS))
+    g.add_argument("--diffdrr-max-steps", type=int, default=d.diffdrr_max_steps)
+    g.add_argument("--diffdrr-patience", type=int, default=d.diffdrr_patience, help="stop DiffDRR after this many steps without NCC gain (off by default: the protocol)")
+    g.add_argument("--similarity", default="gradncc", choices=["ncc", "gradncc", "ncc+gradncc"], help="kneereg refinement similarity")
+    g.add_argument("--threads", type=int, default=None, help="torch threads for DiffDRR")
+    g.add_argument("--out-dir", default=d.out_dir)
+    g.add_argument("--quiet", action="store_true")
+
+
+def config_from_args(a: argparse.Namespace) -> CaptureConfig:
+    return CaptureConfig(
+        deltas=tuple(a.deltas), trials=a.trials, trials_diffdrr=a.trials_diffdrr,
+        deltas_diffdrr=None if a.deltas_diffdrr is None else tuple(a.deltas_diffdrr), trials_global=a.trials_global,
+        methods=tuple(a.methods), conditions=tuple(a.conditions), seed=a.seed, patient_seed=a.patient_seed,
+        spacing=a.spacing, bone=a.bone, diffdrr_max_steps=a.diffdrr_max_steps, diffdrr_patience=a.diffdrr_patience,
+        refine={"similarity": a.similarity}, threads=a.threads, out_dir=a.out_dir, verbose=not a.quiet,
+    )
+
+
+def capture_main(args: argparse.Namespace, global_solver: GlobalSolver | None = None) -> int:
+    """Run the study from parsed :func:`add_capture_args` options and write the results."""
+    result = run_capture_study(config_from_args(args), global_solver)
+    paths = write_capture_results(result, args.out_dir)
+    print(_markdown(result))
+    print("wrote " + ", ".join(str(p) for p in paths.values()))
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m kneereg.capture", description="Capture-range study: kneereg refinement vs DiffDRR.")
+    add_capture_args(p)
+    return capture_main(p.parse_args(argv))
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,686 @@
+"""Intensity refinement of a bone pose: maximise DRR-to-radiograph similarity.
+
+After the global (correspondence + PnP) solve, :func:`refine_pose` polishes the 6-DoF
+pose by maximising an intensity similarity between the radiograph(s) and DRRs of the
+bone volume rendered by the Rust core, coarse to fine, for one view or several views
+jointly (their relative poses known).
+
+**Similarity.** The radiograph holds all bones, soft tissue, noise and an unknown
+intensity mapping; the DRR holds one bone. So the similarities are invariant to an
+affine intensity change of either image: ``"ncc"`` (normalised cross-correlation of
+the intensities), ``"gradncc"`` (mean NCC of the two image-gradient components, which
+ignores smooth soft-tissue background) and ``"ncc+gradncc"`` (their mean). All are
+computed over a mask: the user's ``mask`` and, by default, a region of interest around
+the bone's projected silhouette (``roi_margin_mm``), fixed per pyramid level so the
+objective does not change while a level is optimised.
+
+**Objective as least squares.** With ``z(x) = (x - mean x) / ||x - mean x||`` over the
+masked pixels, ``NCC(a, b) = <z(a), z(b)>`` and ``||z(a) - z(b)||^2 = 2 (1 - NCC)``.
+The residual ``r(pose) = z(DRR(pose)) - z(image)`` (components weighted so that
+``0.5 ||r||^2 = 1 - similarity``, similarity being the mean over components and views)
+turns similarity maximisation into a nonlinear least-squares problem, solved by
+Levenberg-Marquardt.
+
+**Parameterisation.** A step ``p = (rho * w, d)`` (six numbers, all in mm) rotates the
+bone by ``exp(w)`` about its attenuation-weighted centroid, axes in the reference
+camera frame, and moves that centroid by ``d`` mm in the camera frame;
+``rho`` is the bone's RMS radius, so a unit of either kind moves bone points by about
+1 mm. Rotation and translation then decouple and the damping is isotropic.
+
+**Jacobian: central differences of batched renders, chosen by measurement.** On 2 CPU
+cores (128x128 detector, femur at 2 mm, idle machine): one Siddon DRR takes ~4.5 ms
+and a batch of 12 poses ~55 ms (the core parallelises over all rows of the batch); at
+the 0.25 / 0.5 levels a 12-pose batch takes ~4 / 15 ms. The trilinear ray-march -- the
+renderer an analytic DRR-pose Jacobian would differentiate (the Siddon DRR of a
+piecewise-constant grid has no useful derivative: it lives on voxel faces) -- takes
+~27 ms for *one* image, and an analytic Jacobian needs the volume gradient at every
+sample, so it would cost about as much as the 12 Siddon probes while adding a second
+renderer to keep consistent. Forward differences (6 probes) were tried and rejected:
+their O(h r'') bias swamps ``J^T r`` near the optimum and LM stalled at ~2 mm mTRE on
+clean DRRs; central differences reach ~0.02 mm. The difference step (a level's pixel
+footprint at the bone) smooths the cost like the pyramid does. On the finest level the
+Jacobian is reused while the LM gain ratio stays > 0.5, so most fine iterations cost 3
+renders (the damped candidates) instead of 15. Similarity and features are numpy on
+``(B, h, w)`` batches (~10% of the time), so no Rust similarity kernel is needed.
+
+**Result.** :class:`RefineResult` reports the similarity before and after (on the same
+finest-level pixels), whether it improved, iterations and time per level, and falls
+back to the initial pose with ``success=False`` and a reason when the similarity did
+not improve -- it never reports a worse pose as a success. ``min_similarity`` adds an
+absolute acceptance threshold (useful for bone-only images, where the truth scores
+~1).
+
+Example:
+    >>> import numpy as np, kneereg
+    >>> from kneereg.refine import refine_pose
+    >>> vol = kneereg.Volume(np.pad(np.ones((8, 12, 20), np.float32), 4) * 0.03, 2.0)
+    >>> proj = kneereg.Projector(shape=(64, 64), pixel_spacing=(3.2, 3.2))
+    >>> truth = kneereg.Pose.canonical_view(20.0)
+    >>> img = kneereg.render_drr(vol, truth, proj)
+    >>> start = kneereg.Pose.from_axis_angle([0.03, 0.0, 0.02], [2.0, -1.0, 0.0]) @ truth
+    >>> res = refine_pose(img, vol, start, proj)
+    >>> res.improved
+    True
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Literal, Sequence
+
+import numpy as np
+from scipy import ndimage
+
+from .drr import render_drr
+from .geometry import Pose, Projector, rotation_matrix
+from .volume import Volume
+
+__all__ = ["RefineResult", "refine_pose", "SIMILARITIES", "similarity", "bone_contrast"]
+
+Similarity = Literal["ncc", "gradncc", "ncc+gradncc"]
+SIMILARITIES: tuple[str, ...] = ("ncc", "gradncc", "ncc+gradncc")
+
+_EPS_STD = 1e-9  # a feature whose spread is below this (relative) is flat: no signal
+_MIN_VISIBLE = 0.5  # share of bone points that must project into the image
+
+
+@dataclass
+class RefineResult:
+    """Outcome of :func:`refine_pose`.
+
+    Attributes:
+        pose: bone -> reference camera; the refined pose, or ``initial_pose`` when the
+            refinement failed or did not improve the similarity.
+        success: the returned pose is a refined one that improved the similarity (and
+            passed ``min_similarity``); False means ``pose is initial_pose`` or the input
+            could not be refined, see ``reason``.
+        reason: a short human-readable explanation.
+        similarity_before, similarity_after: similarity (mean over views, in [-1, 1]) at
+            the initial and at the refined pose, on the same finest-level pixels; NaN
+            when it could not be evaluated.
+        improved: ``similarity_after > similarity_before``.
+        iterations: LM iterations summed over levels.
+        iterations_per_level, time_per_level: per pyramid level (s).
+        time: total wall time (s).
+        renders: DRRs rendered (all levels, views, batch entries).
+        initial_pose, refined_pose: the start and the optimiser's end point (the latter
+            even when it was rejected).
+    """
+
+    pose: Pose
+    success: bool
+    reason: str
+    similarity_before: float
+    similarity_after: float
+    improved: bool
+    iterations: int = 0
+    iterations_per_level: tuple[int, ...] = ()
+    time_per_level: tuple[float, ...] = ()
+    time: float = 0.0
+    renders: int = 0
+    initial_pose: Pose | None = None
+    refined_pose: Pose | None = None
+    levels: tuple[float, ...] = ()
+    history: list[float] = field(default_factory=list)
+
+
+# ----------------------------------------------------------------------------- input
+
+
+def _as_list(x, kind: type, name: str) -> list:
+    if isinstance(x, kind):
+        return [x]
+    if isinstance(x, (list, tuple)) and x and all(isinstance(v, kind) for v in x):
+        return list(x)
+    raise ValueError(f"{name}: expected a {kind.__name__} or a non-empty list of them, got {type(x).__name__}")
+
+
+def _as_images(images) -> list[np.ndarray]:
+    if isinstance(images, np.ndarray) and images.ndim == 2:
+        ims = [images]
+    elif isinstance(images, np.ndarray) and images.ndim == 3:
+        ims = list(images)
+    elif isinstance(images, (list, tuple)) and images:
+        ims = [np.asarray(a) for a in images]
+    else:
+        raise ValueError(f"images: expected an (H, W) array, a (V, H, W) array or a list of (H, W) arrays, got {type(images).__name__}")
+    out = []
+    for i, a in enumerate(ims):
+        a = np.asarray(a)
+        if a.ndim != 2 or a.size == 0:
+            raise ValueError(f"images[{i}]: expected a non-empty (H, W) array, got shape {a.shape}")
+        if not np.issubdtype(a.dtype, np.number) or np.iscomplexobj(a):
+            raise ValueError(f"images[{i}]: expected real numbers, got dtype {a.dtype}")
+        a = a.astype(np.float64)
+        if not np.isfinite(a).all():
+            raise ValueError(f"images[{i}]: contains NaN or inf")
+        if np.ptp(a) <= _EPS_STD * max(1.0, float(np.abs(a).max())):
+            raise ValueError(f"images[{i}]: the image is flat (all values {a.flat[0]:.6g}); nothing to register to")
+        out.append(a)
+    return out
+
+
+def _as_view_poses(view_poses, n: int) -> list[np.ndarray]:
+    if view_poses is None:
+        if n != 1:
+            raise ValueError(f"view_poses: required for {n} views (the (4, 4) reference camera -> view camera of each)")
+        return [np.eye(4)]
+    vp = [view_poses] if isinstance(view_poses, Pose) else list(view_poses) if isinstance(view_poses, (list, tuple)) else list(np.asarray(view_poses, dtype=float).reshape(-1, 4, 4))
+    if len(vp) != n:
+        raise ValueError(f"view_poses: expected {n} (one per image), got {len(vp)}")
+    return [v.matrix if isinstance(v, Pose) else Pose.from_matrix(v).matrix for v in vp]
+
+
+def _as_masks(mask, shapes: list[tuple[int, int]]) -> list[np.ndarray | None]:
+    if mask is None:
+        return [None] * len(shapes)
+    ms = [mask] if isinstance(mask, np.ndarray) and mask.ndim == 2 else list(mask)
+    if len(ms) != len(shapes):
+        raise ValueError(f"mask: expected {len(shapes)} masks (one per image), got {len(ms)}")
+    out: list[np.ndarray | None] = []
+    for i, (m, s) in enumerate(zip(ms, shapes)):
+        if m is None:
+            out.append(None)
+            continue
+        m = np.asarray(m, dtype=bool)
+        if m.shape != s:
+            raise ValueError(f"mask[{i}]: expected the image shape {s}, got {m.shape}")
+        if m.sum() < 16:
+            raise ValueError(f"mask[{i}]: selects {int(m.sum())} pixels; need at least 16")
+        out.append(m)
+    return out
+
+
+def _per_level(x, n: int, name: str) -> list:
+    vals = list(x) if isinstance(x, (list, tuple)) else [x] * n
+    if len(vals) != n:
+        raise ValueError(f"{name}: expected one value or {n} (one per level), got {len(vals)}")
+    return vals
+
+
+# ------------------------------------------------------------------------ geometry
+
+
+@dataclass
+class _Bone:
+    """The bone's geometry for the parameterisation and the visibility checks."""
+
+    centroid: np.ndarray  # (3,) bone frame, attenuation-weighted, mm
+    radius: float  # RMS distance of voxels from the centroid (weighted), mm
+    points: np.ndarray  # (N, 3) bone frame, mm: a subsample of occupied voxel centres
+
+
+def _bone(volume: Volume, max_points: int = 2000) -> _Bone:
+    d = volume.data
+    idx = np.argwhere(d > 0)
+    if len(idx) == 0:
+        raise ValueError("volume: every voxel is zero; there is no bone to render")
+    w = d[tuple(idx.T)].astype(np.float64)
+    pts = volume.origin + idx * volume.spacing  # (N, 3)
+    c = (pts * w[:, None]).sum(0) / w.sum()
+    radius = float(np.sqrt((((pts - c) ** 2).sum(1) * w).sum() / w.sum()))
+    step = max(1, len(pts) // max_points)
+    return _Bone(c, max(radius, float(volume.spacing.max())), pts[::step])
+
+
+def _crop(volume: Volume) -> Volume:
+    """The smallest sub-grid holding every non-zero voxel (+1 voxel): same DRRs, less
+    empty space for the rays to cross."""
+    nz = np.argwhere(volume.data != 0)
+    lo = np.maximum(nz.min(0) - 1, 0)
+    hi = np.minimum(nz.max(0) + 2, volume.shape)
+    sl = tuple(slice(a, b) for a, b in zip(lo, hi))
+    return Volume(np.ascontiguousarray(volume.data[sl]), tuple(volume.spacing), volume.origin + lo * volume.spacing)
+
+
+def _downsample_volume(volume: Volume, k: int) -> Volume:
+    """Block mean over ``k^3`` voxels (line integrals are preserved to first order)."""
+    if k <= 1:
+        return volume
+    s = np.asarray(volume.shape)
+    pad = (-s) % k
+    d = np.pad(volume.data, [(0, p) for p in pad])
+    n = d.shape
+    d = d.reshape(n[0] // k, k, n[1] // k, k, n[2] // k, k).mean(axis=(1, 3, 5), dtype=np.float64)
+    return Volume(d.astype(np.float32), tuple(volume.spacing * k), volume.origin + (k - 1) / 2 * volume.spacing)
+
+
+def _step_pose(T: np.ndarray, p: np.ndarray, bone: _Bone) -> np.ndarray:
+    """``T`` (4, 4) moved by ``p = (rho w, d)``: rotate by exp(w) about the bone
+    centroid (camera axes), then translate the centroid by ``d`` mm."""
+    R, t = T[:3, :3], T[:3, 3]
+    Rw = rotation_matrix(p[:3] / bone.radius)
+    centre = R @ bone.centroid + t
+    out = np.eye(4)
+    out[:3, :3] = Rw @ R
+    out[:3, 3] = centre + p[3:] - out[:3, :3] @ bone.centroid
+    return out
+
+
+def _visible_share(bone: _Bone, T: np.ndarray, projector: Projector) -> float:
+    xc = bone.points @ T[:3, :3].T + T[:3, 3]
+    z = xc[:, 2]
+    front = z > 1e-6
+    if not front.any():
+        return 0.0
+    uvw = xc[front] @ projector.K.T
+    uv = uvw[:, :2] / uvw[:, 2:3]
+    h, w = projector.shape
+    inside = (uv[:, 0] >= -0.5) & (uv[:, 0] <= w - 0.5) & (uv[:, 1] >= -0.5) & (uv[:, 1] <= h - 0.5)
+    return float(inside.sum() / len(z))
+
+
+# ------------------------------------------------------------------------ features
+
+
+def _resample(img: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """Area-average ``img`` onto the ``Projector.scaled`` grid of ``shape`` (same field)."""
+    H, W = img.shape
+    h, w = shape
+    if (h, w) == (H, W):
+        return img
+    if H % h == 0 and W % w == 0:
+        return img.reshape(h, H // h, w, W // w).mean(axis=(1, 3))
+    sy, sx = H / h, W / w
+    sm = ndimage.gaussian_filter(img, (0.42 * sy, 0.42 * sx))  # ~ the box of one coarse pixel
+    v = (np.arange(h) + 0.5) * sy - 0.5
+    u = (np.arange(w) + 0.5) * sx - 0.5
+    vv, uu = np.meshgrid(v, u, indexing="ij")
+    return ndimage.map_coordinates(sm, [vv, uu], order=1, mode="nearest")
+
+
+def _zscore(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Row-wise ``(x - mean) / ||x - mean||`` of ``(B, M)``; returns it and a (B,) flag
+    that the row had any spread (a flat row gives zeros)."""
+    xc = x - x.mean(axis=1, keepdims=True)
+    n = np.linalg.norm(xc, axis=1)
+    scale = np.abs(x).max(axis=1) * np.sqrt(x.shape[1]) + 1e-30
+    ok = n > _EPS_STD * scale
+    return xc / np.where(ok, n, 1.0)[:, None], ok
+
+
+class _Features:
+    """Maps a batch of images ``(B, h, w)`` to weighted z-scored feature vectors whose
+    inner product with the target's is the similarity (see the module doc)."""
+
+    def __init__(self, similarity: str, mask: np.ndarray, blur: float, weight: float):
+        self.kinds = {"ncc": ["i"], "gradncc": ["gx", "gy"], "ncc+gradncc": ["i", "gx", "gy"]}[similarity]
+        if similarity == "ncc+gradncc":
+            self.weights = [np.sqrt(0.5), np.sqrt(0.25), np.sqrt(0.25)]
+        else:
+            self.weights = [np.sqrt(1.0 / len(self.kinds))] * len(self.kinds)
+        self.weights = [w * weight for w in self.weights]
+        self.mask = mask
+        self.blur = blur
+
+    def __call__(self, imgs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        x = imgs.astype(np.float64)
+        if self.blur > 0:
+            x = ndimage.gaussian_filter(x, (0, self.blur, self.blur), mode="nearest")
+        parts, ok = [], np.ones(len(x), dtype=bool)
+        for kind, wgt in zip(self.kinds, self.weights):
+            if kind == "i":
+                f = x[:, self.mask]  # (B, M)
+            elif kind == "gx":
+                f = np.gradient(x, axis=2)[:, self.mask]
+            else:
+                f = np.gradient(x, axis=1)[:, self.mask]
+            z, good = _zscore(f)
+            parts.append(wgt * z)
+            ok &= good
+        return np.concatenate(parts, axis=1), ok
+
+
+@dataclass
+class _LevelView:
+    projector: Projector
+    view: np.ndarray  # (4, 4) reference camera -> this view's camera
+    features: _Features
+    target: np.ndarray  # (M,) weighted z-scored features of the image
+
+
+class _Objective:
+    """Residuals of a batch of reference-camera poses over all views of one level."""
+
+    def __init__(self, volume: Volume, views: list[_LevelView]):
+        self.volume = volume
+        self.views = views
+        self.renders = 0
+
+    def render(self, poses: np.ndarray) -> list[np.ndarray]:
+        """DRRs ``[(B, h, w)]`` per view of ``(B, 4, 4)`` reference poses, one batched
+        call per view."""
+        out = []
+        for lv in self.views:
+            out.append(render_drr(self.volume, np.ascontiguousarray(lv.view @ poses), lv.projector))
+            self.renders += len(poses)
+        return out
+
+    def residuals(self, poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(B, M_total)`` residuals and ``(B,)`` validity (DRR not flat on the mask)."""
+        res, ok = [], np.ones(len(poses), dtype=bool)
+        for lv, drr in zip(self.views, self.render(poses)):
+            f, good = lv.features(drr)
+            res.append(f - lv.target)
+            ok &= good
+        return np.concatenate(res, axis=1), ok
+
+
+def _cost(r: np.ndarray, ok: np.ndarray) -> np.ndarray:
+    """``0.5 ||r||^2 = 1 - similarity`` per row; +inf where the DRR was flat."""
+    return np.where(ok, 0.5 * np.einsum("bm,bm->b", r, r), np.inf)
+
+
+def _roi(drr: np.ndarray, projector: Projector, margin_mm: float) -> np.ndarray:
+    """Pixels within ``margin_mm`` (detector mm) of the DRR's silhouette."""
+    sil = drr > 1e-3 * float(drr.max())
+    if not sil.any():
+        return np.ones(drr.shape, dtype=bool)
+    dist = ndimage.distance_transform_edt(~sil, sampling=(projector.pixel_spacing[1], projector.pixel_spacing[0]))
+    return dist <= margin_mm
+
+
+# ----------------------------------------------------------------------------- API
+
+
+def bone_contrast(volume: Volume, tissue_mu: float = 0.02) -> Volume:
+    """The bone's attenuation in excess of the tissue around it: ``max(mu - tissue_mu,
+    0)`` on the bone's (non-zero) voxels.
+
+    In a radiograph the bone sits in soft tissue, so what shows is its contrast
+    *against tissue*: marrow (~water) is nearly invisible and the cortex dominates. A
+    DRR of the plain bone-masked attenuation (bone against air) has the marrow filled
+    in, a pattern no affine intensity map turns into the radiograph's; measured on the
+    procedural knee this biased single-view gradient-NCC refinement by ~10 mm in
+    depth, and the excess-attenuation volume removed the bias. ``tissue_mu`` defaults
+    to ``kneereg.io.ct.MU_WATER``.
+    """
+    if not isinstance(volume, Volume):
+        raise ValueError(f"volume: expected a kneereg.Volume, got {type(volume).__name__}")
+    if not (np.isfinite(tissue_mu) and tissue_mu >= 0):
+        raise ValueError(f"tissue_mu: expected a finite value >= 0 (1/mm), got {tissue_mu!r}")
+    d = np.clip(volume.data - np.float32(tissue_mu), 0, None)
+    return Volume(d.astype(np.float32), tuple(volume.spacing), volume.origin)
+
+
+def similarity(
+    image: np.ndarray,
+    drr: np.ndarray,
+    kind: str = "ncc",
+    mask: np.ndarray | None = None,
+    blur: float = 0.0,
+) -> float:
+    """The similarity :func:`refine_pose` maximises, of one ``(H, W)`` image pair.
+
+    Invariant to ``a * image + b`` (a > 0). NaN when either image is flat on ``mask``.
+    """
+    if kind not in SIMILARITIES:
+        raise ValueError(f"kind: expected one of {SIMILARITIES}, got {kind!r}")
+    a, b = np.asarray(image, dtype=np.float64), np.asarray(drr, dtype=np.float64)
+    if a.shape != b.shape or a.ndim != 2:
+        raise ValueError(f"image, drr: expected two (H, W) arrays of one shape, got {a.shape} and {b.shape}")
+    m = np.ones(a.shape, dtype=bool) if mask is None else np.asarray(mask, dtype=bool)
+    feats = _Features(kind, m, blur, 1.0)
+    fa, oka = feats(a[None])
+    fb, okb = feats(b[None])
+    if not (oka[0] and okb[0]):
+        return float("nan")
+    return float(fa[0] @ fb[0])
+
+
+def refine_pose(
+    images: np.ndarray | Sequence[np.ndarray],
+    volume: Volume,
+    init_pose: Pose | np.ndarray,
+    projectors: Projector | Sequence[Projector],
+    view_poses: Sequence[Pose | np.ndarray] | None = None,
+    *,
+    similarity: Similarity = "gradncc",
+    levels: Sequence[float] = (0.25, 0.5, 1.0),
+    max_iters: int | Sequence[int] = (20, 12, 6),
+    blur: float | Sequence[float] = (1.0, 1.0, 0.5),
+    mask: np.ndarray | Sequence[np.ndarray | None] | None = None,
+    roi_margin_mm: float | None = 30.0,
+    min_similarity: float | None = None,
+    volume_pyramid: bool = True,
+    diff_step: float = 1.0,
+    xtol: float = 0.02,
+    ftol: float = 1e-7,
+) -> RefineResult:
+    """Refine a bone pose by maximising the similarity of radiograph(s) and DRRs.
+
+    Args:
+        images: ``(H, W)`` radiograph, or one per view (a list or ``(V, H, W)``); any
+            intensity scale (the similarity is affine-invariant); attenuation-like
+            contrast (bone brighter) is expected for ``"ncc"``.
+        volume: the bone's attenuation (1/mm), zero outside the bone.
+        init_pose: bone -> reference camera start, e.g. the PnP solution.
+        projectors: one :class:`Projector` per image (or one for all); each image's
+            shape must equal its projector's.
+        view_poses: ``(4, 4)`` reference camera -> view camera per image (the first is
+            usually the identity); required with several images.
+        similarity: ``"ncc"``, ``"gradncc"`` (default; robust to soft tissue) or
+            ``"ncc+gradncc"``.
+        levels: detector scale factors, coarse to fine (``Projector.scaled``).
+        max_iters: LM iterations per level (one value or one per level).
+        blur: Gaussian sigma (pixels of the level) applied to image and DRR per level.
+        mask: optional ``(H, W)`` bool per image: pixels to use (e.g. a collimator
+            field); intersected with the ROI.
+        roi_margin_mm: use only pixels within this distance (detector mm) of the bone's
+            projected silhouette, recomputed at the start of each level; None = all.
+        min_similarity: if given, a refined pose scoring below it is rejected.
+        volume_pyramid: render coarse levels from a block-averaged volume whose voxels
+            match the level's pixel footprint at the bone (faster, same image).
+        diff_step: finite-difference step as a share of the level's pixel footprint
+            at the bone (mm-equivalent units of the parameterisation).
+        xtol: stop a level when the step is below ``xtol`` x footprint.
+        ftol: stop a level when the relative cost decrease is below this.
+
+    Returns:
+        :class:`RefineResult`; ``result.pose`` is bone -> reference camera.
+
+    Raises:
+        ValueError: image shape differs from its projector, flat or non-finite image,
+            empty volume, inconsistent numbers of images/projectors/view poses/masks.
+    """
+    t_start = time.perf_counter()
+    ims = _as_images(images)
+    if not isinstance(volume, Volume):
+        raise ValueError(f"volume: expected a kneereg.Volume, got {type(volume).__name__}")
+    projs = _as_list(projectors, Projector, "projectors")
+    if len(projs) == 1 and len(ims) > 1:
+        projs = projs * len(ims)
+    if len(projs) != len(ims):
+        raise ValueError(f"projectors: expected one per image ({len(ims)}), got {len(projs)}")
+    for i, (a, p) in enumerate(zip(ims, projs)):
+        if a.shape != p.shape:
+            raise ValueError(f"images[{i}]: shape {a.shape} differs from its projector's (H, W) = {p.shape}")
+    views = _as_view_poses(view_poses, len(ims))
+    masks = _as_masks(mask, [a.shape for a in ims])
+    if similarity not in SIMILARITIES:
+        raise ValueError(f"similarity: expected one of {SIMILARITIES}, got {similarity!r}")
+    levels = [float(f) for f in levels]
+    if not levels or any(not (0 < f <= 1) for f in levels):
+        raise ValueError(f"levels: expected scale factors in (0, 1], got {levels!r}")
+    iters = [int(i) for i in _per_level(max_iters, len(levels), "max_iters")]
+    blurs = [float(b) for b in _per_level(blur, len(levels), "blur")]
+    T0 = (init_pose if isinstance(init_pose, Pose) else Pose.from_matrix(init_pose)).matrix
+    init = Pose.from_matrix(T0)
+
+    bone = _bone(volume)
+    vol = _crop(volume)
+
+    def fail(reason: str, before: float = float("nan")) -> RefineResult:
+        return RefineResult(init, False, reason, before, float("nan"), False, time=time.perf_counter() - t_start, initial_pose=init, levels=tuple(levels))
+
+    for i, (p, V) in enumerate(zip(projs, views)):
+        share = _visible_share(bone, V @ T0, p)
+        if share < _MIN_VISIBLE:
+            return fail(f"the initial pose puts the bone outside image {i} ({100 * share:.0f}% of it projects inside; need {100 * _MIN_VISIBLE:.0f}%)")
+
+    n_views = len(ims)
+    vw = 1.0 / np.sqrt(n_views)  # views weigh equally: similarity = mean over views
+
+    def level_objective(f: float, T: np.ndarray, blur_px: float, extra_roi: list[np.ndarray] | None = None) -> tuple[_Objective, list[np.ndarray], float]:
+        lps = [p.scaled(f) for p in projs]
+        depth = float((T[:3, :3] @ bone.centroid + T[:3, 3])[2])
+        foot = max(min(lp.pixel_spacing) for lp in lps) * depth / min(lp.sdd for lp in lps)  # mm at the bone
+        lvol = vol
+        if volume_pyramid:
+            k = int(np.floor(0.5 * foot / float(vol.spacing.min())))  # voxel <= half a pixel
+            lvol = _downsample_volume(vol, k)
+        lviews, rois = [], []
+        for j, (a, lp, V, m) in enumerate(zip(ims, lps, views, masks)):
+            img = _resample(a, lp.shape)
+            keep = np.ones(lp.shape, dtype=bool) if m is None else _resample(m.astype(np.float64), lp.shape) > 0.5
+            if roi_margin_mm is not None:
+                drr0 = render_drr(lvol, Pose.from_matrix(V @ T), lp)
+                roi = _roi(drr0, lp, roi_margin_mm)
+                if extra_roi is not None:
+                    roi |= extra_roi[j]
+                keep &= roi
+            if keep.sum() < 16:
+                raise _Fail(f"view {j}: fewer than 16 usable pixels at level {f}")
+            rois.append(keep)
+            feats = _Features(similarity, keep, blur_px, vw)
+            tgt, ok = feats(img[None])
+            if not ok[0]:
+                raise _Fail(f"view {j}: the image is flat inside the region of interest at level {f}")
+            lviews.append(_LevelView(lp, V, feats, tgt[0]))
+        return _Objective(lvol, lviews), rois, foot
+
+    T = T0.copy()
+    it_levels: list[int] = []
+    t_levels: list[float] = []
+    history: list[float] = []
+    renders = 0
+    try:
+        for f, n_it, blur_px in zip(levels, iters, blurs):
+            t_lvl = time.perf_counter()
+            obj, _, foot = level_objective(f, T, blur_px)
+            # Jacobian reuse only on the finest level: there the start is close, J barely
+            # changes and renders are dearest; on coarse levels it cost capture range
+            reuse = 0.5 if f == levels[-1] else np.inf
+            T, n_done = _lm(obj, T, bone, n_it, h=diff_step * foot, max_step=8.0 * foot, xtol=xtol * foot, ftol=ftol, history=history, reuse_gain=reuse)
+            renders += obj.renders
+            it_levels.append(n_done)
+            t_levels.append(time.perf_counter() - t_lvl)
+        # before / after on the same finest-level pixels: the union of both poses' ROIs
+        _, roi_init, _ = level_objective(levels[-1], T0, blurs[-1])
+        obj, _, _ = level_objective(levels[-1], T, blurs[-1], extra_roi=roi_init)
+        r, ok = obj.residuals(np.stack([T0, T]))
+        renders += obj.renders
+        before, after = (1.0 - _cost(r, ok)).tolist()
+    except _Fail as e:
+        return fail(str(e))
+
+    refined = Pose.from_matrix(T)
+    improved = bool(np.isfinite(after) and (not np.isfinite(before) or after > before))
+    vis = min(_visible_share(bone, V @ T, p) for p, V in zip(projs, views))
+    if not improved:
+        pose, accepted, reason = init, False, f"similarity did not improve ({before:.4f} -> {after:.4f}); kept the initial pose"
+    elif vis < _MIN_VISIBLE:
+        pose, accepted, reason = init, False, f"the refined pose moves the bone out of the image ({100 * vis:.0f}% inside); kept the initial pose"
+    elif min_similarity is not None and after < min_similarity:
+        pose, accepted, reason = init, False, f"similarity {after:.4f} below min_similarity {min_similarity}; kept the initial pose"
+    else:
+        pose, accepted, reason = refined, True, f"similarity improved {before:.4f} -> {after:.4f}"
+    res = RefineResult(
+        pose, accepted, reason, before, after, improved,
+        iterations=int(sum(it_levels)),
+        iterations_per_level=tuple(it_levels),
+        time_per_level=tuple(t_levels),
+        renders=renders,
+        initial_pose=init,
+        refined_pose=refined,
+        levels=tuple(levels),
+        history=history,
+    )
+    res.time = time.perf_counter() - t_start
+    return res
+
+
+class _Fail(Exception):
+    """Internal: refinement cannot proceed; becomes ``success=False`` with the reason."""
+
+
+def _lm(
+    obj: _Objective,
+    T: np.ndarray,
+    bone: _Bone,
+    max_iters: int,
+    h: float,
+    max_step: float,
+    xtol: float,
+    ftol: float,
+    history: list[float],
+    lam0: float = 1e-3,
+    reuse_gain: float = 0.5,
+) -> tuple[np.ndarray, int]:
+    """Levenberg-Marquardt on one level; returns the pose and the iterations run.
+
+    An iteration renders the 12 central-difference probes in one batch (when the
+    Jacobian is stale), then three damped candidate steps (damping ``lam * {0.1, 1,
+    10}``) in a second batch, and keeps the best. The Jacobian is reused for the next
+    iteration when the accepted step's gain ratio (actual / predicted decrease) exceeds
+    ``reuse_gain``: the model was good, and near the optimum J barely changes, so the
+    fine levels mostly cost 3 renders per iteration instead of 15.
+    """
+    r0, ok0 = obj.residuals(T[None])
+    if not ok0[0]:
+        raise _Fail("the DRR is flat inside the region of interest at the current pose")
+    r0 = r0[0]
+    c0 = float(0.5 * r0 @ r0)
+    history.append(1.0 - c0)
+    lam = lam0
+    eye = np.eye(6)
+    J: np.ndarray | None = None
+    fresh = False  # J was computed at the current pose
+    n = 0
+    for n in range(1, max_iters + 1):
+        if J is None:
+            # central differences: forward ones are biased by O(h r'') which near the
+            # optimum (small r) swamps J^T r -- measured to stall LM at ~2 mm mTRE
+            probes = np.stack([_step_pose(T, sg * h * eye[i], bone) for sg in (1.0, -1.0) for i in range(6)])  # (12, 4, 4)
+            rp, okp = obj.residuals(probes)
+            if not okp.all():
+                raise _Fail("the bone leaves the region of interest under a small perturbation")
+            J = ((rp[:6] - rp[6:]) / (2 * h)).T  # (M, 6)
+            fresh = True
+        g = J.T @ r0
+        H = J.T @ J
+        d = np.diag(H) + 1e-12 * np.trace(H)
+        lams = lam * np.array([0.1, 1.0, 10.0])
+        steps = []
+        for lm in lams:
+            try:
+                s = np.linalg.solve(H + lm * np.diag(d), -g)
+            except np.linalg.LinAlgError:
+                s = -g / (d + lm * d)
+            ns = np.linalg.norm(s)
+            steps.append(s * min(1.0, max_step / ns) if ns > 0 else s)
+        cand = np.stack([_step_pose(T, s, bone) for s in steps])
+        rc, okc = obj.residuals(cand)
+        costs = _cost(rc, okc)
+        b = int(np.argmin(costs))
+        if costs[b] < c0:
+            s = steps[b]
+            predicted = -(g @ s) - 0.5 * s @ H @ s
+            gain = (c0 - costs[b]) / predicted if predicted > 0 else 0.0
+            dec = (c0 - costs[b]) / max(c0, 1e-12)
+            T, r0, c0 = cand[b], rc[b], float(costs[b])
+            lam = float(max(lams[b], 1e-7))
+            history.append(1.0 - c0)
+            if np.linalg.norm(s) < xtol or dec < ftol:
+                break
+            fresh = False
+            if gain < reuse_gain:
+                J = None
+        elif not fresh:
+            J = None  # a stale Jacobian may be the reason: renew it before damping more
+        else:
+            lam = float(lams[-1] * 10.0)
+            if lam > 1e6:
+                break
+    return T, n

@@ -1,0 +1,168 @@
+"""Intensity refinement (kneereg.refine) against known true poses.
+
+The image is a DRR rendered at a known pose; every accuracy check compares the refined
+pose with that pose (mTRE over the bone's points, closed form), never with another run
+of the refinement.
+"""
+
+import numpy as np
+import pytest
+
+import kneereg
+from kneereg import Pose, Projector, Volume, render_drr
+from kneereg.geometry import rotation_matrix
+from kneereg.refine import RefineResult, bone_contrast, refine_pose, similarity
+
+PROJ = Projector()  # the paper's detector: 128^2, 1.6 mm, sdd 1000 mm
+
+
+def _analytic_femur() -> Volume:
+    """An asymmetric shaft + two unequal condyles (no symmetry a pose could hide in)."""
+    sp = 2.0
+    n = (44, 40, 70)
+    x, y, z = np.meshgrid(*[(np.arange(k) - (k - 1) / 2) * sp for k in n], indexing="ij")
+    shaft = ((x / 14) ** 2 + (y / 12) ** 2 < 1) & (z > -20)
+    med = ((x + 16) / 18) ** 2 + ((y + 4) / 20) ** 2 + ((z + 45) / 18) ** 2 < 1
+    lat = ((x - 18) / 15) ** 2 + ((y + 2) / 22) ** 2 + ((z + 48) / 16) ** 2 < 1
+    d = 0.03 * shaft + 0.035 * (med | lat) + 0.02 * ((x / 8) ** 2 + (y / 6) ** 2 < 1) * (z > 10)
+    return Volume(d.astype(np.float32), sp)
+
+
+@pytest.fixture(scope="module")
+def femur() -> Volume:
+    try:
+        from kneereg.io.ct import hu_to_mu
+        from kneereg.phantom import make_knee
+
+        k = make_knee(0, spacing=2.0, soft_tissue=False)
+        mu = hu_to_mu(k.hu)
+        vol = Volume(np.where(k.labels == 1, mu, 0), k.spacing, k.origin)
+    except Exception:  # the phantom package is optional for this test
+        vol = _analytic_femur()
+    return bone_contrast(vol)
+
+
+@pytest.fixture(scope="module")
+def points(femur):
+    return kneereg.sample_points(femur, 1000, seed=1).astype(np.float64)
+
+
+def _centre(vol: Volume) -> np.ndarray:
+    idx = np.argwhere(vol.data > 0)
+    w = vol.data[tuple(idx.T)]
+    return (vol.origin + idx * vol.spacing).T @ w / w.sum()
+
+
+def _truth(vol: Volume, azimuth: float) -> Pose:
+    base = Pose.canonical_view(azimuth, 0.0)
+    return Pose(base.R, np.array([4.0, -6.0, 700.0]) - base.R @ _centre(vol))
+
+
+def _perturb(T: Pose, c: np.ndarray, deg: float, mm: float, seed: int) -> Pose:
+    rng = np.random.default_rng(seed)
+    a, d = rng.normal(size=3), rng.normal(size=3)
+    R = rotation_matrix(a / np.linalg.norm(a) * np.deg2rad(deg)) @ T.R
+    return Pose(R, T.R @ c + T.t + mm * d / np.linalg.norm(d) - R @ c)
+
+
+def _mtre(points: np.ndarray, a: Pose, b: Pose) -> float:
+    return float(np.linalg.norm(a.apply(points) - b.apply(points), axis=1).mean())
+
+
+def test_recovers_pose_from_5deg_5mm(femur, points):
+    truth = _truth(femur, 25.0)
+    img = render_drr(femur, truth, PROJ)
+    start = _perturb(truth, _centre(femur), 5.0, 5.0, seed=0)
+    assert _mtre(points, start, truth) > 4.0
+    res = refine_pose(img, femur, start, PROJ)
+    assert isinstance(res, RefineResult)
+    assert res.success and res.improved, res.reason
+    assert res.similarity_after > res.similarity_before
+    assert _mtre(points, res.pose, truth) < 1.0
+    assert len(res.time_per_level) == 3 and res.iterations == sum(res.iterations_per_level)
+
+
+@pytest.mark.parametrize("kind", ["ncc", "ncc+gradncc"])
+def test_other_similarities_recover_the_pose(femur, points, kind):
+    truth = _truth(femur, -40.0)
+    img = render_drr(femur, truth, PROJ)
+    start = _perturb(truth, _centre(femur), 4.0, 4.0, seed=1)
+    res = refine_pose(img, femur, start, PROJ, similarity=kind)
+    assert res.success, res.reason
+    assert _mtre(points, res.pose, truth) < 1.0
+
+
+def test_two_views_jointly(femur, points):
+    truth = _truth(femur, 0.0)  # bone -> reference (AP) camera
+    lateral = _truth(femur, 90.0)
+    view = lateral @ truth.inverse()  # reference camera -> lateral camera
+    imgs = [render_drr(femur, truth, PROJ), render_drr(femur, lateral, PROJ)]
+    start = _perturb(truth, _centre(femur), 5.0, 5.0, seed=2)
+    res = refine_pose(imgs, femur, start, [PROJ, PROJ], [np.eye(4), view.matrix])
+    assert res.success, res.reason
+    assert _mtre(points, res.pose, truth) < 1.0
+    # the views' geometry matters: the lateral image given as a second AP view fails
+    with pytest.raises(ValueError, match="view_poses"):
+        refine_pose(imgs, femur, start, PROJ)
+
+
+def test_invariant_to_intensity_scale_and_offset(femur, points):
+    truth = _truth(femur, 50.0)
+    img = render_drr(femur, truth, PROJ)
+    start = _perturb(truth, _centre(femur), 5.0, 5.0, seed=3)
+    a = refine_pose(img, femur, start, PROJ)
+    b = refine_pose(250.0 * img + 1000.0, femur, start, PROJ)
+    assert b.success and _mtre(points, b.pose, truth) < 1.0
+    assert abs(a.similarity_after - b.similarity_after) < 1e-6
+    assert _mtre(points, a.pose, b.pose) < 0.05
+    # the similarity itself: closed forms
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(32, 32))
+    for kind in ("ncc", "gradncc", "ncc+gradncc"):
+        assert similarity(x, 3.0 * x - 7.0, kind) == pytest.approx(1.0, abs=1e-12)
+        assert similarity(x, -x, kind) == pytest.approx(-1.0, abs=1e-12)
+
+
+def test_no_improvement_falls_back_to_the_start(femur):
+    truth = _truth(femur, 10.0)
+    img = render_drr(femur, truth, PROJ)
+    # at the truth the similarity is already maximal: nothing can improve it
+    res = refine_pose(img, femur, truth, PROJ)
+    assert not res.success and not res.improved
+    assert res.pose is res.initial_pose
+    np.testing.assert_array_equal(res.pose.matrix, truth.matrix)
+    assert "did not improve" in res.reason
+
+
+def test_far_start_is_never_a_confident_worse_pose(femur, points):
+    truth = _truth(femur, -20.0)
+    img = render_drr(femur, truth, PROJ)
+    c = _centre(femur)
+    for seed in (4, 5):
+        start = _perturb(truth, c, 70.0, 50.0, seed=seed)
+        res = refine_pose(img, femur, start, PROJ, min_similarity=0.95)
+        if res.success:
+            assert _mtre(points, res.pose, truth) < 5.0
+        else:
+            assert res.pose is res.initial_pose and res.reason
+
+
+def test_bad_input(femur):
+    truth = _truth(femur, 0.0)
+    img = render_drr(femur, truth, PROJ)
+    with pytest.raises(ValueError, match="differs from its projector"):
+        refine_pose(img[:100], femur, truth, PROJ)
+    with pytest.raises(ValueError, match="flat"):
+        refine_pose(np.full_like(img, 3.0), femur, truth, PROJ)
+    with pytest.raises(ValueError, match="NaN"):
+        refine_pose(np.where(img > 0.5 * img.max(), np.nan, img), femur, truth, PROJ)
+    with pytest.raises(ValueError, match="no bone"):
+        refine_pose(img, Volume(np.zeros((4, 4, 4), np.float32)), truth, PROJ)
+    with pytest.raises(ValueError, match="similarity"):
+        refine_pose(img, femur, truth, PROJ, similarity="mi")
+    # a start that puts the bone outside the image: no refinement, a reason
+    away = Pose(truth.R, truth.t + np.array([400.0, 0.0, 0.0]))
+    res = refine_pose(img, femur, away, PROJ)
+    assert not res.success and "outside" in res.reason and res.pose is res.initial_pose
+    behind = Pose(truth.R, truth.t * np.array([1, 1, -1]))
+    assert not refine_pose(img, femur, behind, PROJ).success
