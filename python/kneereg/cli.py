@@ -135,10 +135,16 @@ def _register_main(a: argparse.Namespace) -> int:
     for path in a.xray:
         # given options win; else a DICOM's tags, else DESIGN.md defaults at the image's shape
         rads.append(read_radiograph(path, (lambda shape: projector_from_args(a, shape)) if projector_given(a) else None))
-    reg = Registrar(a.model or default_model_path(a.bone), n_points=a.points, matching=a.matching, threshold_px=a.threshold, cache_dir=a.cache_dir)
+    reg = Registrar(a.model or default_model_path(a.bone), n_points=a.points, matching=a.matching, threshold_px=a.threshold, cache_dir=a.cache_dir, refine=a.refine)
     prepared = reg.prepare_arrays(ct.hu, ct.labels, ct.spacing, ct.origin, a.bone, label_values=_parse_label_values(a.label))
     view_poses = [read_pose_json(v) for v in (a.view_pose or [])]
-    out = reg.register([r.image for r in rads], [r.projector for r in rads], prepared, view_poses=view_poses)
+    images, projectors = [r.image for r in rads], [r.projector for r in rads]
+    if a.init:
+        # the user's world -> camera start, in the prepared bone frame
+        init = Pose.from_matrix(read_pose_json(a.init) @ ct.bone_to_world @ prepared.bone.bone_to_ct())
+        out = reg.refine_from(images, projectors, prepared, init, view_poses)
+    else:
+        out = reg.register(images, projectors, prepared, view_poses=view_poses)
     doc: dict = {
         "success": out.success,
         "reason": out.reason,
@@ -151,6 +157,7 @@ def _register_main(a: argparse.Namespace) -> int:
         "timings_ms": out.timings_ms,
         "inliers": [int(np.sum(i)) for i in out.inliers],
         "matches": [int(len(m["uv"])) for m in out.matches],
+        "refinement": out.refinement,
     }
     if out.success and out.pose_ct is not None:
         world = out.pose_world(ct.bone_to_world)
@@ -193,6 +200,8 @@ def _add_register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--matching", choices=["top1", "mutual"], default="top1")
     p.add_argument("--threshold", type=float, default=3.0, help="RANSAC inlier threshold, px")
     p.add_argument("--cache-dir", default=None, help="cache CT features here (keyed by content hash)")
+    p.add_argument("--refine", action="store_true", help="polish the pose by intensity refinement (kept only if it improves)")
+    p.add_argument("--init", help="start pose JSON (world -> camera): skip the global solve, refine from it (implies --refine)")
     p.add_argument("--out", required=True, help="pose JSON")
     p.add_argument("--overlay", help="PNG of the projected bone silhouette over the first radiograph")
     add_projector_args(p)
@@ -217,6 +226,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 # (module, function adding the subparser): each command lives beside its code.
 _SUBCOMMANDS: list[tuple[str, str]] = [
+    ("phantom.cli", "add_synth_parser"),
+    ("train", "add_train_parser"),
     ("evaluate", "add_evaluate_parser"),
     ("evaluate", "add_demo_parser"),
 ]

@@ -1,0 +1,273 @@
+"""The paper's evaluation protocol on the procedural cohort (Table 1 layout).
+
+For each bone with a model, patients are drawn from two groups: *seen* (training
+patients of the model's stored split) and *unseen* (phantom seeds outside every
+training range: ``unseen_first_seed`` onwards). For each patient, held-out poses are
+drawn with the training-pose sampler from a seed stream disjoint from training; a
+bone-only Siddon DRR is rendered at each pose (and at the pose turned 90 deg about the
+long axis for the second view), registered with no initial pose in one view and in two
+views, and scored with :mod:`kneereg.metrics`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import yaml
+from tqdm import tqdm
+
+from .drr import render_drr
+from .geometry import Pose, Projector, rotation_matrix, sample_training_pose
+from .io.atomic import atomic_path
+from .metrics import correspondence_accuracy, format_table, pose_errors, summarize
+
+if TYPE_CHECKING:  # torch-heavy; imported when an evaluation runs, not at CLI start
+    from .register import Registrar
+
+__all__ = ["EvalConfig", "run_evaluation", "add_evaluate_parser", "add_demo_parser"]
+
+
+@dataclass
+class EvalConfig:
+    """What to evaluate (YAML keys are these field names)."""
+
+    bones: list[str] = field(default_factory=lambda: ["femur", "patella"])  # one model per bone
+    models: dict[str, str] = field(default_factory=dict)  # bone -> checkpoint (default: shipped)
+    unseen_patients: int = 4  # held-out phantoms per bone
+    unseen_first_seed: int = 900_000  # phantom seeds never used by any training config
+    seen_patients: int = 2  # training patients re-evaluated (0 to skip the "seen" rows)
+    poses_per_patient: int = 5
+    pose_seed: int = 12345  # held-out pose stream (training draws from its own seeds)
+    views: list[int] = field(default_factory=lambda: [1, 2])
+    second_view_deg: float = 90.0  # the second view: turned this far about the long axis
+    phantom_spacing: float = 1.0
+    n_points: int = 4096
+    matching: str = "top1"
+    threshold_px: float = 3.0
+    sdd: float = 1000.0
+    pixel_spacing: float = 1.6
+    image_size: int = 128
+    sod: float = 700.0
+    out_dir: str = "results"
+    figures: bool = True
+    progress: bool = True
+
+    @classmethod
+    def from_yaml(cls, path: str | Path, overrides: list[str] | None = None) -> "EvalConfig":
+        data = yaml.safe_load(Path(path).read_text()) or {}
+        return cls.from_dict(data, overrides)
+
+    @classmethod
+    def from_dict(cls, data: dict, overrides: list[str] | None = None) -> "EvalConfig":
+        names = {f.name for f in dataclasses.fields(cls)}
+        for item in overrides or []:
+            if "=" not in item:
+                raise ValueError(f"override {item!r}: expected key=value")
+            k, v = item.split("=", 1)
+            data[k] = yaml.safe_load(v)
+        unknown = set(data) - names
+        if unknown:
+            raise ValueError(f"evaluation config: unknown keys {sorted(unknown)}; expected some of {sorted(names)}")
+        return cls(**data)
+
+
+def _projector(cfg: EvalConfig) -> Projector:
+    return Projector(cfg.sdd, (cfg.pixel_spacing, cfg.pixel_spacing), (cfg.image_size, cfg.image_size))
+
+
+def _second_view(pose: Pose, degrees: float) -> Pose:
+    """The pose turned ``degrees`` about the bone's long axis (bone frame z) in place."""
+    R = pose.R @ rotation_matrix([0.0, 0.0, np.deg2rad(degrees)])
+    return Pose(R, pose.t)
+
+
+def _seen_seeds(reg: "Registrar", n: int) -> list[int]:
+    meta = getattr(reg.model, "meta", {}) or {}
+    split = meta.get("split") or {}
+    train = split.get("train") or []
+    return [int(s) for s in train[:n]]
+
+
+def _case_rows(cfg: EvalConfig, bone: str, reg: "Registrar", group: str, seeds: list[int], bar: Any) -> tuple[list[dict], list[dict]]:
+    from .phantom import make_knee
+
+    proj = _projector(cfg)
+    rng = np.random.default_rng(cfg.pose_seed)
+    rows, cases = [], []
+    for seed in seeds:
+        knee = make_knee(int(seed), spacing=cfg.phantom_spacing)
+        ct = reg.prepare_arrays(knee.hu, knee.labels, knee.spacing, knee.origin, bone)
+        vol = ct.bone.volume
+        eval_pts = ct.points[:: max(1, len(ct.points) // 2000)]
+        for _ in range(cfg.poses_per_patient):
+            truth = sample_training_pose(rng, sod=cfg.sod)
+            second = _second_view(truth, cfg.second_view_deg)
+            images = render_drr(vol, [truth, second], proj)
+            for nv in cfg.views:
+                t0 = time.perf_counter()
+                if nv == 1:
+                    out = reg.register([images[0]], [proj], ct)
+                else:
+                    out = reg.register([images[0], images[1]], [proj, proj], ct, view_poses=[(second @ truth.inverse()).matrix])
+                elapsed = (time.perf_counter() - t0) * 1e3
+                m0 = out.matches[0]
+                acc = correspondence_accuracy(m0["uv"], m0["points"], truth, proj) if len(m0["uv"]) else 0.0
+                row: dict = {"bone": bone, "group": group, "views": nv, "patient": seed, "success": out.success, "reason": out.reason, "corr_acc": acc, "time_ms": elapsed, "n_matches": int(sum(len(m["uv"]) for m in out.matches))}
+                if out.success and out.pose is not None:
+                    row.update(pose_errors(eval_pts, out.pose, truth).as_dict())
+                    row["depth_std_mm"] = float(out.std_translation_mm[2]) if out.std_translation_mm is not None else float("nan")
+                else:
+                    row.update({"mtre": float("inf"), "in_plane": float("nan"), "depth": float("nan"), "rotation_deg": float("nan"), "translation_mm": float("nan")})
+                rows.append(row)
+                if nv == 1:
+                    cases.append({"row": row, "image": images[0], "registration": out, "truth": truth, "volume": vol})
+                bar.update(1)
+    return rows, cases
+
+
+def _figure(path: Path, cases: list[dict], proj: Projector, title: str) -> None:
+    from .viz import embedding_rgb, save_case_figure, silhouette_overlay
+
+    ok = sorted((c for c in cases if np.isfinite(c["row"]["mtre"])), key=lambda c: c["row"]["mtre"])
+    if not ok:
+        return
+    picks = {"easy": ok[0], "typical": ok[len(ok) // 2], "hard": ok[-1]}
+    rows = []
+    for name, c in picks.items():
+        reg = c["registration"]
+        truth_mask = render_drr(c["volume"], c["truth"], proj) > 0
+        est_mask = render_drr(c["volume"], reg.pose, proj) > 0 if reg.pose is not None else np.zeros_like(truth_mask)
+        m = reg.matches[0]
+        emb = embedding_rgb(m["pixel_features"], m["confidence"] > 0.5)
+        rows.append({"image": c["image"], "embedding": emb, "overlay": silhouette_overlay(c["image"], est_mask, truth_mask), "label": f"{name}: mTRE {c['row']['mtre']:.1f} mm"})
+    save_case_figure(path, rows, title)
+
+
+COLUMNS = [
+    ("mean_corr_acc", "corr. acc. (<3 px)", "{:.2f}"),
+    ("median_mtre", "median mTRE (mm)", "{:.1f}"),
+    ("median_in_plane_all", "in-plane (mm)", "{:.2f}"),
+    ("median_depth_all", "depth (mm)", "{:.1f}"),
+    ("sr", "SR (<5 mm)", "{:.0%}"),
+    ("mean_rotation_deg", "rot. (deg)", "{:.2f}"),
+    ("mean_translation_mm", "trans. (mm)", "{:.1f}"),
+    ("median_time_ms", "time (ms)", "{:.0f}"),
+]
+
+
+def run_evaluation(cfg: EvalConfig) -> dict:
+    """Run the protocol; write ``table1.md``, ``table1.csv``, ``cases.csv`` and figures
+    to ``cfg.out_dir``; return ``{"table": markdown, "summaries": [...], "rows": [...]}``."""
+    from .register import Registrar, default_model_path
+
+    out = Path(cfg.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    proj = _projector(cfg)
+    registrars = {b: Registrar(cfg.models.get(b) or default_model_path(b), n_points=cfg.n_points, matching=cfg.matching, threshold_px=cfg.threshold_px) for b in cfg.bones}
+    plan = []
+    for b, reg in registrars.items():
+        if cfg.seen_patients:
+            seen = _seen_seeds(reg, cfg.seen_patients)
+            if seen:
+                plan.append((b, "seen", seen))
+        plan.append((b, "unseen", list(range(cfg.unseen_first_seed, cfg.unseen_first_seed + cfg.unseen_patients))))
+    total = sum(len(s) for _, _, s in plan) * cfg.poses_per_patient * len(cfg.views)
+    rows: list[dict] = []
+    summaries = []
+    with tqdm(total=total, desc="registering", unit="reg", disable=not cfg.progress) as bar:
+        for bone, group, seeds in plan:
+            r, cases = _case_rows(cfg, bone, registrars[bone], group, seeds, bar)
+            rows += r
+            for nv in cfg.views:
+                sel = [x for x in r if x["views"] == nv]
+                summaries.append((f"{bone}, {group}, {nv} view{'s' if nv > 1 else ''}", summarize(sel)))
+            if cfg.figures and group == "unseen":
+                _figure(out / f"cases_{bone}.png", cases, proj, f"{bone}: held-out patients, single view")
+    table = format_table(summaries, COLUMNS)
+    with atomic_path(out / "table1.md") as tmp:
+        tmp.write_text(table + "\n")
+    with atomic_path(out / "table1.csv") as tmp, open(tmp, "w", newline="") as fh:
+        w = csv.writer(fh)
+        keys = sorted({k for _, s in summaries for k in s})
+        w.writerow(["setting", *keys])
+        for label, s in summaries:
+            w.writerow([label, *[s.get(k, "") for k in keys]])
+    with atomic_path(out / "cases.csv") as tmp, open(tmp, "w", newline="") as fh:
+        keys = sorted({k for r in rows for k in r})
+        w = csv.DictWriter(fh, fieldnames=keys)
+        w.writeheader()
+        w.writerows(rows)
+    with atomic_path(out / "eval_config.json") as tmp:
+        tmp.write_text(json.dumps(dataclasses.asdict(cfg), indent=2))
+    return {"table": table, "summaries": summaries, "rows": rows}
+
+
+def registrar_global_solver(bone: str, patient_seed: int, spacing: float, model: str | None = None) -> Any:
+    """A ``global_solver(image, projector) -> Pose`` for :mod:`kneereg.capture`: the
+    shipped model's correspondence + PnP solve on the study's phantom, in its CT frame.
+
+    A failed solve returns the AP view at the default distance (a naive guess, scored
+    like any other pose), so the study reports it as the failure it is.
+    """
+    from .phantom import make_knee
+    from .register import Registrar, default_model_path
+
+    reg = Registrar(model or default_model_path(bone))
+    knee = make_knee(patient_seed, spacing=spacing)
+    ct = reg.prepare_arrays(knee.hu, knee.labels, knee.spacing, knee.origin, bone)
+
+    def solve(image: np.ndarray, projector: Projector) -> Pose:
+        out = reg.register([image], [projector], ct)
+        return out.pose_ct if out.success and out.pose_ct is not None else Pose.canonical_view(0.0, 700.0)
+
+    return solve
+
+
+def _evaluate_main(a: argparse.Namespace) -> int:
+    if a.capture_range:
+        from .capture import capture_main
+
+        solver = registrar_global_solver(a.bone, a.patient_seed, a.spacing) if "global" in a.methods else None
+        return capture_main(a, solver)
+    cfg = EvalConfig.from_yaml(a.config, a.overrides) if a.config else EvalConfig.from_dict({}, a.overrides)
+    res = run_evaluation(cfg)
+    print(res["table"])
+    print(f"\nwrote {cfg.out_dir}/table1.md, table1.csv, cases.csv")
+    return 0
+
+
+def add_evaluate_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("evaluate", help="the paper's evaluation protocol on held-out procedural patients")
+    from .capture import add_capture_args
+
+    p.add_argument("--config", help="YAML evaluation config (configs/eval-femur.yaml)")
+    p.add_argument("overrides", nargs="*", help="key=value overrides of the config")
+    p.add_argument("--capture-range", action="store_true", help="run the capture-range study (refinement vs DiffDRR vs global + refinement) instead")
+    add_capture_args(p)
+    p.set_defaults(func=_evaluate_main)
+
+
+DEMO = {"unseen_patients": 3, "seen_patients": 1, "poses_per_patient": 4, "out_dir": "results/demo"}
+
+
+def _demo_main(a: argparse.Namespace) -> int:
+    cfg = EvalConfig.from_dict(dict(DEMO), a.overrides)
+    print(f"kneereg demo: {cfg.unseen_patients} held-out procedural knees x {cfg.poses_per_patient} poses, bones {cfg.bones}, 1 and 2 views, shipped models")
+    res = run_evaluation(cfg)
+    print(res["table"])
+    print(f"\nfigures and tables in {cfg.out_dir}/")
+    return 0
+
+
+def add_demo_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("demo", help="the main job: register held-out procedural knees with the shipped models")
+    p.add_argument("overrides", nargs="*", help="key=value overrides (e.g. unseen_patients=8)")
+    p.set_defaults(func=_demo_main)

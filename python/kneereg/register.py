@@ -1,0 +1,341 @@
+"""Registration: learned dense 2D-3D correspondences + RANSAC-PnP (paper section 3.5).
+
+The CT side is computed once per CT (point features at N density-sampled points,
+cached on disk by content hash); each radiograph is embedded, its confident pixels are
+matched to points in feature space, and the pose follows from kneereg's RANSAC-PnP in
+one global solve, with no initial pose and no renderer in the loop. Two calibrated
+views are solved jointly with their known relative pose.
+
+Frames: a pose from :meth:`Registrar.register` maps the *prepared* bone frame (the CT
+frame translated to the bone centroid, :mod:`kneereg.data.bone`) to the reference
+camera; :attr:`Registration.pose_ct` maps the CT frame and
+:meth:`Registration.pose_world` the file's world frame (NIfTI/DICOM affine).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+import torch
+
+from .data.bone import BoneSample, prepare_bone
+from .geometry import Pose, Projector
+from .labels import sample_points
+from .models.model import CorrespondenceModel
+from .pnp import PnPResult, solve_pnp, solve_pnp_multiview
+
+__all__ = ["PreparedCT", "Registration", "Registrar", "default_model_path"]
+
+_ASSETS = Path(__file__).parent / "assets" / "models"
+
+
+def default_model_path(bone: str) -> Path:
+    """The shipped checkpoint for ``bone`` (``python/kneereg/assets/models/<bone>.pt``)."""
+    p = _ASSETS / f"{bone}.pt"
+    if not p.is_file():
+        shipped = sorted(x.stem for x in _ASSETS.glob("*.pt"))
+        raise FileNotFoundError(f"no shipped model for bone {bone!r}; shipped: {shipped}")
+    return p
+
+
+@dataclass
+class PreparedCT:
+    """The CT side of registration: a prepared bone, its points and their features."""
+
+    bone: BoneSample
+    points: np.ndarray  # (N, 3) float32, prepared bone frame (mm)
+    features: np.ndarray  # (N, d) float32
+    key: str  # content hash (CT, labels, bone, model, sampling)
+
+
+@dataclass
+class Registration:
+    """The outcome of one registration (one or several views)."""
+
+    success: bool
+    reason: str
+    pose: Pose | None  # prepared bone frame -> reference camera
+    pose_ct: Pose | None  # CT frame -> reference camera
+    covariance: np.ndarray | None  # (6, 6): rotation vector (rad), translation (mm)
+    std_rotation_deg: np.ndarray | None  # (3,) camera x, y, z
+    std_translation_mm: np.ndarray | None  # (3,) camera x, y (in-plane), z (depth)
+    inliers: list[np.ndarray]  # per view, bool over that view's matches
+    matches: list[dict]  # per view: uv (M, 2), points (M, 3), weights (M,), point_index (M,)
+    timings_ms: dict[str, float] = field(default_factory=dict)
+    pnp: PnPResult | None = None
+    refinement: dict | None = None  # similarity before/after, improved, reason (refine=True)
+
+    def pose_world(self, bone_to_world: np.ndarray) -> np.ndarray | None:
+        """The (4, 4) CT-world -> camera pose, given the CT's bone(CT)-frame -> world map."""
+        if self.pose_ct is None:
+            return None
+        return self.pose_ct.matrix @ np.linalg.inv(bone_to_world)
+
+
+def _hash_arrays(*parts: object) -> str:
+    h = hashlib.sha256()
+    for p in parts:
+        if isinstance(p, np.ndarray):
+            h.update(str((p.shape, p.dtype.str)).encode())
+            h.update(np.ascontiguousarray(p).tobytes())
+        else:
+            h.update(repr(p).encode())
+    return h.hexdigest()[:32]
+
+
+class Registrar:
+    """Register CTs to radiographs with a trained :class:`CorrespondenceModel`.
+
+    Args:
+        model: a model or the path of a checkpoint (``.pt``).
+        n_points: points sampled per CT (the 3-D side of the matching).
+        min_confidence: foreground probability above which a pixel is matched.
+        max_pixels: at most this many most-confident pixels per view.
+        matching: ``"top1"`` (every pixel's best point) or ``"mutual"`` (keep a pixel
+            only if its point's best pixel lies within ``mutual_radius_px`` of it: the
+            transmission-aware mutual check; a ray has many points, so exact mutual
+            nearest neighbours would discard true matches).
+        threshold_px: RANSAC inlier threshold.
+        min_inlier_ratio, min_distinct_points: a solve counts as a success only if at
+            least this share of matches are inliers and the inliers hold this many
+            distinct CT points. Matches that collapse onto a few points (an untrained
+            or out-of-domain model) can give a large consensus for a wrong pose;
+            this turns them into ``success=False`` instead of a confident wrong pose.
+        refine: polish the global pose by intensity refinement (:mod:`kneereg.refine`);
+            kept only when it improves the similarity (the reason is reported).
+        refine_volume: ``"contrast"`` (bone attenuation in excess of soft tissue: for
+            radiographs) or ``"attenuation"`` (the bone-only DRR's own volume).
+        cache_dir: where CT features are cached (``None``: memory only).
+        seed: point sampling and RANSAC seed.
+
+    Example::
+
+        >>> reg = Registrar("python/kneereg/assets/models/femur.pt")  # doctest: +SKIP
+        >>> ct = reg.prepare_arrays(knee.hu, knee.labels, knee.spacing, knee.origin, "femur")
+        >>> out = reg.register([drr], [Projector()], ct)
+    """
+
+    def __init__(
+        self,
+        model: CorrespondenceModel | str | os.PathLike,
+        n_points: int = 4096,
+        min_confidence: float = 0.5,
+        max_pixels: int = 3000,
+        matching: str = "top1",
+        mutual_radius_px: float = 2.0,
+        threshold_px: float = 3.0,
+        ransac_iterations: int = 2000,
+        min_inlier_ratio: float = 0.05,
+        min_distinct_points: int = 24,
+        refine: bool = False,
+        refine_volume: str = "contrast",
+        cache_dir: str | os.PathLike | None = None,
+        seed: int = 0,
+        device: str = "cpu",
+    ) -> None:
+        if not isinstance(model, CorrespondenceModel):
+            model = CorrespondenceModel.load(model, map_location=device)
+        if matching not in ("top1", "mutual"):
+            raise ValueError(f"matching: expected 'top1' or 'mutual', got {matching!r}")
+        if n_points <= 0 or max_pixels <= 0:
+            raise ValueError(f"n_points and max_pixels: expected > 0, got {n_points}, {max_pixels}")
+        if not 0.0 <= min_confidence < 1.0:
+            raise ValueError(f"min_confidence: expected a probability in [0, 1), got {min_confidence}")
+        self.model = model.eval().to(device)
+        self.device = device
+        self.n_points = int(n_points)
+        self.min_confidence = float(min_confidence)
+        self.max_pixels = int(max_pixels)
+        self.matching = matching
+        self.mutual_radius_px = float(mutual_radius_px)
+        self.threshold_px = float(threshold_px)
+        self.ransac_iterations = int(ransac_iterations)
+        self.min_inlier_ratio = float(min_inlier_ratio)
+        self.min_distinct_points = int(min_distinct_points)
+        if refine_volume not in ("contrast", "attenuation"):
+            raise ValueError(f"refine_volume: expected 'contrast' or 'attenuation', got {refine_volume!r}")
+        self.refine = bool(refine)
+        self.refine_volume = refine_volume
+        self.cache_dir = None if cache_dir is None else Path(cache_dir)
+        self.seed = int(seed)
+        self._memory: dict[str, PreparedCT] = {}
+        cfg = self.model.config
+        self.model_id = _hash_arrays(repr(cfg), *[v.detach().cpu().numpy() for v in self.model.state_dict().values()])[:16]
+
+    @property
+    def bone_name(self) -> str:
+        return str(self.model.config.bone)
+
+    # -- CT side ---------------------------------------------------------------
+    def prepare_arrays(
+        self,
+        hu: np.ndarray,
+        labels: np.ndarray,
+        spacing: Sequence[float] | float,
+        origin: Sequence[float] | np.ndarray | None,
+        bone: str | int | None = None,
+        label_values: dict[str, int] | None = None,
+    ) -> PreparedCT:
+        """Prepare a CT (HU) and its label map: crop the bone, embed it once, cache."""
+        bone = self.bone_name if bone is None else bone
+        name = bone if isinstance(bone, str) else None
+        if name is not None and name != self.bone_name:
+            raise ValueError(f"bone: this model was trained for {self.bone_name!r}, asked to register {name!r}")
+        key = _hash_arrays(np.asarray(hu), np.asarray(labels), np.asarray(spacing, float), None if origin is None else np.asarray(origin, float), bone, label_values, self.model_id, self.n_points, self.seed)
+        if key in self._memory:
+            return self._memory[key]
+        path = None if self.cache_dir is None else self.cache_dir / f"{key}.npz"
+        cfg = self.model.config
+        sample = prepare_bone(hu, labels, spacing, origin, bone, grid_size=cfg.grid_size, grid_spacing=cfg.grid_spacing, units="hu", label_values=label_values)
+        if path is not None and path.is_file():
+            with np.load(path) as z:
+                prepared = PreparedCT(sample, z["points"], z["features"], key)
+        else:
+            points = sample_points(sample.volume, self.n_points, seed=self.seed)
+            with torch.no_grad():
+                grid = torch.from_numpy(sample.grid)[None, None].to(self.device)  # (1, 1, G, G, G)
+                feat = self.model.encode_volume(grid)  # (1, d, G, G, G)
+                f = self.model.point_features(feat, torch.from_numpy(points)[None].to(self.device))[0]  # (N, d)
+            prepared = PreparedCT(sample, points, f.cpu().numpy().astype(np.float32), key)
+            if path is not None:
+                from .io.atomic import atomic_path
+
+                with atomic_path(path, suffix=".npz") as tmp:
+                    np.savez(tmp, points=prepared.points, features=prepared.features)
+        self._memory[key] = prepared
+        return prepared
+
+    # -- image side --------------------------------------------------------------
+    def match(self, image: np.ndarray, projector: Projector, ct: PreparedCT) -> dict:
+        """Embed one radiograph and match its confident pixels to the CT's points.
+
+        Returns a dict with ``uv`` ``(M, 2)``, ``points`` ``(M, 3)``, ``weights`` ``(M,)``
+        (foreground probability x match softness), ``point_index`` ``(M,)`` and
+        ``pixel_features`` ``(d, H, W)``, ``confidence`` ``(H, W)``.
+        """
+        img = np.asarray(image, dtype=np.float32)
+        if img.shape != projector.shape:
+            raise ValueError(f"image: shape {img.shape} differs from the projector's {projector.shape}")
+        if not np.isfinite(img).all():
+            raise ValueError("image: contains NaN or inf")
+        with torch.no_grad():
+            g, logit = self.model.encode_image(torch.from_numpy(img)[None, None].to(self.device))  # (1, d, H, W), (1, 1, H, W)
+        conf = torch.sigmoid(logit[0, 0])  # (H, W)
+        flat = conf.flatten()
+        cand = torch.nonzero(flat > self.min_confidence).flatten()
+        if cand.numel() > self.max_pixels:
+            cand = cand[torch.topk(flat[cand], self.max_pixels).indices]
+        feats = g[0].flatten(1)[:, cand].T  # (P, d)
+        keys = torch.from_numpy(ct.features).to(feats)  # (N, d)
+        sim = feats @ keys.T  # (P, N)
+        best = sim.argmax(1)  # (P,)
+        keep = torch.ones_like(best, dtype=torch.bool)
+        w = projector.width
+        if self.matching == "mutual" and cand.numel():
+            back = sim.argmax(0)  # (N,) each point's best candidate pixel
+            q = cand[back[best]]  # the pixel the chosen point prefers
+            du = (q % w - cand % w).float()
+            dv = (q // w - cand // w).float()
+            keep = du * du + dv * dv <= self.mutual_radius_px**2
+        cand, best = cand[keep], best[keep]
+        uv = torch.stack([cand % w, cand // w], 1).cpu().numpy().astype(np.float64)
+        idx = best.cpu().numpy()
+        return {
+            "uv": uv,
+            "points": ct.points[idx].astype(np.float64),
+            "weights": flat[cand].cpu().numpy().astype(np.float64),
+            "point_index": idx,
+            "pixel_features": g[0].cpu().numpy(),
+            "confidence": conf.cpu().numpy(),
+        }
+
+    # -- solve -------------------------------------------------------------------
+    def register(
+        self,
+        images: Sequence[np.ndarray],
+        projectors: Sequence[Projector],
+        ct: PreparedCT,
+        view_poses: Sequence[np.ndarray] | None = None,
+    ) -> Registration:
+        """Register ``ct`` to one or more radiographs.
+
+        Args:
+            images: ``(H, W)`` radiographs (brighter = more attenuation).
+            projectors: one per image.
+            view_poses: for ``k`` views, ``k - 1`` (4, 4) maps from the first view's
+                camera frame to each further view's camera frame.
+        """
+        if isinstance(images, np.ndarray) and images.ndim == 2:
+            images = [images]
+        if isinstance(projectors, Projector):
+            projectors = [projectors]
+        if len(images) != len(projectors) or not images:
+            raise ValueError(f"images and projectors: expected one projector per image, got {len(images)} and {len(projectors)}")
+        rel = [np.eye(4)] + [Pose.from_matrix(v).matrix for v in (view_poses or [])]
+        if len(rel) != len(images):
+            raise ValueError(f"view_poses: expected {len(images) - 1} relative poses for {len(images)} views, got {len(rel) - 1}")
+        t0 = time.perf_counter()
+        matches = [self.match(img, pr, ct) for img, pr in zip(images, projectors)]
+        t1 = time.perf_counter()
+        timings = {"embed_match_ms": (t1 - t0) * 1e3}
+        n = [len(m["uv"]) for m in matches]
+        if sum(n) < 6:
+            return Registration(False, f"too few confident matches ({sum(n)}; need >= 6)", None, None, None, None, None, [np.zeros(k, bool) for k in n], matches, timings)
+        opts = dict(threshold=self.threshold_px, max_iterations=self.ransac_iterations, seed=self.seed)
+        if len(images) == 1:
+            res = solve_pnp(matches[0]["uv"], matches[0]["points"], projectors[0].K, weights=matches[0]["weights"], **opts)
+            inliers = [np.asarray(res.inliers, bool)]
+        else:
+            views = [(m["uv"], m["points"], pr.K, r) for m, pr, r in zip(matches, projectors, rel) if len(m["uv"])]
+            res = solve_pnp_multiview(views, weights=[m["weights"] for m in matches if len(m["uv"])], **opts)
+            inl = res.inliers if isinstance(res.inliers, list) else np.split(np.asarray(res.inliers, bool), np.cumsum([k for k in n if k])[:-1])
+            it = iter(inl)
+            inliers = [np.asarray(next(it), bool) if k else np.zeros(0, bool) for k in n]
+        timings["pnp_ms"] = (time.perf_counter() - t1) * 1e3
+        timings["total_ms"] = (time.perf_counter() - t0) * 1e3
+        if not res.success:
+            return Registration(False, res.reason, None, None, None, None, None, inliers, matches, timings, res)
+        n_in = int(sum(int(i.sum()) for i in inliers))
+        distinct = len(np.unique(np.concatenate([m["point_index"][i] for m, i in zip(matches, inliers)])))
+        if n_in < self.min_inlier_ratio * sum(n) or distinct < self.min_distinct_points:
+            reason = f"weak consensus: {n_in}/{sum(n)} inliers on {distinct} distinct CT points (need >= {self.min_inlier_ratio:.0%} and >= {self.min_distinct_points})"
+            return Registration(False, reason, None, None, None, None, None, inliers, matches, timings, res)
+        pose = Pose.from_matrix(res.pose)
+        out = Registration(True, "ok", pose, None, res.covariance, res.std_rotation_deg, res.std_translation_mm, inliers, matches, timings, res)
+        if self.refine:
+            self._refine(out, images, projectors, ct, rel)
+        timings["total_ms"] = (time.perf_counter() - t0) * 1e3
+        out.pose_ct = Pose.from_matrix(out.pose.matrix @ ct.bone.ct_to_bone)  # type: ignore[union-attr]
+        return out
+
+    def _refine(self, out: Registration, images: Sequence[np.ndarray], projectors: Sequence[Projector], ct: PreparedCT, rel: Sequence[np.ndarray]) -> None:
+        """Intensity refinement of ``out.pose`` in place, kept only if it improved."""
+        from .refine import bone_contrast, refine_pose
+
+        t = time.perf_counter()
+        vol = bone_contrast(ct.bone.volume) if self.refine_volume == "contrast" else ct.bone.volume
+        rr = refine_pose(list(images), vol, out.pose, list(projectors), view_poses=list(rel) if len(images) > 1 else None)
+        out.timings_ms["refine_ms"] = (time.perf_counter() - t) * 1e3
+        kept = bool(rr.success and rr.improved)
+        out.refinement = {"applied": kept, "reason": rr.reason, "similarity_before": rr.similarity_before, "similarity_after": rr.similarity_after}
+        if kept:
+            out.pose = rr.pose
+            out.reason = "ok (refined)"
+
+    def refine_from(self, images: Sequence[np.ndarray], projectors: Sequence[Projector], ct: PreparedCT, init_pose: Pose, view_poses: Sequence[np.ndarray] | None = None) -> Registration:
+        """Stand-alone intensity registration from a user's ``init_pose`` (prepared
+        bone frame -> camera): no correspondences, just :mod:`kneereg.refine`."""
+        rel = [np.eye(4)] + [Pose.from_matrix(v).matrix for v in (view_poses or [])]
+        out = Registration(True, "init", init_pose, None, None, None, None, [], [], {})
+        self._refine(out, images, projectors, ct, rel)
+        if not out.refinement or not out.refinement["applied"]:
+            out.success = False
+            out.reason = f"refinement did not improve the initial pose: {out.refinement['reason'] if out.refinement else ''}"
+        out.pose_ct = Pose.from_matrix(out.pose.matrix @ ct.bone.ct_to_bone)  # type: ignore[union-attr]
+        return out

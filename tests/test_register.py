@@ -1,0 +1,101 @@
+"""End-to-end registration with the shipped femur model on a held-out phantom."""
+
+import json
+
+import numpy as np
+import pytest
+
+import kneereg
+from kneereg.metrics import correspondence_accuracy, pose_errors
+from kneereg.register import Registrar, default_model_path
+
+
+@pytest.fixture(scope="module")
+def setup():
+    from kneereg.phantom import make_knee
+
+    reg = Registrar(default_model_path("femur"))
+    knee = make_knee(900_101)  # outside every training seed range
+    ct = reg.prepare_arrays(knee.hu, knee.labels, knee.spacing, knee.origin, "femur")
+    return reg, knee, ct
+
+
+def test_registration_recovers_in_plane_pose(setup):
+    reg, _, ct = setup
+    proj = kneereg.Projector()
+    rng = np.random.default_rng(7)
+    in_plane, accs, ok = [], [], 0
+    for _ in range(3):
+        truth = kneereg.sample_training_pose(rng)
+        image = kneereg.render_drr(ct.bone.volume, truth, proj)
+        out = reg.register([image], [proj], ct)
+        m = out.matches[0]
+        accs.append(correspondence_accuracy(m["uv"], m["points"], truth, proj))
+        if out.success:
+            ok += 1
+            in_plane.append(pose_errors(ct.points, out.pose, truth).in_plane)
+    # chance level for a match within 3 px is the 3-px disc over the bone's
+    # silhouette (~28 px^2 / ~2000 px^2 ~ 1.5%); the bar is far above it
+    assert np.mean(accs) > 0.2, accs
+    assert ok >= 2 and np.median(in_plane) < 5.0, (ok, in_plane)
+
+
+def test_two_views_beat_one_in_depth(setup):
+    reg, _, ct = setup
+    proj = kneereg.Projector()
+    truth = kneereg.sample_training_pose(np.random.default_rng(11))
+    lateral = kneereg.Pose(truth.R @ kneereg.geometry.rotation_matrix([0, 0, np.pi / 2]), truth.t)
+    images = kneereg.render_drr(ct.bone.volume, [truth, lateral], proj)
+    one = reg.register([images[0]], [proj], ct)
+    two = reg.register(list(images), [proj, proj], ct, view_poses=[(lateral @ truth.inverse()).matrix])
+    assert two.success, two.reason
+    d2 = pose_errors(ct.points, two.pose, truth)
+    assert d2.mtre < 10.0, d2
+    if one.success:
+        assert d2.depth <= pose_errors(ct.points, one.pose, truth).depth + 1.0
+    # the single-view covariance says depth is the weak axis
+    if one.success and one.std_translation_mm is not None:
+        assert one.std_translation_mm[2] > one.std_translation_mm[:2].max()
+
+
+def test_bad_inputs(setup):
+    reg, knee, ct = setup
+    proj = kneereg.Projector()
+    with pytest.raises(ValueError, match="shape"):
+        reg.register([np.zeros((64, 64), np.float32)], [proj], ct)
+    with pytest.raises(ValueError, match="trained for 'femur'"):
+        reg.prepare_arrays(knee.hu, knee.labels, knee.spacing, knee.origin, "patella")
+    with pytest.raises(ValueError, match="label"):
+        reg.prepare_arrays(knee.hu, np.zeros_like(knee.labels), knee.spacing, knee.origin, "femur")
+    flat = reg.register([np.zeros((128, 128), np.float32)], [proj], ct)
+    assert not flat.success and flat.reason
+    noise = reg.register([np.random.default_rng(0).random((128, 128)).astype(np.float32)], [proj], ct)
+    assert not noise.success or noise.pose is not None  # never success without a pose
+
+
+def test_register_cli_writes_world_pose(setup, tmp_path):
+    import nibabel as nib
+
+    from kneereg.cli import main
+
+    reg, knee, ct = setup
+    shift = np.array([12.0, -30.0, 250.0])  # the file's world origin differs from the bone frame
+    aff = np.diag([*knee.spacing, 1.0])
+    aff[:3, 3] = knee.origin + shift
+    nib.save(nib.Nifti1Image(knee.hu.astype(np.int16), aff), tmp_path / "ct.nii.gz")
+    nib.save(nib.Nifti1Image(knee.labels, aff), tmp_path / "seg.nii.gz")
+    proj = kneereg.Projector()
+    truth = kneereg.sample_training_pose(np.random.default_rng(3))  # prepared bone -> camera
+    np.save(tmp_path / "ap.npy", kneereg.render_drr(ct.bone.volume, truth, proj))
+    rc = main(["register", "--ct", str(tmp_path / "ct.nii.gz"), "--labels", str(tmp_path / "seg.nii.gz"), "--bone", "femur", "--xray", str(tmp_path / "ap.npy"), "--out", str(tmp_path / "pose.json"), "--overlay", str(tmp_path / "ov.png")])
+    doc = json.loads((tmp_path / "pose.json").read_text())
+    assert rc in (0, 1) and "success" in doc and "timings_ms" in doc
+    if doc["success"]:
+        # world -> camera: a femur voxel's world position maps where the truth puts it
+        world_to_bone = ct.bone.ct_to_bone.copy()
+        world_to_bone[:3, 3] -= shift  # world = CT frame + shift
+        T_true = truth.matrix @ world_to_bone
+        x = np.c_[ct.points[:200] + ct.bone.centroid_ct + shift, np.ones(200)]
+        err = np.linalg.norm((x @ np.asarray(doc["matrix"]).T - x @ T_true.T)[:, :3], axis=1).mean()
+        assert err < 60.0  # same frame (a frame mix-up is off by >= the 250 mm shift)
+        assert (tmp_path / "ov.png").stat().st_size > 0

@@ -1,0 +1,166 @@
+"""The training loop: it learns, resumes exactly after a kill, and keeps DDP ranks in sync."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+from kneereg.data.dataset import DrrDataset, make_loader, prepare_patients
+from kneereg.train import TrainConfig, evaluate, load_config, lr_lambda, train
+
+PYTHON_DIR = str(Path(__file__).resolve().parents[1] / "python")
+
+TINY = [
+    "data.source=synthetic",
+    "data.patients=1",
+    "data.val_patients=0",
+    "data.phantom_spacing=1.5",
+    "data.n_points=512",
+    "data.pool_size=20000",
+    "data.image_size=48",
+    "data.pixel_spacing=3.0",
+    "data.views_per_volume=2",
+    "data.num_workers=0",
+    "model.grid_size=16",
+    "model.grid_spacing=4.0",
+    "model.width3d=4",
+    "model.depth3d=2",
+    "model.width2d=8",
+    "model.depth2d=3",
+    "model.feature_dim=12",
+    "batch_size=4",
+    "loss.pixels_per_image=128",
+    "data.augment.enabled=false",
+    "optim.lr=1e-2",
+    "optim.warmup_steps=5",
+    "progress=false",
+    "tensorboard=false",
+    "threads=1",
+]
+
+
+def tiny_config(out_dir: Path, cache: Path, *extra: str) -> TrainConfig:
+    return load_config(None, [*TINY, f"out_dir={out_dir}", f"data.cache_dir={cache}", *extra])
+
+
+def test_tiny_model_learns_far_above_chance(tmp_path) -> None:
+    """60 steps on one synthetic bone; evaluated on 8 *new* poses of it.
+
+    Chance (a random point for every mask pixel, computed by ``evaluate``) is about
+    0.08 here; the bar is accuracy >= max(0.4, 5 x chance) (it reaches ~0.75), and
+    the loss must fall by a quarter between the first and the last logged window.
+    """
+    cfg = tiny_config(tmp_path / "run", tmp_path / "cache", "steps=60", "log_every=10", "ckpt_every=60", "eval_every=0")
+    result = train(cfg)
+    rows = (tmp_path / "run" / "train.csv").read_text().splitlines()
+    losses = [float(r.split(",")[1]) for r in rows[1:]]
+    assert losses[-1] < 0.75 * losses[0], losses
+    dirs = prepare_patients(cfg.data, ["1000"], cfg.bone, cfg.model.grid_size, cfg.model.grid_spacing, workers=1, progress=False)
+    held = DrrDataset(dirs, cfg.data, 2, seed=12345, num_batches=4, augment=False, order="cycle")
+    m = evaluate(result["model"], make_loader(held, 0), torch.device("cpu"))
+    assert 0.0 < m["val_chance"] < 0.12
+    assert m["val_acc"] >= max(0.4, 5 * m["val_chance"]), m
+
+
+def test_config_overrides_and_errors(tmp_path) -> None:
+    cfg = load_config(None, ["model.feature_dim=24", "loss.tau=5e-2", "data.augment.p_blur=0", "resume=true"])
+    assert cfg.model.feature_dim == 24 and cfg.loss.tau == 0.05 and cfg.data.augment.p_blur == 0.0 and cfg.resume
+    assert cfg.model.bone == cfg.bone
+    with pytest.raises(ValueError, match=r"unknown config key\(s\) \['model.dim'\]"):
+        load_config(None, ["model.dim=3"])
+    with pytest.raises(ValueError, match="optim.lr: expected a number"):
+        load_config(None, ["optim.lr=fast"])
+    with pytest.raises(ValueError, match="expected key=value"):
+        load_config(None, ["steps"])
+    with pytest.raises(ValueError, match="multiple of data.views_per_volume"):
+        load_config(None, ["batch_size=6"])
+    with pytest.raises(FileNotFoundError):
+        load_config(tmp_path / "missing.yaml")
+    assert lr_lambda(0, 10, 100, 0.1) == pytest.approx(0.1)
+    assert lr_lambda(10, 10, 100, 0.1) == pytest.approx(1.0)
+    assert lr_lambda(100, 10, 100, 0.1) == pytest.approx(0.1)
+    for name in ("femur", "patella", "tibia", "fibula", "knee"):
+        shipped = load_config(Path(__file__).resolve().parents[1] / "configs" / f"train-{name}.yaml")
+        assert shipped.bone == name
+
+
+def test_kill_and_resume_continues_exactly(tmp_path) -> None:
+    """Run in a subprocess, SIGKILL it after its first checkpoint, resume: the run
+    ends at the final step, every periodic checkpoint exists, and the weights equal
+    those of an uninterrupted run."""
+    steps, every = 24, 4
+    args = [*TINY, f"data.cache_dir={tmp_path / 'cache'}", f"steps={steps}", f"ckpt_every={every}", "log_every=2", "eval_every=0"]
+    out = tmp_path / "killed"
+    env = {**os.environ, "PYTHONPATH": PYTHON_DIR + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    cmd = [sys.executable, "-m", "kneereg.train", *args, f"out_dir={out}"]
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    first = out / "checkpoints" / f"step_{every:07d}.pt"
+    deadline = time.time() + 60
+    while not first.exists() and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.05)
+    assert first.exists(), proc.stderr.read().decode()[-2000:] if proc.poll() is not None else "no checkpoint in 60 s"
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    done = sorted(p.name for p in (out / "checkpoints").glob("step_*.pt"))
+    assert len(done) < steps // every, "the run finished before it was killed; the test proves nothing"
+    subprocess.run([*cmd, "resume=true"], env=env, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    names = sorted(p.name for p in (out / "checkpoints").glob("step_*.pt"))
+    assert names == [f"step_{s:07d}.pt" for s in range(every, steps + 1, every)]
+    assert not list(out.rglob("*.tmp"))
+    final = torch.load(out / "last.pt", weights_only=False)
+    assert final["step"] == steps
+    csv_steps = [int(r.split(",")[0]) for r in (out / "train.csv").read_text().splitlines()[1:]]
+    assert csv_steps == list(range(2, steps + 1, 2))  # no duplicated or missing rows
+    # the same run without interruption
+    ref = train(load_config(None, [*args, f"out_dir={tmp_path / 'straight'}"]))
+    for k, v in ref["model"].state_dict().items():
+        torch.testing.assert_close(final["model"][k], v, rtol=0, atol=1e-6, msg=k)
+
+
+def test_refuses_to_overwrite_a_run(tmp_path) -> None:
+    cfg = tiny_config(tmp_path / "run", tmp_path / "cache", "steps=2", "ckpt_every=2")
+    train(cfg)
+    with pytest.raises(ValueError, match="already holds checkpoints"):
+        train(cfg)
+
+
+def _ddp_worker(rank: int, world: int, port: int, out: str, cache: str, result_dir: str) -> None:
+    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank), WORLD_SIZE=str(world), LOCAL_RANK=str(rank))
+    cfg = load_config(None, [*TINY, "data.patients=2", f"out_dir={out}", f"data.cache_dir={cache}", "steps=4", "ckpt_every=4", "log_every=2", "device=cpu"])
+    result = train(cfg)
+    flat = torch.cat([p.detach().flatten() for p in result["model"].parameters()])
+    torch.save(flat, Path(result_dir) / f"rank{rank}.pt")
+    torch.distributed.destroy_process_group()
+
+
+def test_ddp_two_cpu_ranks_keep_identical_weights(tmp_path) -> None:
+    import socket
+
+    import torch.multiprocessing as mp
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    out, res = tmp_path / "ddp", tmp_path / "res"
+    res.mkdir()
+    # build the two patients first so both ranks start together
+    cfg = load_config(None, [*TINY, "data.patients=2", f"data.cache_dir={tmp_path / 'cache'}"])
+    prepare_patients(cfg.data, ["1000", "1001"], cfg.bone, cfg.model.grid_size, cfg.model.grid_spacing, workers=1, progress=False)
+    mp.spawn(_ddp_worker, args=(2, port, str(out), str(tmp_path / "cache"), str(res)), nprocs=2, join=True)
+    w0, w1 = torch.load(res / "rank0.pt"), torch.load(res / "rank1.pt")
+    torch.manual_seed(cfg.seed)
+    from kneereg.models import CorrespondenceModel
+
+    init = torch.cat([p.flatten() for p in CorrespondenceModel(cfg.model).parameters()])
+    assert torch.equal(w0, w1)
+    assert (w0 - init).abs().max() > 1e-3  # they trained
+    assert (out / "last.pt").exists() and (out / "train.csv").exists()
+    ck = torch.load(out / "last.pt", weights_only=False)
+    assert ck["world_size"] == 2 and ck["step"] == 4
