@@ -238,9 +238,13 @@ def _evaluate_main(a: argparse.Namespace) -> int:
         solver = registrar_global_solver(a.bone, a.patient_seed, a.spacing) if "global" in a.methods else None
         return capture_main(a, solver)
     cfg = EvalConfig.from_yaml(a.config, a.overrides) if a.config else EvalConfig.from_dict({}, a.overrides)
+    return _run_and_print(cfg)
+
+
+def _run_and_print(cfg: EvalConfig) -> int:
     res = run_evaluation(cfg)
     print(res["table"])
-    print(f"\nwrote {cfg.out_dir}/table1.md, table1.csv, cases.csv")
+    print(f"\nwrote {cfg.out_dir}/: table1.md, table1.csv, cases.csv" + (", cases_<bone>.png" if cfg.figures else ""))
     return 0
 
 
@@ -261,10 +265,7 @@ DEMO = {"unseen_patients": 3, "seen_patients": 1, "poses_per_patient": 4, "out_d
 def _demo_main(a: argparse.Namespace) -> int:
     cfg = EvalConfig.from_dict(dict(DEMO), a.overrides)
     print(f"kneereg demo: {cfg.unseen_patients} held-out procedural knees x {cfg.poses_per_patient} poses, bones {cfg.bones}, 1 and 2 views, shipped models")
-    res = run_evaluation(cfg)
-    print(res["table"])
-    print(f"\nfigures and tables in {cfg.out_dir}/")
-    return 0
+    return _run_and_print(cfg)
 
 
 def add_demo_parser(sub: argparse._SubParsersAction) -> None:

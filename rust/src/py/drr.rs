@@ -33,6 +33,22 @@ pub(crate) fn volume_view<'a>(
     Ok(view)
 }
 
+/// Borrow a uint8 label map that must share the volume's shape.
+pub(crate) fn label_map_view<'a>(
+    label_map: &'a PyReadonlyArrayDyn<'_, u8>,
+    volume: &PyReadonlyArrayDyn<'_, f32>,
+) -> PyResult<&'a [u8]> {
+    if label_map.shape() != volume.shape() {
+        return Err(Error::Shape {
+            name: "label_map",
+            expected: format!("the volume's shape {:?}", volume.shape()),
+            actual: format!("{:?}", label_map.shape()),
+        }
+        .into());
+    }
+    contiguous("label_map", label_map)
+}
+
 fn method(name: &str, step: Option<f64>, spacing: (f64, f64, f64)) -> PyResult<Method> {
     match (name, step) {
         ("siddon", None) => Ok(Method::Siddon),
@@ -101,15 +117,7 @@ fn render_drr_labels<'py>(
     principal_point: (f64, f64),
 ) -> PyResult<Bound<'py, PyArrayDyn<f32>>> {
     let vol = volume_view(&volume, spacing, origin)?;
-    if label_map.shape() != volume.shape() {
-        return Err(Error::Shape {
-            name: "label_map",
-            expected: format!("the volume's shape {:?}", volume.shape()),
-            actual: format!("{:?}", label_map.shape()),
-        }
-        .into());
-    }
-    let lm = contiguous("label_map", &label_map)?;
+    let lm = label_map_view(&label_map, &volume)?;
     let (poses, _) = poses_from_array(&poses)?;
     let proj = projector(sdd, pixel_spacing, shape, principal_point)?;
     let mut out = vec![0f32; poses.len() * labels.len() * proj.n_pixels()];

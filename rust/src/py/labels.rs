@@ -1,6 +1,6 @@
 //! Bindings for point sampling and projection labels.
 
-use super::drr::volume_view;
+use super::drr::{label_map_view, volume_view};
 use super::{contiguous, poses_from_array, projector};
 use crate::error::Error;
 use crate::labels;
@@ -51,17 +51,7 @@ fn sample_points<'py>(
         .into());
     }
     let lm = match &label_map {
-        Some(a) => {
-            if a.shape() != volume.shape() {
-                return Err(Error::Shape {
-                    name: "label_map",
-                    expected: format!("the volume's shape {:?}", volume.shape()),
-                    actual: format!("{:?}", a.shape()),
-                }
-                .into());
-            }
-            Some(contiguous("label_map", a)?)
-        }
+        Some(a) => Some(label_map_view(a, &volume)?),
         None => None,
     };
     let (pts, labs) = py.detach(|| labels::sample_points(&vol, n as usize, seed, lm, label))?;
