@@ -47,6 +47,7 @@ class EvalConfig:
     poses_per_patient: int = 5
     pose_seed: int = 12345  # held-out pose stream (training draws from its own seeds)
     views: list[int] = field(default_factory=lambda: [1, 2])
+    refine: bool = True  # also report single view + intensity refinement (kneereg.refine)
     second_view_deg: float = 90.0  # the second view: turned this far about the long axis
     phantom_spacing: float = 1.0
     n_points: int = 4096
@@ -89,6 +90,11 @@ def _second_view(pose: Pose, degrees: float) -> Pose:
     return Pose(R, pose.t)
 
 
+def _variants(cfg: EvalConfig) -> list[tuple[int, bool]]:
+    """(number of views, refined) of every registration run per pose."""
+    return [(nv, False) for nv in cfg.views] + ([(1, True)] if cfg.refine else [])
+
+
 def _seen_seeds(reg: "Registrar", n: int) -> list[int]:
     meta = getattr(reg.model, "meta", {}) or {}
     split = meta.get("split") or {}
@@ -111,23 +117,23 @@ def _case_rows(cfg: EvalConfig, bone: str, reg: "Registrar", group: str, seeds: 
             truth = sample_training_pose(rng, sod=cfg.sod)
             second = _second_view(truth, cfg.second_view_deg)
             images = render_drr(vol, [truth, second], proj)
-            for nv in cfg.views:
+            for nv, refined in _variants(cfg):
                 t0 = time.perf_counter()
                 if nv == 1:
-                    out = reg.register([images[0]], [proj], ct)
+                    out = reg.register([images[0]], [proj], ct, refine=refined)
                 else:
                     out = reg.register([images[0], images[1]], [proj, proj], ct, view_poses=[(second @ truth.inverse()).matrix])
                 elapsed = (time.perf_counter() - t0) * 1e3
                 m0 = out.matches[0]
                 acc = correspondence_accuracy(m0["uv"], m0["points"], truth, proj) if len(m0["uv"]) else 0.0
-                row: dict = {"bone": bone, "group": group, "views": nv, "patient": seed, "success": out.success, "reason": out.reason, "corr_acc": acc, "time_ms": elapsed, "n_matches": int(sum(len(m["uv"]) for m in out.matches))}
+                row: dict = {"bone": bone, "group": group, "views": nv, "refine": refined, "patient": seed, "success": out.success, "reason": out.reason, "corr_acc": acc, "time_ms": elapsed, "n_matches": int(sum(len(m["uv"]) for m in out.matches))}
                 if out.success and out.pose is not None:
                     row.update(pose_errors(eval_pts, out.pose, truth).as_dict())
                     row["depth_std_mm"] = float(out.std_translation_mm[2]) if out.std_translation_mm is not None else float("nan")
                 else:
                     row.update({"mtre": float("inf"), "in_plane": float("nan"), "depth": float("nan"), "rotation_deg": float("nan"), "translation_mm": float("nan")})
                 rows.append(row)
-                if nv == 1:
+                if nv == 1 and not refined:
                     cases.append({"row": row, "image": images[0], "registration": out, "truth": truth, "volume": vol})
                 bar.update(1)
     return rows, cases
@@ -171,7 +177,11 @@ def run_evaluation(cfg: EvalConfig) -> dict:
     out = Path(cfg.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     proj = _projector(cfg)
-    registrars = {b: Registrar(cfg.models.get(b) or default_model_path(b), n_points=cfg.n_points, matching=cfg.matching, threshold_px=cfg.threshold_px) for b in cfg.bones}
+    # The test images are bone-only attenuation DRRs, so refinement renders that volume.
+    registrars = {
+        b: Registrar(cfg.models.get(b) or default_model_path(b), n_points=cfg.n_points, matching=cfg.matching, threshold_px=cfg.threshold_px, refine_volume="attenuation")
+        for b in cfg.bones
+    }
     plan = []
     for b, reg in registrars.items():
         if cfg.seen_patients:
@@ -179,16 +189,16 @@ def run_evaluation(cfg: EvalConfig) -> dict:
             if seen:
                 plan.append((b, "seen", seen))
         plan.append((b, "unseen", list(range(cfg.unseen_first_seed, cfg.unseen_first_seed + cfg.unseen_patients))))
-    total = sum(len(s) for _, _, s in plan) * cfg.poses_per_patient * len(cfg.views)
+    total = sum(len(s) for _, _, s in plan) * cfg.poses_per_patient * len(_variants(cfg))
     rows: list[dict] = []
     summaries = []
     with tqdm(total=total, desc="registering", unit="reg", disable=not cfg.progress) as bar:
         for bone, group, seeds in plan:
             r, cases = _case_rows(cfg, bone, registrars[bone], group, seeds, bar)
             rows += r
-            for nv in cfg.views:
-                sel = [x for x in r if x["views"] == nv]
-                summaries.append((f"{bone}, {group}, {nv} view{'s' if nv > 1 else ''}", summarize(sel)))
+            for nv, refined in _variants(cfg):
+                sel = [x for x in r if x["views"] == nv and x["refine"] == refined]
+                summaries.append((f"{bone}, {group}, {nv} view{'s' if nv > 1 else ''}{' + refine' if refined else ''}", summarize(sel)))
             if cfg.figures and group == "unseen":
                 _figure(out / f"cases_{bone}.png", cases, proj, f"{bone}: held-out patients, single view")
     table = format_table(summaries, COLUMNS)

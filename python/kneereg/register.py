@@ -262,6 +262,7 @@ class Registrar:
         projectors: Sequence[Projector],
         ct: PreparedCT,
         view_poses: Sequence[np.ndarray] | None = None,
+        refine: bool | None = None,
     ) -> Registration:
         """Register ``ct`` to one or more radiographs.
 
@@ -270,6 +271,7 @@ class Registrar:
             projectors: one per image.
             view_poses: for ``k`` views, ``k - 1`` (4, 4) maps from the first view's
                 camera frame to each further view's camera frame.
+            refine: override the registrar's ``refine`` setting for this call.
         """
         if isinstance(images, np.ndarray) and images.ndim == 2:
             images = [images]
@@ -308,7 +310,7 @@ class Registrar:
             return Registration(False, reason, None, None, None, None, None, inliers, matches, timings, res)
         pose = Pose.from_matrix(res.pose)
         out = Registration(True, "ok", pose, None, res.covariance, res.std_rotation_deg, res.std_translation_mm, inliers, matches, timings, res)
-        if self.refine:
+        if self.refine if refine is None else refine:
             self._refine(out, images, projectors, ct, rel)
         timings["total_ms"] = (time.perf_counter() - t0) * 1e3
         out.pose_ct = Pose.from_matrix(out.pose.matrix @ ct.bone.ct_to_bone)  # type: ignore[union-attr]
