@@ -1,7 +1,8 @@
 """Training-data throughput: samples/s of the DRR stream and where the time goes.
 
 Runs the default data configuration of ``kneereg.train.TrainConfig`` (phantom
-femurs, 128 x 128 DRRs, bone-only Siddon rendering, 2048 points, augmentation on)
+femurs at 1 mm, 128 x 128 DRRs, bone-only Siddon rendering, 2048 points,
+augmentation on)
 on a few cached patients and reports
 
 * the stage breakdown in one process (rendering / labels (projection + CSR) /
@@ -29,7 +30,7 @@ from kneereg.train import TrainConfig, apply_overrides, from_dict
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--patients", type=int, default=3)
-    ap.add_argument("--batches", type=int, default=12, help="batches of batch_size per measurement")
+    ap.add_argument("--batches", type=int, default=60, help="batches of batch_size per measurement")
     ap.add_argument("--bone", default="femur")
     ap.add_argument("overrides", nargs="*")
     args = ap.parse_args()
@@ -60,10 +61,10 @@ def main() -> None:
     # 2. end to end through the DataLoader
     rates = {}
     for workers in (0, 1, 2):
-        loader = make_loader(DrrDataset(dirs, d, cfg.batch_size, seed=1, num_batches=args.batches + 2), workers)
+        loader = make_loader(DrrDataset(dirs, d, cfg.batch_size, seed=1, num_batches=args.batches + 1), workers)
         it = iter(loader)
-        next(it), next(it)  # start-up and warm-up
-        t = time.perf_counter()
+        next(it)  # worker start-up; later batches may already be prefetched, so
+        t = time.perf_counter()  # measure over many batches (--batches) to dilute that
         count = sum(batch["drr"].shape[0] for batch in it)
         rates[workers] = count / (time.perf_counter() - t)
         print(f"DataLoader num_workers={workers}: {rates[workers]:.1f} samples/s")

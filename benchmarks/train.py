@@ -1,8 +1,8 @@
 """Training throughput: samples/s of forward + backward + optimizer step.
 
-At the default ``TrainConfig`` (femur, 48^3 grid, 128 x 128 DRRs, batch 8 =
-2 bones x 4 views, d = 16) this reports, on the CPU (and on a GPU when one is
-present, ``--device cuda``):
+At the default ``TrainConfig`` (= configs/train-femur.yaml: femur, 32^3 grid,
+128 x 128 DRRs, batch 4 = 2 bones x 2 views, d = 16) this reports, on the CPU
+(and on a GPU when one is present, ``--device cuda``):
 
 * model samples/s (batches prepared beforehand: the model alone),
 * data samples/s (the same batches produced by the DRR stream in-process),

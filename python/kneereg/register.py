@@ -14,12 +14,13 @@ camera; :attr:`Registration.pose_ct` maps the CT frame and
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Sequence
+from typing import Iterator, Sequence
 
 import numpy as np
 import torch
@@ -113,6 +114,11 @@ class Registrar:
             radiographs) or ``"attenuation"`` (the bone-only DRR's own volume).
         cache_dir: where CT features are cached (``None``: memory only).
         seed: point sampling and RANSAC seed.
+        threads: torch CPU threads for the encoders during registration (restored
+            afterwards; None leaves torch's setting). Default 1: the networks are small,
+            and on a 2-core machine with any other load torch's intra-op threads spin
+            against it (measured: 35 ms with 1 thread vs 840 ms with 2 for a patella
+            registration while another process ran).
 
     Example::
 
@@ -138,6 +144,7 @@ class Registrar:
         cache_dir: str | os.PathLike | None = None,
         seed: int = 0,
         device: str = "cpu",
+        threads: int | None = 1,
     ) -> None:
         if not isinstance(model, CorrespondenceModel):
             model = CorrespondenceModel.load(model, map_location=device)
@@ -164,9 +171,22 @@ class Registrar:
         self.refine_volume = refine_volume
         self.cache_dir = None if cache_dir is None else Path(cache_dir)
         self.seed = int(seed)
+        self.threads = threads
         self._memory: dict[str, PreparedCT] = {}
         cfg = self.model.config
         self.model_id = _hash_arrays(repr(cfg), *[v.detach().cpu().numpy() for v in self.model.state_dict().values()])[:16]
+
+    @contextlib.contextmanager
+    def _torch_threads(self) -> Iterator[None]:
+        if self.threads is None:
+            yield
+            return
+        old = torch.get_num_threads()
+        torch.set_num_threads(self.threads)
+        try:
+            yield
+        finally:
+            torch.set_num_threads(old)
 
     @property
     def bone_name(self) -> str:
@@ -198,7 +218,7 @@ class Registrar:
                 prepared = PreparedCT(sample, z["points"], z["features"], key)
         else:
             points = sample_points(sample.volume, self.n_points, seed=self.seed)
-            with torch.no_grad():
+            with torch.no_grad(), self._torch_threads():
                 grid = torch.from_numpy(sample.grid)[None, None].to(self.device)  # (1, 1, G, G, G)
                 feat = self.model.encode_volume(grid)  # (1, d, G, G, G)
                 f = self.model.point_features(feat, torch.from_numpy(points)[None].to(self.device))[0]  # (N, d)
@@ -224,8 +244,11 @@ class Registrar:
             raise ValueError(f"image: shape {img.shape} differs from the projector's {projector.shape}")
         if not np.isfinite(img).all():
             raise ValueError("image: contains NaN or inf")
-        with torch.no_grad():
-            g, logit = self.model.encode_image(torch.from_numpy(img)[None, None].to(self.device))  # (1, d, H, W), (1, 1, H, W)
+        with torch.no_grad(), self._torch_threads():
+            return self._match(img, projector, ct)
+
+    def _match(self, img: np.ndarray, projector: Projector, ct: PreparedCT) -> dict:
+        g, logit = self.model.encode_image(torch.from_numpy(img)[None, None].to(self.device))  # (1, d, H, W), (1, 1, H, W)
         conf = torch.sigmoid(logit[0, 0])  # (H, W)
         flat = conf.flatten()
         cand = torch.nonzero(flat > self.min_confidence).flatten()
@@ -282,6 +305,10 @@ class Registrar:
         rel = [np.eye(4)] + [Pose.from_matrix(v).matrix for v in (view_poses or [])]
         if len(rel) != len(images):
             raise ValueError(f"view_poses: expected {len(images) - 1} relative poses for {len(images)} views, got {len(rel) - 1}")
+        for i, img in enumerate(images):
+            a = np.asarray(img, dtype=np.float64)
+            if a.size and a.std() <= 1e-6 * (np.abs(a).mean() + 1e-12):
+                return Registration(False, f"image {i} is flat (no contrast): nothing to match", None, None, None, None, None, [], [], {})
         t0 = time.perf_counter()
         matches = [self.match(img, pr, ct) for img, pr in zip(images, projectors)]
         t1 = time.perf_counter()

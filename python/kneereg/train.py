@@ -67,7 +67,7 @@ CKPT_FORMAT = "kneereg-train-v1"
 
 @dataclass
 class OptimConfig:
-    lr: float = 2e-3  # peak AdamW learning rate
+    lr: float = 3e-3  # peak AdamW learning rate
     weight_decay: float = 1e-4  # on weights of rank >= 2 (not norms, not biases)
     betas: tuple[float, float] = (0.9, 0.99)
     warmup_steps: int = 100  # linear warm-up from 0
@@ -90,8 +90,8 @@ class TrainConfig:
 
     bone: str = "femur"  # femur | tibia | fibula | patella | knee
     out_dir: str = "runs/femur"  # checkpoints, CSV logs, TensorBoard
-    steps: int = 1000  # optimizer steps
-    batch_size: int = 8  # samples per step per rank (multiple of data.views_per_volume)
+    steps: int = 1500  # optimizer steps
+    batch_size: int = 4  # samples per step per rank (multiple of data.views_per_volume)
     seed: int = 0  # model init, data stream and pixel sampling
     log_every: int = 10  # steps between CSV rows / progress-bar updates
     eval_every: int = 250  # steps between held-out evaluations (0: only at the end)

@@ -37,21 +37,21 @@ class AugmentConfig:
     """Ranges are ``(low, high)`` for a uniform draw; ``p_*`` are probabilities."""
 
     enabled: bool = True  # False: augment_image returns the input unchanged
-    p_background: float = 0.7  # add a soft-tissue background
+    p_background: float = 0.3  # add a soft-tissue background
     background_mm: tuple[float, float] = (60.0, 160.0)  # limb thickness at its centre, mm of water
     background_width: tuple[float, float] = (0.5, 1.2)  # limb width / image width
     background_texture: float = 0.15  # relative amplitude of low-frequency texture
     mu_water: float = 0.02  # 1/mm, to turn the thickness into a line integral
-    p_poisson: float = 0.5
+    p_poisson: float = 0.3
     photons: tuple[float, float] = (300.0, 5000.0)  # I0 per pixel (fewer = noisier)
-    p_blur: float = 0.5
+    p_blur: float = 0.3
     blur_sigma: tuple[float, float] = (0.3, 1.2)  # px
-    p_gamma: float = 0.5
+    p_gamma: float = 0.3
     gamma: tuple[float, float] = (0.6, 1.6)
     contrast: tuple[float, float] = (0.7, 1.3)
-    p_noise: float = 0.5
+    p_noise: float = 0.3
     noise_std: tuple[float, float] = (0.0, 0.05)  # x the image's standard deviation
-    p_offset: float = 0.5
+    p_offset: float = 0.3
     offset: tuple[float, float] = (-0.2, 0.2)  # x the image's standard deviation
     ramp: tuple[float, float] = (-0.1, 0.1)  # end-to-end ramp, x the image's std
 

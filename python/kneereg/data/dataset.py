@@ -81,7 +81,7 @@ class DataConfig:
     depth_jitter_mm: float = 50.0  # sod +- this
     render: str = "bone"  # bone: masked bone only | full: the whole CT (all tissue)
     method: str = "siddon"  # siddon | trilinear
-    views_per_volume: int = 4  # consecutive samples sharing one patient (batch_size % this == 0)
+    views_per_volume: int = 2  # consecutive samples sharing one patient (batch_size % this == 0)
     num_workers: int = 2  # data-loader processes (0: in the training process)
     mask_threshold: float = 1e-4  # bone line integral above which a pixel is foreground
     augment: AugmentConfig = field(default_factory=AugmentConfig)

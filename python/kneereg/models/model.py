@@ -39,12 +39,12 @@ class ModelConfig:
     feature_dim: int = 16  # d, the shared embedding dimension
     width3d: int = 8  # 3-D U-Net channels at full grid resolution
     depth3d: int = 3  # 3-D U-Net down-sampling steps (grid_size % 2**depth3d == 0)
-    width2d: int = 16  # 2-D U-Net channels at full image resolution
+    width2d: int = 8  # 2-D U-Net channels at full image resolution
     depth2d: int = 4  # 2-D U-Net down-sampling steps (H, W % 2**depth2d == 0)
     norm: str = "group"  # group | instance | batch | none
     normalize: bool = True  # L2-normalise pixel and point features (cosine similarity)
-    grid_size: int = 48  # G: the 3-D encoder reads a (G, G, G) grid
-    grid_spacing: float = 3.0  # mm per grid voxel (isotropic): a 144 mm box
+    grid_size: int = 32  # G: the 3-D encoder reads a (G, G, G) grid
+    grid_spacing: float = 4.5  # mm per grid voxel (isotropic): a 144 mm box
     input_scale: float = MU_WATER  # attenuation that maps to 1 at the 3-D input
     bone: str = "femur"  # what the model was trained on (informational)
     extra: dict[str, Any] = field(default_factory=dict)  # free-form metadata
