@@ -10,7 +10,10 @@ At the default ``TrainConfig`` (= configs/train-femur.yaml: femur, 32^3 grid,
   process (the training loop overlaps them with loader workers),
 * peak memory (CPU max RSS; GPU max allocated).
 
-Usage: ``python benchmarks/train.py [--steps 6] [--device cpu|cuda] [key=value ...]``
+Usage: ``python benchmarks/train.py [--steps 6] [--threads N] [--device cpu|cuda] [key=value ...]``
+
+On a CPU shared with other jobs, ``--threads 1`` is often faster than 2: OpenMP
+threads spin-wait on a core that another process holds.
 """
 
 from __future__ import annotations
@@ -33,8 +36,11 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=6)
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     ap.add_argument("--patients", type=int, default=3)
+    ap.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch default)")
     ap.add_argument("overrides", nargs="*")
     args = ap.parse_args()
+    if args.threads > 0:
+        torch.set_num_threads(args.threads)
     cfg = from_dict(TrainConfig, apply_overrides(TrainConfig().to_dict(), args.overrides))
     d, mc = cfg.data, cfg.model
     dev = torch.device(args.device)

@@ -10,6 +10,7 @@ log_every: 10
 eval_every: 200          # held-out correspondence accuracy (< 3 px) every 200 steps
 eval_views: 8            # fixed poses per held-out patient
 ckpt_every: 200
+threads: 1               # torch CPU threads: 1 beats 2 when another job holds a core (0: torch default)
 model:
   feature_dim: 16        # d
   width3d: 8

@@ -80,7 +80,7 @@ def test_config_overrides_and_errors(tmp_path) -> None:
     with pytest.raises(ValueError, match="expected key=value"):
         load_config(None, ["steps"])
     with pytest.raises(ValueError, match="multiple of data.views_per_volume"):
-        load_config(None, ["batch_size=6"])
+        load_config(None, ["batch_size=5"])
     with pytest.raises(FileNotFoundError):
         load_config(tmp_path / "missing.yaml")
     assert lr_lambda(0, 10, 100, 0.1) == pytest.approx(0.1)
