@@ -180,3 +180,17 @@ def test_bad_render_arguments(projector):
         _core.render_drr(np.full((4, 4, 4), np.nan, np.float32), (1.0,) * 3, (0.0,) * 3, pose.matrix[None], *projector.core_args())
     with pytest.raises(TypeError):
         _core.render_drr(np.ones((4, 4, 4), np.float64), (1.0,) * 3, (0.0,) * 3, pose.matrix[None], *projector.core_args())
+
+
+def test_zero_padding_changes_nothing(projector, oblique_pose):
+    # rays are clipped to the non-zero voxels' box: padding with air must not matter
+    # (a one-voxel zero rim first, so both volumes have the same trilinear interpolant;
+    # without it the outer half-voxel is edge-clamped in one and ramps in the other)
+    data = np.pad(np.random.default_rng(5).random((10, 12, 14), dtype=np.float32) * 0.03, 1)
+    vol = kneereg.Volume(data, spacing=(1.5, 1.0, 2.0))
+    padded = kneereg.Volume(np.pad(data, ((7, 3), (0, 9), (4, 4))), vol.spacing, vol.origin - np.array([7, 0, 4]) * vol.spacing)
+    for method in ("siddon", "trilinear"):
+        a = kneereg.render_drr(vol, oblique_pose, projector, method=method, step=None if method == "siddon" else 0.3)
+        b = kneereg.render_drr(padded, oblique_pose, projector, method=method, step=None if method == "siddon" else 0.3)
+        tol = 1e-5 if method == "siddon" else 2e-3 * a.max()  # trilinear: sample positions shift
+        np.testing.assert_allclose(b, a, atol=tol, rtol=1e-4 if method == "siddon" else 0)

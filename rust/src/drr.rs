@@ -51,8 +51,9 @@ impl RayFrame {
         }
     }
 
-    /// The ray of pixel `(u, v)` clipped to the volume box, or `None` if it misses.
-    fn ray(&self, vol: &VolumeView, proj: &Projector, u: f64, v: f64) -> Option<Ray> {
+    /// The ray of pixel `(u, v)` clipped to `clip` (a box inside the volume, shifted
+    /// index space), or `None` if it misses.
+    fn ray(&self, vol: &VolumeView, clip: &Clip, proj: &Projector, u: f64, v: f64) -> Option<Ray> {
         let det = self.r_inv * (proj.detector_point(u, v) - self.t);
         let d = det - self.source;
         let mut p0 = Vector3::zeros();
@@ -62,14 +63,14 @@ impl RayFrame {
             let s = vol.spacing[a];
             p0[a] = (self.source[a] - vol.origin[a]) / s + 0.5;
             dir[a] = d[a] / s;
-            let n = vol.shape[a] as f64;
+            let (lo, hi) = (clip.lo[a], clip.hi[a]);
             if dir[a].abs() < 1e-300 {
-                if p0[a] < 0.0 || p0[a] > n {
+                if p0[a] < lo || p0[a] > hi {
                     return None;
                 }
             } else {
-                let t0 = -p0[a] / dir[a];
-                let t1 = (n - p0[a]) / dir[a];
+                let t0 = (lo - p0[a]) / dir[a];
+                let t1 = (hi - p0[a]) / dir[a];
                 a_min = a_min.max(t0.min(t1));
                 a_max = a_max.min(t0.max(t1));
             }
@@ -81,6 +82,50 @@ impl RayFrame {
             a_max,
             length: d.norm(),
         })
+    }
+}
+
+/// The box rays are clipped to, in shifted index space (voxel `i` spans `[i, i+1)`).
+///
+/// Zero voxels add nothing to a line integral, so rays only need to cross the
+/// bounding box of the non-zero voxels (grown by `margin` voxels, the reach of the
+/// trilinear interpolant): exact, and a large saving for a masked bone in a padded
+/// grid. One O(V) pass per call, vectorised, next to O(rays x steps) rendering.
+struct Clip {
+    lo: [f64; 3],
+    hi: [f64; 3],
+}
+
+impl Clip {
+    /// `None` when every voxel is zero (every DRR is then zero).
+    fn occupied(vol: &VolumeView, margin: usize) -> Option<Clip> {
+        let n = vol.shape;
+        let (mut lo, mut hi) = ([usize::MAX; 3], [0usize; 3]);
+        for (r, row) in vol.data.chunks_exact(n[2]).enumerate() {
+            // branch-free scan of one k-row; only occupied rows are searched further
+            if !row.iter().fold(false, |acc, &v| acc | (v != 0.0)) {
+                continue;
+            }
+            let (i, j) = (r / n[1], r % n[1]);
+            let first = row.iter().position(|&v| v != 0.0).unwrap_or(0);
+            let last = row.iter().rposition(|&v| v != 0.0).unwrap_or(0);
+            for (a, (f, l)) in [(i, i), (j, j), (first, last)].into_iter().enumerate() {
+                lo[a] = lo[a].min(f);
+                hi[a] = hi[a].max(l);
+            }
+        }
+        if lo[0] == usize::MAX {
+            return None;
+        }
+        let mut clip = Clip {
+            lo: [0.0; 3],
+            hi: [0.0; 3],
+        };
+        for a in 0..3 {
+            clip.lo[a] = lo[a].saturating_sub(margin) as f64;
+            clip.hi[a] = ((hi[a] + 1 + margin).min(n[a])) as f64;
+        }
+        Some(clip)
     }
 }
 
@@ -207,6 +252,14 @@ pub fn render(
             actual: format!("{}", out.len()),
         });
     }
+    let margin = match method {
+        Method::Siddon => 0,
+        Method::Trilinear { .. } => 1,
+    };
+    let Some(clip) = Clip::occupied(vol, margin) else {
+        out.iter_mut().for_each(|x| *x = 0.0);
+        return Ok(());
+    };
     let frames: Vec<RayFrame> = poses.iter().map(RayFrame::new).collect();
     // One task per detector row: W rays of ~100 voxel steps each is enough work to
     // amortise rayon's scheduling while leaving many tasks for load balance
@@ -215,7 +268,7 @@ pub fn render(
         let (b, v) = (row / h, row % h);
         let frame = &frames[b];
         for (u, px) in line.iter_mut().enumerate() {
-            *px = match frame.ray(vol, proj, u as f64, v as f64) {
+            *px = match frame.ray(vol, &clip, proj, u as f64, v as f64) {
                 None => 0.0,
                 Some(ray) => match method {
                     Method::Siddon => {
@@ -277,6 +330,10 @@ pub fn render_labels(
             actual: format!("{}", out.len()),
         });
     }
+    let Some(clip) = Clip::occupied(vol, 0) else {
+        out.iter_mut().for_each(|x| *x = 0.0);
+        return Ok(());
+    };
     let frames: Vec<RayFrame> = poses.iter().map(RayFrame::new).collect();
     // Pixel-major scratch (B, H, W, L) so each row task owns a contiguous chunk;
     // transposed to (B, L, H, W) afterwards (cheap next to the traversal).
@@ -289,7 +346,7 @@ pub fn render_labels(
             let frame = &frames[b];
             let mut acc = vec![0f64; nl];
             for u in 0..w {
-                let Some(ray) = frame.ray(vol, proj, u as f64, v as f64) else {
+                let Some(ray) = frame.ray(vol, &clip, proj, u as f64, v as f64) else {
                     continue;
                 };
                 acc.iter_mut().for_each(|a| *a = 0.0);
