@@ -1,0 +1,28 @@
+"""Every example runs end to end (small arguments; they print their results)."""
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.mark.parametrize(
+    "script, args, expect",
+    [
+        ("examples/register_single_view.py", ["--out-dir", "{tmp}"], "success="),
+        ("examples/register_two_views.py", [], "two views"),
+        ("examples/evaluate.py", ["--patients", "1", "--poses", "1"], "median mTRE"),
+    ],
+)
+def test_example_runs(script, args, expect, tmp_path):
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    out = subprocess.run(
+        [sys.executable, str(ROOT / script), *[a.format(tmp=tmp_path) for a in args]],
+        cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300,
+    )
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert expect in out.stdout, out.stdout[-2000:]
