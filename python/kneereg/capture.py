@@ -328,8 +328,11 @@ def write_capture_results(result: dict, out_dir: str | Path = "results") -> dict
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     paths = {"md": out / "capture_range.md", "png": out / "capture_range.png", "json": out / "capture_range.json"}
-    paths["md"].write_text(_markdown(result))
-    paths["json"].write_text(json.dumps(result, indent=1, default=str))
+    from .io.atomic import atomic_path
+
+    for key, text in (("md", _markdown(result)), ("json", json.dumps(result, indent=1, default=str))):
+        with atomic_path(paths[key]) as tmp:
+            tmp.write_text(text)
     try:
         _plot(result, paths["png"])
     except ImportError:  # matplotlib is a dev extra

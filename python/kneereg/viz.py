@@ -68,12 +68,16 @@ def save_case_figure(path: str | os.PathLike, rows: Sequence[dict], title: str =
     Each row dict holds ``image`` (H, W), ``embedding`` (H, W, 3), ``overlay``
     (H, W, 3) uint8 and ``label`` (str). Written atomically as PNG.
     """
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     from .io.atomic import atomic_path
+
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:  # matplotlib is a dev extra: fall back to a plain OpenCV grid
+        _save_grid_cv2(path, rows)
+        return
 
     fig, axes = plt.subplots(len(rows), 3, figsize=(7.5, 2.6 * len(rows)), squeeze=False)
     for r, row in enumerate(rows):
@@ -92,3 +96,24 @@ def save_case_figure(path: str | os.PathLike, rows: Sequence[dict], title: str =
     with atomic_path(path, suffix=".png") as tmp:
         fig.savefig(tmp, dpi=110)
     plt.close(fig)
+
+
+def _save_grid_cv2(path: str | os.PathLike, rows: Sequence[dict]) -> None:
+    """The same grid without matplotlib: panels side by side, labels drawn by OpenCV."""
+    import cv2
+
+    from .io.atomic import atomic_path
+
+    def rgb(a: np.ndarray) -> np.ndarray:
+        a = _normalise(a) if a.ndim == 2 else np.asarray(a, dtype=np.float64) / (255.0 if a.dtype == np.uint8 else 1.0)
+        a = np.repeat(a[..., None], 3, -1) if a.ndim == 2 else a
+        return (np.clip(a, 0, 1) * 255).astype(np.uint8)
+
+    lines = []
+    for row in rows:
+        panel = np.concatenate([rgb(row[k]) for k in ("image", "embedding", "overlay")], axis=1)
+        panel = cv2.resize(panel, None, fx=2, fy=2, interpolation=cv2.INTER_NEAREST)
+        cv2.putText(panel, row.get("label", ""), (4, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1)
+        lines.append(panel)
+    with atomic_path(path, suffix=".png") as tmp:
+        cv2.imwrite(str(tmp), np.concatenate(lines, axis=0)[..., ::-1])
