@@ -339,13 +339,7 @@ def make_knee(
         tub = tibia_pose.apply(np.array([tibia.x_mid + 0.06 * tibia.w, float(cyt + bt) + p.tuberosity_prominence * s - 3.0, tibia.z_tub + 6.0 * s]))
         upper = patella_pose.apply(np.array([0.0, 0.2 * patella.b, 0.85 * patella.c]))
         quad_top = np.array([femur.x_groove, femur.y_shaft + femur.r_shaft + 8.0 * s, upper[2] + 60.0 * s])
-        for a_, b_, r in ((lower, tub, 4.5 * s), (upper, quad_top, 5.0 * s)):
-            box = grid.box(np.minimum(a_, b_) - r - 2.0, np.maximum(a_, b_) + r + 2.0)
-            if box is None:
-                continue
-            bx, by, bz = grid.axes(box)
-            share = np.clip(0.5 - S.capsule(bx, by, bz, tuple(a_), tuple(b_), r) / voxel, 0.0, 1.0) * (body[box] < -2.0)
-            hu[box] = hu[box] + share * (tissue.TENDON_HU - hu[box])
+        tissue.paint_tendons(hu, grid, body, ((lower, tub, 4.5 * s), (upper, quad_top, 5.0 * s)), voxel)
         del body
     else:
         hu = np.full(shape, tissue.AIR_HU, dtype=np.float32)

@@ -957,13 +957,7 @@ def make_llp26_knee(
         tub = lms["tibial_tuberosity"] + np.array([0.0, -3.0, 6.0])
         shaft = fem.verts[(fem.verts[:, 2] > upper[2] + 40.0) & (fem.verts[:, 2] < upper[2] + 80.0)]
         quad_top = np.array([upper[0], float(shaft[:, 1].max()) + 8.0 if len(shaft) else upper[1], upper[2] + 60.0])
-        for a_, b_, r in ((lower, tub, 4.5), (upper, quad_top, 5.0)):
-            box = grid.box(np.minimum(a_, b_) - r - 2.0, np.maximum(a_, b_) + r + 2.0)
-            if box is None:
-                continue
-            bx, by, bz = grid.axes(box)
-            share = np.clip(0.5 - S.capsule(bx, by, bz, tuple(a_), tuple(b_), r) / voxel, 0.0, 1.0) * (body[box] < -2.0)
-            hu[box] = hu[box] + share * (tissue.TENDON_HU - hu[box])
+        tissue.paint_tendons(hu, grid, body, ((lower, tub, 4.5), (upper, quad_top, 5.0)), voxel)
         del body
     else:
         hu = np.full(shape, tissue.AIR_HU, dtype=np.float32)

@@ -95,3 +95,16 @@ def soft_tissue_hu(depth: Array, septa: Array, extra_fat: Array, p: KneeParams, 
     skin_share = body - in_fat
     hu = skin_share * p.skin_hu + fat_share * p.fat_hu + muscle_share * p.muscle_hu + (1.0 - body) * AIR_HU
     return hu.astype(np.float32)
+
+
+def paint_tendons(hu: np.ndarray, grid, body: np.ndarray, segments, voxel: float) -> None:
+    """Blend tendon HU into ``hu`` in place along capsules ``(a, b, radius_mm)`` (the
+    patellar and quadriceps tendons), with partial volume at the surface, only where
+    ``body`` (the soft-tissue SDF) is inside the limb."""
+    for a_, b_, r in segments:
+        box = grid.box(np.minimum(a_, b_) - r - 2.0, np.maximum(a_, b_) + r + 2.0)
+        if box is None:
+            continue
+        bx, by, bz = grid.axes(box)
+        share = np.clip(0.5 - S.capsule(bx, by, bz, tuple(a_), tuple(b_), r) / voxel, 0.0, 1.0) * (body[box] < -2.0)
+        hu[box] = hu[box] + share * (TENDON_HU - hu[box])
