@@ -16,16 +16,9 @@ from __future__ import annotations
 import argparse
 import time
 
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt
-import numpy as np
-
-import kneereg
-from kneereg.io.ct import hu_to_mu
 from kneereg.phantom.cohort import patient_seed
 from kneereg.phantom.llp26 import make_llp26_knee, subject_split
+from kneereg.viz import save_knee_views
 
 
 def main() -> None:
@@ -35,34 +28,15 @@ def main() -> None:
     ap.add_argument("--out", default="docs/llp26_drrs.png")
     args = ap.parse_args()
 
-    projector = kneereg.Projector(sdd=1000.0, pixel_spacing=(1.6, 1.6), shape=(200, 160))
-    n = len(args.subjects)
-    fig, axes = plt.subplots(2, n, figsize=(2.6 * n, 6.6), squeeze=False)
+    knees = []
     for c, subject in enumerate(args.subjects):
         t0 = time.perf_counter()
         knee = make_llp26_knee(subject, spacing=1.0, seed=patient_seed(args.seed, c))
-        dt = time.perf_counter() - t0
-        vol = kneereg.Volume(hu_to_mu(knee.hu), spacing=knee.spacing, origin=knee.origin)
-        for r, (view, az) in enumerate((("AP", 0.0), ("lateral", 90.0))):
-            img = kneereg.render_drr(vol, kneereg.Pose.canonical_view(az, sod=700.0), projector)
-            lo, hi = np.percentile(img, [1.0, 99.7])
-            ax = axes[r, c]
-            ax.imshow(np.clip((img - lo) / (hi - lo), 0, 1) ** 1.3, cmap="gray")
-            ax.set_xticks([]), ax.set_yticks([])
-            if r == 0:
-                ax.set_title(
-                    f"LLP26 subject {subject} ({subject_split(subject)})\n"
-                    f"{knee.params.side} knee, flex {knee.params.flexion:.0f}°, varus {knee.params.varus_valgus:+.0f}°",
-                    fontsize=8,
-                )
-            if c == 0:
-                ax.set_ylabel(view)
-        print(f"subject {subject}: {knee.hu.shape} built in {dt:.1f} s")
-    fig.suptitle("kneereg LLP26 knees (real bone shapes, MPL-2.0): Siddon DRRs of the full CT (AP / lateral)", fontsize=9)
-    fig.tight_layout()
-    fig.savefig(args.out, dpi=110)
+        print(f"subject {subject}: {knee.hu.shape} built in {time.perf_counter() - t0:.1f} s")
+        p = knee.params
+        knees.append((knee, f"LLP26 subject {subject} ({subject_split(subject)})\n{p.side} knee, flex {p.flexion:.0f}°, varus {p.varus_valgus:+.0f}°"))
+    save_knee_views(args.out, knees, "kneereg LLP26 knees (real bone shapes, MPL-2.0): Siddon DRRs of the full CT (AP / lateral)")
     print("wrote", args.out)
-
 
 if __name__ == "__main__":
     main()

@@ -117,3 +117,43 @@ def _save_grid_cv2(path: str | os.PathLike, rows: Sequence[dict]) -> None:
         lines.append(panel)
     with atomic_path(path, suffix=".png") as tmp:
         cv2.imwrite(str(tmp), np.concatenate(lines, axis=0)[..., ::-1])
+
+
+def save_knee_views(path: str | os.PathLike, knees: Sequence[tuple[object, str]], title: str, sod: float = 700.0) -> None:
+    """AP (row 1) and lateral (row 2) Siddon DRRs of whole knees, one column each.
+
+    ``knees``: ``(knee, column title)`` pairs; a knee has ``hu``, ``spacing`` and
+    ``origin`` (a :class:`kneereg.phantom.Knee`). Rendered on a 200x160 detector (the
+    whole knee in view), shown like a radiograph; needs matplotlib (a dev extra).
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from .drr import render_drr
+    from .geometry import Pose, Projector
+    from .io.atomic import atomic_path
+    from .io.ct import hu_to_mu
+    from .volume import Volume
+
+    projector = Projector(sdd=1000.0, pixel_spacing=(1.6, 1.6), shape=(200, 160))
+    fig, axes = plt.subplots(2, len(knees), figsize=(2.6 * len(knees), 6.6), squeeze=False)
+    for c, (knee, label) in enumerate(knees):
+        vol = Volume(hu_to_mu(knee.hu), spacing=knee.spacing, origin=knee.origin)  # type: ignore[attr-defined]
+        for r, (view, az) in enumerate((("AP", 0.0), ("lateral", 90.0))):
+            img = render_drr(vol, Pose.canonical_view(az, sod=sod), projector)
+            lo, hi = np.percentile(img, [1.0, 99.7])
+            ax = axes[r, c]
+            ax.imshow(np.clip((img - lo) / (hi - lo), 0, 1) ** 1.3, cmap="gray")
+            ax.set_xticks([])
+            ax.set_yticks([])
+            if r == 0:
+                ax.set_title(label, fontsize=8)
+            if c == 0:
+                ax.set_ylabel(view)
+    fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    with atomic_path(path, suffix=".png") as tmp:
+        fig.savefig(tmp, dpi=110)
+    plt.close(fig)
