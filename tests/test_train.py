@@ -131,6 +131,22 @@ def test_refuses_to_overwrite_a_run(tmp_path) -> None:
         train(cfg)
 
 
+def test_init_fine_tunes_from_a_model_file_on_another_grid(tmp_path) -> None:
+    """``init`` copies the weights (step 0 of the new run equals the source) even
+    when the 3-D grid differs; another architecture is refused by name."""
+    cfg = tiny_config(tmp_path / "a", tmp_path / "cache", "steps=2", "ckpt_every=2", "eval_every=0")
+    src = train(cfg)["model"]
+    src.save(tmp_path / "src.pt")
+    fine = tiny_config(tmp_path / "b", tmp_path / "cache", "steps=1", "optim.lr=1e-12", "optim.warmup_steps=0",
+                       "model.grid_size=20", "model.grid_spacing=3.2", f"init={tmp_path / 'src.pt'}")
+    got = train(fine)["model"]
+    for k, v in src.state_dict().items():
+        torch.testing.assert_close(got.state_dict()[k], v, rtol=0, atol=1e-6, msg=k)
+    bad = tiny_config(tmp_path / "c", tmp_path / "cache", "steps=1", "model.width2d=4", f"init={tmp_path / 'src.pt'}")
+    with pytest.raises(ValueError, match="width2d"):
+        train(bad)
+
+
 def _ddp_worker(rank: int, world: int, port: int, out: str, cache: str, result_dir: str) -> None:
     os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank), WORLD_SIZE=str(world), LOCAL_RANK=str(rank))
     cfg = load_config(None, [*TINY, "data.patients=2", f"out_dir={out}", f"data.cache_dir={cache}", "steps=4", "ckpt_every=4", "log_every=2", "device=cpu"])

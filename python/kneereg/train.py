@@ -99,6 +99,7 @@ class TrainConfig:
     ckpt_every: int = 250  # steps between checkpoints (the last step always saves)
     keep_checkpoints: int = 0  # keep only the newest k step checkpoints (0: keep all)
     resume: bool = False  # continue from out_dir/last.pt
+    init: str = ""  # start from this model file's weights (fine-tuning; grid size/spacing may differ)
     device: str = "auto"  # auto (cuda if available) | cpu | cuda | cuda:N
     amp: bool = True  # bf16 autocast, GPU only
     threads: int = 0  # torch CPU threads (0: torch's default)
@@ -508,6 +509,8 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     sched = torch.optim.lr_scheduler.LambdaLR(
         opt, lambda s: lr_lambda(s, cfg.optim.warmup_steps, cfg.steps, cfg.optim.min_lr_ratio)
     )
+    if ckpt is None and cfg.init:
+        _init_weights(model, cfg.init)
     if ckpt is not None:
         model.load_state_dict(ckpt["model"])
         opt.load_state_dict(ckpt["optimizer"])
@@ -632,6 +635,24 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
         "model": model,
         "rank": di.rank,
     }
+
+
+# Model-config fields that only change the geometry of the 3-D grid, not the shapes of the weights.
+_GRID_ONLY = ("grid_size", "grid_spacing")
+
+
+def _init_weights(model: CorrespondenceModel, path: str) -> None:
+    """Fine-tuning start: copy the weights of the model file (or checkpoint) at ``path``.
+
+    The architecture must match; the 3-D grid's size and spacing may differ (the
+    convolutions do not depend on them), which is how a coarse-grid model seeds a
+    finer one."""
+    src = CorrespondenceModel.load(path)
+    a, b = dataclasses.asdict(src.config), dataclasses.asdict(model.config)
+    diff = {k: (a.get(k), v) for k, v in b.items() if a.get(k) != v and k not in _GRID_ONLY}
+    if diff:
+        raise ValueError(f"init={path!r}: its architecture differs from the configured model (init, configured): {diff}")
+    model.load_state_dict(src.state_dict())
 
 
 def export_model(checkpoint: str | os.PathLike[str], path: str | os.PathLike[str], **meta: Any) -> CorrespondenceModel:

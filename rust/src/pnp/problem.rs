@@ -347,6 +347,20 @@ impl Problem {
     }
 
     /// Inlier slots (and score) of a pose, in evaluation order.
+    /// Slots whose squared reprojection error under `pose` is below `thr2` (px^2).
+    pub fn slots_within(&self, pose: &Pose, thr2: f64, out: &mut Vec<usize>) {
+        out.clear();
+        for (v, slots) in self.view_points.iter().enumerate() {
+            let vp = self.view_pose(v, pose);
+            out.extend(
+                slots
+                    .iter()
+                    .copied()
+                    .filter(|&i| self.residual2(i, &vp) < thr2),
+            );
+        }
+    }
+
     pub fn inlier_slots(&self, pose: &Pose, out: &mut Vec<usize>) -> Score {
         out.clear();
         let mut score = 0.0;

@@ -48,6 +48,8 @@ const LO_ROUNDS: usize = 4;
 /// evaluation order): 256 points fix a pose to far below the noise of the final
 /// all-inlier LM, at a fraction of its cost for large N.
 const LO_MAX_POINTS: usize = 256;
+/// Widest threshold multiple of the multi-view LO's shrinking-threshold fits.
+const LO_WIDEN: usize = 4;
 
 /// Options of the robust solve. Defaults in brackets.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -254,7 +256,109 @@ fn required_iterations(
     }
 }
 
+/// LM fit on `slots` (an even subsample of at most [`LO_MAX_POINTS`]).
+fn lo_fit(p: &Problem, slots: &[usize], pose: Pose, loss: Loss) -> Pose {
+    if slots.len() > LO_MAX_POINTS {
+        let stride = slots.len().div_ceil(LO_MAX_POINTS);
+        let sub: Vec<usize> = slots.iter().step_by(stride).copied().collect();
+        lm::refine(p, &sub, pose, loss, LO_ITERATIONS).pose
+    } else {
+        lm::refine(p, slots, pose, loss, LO_ITERATIONS).pose
+    }
+}
+
+/// Largest depth correction (mm) the multi-view depth completion considers.
+const COMPLETION_MAX_MM: f64 = 80.0;
+
+/// Multi-view depth completion: slide `pose` along the viewing ray of the view that
+/// holds most of its inliers (`slots`) to where the other views' correspondences
+/// agree, by a 1-D Hough vote, and return the shifted pose (`None` without a vote).
+///
+/// A pose from one view's sample is loose mostly along that view's ray; in another
+/// view the slide moves each projection along a line, so every correspondence of that
+/// view within the threshold of its line votes for one slide `d` (linearised
+/// projection). The densest window of votes (width: twice the threshold in mm) wins.
+fn depth_completion(p: &Problem, pose: &Pose, slots: &[usize]) -> Option<Pose> {
+    let counts = p.per_view_counts(slots);
+    let (src, &n_src) = counts.iter().enumerate().max_by_key(|(_, c)| **c)?;
+    if n_src < 4 {
+        return None;
+    }
+    let vs = p.view_pose(src, pose);
+    let mut c = Vector3::zeros();
+    for &i in slots.iter().filter(|&&i| p.view_of[i] == src) {
+        c += vs.apply(&p.point(i));
+    }
+    // The slide direction in the reference camera frame (rel.r maps reference -> view).
+    let u_ref = p.views[src].rel.r.transpose() * c.normalize();
+    let thr = p.thr2.sqrt();
+    let mut votes: Vec<f64> = Vec::new();
+    let mut gains: Vec<f64> = Vec::new();
+    for (o, view_slots) in p.view_points.iter().enumerate() {
+        if o == src {
+            continue;
+        }
+        let vo = p.view_pose(o, pose);
+        let cam = &p.views[o];
+        let a = cam.rel.r * u_ref;
+        for &i in view_slots {
+            let x = vo.apply(&p.point(i));
+            if x.z <= 0.0 {
+                continue;
+            }
+            let iz = 1.0 / x.z;
+            let e = [cam.fx * (p.xn[i] - x.x * iz), cam.fy * (p.yn[i] - x.y * iz)];
+            let g = [
+                cam.fx * (a.x - x.x * iz * a.z) * iz,
+                cam.fy * (a.y - x.y * iz * a.z) * iz,
+            ];
+            let gg = g[0] * g[0] + g[1] * g[1];
+            if gg < 1e-12 {
+                continue;
+            }
+            let ge = g[0] * e[0] + g[1] * e[1];
+            let d = ge / gg;
+            let perp2 = e[0] * e[0] + e[1] * e[1] - ge * d;
+            if perp2 < p.thr2 && d.abs() < COMPLETION_MAX_MM {
+                votes.push(d);
+                gains.push(gg.sqrt());
+            }
+        }
+    }
+    if votes.len() < 4 {
+        return None;
+    }
+    gains.sort_by(f64::total_cmp);
+    let width = 2.0 * thr / gains[gains.len() / 2];
+    votes.sort_by(f64::total_cmp);
+    let (mut best, mut lo) = ((0usize, 0usize), 0usize);
+    for hi in 0..votes.len() {
+        while votes[hi] - votes[lo] > width {
+            lo += 1;
+        }
+        if hi + 1 - lo > best.1 - best.0 {
+            best = (lo, hi + 1);
+        }
+    }
+    if best.1 - best.0 < 4 {
+        return None;
+    }
+    let d = votes[(best.0 + best.1) / 2];
+    Some(Pose {
+        r: pose.r,
+        t: pose.t + d * u_ref,
+    })
+}
+
 /// Re-fit on the inliers while the MSAC score improves.
+///
+/// With several views a minimal sample comes from one view, so its pose is loose
+/// along that view's depth, which the other views see in-plane: their inliers can sit
+/// a few px beyond the threshold and the model never collects them. So multi-view LO
+/// first fits on the points within a shrinking wider threshold ([`LO_WIDEN`] x down
+/// to 2 x, as in Lebeda et al. 2012), keeping each fit only if the MSAC score at the
+/// true threshold improves. One view needs no widening: its own inliers already fix
+/// what the view can see.
 fn local_optimization(
     p: &Problem,
     pose: Pose,
@@ -264,21 +368,34 @@ fn local_optimization(
     let mut cur_pose = pose;
     let mut cur = p.inlier_slots(&cur_pose, slots);
     let mut next = Vec::with_capacity(slots.len());
+    if p.views.len() > 1 {
+        let mut wide = Vec::with_capacity(p.n);
+        let starts = [Some(cur_pose), depth_completion(p, &cur_pose, slots)];
+        for start in starts.into_iter().flatten() {
+            let mut pose2 = start;
+            for k in (2..=LO_WIDEN).rev() {
+                p.slots_within(&pose2, (k * k) as f64 * p.thr2, &mut wide);
+                if wide.len() >= 4 {
+                    pose2 = lo_fit(p, &wide, pose2, loss);
+                }
+            }
+            let s = p.inlier_slots(&pose2, &mut next);
+            if s.score < cur.score {
+                cur_pose = pose2;
+                cur = s;
+                std::mem::swap(slots, &mut next);
+            }
+        }
+    }
     for _ in 0..LO_ROUNDS {
         if slots.len() < 4 {
             break;
         }
-        let r = if slots.len() > LO_MAX_POINTS {
-            let stride = slots.len().div_ceil(LO_MAX_POINTS);
-            let sub: Vec<usize> = slots.iter().step_by(stride).copied().collect();
-            lm::refine(p, &sub, cur_pose, loss, LO_ITERATIONS)
-        } else {
-            lm::refine(p, slots, cur_pose, loss, LO_ITERATIONS)
-        };
-        let s = p.inlier_slots(&r.pose, &mut next);
+        let r_pose = lo_fit(p, slots, cur_pose, loss);
+        let s = p.inlier_slots(&r_pose, &mut next);
         if s.score < cur.score {
             let same = next == *slots;
-            cur_pose = r.pose;
+            cur_pose = r_pose;
             cur = s;
             std::mem::swap(slots, &mut next);
             if same {
@@ -696,6 +813,63 @@ mod tests {
             assert!(cov[(5, 5)] < one.covariance.unwrap()[(5, 5)]);
         }
         assert!(d2 < 0.5 * d1, "two-view depth error {d2} vs one-view {d1}");
+    }
+
+    #[test]
+    fn depth_completion_recovers_a_one_view_pose() {
+        // A pose that explains the AP view but sits 15 mm deep along its ray misses
+        // every lateral inlier by ~10 px; the vote slides it back.
+        let mut r = Rng::new(8);
+        let pose = testutil::pose(&mut r);
+        let c = Vector3::new(0.0, 0.0, pose.t.z);
+        let rot = Pose::from_axis_angle(
+            Vector3::new(0.0, std::f64::consts::FRAC_PI_2, 0.0),
+            Vector3::zeros(),
+        );
+        let rel = Pose {
+            r: rot.r,
+            t: c - rot.r * c,
+        };
+        let (a2, a3) = testutil::scene(&mut r, &pose, 200, 160, 0.5);
+        let (b2, b3) = testutil::scene(&mut r, &rel.compose(&pose), 200, 160, 0.5);
+        let k = testutil::k();
+        let view = |p2, p3, t| View {
+            points_2d: p2,
+            points_3d: p3,
+            k,
+            weights: None,
+            t_view_ref: t,
+        };
+        let views = [view(&a2, &a3, Pose::identity()), view(&b2, &b3, rel)];
+        let p = Problem::new(&views, 2.0, 0).unwrap();
+        // The problem works in the centred bone frame: x_cam = R (X - centroid) + t'.
+        let centred = |q: &Pose| Pose {
+            r: q.r,
+            t: q.t + q.r * p.centroid,
+        };
+        let truth = centred(&pose);
+        let ray = truth.t.normalize();
+        let off = Pose {
+            r: truth.r,
+            t: truth.t + 15.0 * ray,
+        };
+        let mut slots = Vec::new();
+        p.inlier_slots(&off, &mut slots);
+        let counts = p.per_view_counts(&slots);
+        assert!(
+            counts[1] < 10,
+            "the shifted pose should miss the lateral view: {counts:?}"
+        );
+        let fixed = depth_completion(&p, &off, &slots).expect("a vote");
+        assert!(
+            (fixed.t - truth.t).norm() < 2.0,
+            "{:?} vs {:?}",
+            fixed.t,
+            truth.t
+        );
+        let (s, lo) = local_optimization(&p, off, Loss::Huber(2.0), &mut slots);
+        assert!(s.inliers >= 70, "LO inliers {}", s.inliers);
+        assert!((lo.t - truth.t).norm() < 0.5);
     }
 
     #[test]
