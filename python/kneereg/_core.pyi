@@ -24,6 +24,7 @@ __all__ = [
     "sample_points",
     "project_points",
     "positive_sets",
+    "match_features",
     "solve_pnp",
     "solve_pnp_multiview",
     "epnp",
@@ -101,6 +102,17 @@ def positive_sets(
 # (w_x, w_y, w_z, t_x, t_y, t_z) in the reference camera frame, or None), stats (dict:
 # iterations, hypotheses, local_optimizations, refine_iterations, num_inliers,
 # inlier_ratio, score, time_s).
+
+# --- feature matching (rust/src/py/matching.rs) ---
+
+def match_features(
+    pixel_features: npt.NDArray[np.float32],
+    point_features: npt.NDArray[np.float32],
+    mutual: bool = False,
+) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.float32], npt.NDArray[np.int64] | None]:
+    """Rows ``(P, d)`` and ``(N, d)`` (d <= 64): each pixel's highest-dot-product point
+    ``(P,)``, its score ``(P,)``, and with ``mutual`` each point's best pixel ``(N,)``
+    (-1 if P = 0). Ties keep the lowest index, as ``numpy.argmax``."""
 
 def solve_pnp(
     points_2d: npt.NDArray[np.float64],

@@ -25,6 +25,7 @@ from typing import Iterator, Sequence
 import numpy as np
 import torch
 
+from . import _core
 from .data.bone import BoneSample, prepare_bone
 from .geometry import Pose, Projector
 from .labels import sample_points
@@ -255,13 +256,19 @@ class Registrar:
         if cand.numel() > self.max_pixels:
             cand = cand[torch.topk(flat[cand], self.max_pixels).indices]
         feats = g[0].flatten(1)[:, cand].T  # (P, d)
-        keys = torch.from_numpy(ct.features).to(feats)  # (N, d)
-        sim = feats @ keys.T  # (P, N)
-        best = sim.argmax(1)  # (P,)
+        mutual = self.matching == "mutual" and cand.numel() > 0
+        if feats.device.type == "cpu":
+            # fused matmul + argmax in the Rust core: no (P, N) similarity matrix
+            b, _, bk = _core.match_features(np.ascontiguousarray(feats.numpy(), dtype=np.float32), np.ascontiguousarray(ct.features, dtype=np.float32), mutual)
+            best = torch.from_numpy(b)
+            back = None if bk is None else torch.from_numpy(bk)
+        else:
+            sim = feats @ torch.from_numpy(ct.features).to(feats).T  # (P, N)
+            best = sim.argmax(1)  # (P,)
+            back = sim.argmax(0) if mutual else None  # (N,) each point's best candidate pixel
         keep = torch.ones_like(best, dtype=torch.bool)
         w = projector.width
-        if self.matching == "mutual" and cand.numel():
-            back = sim.argmax(0)  # (N,) each point's best candidate pixel
+        if mutual and back is not None:
             q = cand[back[best]]  # the pixel the chosen point prefers
             du = (q % w - cand % w).float()
             dv = (q // w - cand // w).float()

@@ -8,6 +8,7 @@ pub mod drr;
 pub mod error;
 pub mod geometry;
 pub mod labels;
+pub mod matching;
 pub mod pnp;
 pub mod rng;
 pub mod volume;

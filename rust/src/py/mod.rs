@@ -13,6 +13,7 @@ use pyo3::prelude::*;
 
 mod drr;
 mod labels;
+mod matching;
 mod pnp;
 
 impl From<Error> for PyErr {
@@ -84,6 +85,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     drr::register(m)?;
     labels::register(m)?;
+    matching::register(m)?;
     pnp::register(m)?;
     Ok(())
 }
