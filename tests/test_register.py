@@ -104,3 +104,23 @@ def test_register_cli_writes_world_pose(setup, tmp_path):
         err = np.linalg.norm((x @ np.asarray(doc["matrix"]).T - x @ T_true.T)[:, :3], axis=1).mean()
         assert err < 60.0  # same frame (a frame mix-up is off by >= the 250 mm shift)
         assert (tmp_path / "ov.png").stat().st_size > 0
+
+
+def test_similarity_verification_rejects_a_pose_that_does_not_explain_the_image(setup):
+    reg, knee, _ = setup
+    strict = Registrar(reg.model, refine_volume="attenuation", min_similarity=0.9)
+    ct = strict.prepare_arrays(knee.hu, knee.labels, knee.spacing, knee.origin, "femur")
+    proj = kneereg.Projector()
+    truth = kneereg.sample_training_pose(np.random.default_rng(3))
+    image = kneereg.render_drr(ct.bone.volume, truth, proj)
+    near = truth @ kneereg.Pose.from_axis_angle(np.radians([1.0, -1.0, 0.5]), [1.5, -1.0, 2.0])  # about the bone centre
+    ok = strict.refine_from([image], [proj], ct, near)
+    assert ok.success, ok.reason
+    assert ok.refinement["similarity_after"] > 0.9
+    # 35 deg and 30 mm off: beyond the capture range, so the best similarity stays low
+    far = truth @ kneereg.Pose.from_axis_angle(np.radians([150.0, 0.0, 0.0]), [40.0, 0.0, 0.0])
+    bad = strict.refine_from([image], [proj], ct, far)
+    assert not bad.success
+    assert "similarity" in bad.reason
+    with pytest.raises(ValueError, match="min_similarity"):
+        Registrar(reg.model, min_similarity=2.0)

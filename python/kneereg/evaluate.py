@@ -47,7 +47,9 @@ class EvalConfig:
     poses_per_patient: int = 5
     pose_seed: int = 12345  # held-out pose stream (training draws from its own seeds)
     views: list[int] = field(default_factory=lambda: [1, 2])
-    refine: bool = True  # also report single view + intensity refinement (kneereg.refine)
+    refine: bool = True  # also report "+ refine" rows (intensity refinement, kneereg.refine)
+    refine_views: list[int] = field(default_factory=lambda: [1, 2])  # view counts that get a "+ refine" row
+    min_similarity: float | None = None  # Registrar verification threshold (None: off)
     second_view_deg: float = 90.0  # the second view: turned this far about the long axis
     phantom_spacing: float = 1.0
     n_points: int = 4096
@@ -92,7 +94,7 @@ def _second_view(pose: Pose, degrees: float) -> Pose:
 
 def _variants(cfg: EvalConfig) -> list[tuple[int, bool]]:
     """(number of views, refined) of every registration run per pose."""
-    return [(nv, False) for nv in cfg.views] + ([(1, True)] if cfg.refine else [])
+    return [(nv, False) for nv in cfg.views] + ([(nv, True) for nv in cfg.refine_views if nv in cfg.views] if cfg.refine else [])
 
 
 def _seen_seeds(reg: "Registrar", n: int) -> list[int]:
@@ -122,11 +124,13 @@ def _case_rows(cfg: EvalConfig, bone: str, reg: "Registrar", group: str, seeds: 
                 if nv == 1:
                     out = reg.register([images[0]], [proj], ct, refine=refined)
                 else:
-                    out = reg.register([images[0], images[1]], [proj, proj], ct, view_poses=[(second @ truth.inverse()).matrix])
+                    out = reg.register([images[0], images[1]], [proj, proj], ct, view_poses=[(second @ truth.inverse()).matrix], refine=refined)
                 elapsed = (time.perf_counter() - t0) * 1e3
                 m0 = out.matches[0]
                 acc = correspondence_accuracy(m0["uv"], m0["points"], truth, proj) if len(m0["uv"]) else 0.0
                 row: dict = {"bone": bone, "group": group, "views": nv, "refine": refined, "patient": seed, "success": out.success, "reason": out.reason, "corr_acc": acc, "time_ms": elapsed, "n_matches": int(sum(len(m["uv"]) for m in out.matches))}
+                if out.refinement:
+                    row.update(sim_before=out.refinement["similarity_before"], sim_after=out.refinement["similarity_after"], refine_applied=out.refinement["applied"])
                 if out.success and out.pose is not None:
                     row.update(pose_errors(eval_pts, out.pose, truth).as_dict())
                     row["depth_std_mm"] = float(out.std_translation_mm[2]) if out.std_translation_mm is not None else float("nan")
@@ -179,7 +183,7 @@ def run_evaluation(cfg: EvalConfig) -> dict:
     proj = _projector(cfg)
     # The test images are bone-only attenuation DRRs, so refinement renders that volume.
     registrars = {
-        b: Registrar(cfg.models.get(b) or default_model_path(b), n_points=cfg.n_points, matching=cfg.matching, threshold_px=cfg.threshold_px, refine_volume="attenuation")
+        b: Registrar(cfg.models.get(b) or default_model_path(b), n_points=cfg.n_points, matching=cfg.matching, threshold_px=cfg.threshold_px, refine_volume="attenuation", min_similarity=cfg.min_similarity)
         for b in cfg.bones
     }
     plan = []

@@ -111,6 +111,12 @@ class Registrar:
             this turns them into ``success=False`` instead of a confident wrong pose.
         refine: polish the global pose by intensity refinement (:mod:`kneereg.refine`);
             kept only when it improves the similarity (the reason is reported).
+        min_similarity: verification after refinement: if the best similarity reached
+            (refined, or the global pose's when refinement was not kept) is below this,
+            the registration is ``success=False`` -- the pose does not explain the
+            image. ``None`` disables it. The scale depends on the images: a bone-only
+            DRR against its own volume scores ~1 at the truth; a radiograph of the
+            whole knee against ``"contrast"`` scores lower.
         refine_volume: ``"contrast"`` (bone attenuation in excess of soft tissue: for
             radiographs) or ``"attenuation"`` (the bone-only DRR's own volume).
         cache_dir: where CT features are cached (``None``: memory only).
@@ -142,6 +148,7 @@ class Registrar:
         min_distinct_points: int = 24,
         refine: bool = False,
         refine_volume: str = "contrast",
+        min_similarity: float | None = None,
         cache_dir: str | os.PathLike | None = None,
         seed: int = 0,
         device: str = "cpu",
@@ -170,6 +177,9 @@ class Registrar:
             raise ValueError(f"refine_volume: expected 'contrast' or 'attenuation', got {refine_volume!r}")
         self.refine = bool(refine)
         self.refine_volume = refine_volume
+        if min_similarity is not None and not -1.0 <= float(min_similarity) <= 1.0:
+            raise ValueError(f"min_similarity: expected None or a similarity in [-1, 1], got {min_similarity}")
+        self.min_similarity = None if min_similarity is None else float(min_similarity)
         self.cache_dir = None if cache_dir is None else Path(cache_dir)
         self.seed = int(seed)
         self.threads = threads
@@ -363,6 +373,10 @@ class Registrar:
         if kept:
             out.pose = rr.pose
             out.reason = "ok (refined)"
+        best = rr.similarity_after if kept else rr.similarity_before
+        if self.min_similarity is not None and not best >= self.min_similarity:
+            out.success = False
+            out.reason = f"verification failed: similarity {best:.3f} < min_similarity {self.min_similarity:.3f} (the pose does not explain the image)"
 
     def refine_from(self, images: Sequence[np.ndarray], projectors: Sequence[Projector], ct: PreparedCT, init_pose: Pose, view_poses: Sequence[np.ndarray] | None = None) -> Registration:
         """Stand-alone intensity registration from a user's ``init_pose`` (prepared
