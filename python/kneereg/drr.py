@@ -2,7 +2,9 @@
 
 A pixel ``img[v, u]`` is the line integral of attenuation along the ray from the source
 to pixel centre ``(u, v)`` inside the volume box. Rendering releases the GIL and runs
-in parallel over detector rows (``RAYON_NUM_THREADS`` sets the thread count).
+in parallel over 8x8 pixel tiles (``RAYON_NUM_THREADS`` sets the thread count). A NaN
+or inf voxel that a ray reaches raises ``ValueError`` (``Volume`` rejects them up
+front; the core does not rescan the whole grid per render).
 """
 
 from __future__ import annotations

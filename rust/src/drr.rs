@@ -90,7 +90,10 @@ impl RayFrame {
 /// Zero voxels add nothing to a line integral, so rays only need to cross the
 /// bounding box of the non-zero voxels (grown by `margin` voxels, the reach of the
 /// trilinear interpolant): exact, and a large saving for a masked bone in a padded
-/// grid. One O(V) pass per call, vectorised, next to O(rays x steps) rendering.
+/// grid. The box is found by peeling all-zero slabs off each face, each slab scan
+/// stopping at its first non-zero voxel: the cost is the zero margin that rays then
+/// skip, plus one partial slab per face, rather than a full pass over the volume
+/// (a full pass alone reads 140 MB for a 512x512x133 CT, ~20 ms, per render).
 struct Clip {
     lo: [f64; 3],
     hi: [f64; 3],
@@ -100,30 +103,61 @@ impl Clip {
     /// `None` when every voxel is zero (every DRR is then zero).
     fn occupied(vol: &VolumeView, margin: usize) -> Option<Clip> {
         let n = vol.shape;
-        let (mut lo, mut hi) = ([usize::MAX; 3], [0usize; 3]);
-        for (r, row) in vol.data.chunks_exact(n[2]).enumerate() {
-            // branch-free scan of one k-row; only occupied rows are searched further
-            if !row.iter().fold(false, |acc, &v| acc | (v != 0.0)) {
-                continue;
+        let d = vol.data;
+        // `lo..hi` per axis: the part of the grid not yet known to be zero.
+        let (mut lo, mut hi) = ([0usize; 3], n);
+        let row = |i: usize, j: usize| &d[(i * n[1] + j) * n[2]..][..n[2]];
+        // Any non-zero voxel (NaN counts) in the contiguous k-rows of the slab
+        // `index[axis] == at` (axis 0 or 1) within `lo..hi` on the other axes?
+        // 16-value blocks vectorise; the scan stops at the first occupied block.
+        let occupied = |axis: usize, at: usize, lo: &[usize; 3], hi: &[usize; 3]| {
+            let others = if axis == 0 {
+                lo[1]..hi[1]
+            } else {
+                lo[0]..hi[0]
+            };
+            others.into_iter().any(|x| {
+                let r = if axis == 0 { row(at, x) } else { row(x, at) };
+                r.chunks(16)
+                    .any(|c| c.iter().fold(false, |acc, &v| acc | (v != 0.0)))
+            })
+        };
+        for axis in 0..2 {
+            while lo[axis] < hi[axis] && !occupied(axis, lo[axis], &lo, &hi) {
+                lo[axis] += 1;
             }
-            let (i, j) = (r / n[1], r % n[1]);
-            let first = row.iter().position(|&v| v != 0.0).unwrap_or(0);
-            let last = row.iter().rposition(|&v| v != 0.0).unwrap_or(0);
-            for (a, (f, l)) in [(i, i), (j, j), (first, last)].into_iter().enumerate() {
-                lo[a] = lo[a].min(f);
-                hi[a] = hi[a].max(l);
+            if lo[axis] == hi[axis] {
+                return None;
+            }
+            while !occupied(axis, hi[axis] - 1, &lo, &hi) {
+                hi[axis] -= 1;
             }
         }
-        if lo[0] == usize::MAX {
+        // Axis 2 along the remaining rows: each row is only searched below the
+        // lowest first non-zero and above the highest last non-zero found so far.
+        let (mut k_lo, mut k_hi) = (n[2], 0);
+        for i in lo[0]..hi[0] {
+            for j in lo[1]..hi[1] {
+                let r = row(i, j);
+                if let Some(p) = r[..k_lo].iter().position(|&v| v != 0.0) {
+                    k_lo = p;
+                }
+                if let Some(p) = r[k_hi..].iter().rposition(|&v| v != 0.0) {
+                    k_hi += p + 1;
+                }
+            }
+        }
+        if k_lo >= k_hi {
             return None;
         }
+        (lo[2], hi[2]) = (k_lo, k_hi);
         let mut clip = Clip {
             lo: [0.0; 3],
             hi: [0.0; 3],
         };
         for a in 0..3 {
             clip.lo[a] = lo[a].saturating_sub(margin) as f64;
-            clip.hi[a] = ((hi[a] + 1 + margin).min(n[a])) as f64;
+            clip.hi[a] = ((hi[a] + margin).min(n[a])) as f64;
         }
         Some(clip)
     }
@@ -236,6 +270,9 @@ fn check_method(method: Method, vol: &VolumeView) -> Result<()> {
 }
 
 /// Render `poses.len()` DRRs into `out`, laid out `(B, H, W)` row-major.
+///
+/// Volume values are not scanned up front; if a NaN or inf voxel reaches a ray (or a
+/// line integral overflows float32) the render fails with [`Error::Invalid`].
 pub fn render(
     vol: &VolumeView,
     poses: &[Pose],
@@ -261,27 +298,83 @@ pub fn render(
         return Ok(());
     };
     let frames: Vec<RayFrame> = poses.iter().map(RayFrame::new).collect();
-    // One task per detector row: W rays of ~100 voxel steps each is enough work to
-    // amortise rayon's scheduling while leaving many tasks for load balance
-    // (rows through the bone are far costlier than rows in air).
+    let pixel = |b: usize, u: usize, v: usize| -> f32 {
+        match frames[b].ray(vol, &clip, proj, u as f64, v as f64) {
+            None => 0.0,
+            Some(ray) => match method {
+                Method::Siddon => {
+                    let mut acc = 0.0f64;
+                    siddon(vol, &ray, |i, len| acc += vol.data[i] as f64 * len);
+                    (acc * ray.length) as f32
+                }
+                Method::Trilinear { step } => trilinear_march(vol, &ray, step) as f32,
+            },
+        }
+    };
+    for_each_pixel_tiled(poses.len(), h, w, out, pixel);
+    check_output(out)
+}
+
+/// Side of the square pixel tiles rays are scheduled in.
+const TILE: usize = 8;
+
+/// Fill `out` (`(B, H, W)` row-major) with `pixel(b, u, v)`, in parallel over
+/// `TILE x TILE` pixel tiles: neighbouring rays cross neighbouring voxels, so a tile
+/// reuses cache lines a whole detector row would have evicted (a row of 128 rays
+/// through a 512^2 x 133 CT touches ~4 MB). Within a tile rays go down columns: in
+/// the canonical views the detector's v axis runs along volume axis 2, the
+/// contiguous one, so consecutive rays share most cache lines. Tiles are computed
+/// into a tile-major scratch buffer and then copied into place.
+fn for_each_pixel_tiled(
+    batch: usize,
+    h: usize,
+    w: usize,
+    out: &mut [f32],
+    pixel: impl Fn(usize, usize, usize) -> f32 + Sync,
+) {
+    let (tv, tu) = (h.div_ceil(TILE), w.div_ceil(TILE));
+    let mut scratch = vec![0f32; batch * tv * tu * TILE * TILE];
+    scratch
+        .par_chunks_mut(TILE * TILE)
+        .enumerate()
+        .for_each(|(t, tile)| {
+            let (b, r) = (t / (tv * tu), t % (tv * tu));
+            let (v0, u0) = (r / tu * TILE, r % tu * TILE);
+            for du in 0..TILE.min(w - u0) {
+                for dv in 0..TILE.min(h - v0) {
+                    tile[dv * TILE + du] = pixel(b, u0 + du, v0 + dv);
+                }
+            }
+        });
     out.par_chunks_mut(w).enumerate().for_each(|(row, line)| {
         let (b, v) = (row / h, row % h);
-        let frame = &frames[b];
+        let base = (b * tv + v / TILE) * tu * TILE * TILE + v % TILE * TILE;
         for (u, px) in line.iter_mut().enumerate() {
-            *px = match frame.ray(vol, &clip, proj, u as f64, v as f64) {
-                None => 0.0,
-                Some(ray) => match method {
-                    Method::Siddon => {
-                        let mut acc = 0.0f64;
-                        siddon(vol, &ray, |i, len| acc += vol.data[i] as f64 * len);
-                        (acc * ray.length) as f32
-                    }
-                    Method::Trilinear { step } => trilinear_march(vol, &ray, step) as f32,
-                },
-            };
+            *px = scratch[base + u / TILE * TILE * TILE + u % TILE];
         }
     });
-    Ok(())
+}
+
+/// Volume values are not scanned up front (that alone would read the whole grid per
+/// render); a NaN or inf voxel that any ray reaches makes its pixel non-finite, and
+/// that is reported here. Voxels no ray reaches cannot affect the images.
+fn check_output(out: &[f32]) -> Result<()> {
+    const EXP: u32 = 0x7f80_0000;
+    let bad = out.chunks(4096).any(|c| {
+        c.iter()
+            .fold(false, |acc, v| acc | (v.to_bits() & EXP == EXP))
+    });
+    if bad {
+        Err(Error::Invalid {
+            name: "volume",
+            expected: "finite attenuation values".into(),
+            actual: "non-finite DRR pixels (a ray crossed a NaN or inf voxel, or its line \
+                     integral overflowed float32)"
+                .into(),
+        })
+    } else {
+        Ok(())
+    }
 }
 
 /// Render one Siddon DRR per label in `labels` in a single traversal: channel `c`
@@ -361,6 +454,7 @@ pub fn render_labels(
                 }
             }
         });
+    check_output(&scratch)?;
     out.par_chunks_mut(nl * npix)
         .zip(scratch.par_chunks(nl * npix))
         .for_each(|(dst, src)| {
@@ -478,6 +572,106 @@ mod tests {
             assert_relative_eq!(s, full[p], epsilon = 1e-5, max_relative = 1e-5);
         }
         assert!(render_labels(&vol, &labels, &[1, 1], &[pose], &proj, &mut per).is_err());
+    }
+
+    #[test]
+    fn clip_box_is_the_non_zero_bounding_box() {
+        // sparse random volumes, including empty ones and non-zeros on the faces
+        let shape = [7, 9, 11];
+        let mut seed = 1u64;
+        let mut rnd = move || {
+            seed = seed
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (seed >> 33) as usize
+        };
+        for trial in 0..200 {
+            let mut data = vec![0f32; 7 * 9 * 11];
+            for _ in 0..trial % 5 {
+                let i = rnd() % data.len();
+                data[i] = if trial % 7 == 0 { f32::NAN } else { 0.5 };
+            }
+            let vol = VolumeView::new(&data, shape, [1.0; 3], [0.0; 3]).unwrap();
+            let (mut lo, mut hi) = ([usize::MAX; 3], [0usize; 3]);
+            for i in 0..7 {
+                for j in 0..9 {
+                    for k in 0..11 {
+                        if data[vol.index(i, j, k)] != 0.0 {
+                            for (a, x) in [i, j, k].into_iter().enumerate() {
+                                lo[a] = lo[a].min(x);
+                                hi[a] = hi[a].max(x + 1);
+                            }
+                        }
+                    }
+                }
+            }
+            match Clip::occupied(&vol, 0) {
+                None => assert_eq!(lo[0], usize::MAX, "trial {trial}"),
+                Some(c) => {
+                    for a in 0..3 {
+                        assert_eq!(
+                            (c.lo[a], c.hi[a]),
+                            (lo[a] as f64, hi[a] as f64),
+                            "trial {trial}"
+                        );
+                    }
+                    let m = Clip::occupied(&vol, 1).unwrap();
+                    for a in 0..3 {
+                        assert_eq!(m.lo[a], lo[a].saturating_sub(1) as f64);
+                        assert_eq!(m.hi[a], (hi[a] + 1).min(shape[a]) as f64);
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn tiles_cover_odd_image_shapes() {
+        // every pixel of a detector whose sides are not multiples of the tile equals
+        // its own single-ray integral (uniform box: mu x chord)
+        let data = vec![0.03f32; 6 * 7 * 8];
+        let vol = VolumeView::new(&data, [6, 7, 8], [4.0; 3], [-10.0, -12.0, -14.0]).unwrap();
+        let pose =
+            Pose::from_axis_angle(Vector3::new(0.2, 0.9, -0.3), Vector3::new(1.0, 2.0, 700.0));
+        let (h, w) = (TILE + 5, 2 * TILE + 3);
+        let proj = Projector::new(1000.0, (3.0, 3.0), (h, w), None).unwrap();
+        let mut img = vec![0f32; 2 * h * w];
+        let far = Pose::from_axis_angle(Vector3::zeros(), Vector3::new(9000.0, 0.0, 700.0));
+        render(&vol, &[far, pose], &proj, Method::Siddon, &mut img).unwrap();
+        assert!(img[..h * w].iter().all(|&x| x == 0.0));
+        let inv = pose.inverse();
+        let lo = Vector3::new(-12.0, -14.0, -16.0);
+        let hi = lo + Vector3::new(24.0, 28.0, 32.0);
+        let mut hit = 0;
+        for v in 0..h {
+            for u in 0..w {
+                let det = inv.apply(&proj.detector_point(u as f64, v as f64));
+                let want = 0.03 * box_chord(inv.t, det, lo, hi);
+                let got = img[h * w + v * w + u] as f64;
+                assert_relative_eq!(got, want, epsilon = 1e-4, max_relative = 1e-5);
+                hit += (want > 0.0) as usize;
+            }
+        }
+        assert!(hit > 20, "{hit}");
+    }
+
+    #[test]
+    fn non_finite_voxels_on_a_ray_are_reported() {
+        let mut data = vec![0.01f32; 4 * 4 * 4];
+        let proj = projector(8);
+        let pose = Pose::canonical_view(0.0, 700.0);
+        let mut out = vec![0f32; 64];
+        let mut labels_out = vec![0f32; 64];
+        let lm = vec![1u8; 64];
+        for bad in [f32::NAN, f32::INFINITY, f32::MAX] {
+            data[21] = bad;
+            let vol = VolumeView::new(&data, [4, 4, 4], [2.0; 3], [-3.0; 3]).unwrap();
+            for m in [Method::Siddon, Method::Trilinear { step: 0.5 }] {
+                let err = render(&vol, &[pose], &proj, m, &mut out).unwrap_err();
+                assert!(err.to_string().contains("non-finite"), "{err}");
+            }
+            assert!(render_labels(&vol, &lm, &[1], &[pose], &proj, &mut labels_out).is_err());
+        }
     }
 
     #[test]

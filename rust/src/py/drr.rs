@@ -8,8 +8,22 @@ use numpy::ndarray::{ArrayD, IxDyn};
 use numpy::{IntoPyArray, PyArrayDyn, PyReadonlyArrayDyn, PyUntypedArrayMethods};
 use pyo3::prelude::*;
 
-/// Borrow a `(I, J, K)` float32 volume with its grid, validated.
+/// Borrow a `(I, J, K)` float32 volume with its grid, validated (values included).
 pub(crate) fn volume_view<'a>(
+    data: &'a PyReadonlyArrayDyn<'_, f32>,
+    spacing: (f64, f64, f64),
+    origin: (f64, f64, f64),
+) -> PyResult<VolumeView<'a>> {
+    let view = grid_view(data, spacing, origin)?;
+    view.check_values()?;
+    Ok(view)
+}
+
+/// Borrow a `(I, J, K)` float32 volume with its grid validated but its values not
+/// scanned: the DRR renderers report a NaN or inf voxel that reaches a pixel (see
+/// `drr::render`), and a scan of every voxel would cost as much as a whole render of
+/// a large CT (~20 ms for 512x512x133).
+fn grid_view<'a>(
     data: &'a PyReadonlyArrayDyn<'_, f32>,
     spacing: (f64, f64, f64),
     origin: (f64, f64, f64),
@@ -29,7 +43,6 @@ pub(crate) fn volume_view<'a>(
         [spacing.0, spacing.1, spacing.2],
         [origin.0, origin.1, origin.2],
     )?;
-    view.check_values()?;
     Ok(view)
 }
 
@@ -88,7 +101,7 @@ fn render_drr<'py>(
     method: &str,
     step: Option<f64>,
 ) -> PyResult<Bound<'py, PyArrayDyn<f32>>> {
-    let vol = volume_view(&volume, spacing, origin)?;
+    let vol = grid_view(&volume, spacing, origin)?;
     let (poses, _) = poses_from_array(&poses)?;
     let proj = projector(sdd, pixel_spacing, shape, principal_point)?;
     let m = self::method(method, step, spacing)?;
@@ -116,7 +129,7 @@ fn render_drr_labels<'py>(
     shape: (usize, usize),
     principal_point: (f64, f64),
 ) -> PyResult<Bound<'py, PyArrayDyn<f32>>> {
-    let vol = volume_view(&volume, spacing, origin)?;
+    let vol = grid_view(&volume, spacing, origin)?;
     let lm = label_map_view(&label_map, &volume)?;
     let (poses, _) = poses_from_array(&poses)?;
     let proj = projector(sdd, pixel_spacing, shape, principal_point)?;
