@@ -72,12 +72,23 @@ class Registration:
     timings_ms: dict[str, float] = field(default_factory=dict)
     pnp: PnPResult | None = None
     refinement: dict | None = None  # similarity before/after, improved, reason (refine=True)
+    hypotheses: list[dict] | None = None  # with refinement and several global hypotheses: each one's outcome
+
 
     def pose_world(self, bone_to_world: np.ndarray) -> np.ndarray | None:
         """The (4, 4) CT-world -> camera pose, given the CT's bone(CT)-frame -> world map."""
         if self.pose_ct is None:
             return None
         return self.pose_ct.matrix @ np.linalg.inv(bone_to_world)
+
+
+def _verified_similarity(r: Registration) -> float:
+    """The similarity a refined candidate reached (the global pose's if refinement was
+    not kept); -inf for failed candidates, so a success always outranks them."""
+    if not r.success or not r.refinement:
+        return float("-inf")
+    v = r.refinement["similarity_after"] if r.refinement["applied"] else r.refinement["similarity_before"]
+    return float(v) if np.isfinite(v) else float("-inf")
 
 
 def _hash_arrays(*parts: object) -> str:
@@ -117,6 +128,10 @@ class Registrar:
             image. ``None`` disables it. The scale depends on the images: a bone-only
             DRR against its own volume scores ~1 at the truth; a radiograph of the
             whole knee against ``"contrast"`` scores lower.
+        hypotheses: with refinement, up to this many global poses are refined -- the
+            best consensus, then the best among the matches no earlier pose explains
+            (a mirrored or rotated femur often wins the first vote) -- and the one with
+            the highest similarity is returned (``Registration.hypotheses`` lists all).
         refine_volume: ``"contrast"`` (bone attenuation in excess of soft tissue: for
             radiographs) or ``"attenuation"`` (the bone-only DRR's own volume).
         cache_dir: where CT features are cached (``None``: memory only).
@@ -149,6 +164,7 @@ class Registrar:
         refine: bool = False,
         refine_volume: str = "contrast",
         min_similarity: float | None = None,
+        hypotheses: int = 3,
         cache_dir: str | os.PathLike | None = None,
         seed: int = 0,
         device: str = "cpu",
@@ -180,6 +196,9 @@ class Registrar:
         if min_similarity is not None and not -1.0 <= float(min_similarity) <= 1.0:
             raise ValueError(f"min_similarity: expected None or a similarity in [-1, 1], got {min_similarity}")
         self.min_similarity = None if min_similarity is None else float(min_similarity)
+        if int(hypotheses) < 1:
+            raise ValueError(f"hypotheses: expected >= 1, got {hypotheses}")
+        self.hypotheses = int(hypotheses)
         self.cache_dir = None if cache_dir is None else Path(cache_dir)
         self.seed = int(seed)
         self.threads = threads
@@ -333,32 +352,72 @@ class Registrar:
         n = [len(m["uv"]) for m in matches]
         if sum(n) < 6:
             return Registration(False, f"too few confident matches ({sum(n)}; need >= 6)", None, None, None, None, None, [np.zeros(k, bool) for k in n], matches, timings)
+        use_refine = self.refine if refine is None else refine
+        keep = [np.ones(k, bool) for k in n]
+        candidates: list[Registration] = []
+        first_failure: Registration | None = None
+        for h in range(self.hypotheses if use_refine else 1):
+            cand = self._solve(matches, projectors, rel, keep, timings if h == 0 else {})
+            if not cand.success:
+                first_failure = first_failure or cand
+                break
+            candidates.append(cand)
+            # the next hypothesis: the best consensus among the matches no earlier one explains
+            keep = [k & ~i for k, i in zip(keep, cand.inliers)]
+        timings["pnp_ms"] = (time.perf_counter() - t1) * 1e3
+        if not candidates:
+            assert first_failure is not None
+            first_failure.timings_ms = timings
+            return first_failure
+        if use_refine:
+            t = time.perf_counter()
+            for c in candidates:
+                self._refine(c, images, projectors, ct, rel)
+            timings["refine_ms"] = (time.perf_counter() - t) * 1e3
+        out = max(candidates, key=_verified_similarity) if len(candidates) > 1 else candidates[0]
+        if len(candidates) > 1:
+            out.hypotheses = [{"similarity": _verified_similarity(c), "inliers": int(sum(int(i.sum()) for i in c.inliers)), "success": c.success, "reason": c.reason} for c in candidates]
+        out.timings_ms = timings
+        timings["total_ms"] = (time.perf_counter() - t0) * 1e3
+        if out.pose is not None:
+            out.pose_ct = Pose.from_matrix(out.pose.matrix @ ct.bone.ct_to_bone)
+        return out
+
+    def _solve(self, matches: list[dict], projectors: Sequence[Projector], rel: Sequence[np.ndarray], keep: list[np.ndarray], timings: dict) -> Registration:
+        """RANSAC-PnP on the matches selected by ``keep`` (per view), consensus checks;
+        inlier masks are over all of each view's matches."""
         opts = dict(threshold=self.threshold_px, max_iterations=self.ransac_iterations, seed=self.seed)
-        if len(images) == 1:
-            res = solve_pnp(matches[0]["uv"], matches[0]["points"], projectors[0].K, weights=matches[0]["weights"], **opts)
+        n_all = [len(m["uv"]) for m in matches]
+        idx = [np.flatnonzero(k) for k in keep]
+        n = [len(i) for i in idx]
+        sub = [{key: m[key][i] for key in ("uv", "points", "weights", "point_index")} for m, i in zip(matches, idx)]
+
+        def full(masks: list[np.ndarray]) -> list[np.ndarray]:
+            out = [np.zeros(k, bool) for k in n_all]
+            for o, i, msk in zip(out, idx, masks):
+                o[i[msk]] = True
+            return out
+
+        if sum(n) < 6:
+            return Registration(False, f"too few matches left ({sum(n)}; need >= 6)", None, None, None, None, None, [np.zeros(k, bool) for k in n_all], matches, timings)
+        if len(matches) == 1:
+            res = solve_pnp(sub[0]["uv"], sub[0]["points"], projectors[0].K, weights=sub[0]["weights"], **opts)
             inliers = [np.asarray(res.inliers, bool)]
         else:
-            views = [(m["uv"], m["points"], pr.K, r) for m, pr, r in zip(matches, projectors, rel) if len(m["uv"])]
-            res = solve_pnp_multiview(views, weights=[m["weights"] for m in matches if len(m["uv"])], **opts)
+            views = [(m["uv"], m["points"], pr.K, r) for m, pr, r in zip(sub, projectors, rel) if len(m["uv"])]
+            res = solve_pnp_multiview(views, weights=[m["weights"] for m in sub if len(m["uv"])], **opts)
             inl = res.inliers if isinstance(res.inliers, list) else np.split(np.asarray(res.inliers, bool), np.cumsum([k for k in n if k])[:-1])
             it = iter(inl)
             inliers = [np.asarray(next(it), bool) if k else np.zeros(0, bool) for k in n]
-        timings["pnp_ms"] = (time.perf_counter() - t1) * 1e3
-        timings["total_ms"] = (time.perf_counter() - t0) * 1e3
         if not res.success:
-            return Registration(False, res.reason, None, None, None, None, None, inliers, matches, timings, res)
+            return Registration(False, res.reason, None, None, None, None, None, full(inliers), matches, timings, res)
         n_in = int(sum(int(i.sum()) for i in inliers))
-        distinct = len(np.unique(np.concatenate([m["point_index"][i] for m, i in zip(matches, inliers)])))
-        if n_in < self.min_inlier_ratio * sum(n) or distinct < self.min_distinct_points:
-            reason = f"weak consensus: {n_in}/{sum(n)} inliers on {distinct} distinct CT points (need >= {self.min_inlier_ratio:.0%} and >= {self.min_distinct_points})"
-            return Registration(False, reason, None, None, None, None, None, inliers, matches, timings, res)
+        distinct = len(np.unique(np.concatenate([m["point_index"][i] for m, i in zip(sub, inliers)])))
+        if n_in < self.min_inlier_ratio * sum(n_all) or distinct < self.min_distinct_points:
+            reason = f"weak consensus: {n_in}/{sum(n_all)} inliers on {distinct} distinct CT points (need >= {self.min_inlier_ratio:.0%} and >= {self.min_distinct_points})"
+            return Registration(False, reason, None, None, None, None, None, full(inliers), matches, timings, res)
         pose = Pose.from_matrix(res.pose)
-        out = Registration(True, "ok", pose, None, res.covariance, res.std_rotation_deg, res.std_translation_mm, inliers, matches, timings, res)
-        if self.refine if refine is None else refine:
-            self._refine(out, images, projectors, ct, rel)
-        timings["total_ms"] = (time.perf_counter() - t0) * 1e3
-        out.pose_ct = Pose.from_matrix(out.pose.matrix @ ct.bone.ct_to_bone)  # type: ignore[union-attr]
-        return out
+        return Registration(True, "ok", pose, None, res.covariance, res.std_rotation_deg, res.std_translation_mm, full(inliers), matches, timings, res)
 
     def _refine(self, out: Registration, images: Sequence[np.ndarray], projectors: Sequence[Projector], ct: PreparedCT, rel: Sequence[np.ndarray]) -> None:
         """Intensity refinement of ``out.pose`` in place, kept only if it improved."""
