@@ -131,7 +131,8 @@ class Registrar:
         hypotheses: with refinement, up to this many global poses are refined -- the
             best consensus, then the best among the matches no earlier pose explains
             (a mirrored or rotated femur often wins the first vote) -- and the one with
-            the highest similarity is returned (``Registration.hypotheses`` lists all).
+            the best consensus is returned unless another reaches a similarity higher by
+            more than ``hypothesis_margin`` (``Registration.hypotheses`` lists all).
         refine_volume: ``"contrast"`` (bone attenuation in excess of soft tissue: for
             radiographs) or ``"attenuation"`` (the bone-only DRR's own volume).
         cache_dir: where CT features are cached (``None``: memory only).
@@ -165,6 +166,7 @@ class Registrar:
         refine_volume: str = "contrast",
         min_similarity: float | None = None,
         hypotheses: int = 3,
+        hypothesis_margin: float = 0.02,
         cache_dir: str | os.PathLike | None = None,
         seed: int = 0,
         device: str = "cpu",
@@ -199,6 +201,7 @@ class Registrar:
         if int(hypotheses) < 1:
             raise ValueError(f"hypotheses: expected >= 1, got {hypotheses}")
         self.hypotheses = int(hypotheses)
+        self.hypothesis_margin = float(hypothesis_margin)
         self.cache_dir = None if cache_dir is None else Path(cache_dir)
         self.seed = int(seed)
         self.threads = threads
@@ -374,7 +377,13 @@ class Registrar:
             for c in candidates:
                 self._refine(c, images, projectors, ct, rel)
             timings["refine_ms"] = (time.perf_counter() - t) * 1e3
-        out = max(candidates, key=_verified_similarity) if len(candidates) > 1 else candidates[0]
+        out = candidates[0]
+        if len(candidates) > 1:
+            # another hypothesis replaces the best consensus only if it is clearly more
+            # similar: on a near-symmetric bone (patella) two unconverged poses score alike
+            alt = max(candidates[1:], key=_verified_similarity)
+            if _verified_similarity(alt) > _verified_similarity(out) + self.hypothesis_margin:
+                out = alt
         if len(candidates) > 1:
             out.hypotheses = [{"similarity": _verified_similarity(c), "inliers": int(sum(int(i.sum()) for i in c.inliers)), "success": c.success, "reason": c.reason} for c in candidates]
         out.timings_ms = timings
