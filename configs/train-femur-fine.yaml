@@ -7,7 +7,7 @@
 bone: femur
 out_dir: runs/femur-fine
 init: runs/femur/last.pt
-steps: 3500
+steps: 2000
 batch_size: 4
 seed: 1
 log_every: 10

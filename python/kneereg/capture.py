@@ -248,6 +248,9 @@ def run_capture_study(cfg: CaptureConfig | None = None, global_solver: GlobalSol
             for cond, img in images(truth, np.random.default_rng(rng.integers(2**63))).items():
                 t0 = time.perf_counter()
                 g = global_solver(img, proj)
+                if getattr(global_solver, "refines", False):  # the solver already refined (kneereg.Registrar)
+                    record("global", cond, None, trial, truth, None, g, time.perf_counter() - t0)
+                    continue
                 res = refine_pose(img, bone, g, proj, **cfg.refine)
                 record("global", cond, None, trial, truth, None, res.pose, time.perf_counter() - t0,
                        reported_success=res.success, reason=res.reason, global_mtre=pose_errors(points, g, truth).mtre)

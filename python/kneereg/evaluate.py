@@ -224,17 +224,20 @@ def run_evaluation(cfg: EvalConfig) -> dict:
     return {"table": table, "summaries": summaries, "rows": rows}
 
 
-def registrar_global_solver(bone: str, patient_seed: int, spacing: float, model: str | None = None) -> Any:
+def registrar_global_solver(bone: str, patient_seed: int, spacing: float, model: str | None = None, refine: bool = True) -> Any:
     """A ``global_solver(image, projector) -> Pose`` for :mod:`kneereg.capture`: the
     shipped model's correspondence + PnP solve on the study's phantom, in its CT frame.
 
-    A failed solve returns the AP view at the default distance (a naive guess, scored
-    like any other pose), so the study reports it as the failure it is.
+    With ``refine`` (default) the solver is the registrar's whole pipeline -- several
+    global hypotheses, each refined against the bone's contrast volume, the most
+    similar kept -- and says so (``solve.refines = True``), so the study does not
+    refine again. A failed solve returns the AP view at the default distance (a naive
+    guess, scored like any other pose), so the study reports it as the failure it is.
     """
     from .phantom import make_knee
     from .register import Registrar, default_model_path
 
-    reg = Registrar(model or default_model_path(bone))
+    reg = Registrar(model or default_model_path(bone), refine=refine, refine_volume="contrast")
     knee = make_knee(patient_seed, spacing=spacing)
     ct = reg.prepare_arrays(knee.hu, knee.labels, knee.spacing, knee.origin, bone)
 
@@ -242,6 +245,7 @@ def registrar_global_solver(bone: str, patient_seed: int, spacing: float, model:
         out = reg.register([image], [projector], ct)
         return out.pose_ct if out.success and out.pose_ct is not None else Pose.canonical_view(0.0, 700.0)
 
+    solve.refines = refine  # type: ignore[attr-defined]
     return solve
 
 
