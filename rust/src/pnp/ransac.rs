@@ -32,10 +32,14 @@ use nalgebra::{Matrix3, Vector3};
 use rayon::prelude::*;
 use std::time::Instant;
 
-/// Samples per parallel batch. Fixed (not tied to the thread count) so results are
-/// reproducible; 16 samples are ~30-100 us of work, enough to amortise a rayon
-/// fork-join, yet overshoot the adaptive stopping point by at most 15 samples.
+/// Samples per parallel batch: [`BATCH`] until a model fixes the number of samples
+/// still needed, then an eighth of that, up to [`BATCH_MAX`]. The size depends only
+/// on the data and the seed (never on the thread count), so results are
+/// reproducible; long runs (many outliers) get batches big enough to amortise a
+/// rayon fork-join over both cores, while the overshoot past the adaptive stopping
+/// point stays within 1/8 of the remaining work.
 pub const BATCH: usize = 16;
+pub const BATCH_MAX: usize = 128;
 
 /// SPRT decision threshold `A`: a model as good as the one sought is rejected with
 /// probability at most `1/A`.
@@ -452,7 +456,10 @@ fn run(p: &Problem, mut sampler: Sampler, opts: &RansacOptions, parallel: bool) 
     while stats.iterations < opts.max_iterations
         && stats.iterations < required.max(opts.min_iterations)
     {
-        let nb = BATCH.min(opts.max_iterations - stats.iterations);
+        let todo = required.max(opts.min_iterations).min(opts.max_iterations) - stats.iterations;
+        let nb = (todo / 8)
+            .clamp(BATCH, BATCH_MAX)
+            .min(opts.max_iterations - stats.iterations);
         samples.clear();
         for _ in 0..nb {
             samples.push(sampler.draw(p, &mut rng));
