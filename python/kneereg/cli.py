@@ -13,6 +13,17 @@ import numpy as np
 from .geometry import DEFAULT_PIXEL_SPACING, DEFAULT_SDD, DEFAULT_SHAPE, DEFAULT_SOD, Pose, Projector
 
 
+
+def _finite_json(x: object) -> object:
+    """``x`` with NaN/inf floats replaced by None (strict JSON for other tools)."""
+    if isinstance(x, float):
+        return x if np.isfinite(x) else None
+    if isinstance(x, dict):
+        return {k: _finite_json(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_finite_json(v) for v in x]
+    return x
+
 def add_projector_args(p: argparse.ArgumentParser) -> None:
     """Detector options shared by every command that images (DESIGN.md defaults)."""
     g = p.add_argument_group("projector (defaults: DESIGN.md; a DICOM radiograph's own tags when omitted)")
@@ -135,7 +146,7 @@ def _register_main(a: argparse.Namespace) -> int:
     for path in a.xray:
         # given options win; else a DICOM's tags, else DESIGN.md defaults at the image's shape
         rads.append(read_radiograph(path, (lambda shape: projector_from_args(a, shape)) if projector_given(a) else None))
-    reg = Registrar(a.model or default_model_path(a.bone), n_points=a.points, matching=a.matching, threshold_px=a.threshold, cache_dir=a.cache_dir, refine=a.refine, min_similarity=a.min_similarity)
+    reg = Registrar(a.model or default_model_path(a.bone), n_points=a.points, matching=a.matching, threshold_px=a.threshold, cache_dir=a.cache_dir, refine=a.refine, min_similarity=a.min_similarity, hypotheses=a.hypotheses)
     prepared = reg.prepare_arrays(ct.hu, ct.labels, ct.spacing, ct.origin, a.bone, label_values=_parse_label_values(a.label))
     view_poses = [read_pose_json(v) for v in (a.view_pose or [])]
     images, projectors = [r.image for r in rads], [r.projector for r in rads]
@@ -158,6 +169,7 @@ def _register_main(a: argparse.Namespace) -> int:
         "inliers": [int(np.sum(i)) for i in out.inliers],
         "matches": [int(len(m["uv"])) for m in out.matches],
         "refinement": out.refinement,
+        "hypotheses": out.hypotheses,
     }
     if out.success and out.pose_ct is not None:
         world = out.pose_world(ct.bone_to_world)
@@ -172,7 +184,7 @@ def _register_main(a: argparse.Namespace) -> int:
             std_translation_mm=None if out.std_translation_mm is None else np.asarray(out.std_translation_mm).tolist(),
         )
     with atomic_path(a.out) as tmp:
-        tmp.write_text(json.dumps(doc, indent=2))
+        tmp.write_text(json.dumps(_finite_json(doc), indent=2, allow_nan=False))
     print(f"{'registered' if out.success else 'FAILED'}: {out.reason}; wrote {a.out}")
     if out.success and a.overlay:
         import cv2
@@ -201,6 +213,7 @@ def _add_register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--threshold", type=float, default=3.0, help="RANSAC inlier threshold, px")
     p.add_argument("--cache-dir", default=None, help="cache CT features here (keyed by content hash)")
     p.add_argument("--refine", action="store_true", help="polish the pose by intensity refinement (kept only if it improves)")
+    p.add_argument("--hypotheses", type=int, default=3, help="with --refine: refine up to this many global poses and keep the most similar (default %(default)s)")
     p.add_argument("--min-similarity", type=float, default=None, help="with --refine: report success=false when the best image similarity stays below this (verification)")
     p.add_argument("--init", help="start pose JSON (world -> camera): skip the global solve, refine from it (implies --refine)")
     p.add_argument("--out", required=True, help="pose JSON")

@@ -385,7 +385,7 @@ class Registrar:
             if _verified_similarity(alt) > _verified_similarity(out) + self.hypothesis_margin:
                 out = alt
         if len(candidates) > 1:
-            out.hypotheses = [{"similarity": _verified_similarity(c), "inliers": int(sum(int(i.sum()) for i in c.inliers)), "success": c.success, "reason": c.reason} for c in candidates]
+            out.hypotheses = [{"similarity": _verified_similarity(c) if np.isfinite(_verified_similarity(c)) else None, "inliers": int(sum(int(i.sum()) for i in c.inliers)), "success": c.success, "reason": c.reason} for c in candidates]
         out.timings_ms = timings
         timings["total_ms"] = (time.perf_counter() - t0) * 1e3
         if out.pose is not None:
