@@ -37,6 +37,11 @@ def test_global_solve_then_refinement(setup):
         assert ref.refinement is not None
         assert ref.refinement["similarity_after"] >= ref.refinement["similarity_before"] or not ref.refinement["applied"]
         refined.append(pose_errors(ct.points, ref.pose, truth).mtre)
+        if ref.hypotheses is not None:  # several global poses were refined: the rule that picked one
+            sims = [h["similarity"] if h["similarity"] is not None else -np.inf for h in ref.hypotheses]
+            assert 2 <= len(sims) <= reg.hypotheses
+            first_refined = ref.hypotheses[0]["inliers"] == int(sum(int(i.sum()) for i in ref.inliers))
+            assert first_refined or max(sims[1:]) > sims[0] + reg.hypothesis_margin
     # chance for a match within 3 px is the 3-px disc over the bone's silhouette
     # (~28 px^2 / ~2000 px^2, about 1.5%); a pose from random matches is >50 mm off
     assert np.mean(accs) > 0.2, accs
