@@ -111,14 +111,14 @@ fn keep_max(val: &mut [f32; LANES], idx: &mut [u32; LANES], a: &[f32; LANES], i:
 /// One chunk of pixels `[p0, p0 + rows)`: best point per pixel, and the chunk's
 /// per-point maxima when `back` is given.
 #[inline(always)]
-fn chunk_kernel(
-    pixels: &[f32],
-    p0: usize,
-    pk: &Packed,
-    best: &mut [u32],
-    score: &mut [f32],
-    mut back: Option<&mut Back>,
-) {
+fn chunk_kernel(job: Job<'_>, pk: &Packed) {
+    let Job {
+        pixels,
+        p0,
+        best,
+        score,
+        mut back,
+    } = job;
     let d = pk.d;
     let rows = best.len();
     let nb = pk.blocks();
@@ -179,34 +179,29 @@ fn chunk_kernel(
     }
 }
 
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-fn chunk_kernel_avx2(
-    pixels: &[f32],
+/// One parallel task: a chunk of pixel rows starting at pixel `p0`, and its outputs.
+struct Job<'a> {
+    pixels: &'a [f32],
     p0: usize,
-    pk: &Packed,
-    best: &mut [u32],
-    score: &mut [f32],
-    back: Option<&mut Back>,
-) {
-    chunk_kernel(pixels, p0, pk, best, score, back)
+    best: &'a mut [u32],
+    score: &'a mut [f32],
+    back: Option<&'a mut Back>,
 }
 
-fn run_chunk(
-    pixels: &[f32],
-    p0: usize,
-    pk: &Packed,
-    best: &mut [u32],
-    score: &mut [f32],
-    back: Option<&mut Back>,
-) {
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn chunk_kernel_avx2(job: Job<'_>, pk: &Packed) {
+    chunk_kernel(job, pk)
+}
+
+fn run_chunk(job: Job<'_>, pk: &Packed) {
     #[cfg(target_arch = "x86_64")]
     if std::arch::is_x86_feature_detected!("avx2") {
         // SAFETY: the CPU supports AVX2 (checked just above).
-        unsafe { chunk_kernel_avx2(pixels, p0, pk, best, score, back) };
+        unsafe { chunk_kernel_avx2(job, pk) };
         return;
     }
-    chunk_kernel(pixels, p0, pk, best, score, back)
+    chunk_kernel(job, pk)
 }
 
 /// Best point (highest dot product) for every pixel of `pixels` (`(P, d)` row-major)
@@ -257,7 +252,14 @@ pub fn match_features(pixels: &[f32], points: &[f32], d: usize, mutual: bool) ->
             let p0 = c * CHUNK;
             let px = &pixels[p0 * d..(p0 + b.len()) * d];
             let mut bk = mutual.then(|| Back::new(padded));
-            run_chunk(px, p0, &pk, b, s, bk.as_mut());
+            let job = Job {
+                pixels: px,
+                p0,
+                best: b,
+                score: s,
+                back: bk.as_mut(),
+            };
+            run_chunk(job, &pk);
             bk
         })
         .reduce(
@@ -294,34 +296,21 @@ mod tests {
             }
             a
         };
-        let best = (0..p)
-            .map(|i| {
-                (0..n)
-                    .fold((0, f32::NEG_INFINITY), |(bj, bv), j| {
-                        let v = dot(i, j);
-                        if v > bv {
-                            (j, v)
-                        } else {
-                            (bj, bv)
-                        }
-                    })
-                    .0 as u32
-            })
-            .collect();
-        let back = (0..n)
-            .map(|j| {
-                (0..p)
-                    .fold((0, f32::NEG_INFINITY), |(bi, bv), i| {
-                        let v = dot(i, j);
-                        if v > bv {
-                            (i, v)
-                        } else {
-                            (bi, bv)
-                        }
-                    })
-                    .0 as u32
-            })
-            .collect();
+        // First index of the maximum, as numpy.argmax.
+        let argmax = |len: usize, f: &dyn Fn(usize) -> f32| -> u32 {
+            (0..len)
+                .fold((0, f32::NEG_INFINITY), |(b, bv), j| {
+                    let v = f(j);
+                    if v > bv {
+                        (j, v)
+                    } else {
+                        (b, bv)
+                    }
+                })
+                .0 as u32
+        };
+        let best = (0..p).map(|i| argmax(n, &|j| dot(i, j))).collect();
+        let back = (0..n).map(|j| argmax(p, &|i| dot(i, j))).collect();
         (best, back)
     }
 

@@ -192,6 +192,20 @@ pub(crate) mod testutil {
         (-2.0 * u1.ln()).sqrt() * (2.0 * std::f64::consts::PI * u2).cos()
     }
 
+    /// A lateral view of `pose`'s object: 90 degrees about the reference camera's y
+    /// axis through the object, as reference camera -> view camera.
+    pub fn lateral(pose: &Pose) -> Pose {
+        let c = Vector3::new(0.0, 0.0, pose.t.z);
+        let rot = Pose::from_axis_angle(
+            Vector3::new(0.0, std::f64::consts::FRAC_PI_2, 0.0),
+            Vector3::zeros(),
+        );
+        Pose {
+            r: rot.r,
+            t: c - rot.r * c,
+        }
+    }
+
     pub fn pose(r: &mut Rng) -> Pose {
         let az = (r.uniform() - 0.5) * std::f64::consts::PI;
         let tilt = Vector3::new(gauss(r), gauss(r), gauss(r)) * 0.1;

@@ -779,17 +779,7 @@ mod tests {
         let (mut d1, mut d2) = (0.0, 0.0);
         for _ in 0..8 {
             let pose = testutil::pose(&mut r);
-            // A lateral view: 90 degrees about the reference camera's y axis through
-            // the object, expressed as reference camera -> view camera.
-            let c = Vector3::new(0.0, 0.0, pose.t.z);
-            let rot = Pose::from_axis_angle(
-                Vector3::new(0.0, std::f64::consts::FRAC_PI_2, 0.0),
-                Vector3::zeros(),
-            );
-            let rel = Pose {
-                r: rot.r,
-                t: c - rot.r * c,
-            };
+            let rel = testutil::lateral(&pose);
             let pose2 = rel.compose(&pose);
             let (a2, a3) = testutil::scene(&mut r, &pose, 400, 200, 0.5);
             let (b2, b3) = testutil::scene(&mut r, &pose2, 400, 200, 0.5);
@@ -828,15 +818,7 @@ mod tests {
         // every lateral inlier by ~10 px; the vote slides it back.
         let mut r = Rng::new(8);
         let pose = testutil::pose(&mut r);
-        let c = Vector3::new(0.0, 0.0, pose.t.z);
-        let rot = Pose::from_axis_angle(
-            Vector3::new(0.0, std::f64::consts::FRAC_PI_2, 0.0),
-            Vector3::zeros(),
-        );
-        let rel = Pose {
-            r: rot.r,
-            t: c - rot.r * c,
-        };
+        let rel = testutil::lateral(&pose);
         let (a2, a3) = testutil::scene(&mut r, &pose, 200, 160, 0.5);
         let (b2, b3) = testutil::scene(&mut r, &rel.compose(&pose), 200, 160, 0.5);
         let k = testutil::k();
