@@ -87,6 +87,7 @@ class CaptureConfig:
     trials_diffdrr: int = 1  # DiffDRR trials per Delta and condition (~20-90 s each)
     deltas_diffdrr: tuple[float, ...] | None = (5, 20, 40)  # Deltas DiffDRR runs at (None: all)
     trials_global: int = 6  # global + refine trials per condition
+    global_two_views: bool = True  # also global + refine from two views (needs a solver that refines)
     methods: tuple[str, ...] = ("kneereg", "diffdrr", "global")  # those available run
     conditions: tuple[str, ...] = ("clean", "realistic")
     seed: int = 0  # poses, perturbations, noise
@@ -254,6 +255,21 @@ def run_capture_study(cfg: CaptureConfig | None = None, global_solver: GlobalSol
                 res = refine_pose(img, bone, g, proj, **cfg.refine)
                 record("global", cond, None, trial, truth, None, res.pose, time.perf_counter() - t0,
                        reported_success=res.success, reason=res.reason, global_mtre=pose_errors(points, g, truth).mtre)
+    if "global" in methods and cfg.global_two_views:
+        # two calibrated views (the second turned 90 deg about the long axis through the
+        # bone centroid): the depth a single view cannot pin down
+        assert global_solver is not None
+        spin = rotation_matrix([0.0, 0.0, np.pi / 2])
+        for trial in range(cfg.trials_global):
+            truth = _truth(rng, centre, cfg)
+            second = Pose(truth.R @ spin, truth.t + truth.R @ centre - truth.R @ spin @ centre)
+            rel = (second @ truth.inverse()).matrix
+            noise = rng.integers(2**63)
+            pairs = zip(images(truth, np.random.default_rng(noise)).items(), images(second, np.random.default_rng(noise + 1)).values())
+            for (cond, img), img2 in pairs:
+                t0 = time.perf_counter()
+                g = global_solver([img, img2], [proj, proj], [rel])
+                record("global, 2 views", cond, None, trial, truth, None, g, time.perf_counter() - t0)
     cfg_dict = asdict(cfg)
     cfg_dict["projector"] = proj.to_dict()
     return {"config": cfg_dict, "rows": rows, "summary": summarize_capture(rows)}
@@ -299,15 +315,16 @@ def _plot(result: dict, path: Path) -> None:
 
     conds = sorted({s["condition"] for s in result["summary"]}, key=["clean", "realistic"].index)
     fig, axes = plt.subplots(1, len(conds), figsize=(5.5 * len(conds), 4), squeeze=False, sharey=True)
-    styles = {"kneereg": ("C0", "o"), "diffdrr": ("C1", "s"), "global": ("C2", "^")}
+    styles = {"kneereg": ("C0", "o"), "diffdrr": ("C1", "s"), "global": ("C2", "--"), "global, 2 views": ("C3", ":")}
     for ax, cond in zip(axes[0], conds):
-        for m in ("kneereg", "diffdrr", "global"):
+        for m in styles:
             sel = [s for s in result["summary"] if s["method"] == m and s["condition"] == cond]
             if not sel:
                 continue
             col, mk = styles[m]
-            if m == "global":
-                ax.axhline(100 * sel[0]["sr"], color=col, ls="--", label=f"kneereg global + refine (no start, n={sel[0]['n']})")
+            if m.startswith("global"):
+                what = "two views" if "2" in m else "one view"
+                ax.axhline(100 * sel[0]["sr"], color=col, ls=mk, lw=2, label=f"kneereg global + refine, {what} (no start, n={sel[0]['n']})")
                 continue
             d = [s["delta"] for s in sel]
             ax.plot(d, [100 * s["sr"] for s in sel], marker=mk, color=col, label=f"{m} (n={'/'.join(sorted({str(s['n']) for s in sel}))})")

@@ -241,8 +241,10 @@ def registrar_global_solver(bone: str, patient_seed: int, spacing: float, model:
     knee = make_knee(patient_seed, spacing=spacing)
     ct = reg.prepare_arrays(knee.hu, knee.labels, knee.spacing, knee.origin, bone)
 
-    def solve(image: np.ndarray, projector: Projector) -> Pose:
-        out = reg.register([image], [projector], ct)
+    def solve(image: np.ndarray | list[np.ndarray], projector: Projector | list[Projector], view_poses: list[np.ndarray] | None = None) -> Pose:
+        images = image if isinstance(image, list) else [image]
+        projectors = projector if isinstance(projector, list) else [projector]
+        out = reg.register(images, projectors, ct, view_poses=view_poses)
         return out.pose_ct if out.success and out.pose_ct is not None else Pose.canonical_view(0.0, 700.0)
 
     solve.refines = refine  # type: ignore[attr-defined]
