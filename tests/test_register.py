@@ -122,7 +122,7 @@ def test_similarity_verification_rejects_a_pose_that_does_not_explain_the_image(
     ok = strict.refine_from([image], [proj], ct, near)
     assert ok.success, ok.reason
     assert ok.refinement["similarity_after"] > 0.9
-    # 35 deg and 30 mm off: beyond the capture range, so the best similarity stays low
+    # turned 150 deg and 40 mm off: beyond the capture range, so the best similarity stays low
     far = truth @ kneereg.Pose.from_axis_angle(np.radians([150.0, 0.0, 0.0]), [40.0, 0.0, 0.0])
     bad = strict.refine_from([image], [proj], ct, far)
     assert not bad.success
