@@ -25,7 +25,7 @@ Protocol (issue 7; DESIGN.md "Metrics"):
 * **Methods.** ``kneereg``: :func:`kneereg.refine.refine_pose` from the start.
   ``diffdrr``: :func:`kneereg.baselines.diffdrr_registration.register_diffdrr` (NCC +
   Adam, Euler ZXY, lr 0.1 rad / 5 mm, stop at NCC > 0.999 or 250 steps, rotation
-  about the bone centroid). ``global``: a ``global_solver(image, projector) -> Pose``
+  about the bone centroid). ``global``: a ``global_solver(images, projectors, view_poses) -> Pose``
   callable (the lead wires :class:`kneereg.register.Registrar`) followed by
   ``refine_pose``; it needs no start, so it is reported once per condition (Delta
   "-").
@@ -87,7 +87,7 @@ class CaptureConfig:
     trials_diffdrr: int = 1  # DiffDRR trials per Delta and condition (~20-90 s each)
     deltas_diffdrr: tuple[float, ...] | None = (5, 20, 40)  # Deltas DiffDRR runs at (None: all)
     trials_global: int = 6  # global + refine trials per condition
-    global_two_views: bool = True  # also global + refine from two views (needs a solver that refines)
+    global_two_views: bool = True  # also global + refine from two views
     methods: tuple[str, ...] = ("kneereg", "diffdrr", "global")  # those available run
     conditions: tuple[str, ...] = ("clean", "realistic")
     seed: int = 0  # poses, perturbations, noise
@@ -243,33 +243,29 @@ def run_capture_study(cfg: CaptureConfig | None = None, global_solver: GlobalSol
                     record("diffdrr", cond, delta, trial, truth, start, dres.pose, time.perf_counter() - t0,
                            steps=dres.steps, converged=dres.converged)
     if "global" in methods:
-        assert global_solver is not None
-        for trial in range(cfg.trials_global):
-            truth = _truth(rng, centre, cfg)
-            for cond, img in images(truth, np.random.default_rng(rng.integers(2**63))).items():
-                t0 = time.perf_counter()
-                g = global_solver(img, proj)
-                if getattr(global_solver, "refines", False):  # the solver already refined (kneereg.Registrar)
-                    record("global", cond, None, trial, truth, None, g, time.perf_counter() - t0)
-                    continue
-                res = refine_pose(img, bone, g, proj, **cfg.refine)
-                record("global", cond, None, trial, truth, None, res.pose, time.perf_counter() - t0,
-                       reported_success=res.success, reason=res.reason, global_mtre=pose_errors(points, g, truth).mtre)
-    if "global" in methods and cfg.global_two_views:
-        # two calibrated views (the second turned 90 deg about the long axis through the
-        # bone centroid): the depth a single view cannot pin down
+        # one view, then (global_two_views) two calibrated views -- the second turned
+        # 90 deg about the long axis through the bone centroid: the depth one view
+        # cannot pin down
         assert global_solver is not None
         spin = rotation_matrix([0.0, 0.0, np.pi / 2])
-        for trial in range(cfg.trials_global):
-            truth = _truth(rng, centre, cfg)
-            second = Pose(truth.R @ spin, truth.t + truth.R @ centre - truth.R @ spin @ centre)
-            rel = (second @ truth.inverse()).matrix
-            noise = rng.integers(2**63)
-            pairs = zip(images(truth, np.random.default_rng(noise)).items(), images(second, np.random.default_rng(noise + 1)).values())
-            for (cond, img), img2 in pairs:
-                t0 = time.perf_counter()
-                g = global_solver([img, img2], [proj, proj], [rel])
-                record("global, 2 views", cond, None, trial, truth, None, g, time.perf_counter() - t0)
+        for nv in (1, 2) if cfg.global_two_views else (1,):
+            method = "global" if nv == 1 else "global, 2 views"
+            for trial in range(cfg.trials_global):
+                truth = _truth(rng, centre, cfg)
+                poses = [truth, Pose(truth.R @ spin, truth.t + truth.R @ centre - truth.R @ spin @ centre)][:nv]
+                rel = [(p @ truth.inverse()).matrix for p in poses[1:]]
+                noise = rng.integers(2**63)
+                per_view = [images(p, np.random.default_rng(noise + j)) for j, p in enumerate(poses)]
+                for cond in per_view[0]:
+                    imgs, projs = [v[cond] for v in per_view], [proj] * nv
+                    t0 = time.perf_counter()
+                    g = global_solver(imgs, projs, rel)
+                    if getattr(global_solver, "refines", False):  # the solver already refined (kneereg.Registrar)
+                        record(method, cond, None, trial, truth, None, g, time.perf_counter() - t0)
+                        continue
+                    res = refine_pose(imgs, bone, g, projs, view_poses=[np.eye(4), *rel] if nv > 1 else None, **cfg.refine)
+                    record(method, cond, None, trial, truth, None, res.pose, time.perf_counter() - t0,
+                           reported_success=res.success, reason=res.reason, global_mtre=pose_errors(points, g, truth).mtre)
     cfg_dict = asdict(cfg)
     cfg_dict["projector"] = proj.to_dict()
     return {"config": cfg_dict, "rows": rows, "summary": summarize_capture(rows)}

@@ -359,8 +359,8 @@ class Registrar:
         keep = [np.ones(k, bool) for k in n]
         candidates: list[Registration] = []
         first_failure: Registration | None = None
-        for h in range(self.hypotheses if use_refine else 1):
-            cand = self._solve(matches, projectors, rel, keep, timings if h == 0 else {})
+        for _ in range(self.hypotheses if use_refine else 1):
+            cand = self._solve(matches, projectors, rel, keep)
             if not cand.success:
                 first_failure = first_failure or cand
                 break
@@ -381,20 +381,21 @@ class Registrar:
         if len(candidates) > 1:
             # another hypothesis replaces the best consensus only if it is clearly more
             # similar: on a near-symmetric bone (patella) two unconverged poses score alike
-            alt = max(candidates[1:], key=_verified_similarity)
-            if _verified_similarity(alt) > _verified_similarity(out) + self.hypothesis_margin:
-                out = alt
-        if len(candidates) > 1:
-            out.hypotheses = [{"similarity": _verified_similarity(c) if np.isfinite(_verified_similarity(c)) else None, "inliers": int(sum(int(i.sum()) for i in c.inliers)), "success": c.success, "reason": c.reason} for c in candidates]
+            sims = [_verified_similarity(c) for c in candidates]
+            k = 1 + int(np.argmax(sims[1:]))
+            if sims[k] > sims[0] + self.hypothesis_margin:
+                out = candidates[k]
+            out.hypotheses = [{"similarity": v if np.isfinite(v) else None, "inliers": int(sum(int(i.sum()) for i in c.inliers)), "success": c.success, "reason": c.reason} for c, v in zip(candidates, sims)]
         out.timings_ms = timings
         timings["total_ms"] = (time.perf_counter() - t0) * 1e3
         if out.pose is not None:
             out.pose_ct = Pose.from_matrix(out.pose.matrix @ ct.bone.ct_to_bone)
         return out
 
-    def _solve(self, matches: list[dict], projectors: Sequence[Projector], rel: Sequence[np.ndarray], keep: list[np.ndarray], timings: dict) -> Registration:
+    def _solve(self, matches: list[dict], projectors: Sequence[Projector], rel: Sequence[np.ndarray], keep: list[np.ndarray]) -> Registration:
         """RANSAC-PnP on the matches selected by ``keep`` (per view), consensus checks;
-        inlier masks are over all of each view's matches."""
+        inlier masks are over all of each view's matches (timings are the caller's)."""
+        timings: dict[str, float] = {}
         opts = dict(threshold=self.threshold_px, max_iterations=self.ransac_iterations, seed=self.seed)
         n_all = [len(m["uv"]) for m in matches]
         idx = [np.flatnonzero(k) for k in keep]
