@@ -1,5 +1,5 @@
 //! Digitally reconstructed radiographs: Siddon's exact radiological path (Jacobs'
-//! incremental form) and a trilinear ray-march.
+//! incremental form, [`siddon`]) and a trilinear ray-march.
 //!
 //! A DRR pixel `img[v, u]` is the line integral of the volume along the segment of
 //! the ray from the source (camera origin) to the detector point of pixel centre
@@ -12,6 +12,9 @@ use crate::geometry::{Pose, Projector};
 use crate::volume::VolumeView;
 use nalgebra::Vector3;
 use rayon::prelude::*;
+use siddon::{Walk, LANES};
+
+mod siddon;
 
 /// Which line-integral estimator to use.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -24,9 +27,11 @@ pub enum Method {
 
 /// One ray in shifted voxel-index space, clipped to the box.
 struct Ray {
-    /// Entry point and direction per unit parameter (index units).
+    /// Source point and direction per unit parameter (index units), and the
+    /// direction's reciprocal (+-inf on an axis it does not move along).
     p0: Vector3<f64>,
     dir: Vector3<f64>,
+    inv: Vector3<f64>,
     /// Parameter interval inside the box (a in [0, 1] spans source to detector).
     a_min: f64,
     a_max: f64,
@@ -34,43 +39,54 @@ struct Ray {
     length: f64,
 }
 
-/// Per-pose constants: the source and the detector mapping in bone-frame terms.
+/// Per-pose, per-volume constants: the source and the detector mapping in shifted
+/// index space. The direction to pixel `(u, v)` is affine in `(u, v)`, so a ray
+/// costs a few multiply-adds and three divisions (measured: setting up rays was
+/// half the time of a 128x128 bone DRR when each did two dozen divisions).
 struct RayFrame {
-    source: Vector3<f64>,
-    r_inv: nalgebra::Matrix3<f64>,
-    t: Vector3<f64>,
+    p0: Vector3<f64>,
+    /// Direction (index units) = `d0 + u du + v dv`.
+    d0: Vector3<f64>,
+    du: Vector3<f64>,
+    dv: Vector3<f64>,
+    spacing: Vector3<f64>,
 }
 
 impl RayFrame {
-    fn new(pose: &Pose) -> Self {
+    fn new(pose: &Pose, vol: &VolumeView, proj: &Projector) -> Self {
         let r_inv = pose.r.transpose();
+        let source = -(r_inv * pose.t);
+        let spacing = Vector3::from(vol.spacing);
+        let to_index = |x: Vector3<f64>| x.component_div(&spacing);
+        let det = |u: f64, v: f64| r_inv * (proj.detector_point(u, v) - pose.t);
+        let origin = Vector3::from(vol.origin);
         RayFrame {
-            source: -(r_inv * pose.t),
-            r_inv,
-            t: pose.t,
+            p0: to_index(source - origin).add_scalar(0.5),
+            d0: to_index(det(0.0, 0.0) - source),
+            du: to_index(det(1.0, 0.0) - det(0.0, 0.0)),
+            dv: to_index(det(0.0, 1.0) - det(0.0, 0.0)),
+            spacing,
         }
     }
 
     /// The ray of pixel `(u, v)` clipped to `clip` (a box inside the volume, shifted
     /// index space), or `None` if it misses.
-    fn ray(&self, vol: &VolumeView, clip: &Clip, proj: &Projector, u: f64, v: f64) -> Option<Ray> {
-        let det = self.r_inv * (proj.detector_point(u, v) - self.t);
-        let d = det - self.source;
-        let mut p0 = Vector3::zeros();
-        let mut dir = Vector3::zeros();
+    fn ray(&self, clip: &Clip, u: f64, v: f64) -> Option<Ray> {
+        let dir = self.d0 + self.du * u + self.dv * v;
+        let p0 = self.p0;
+        let mut inv = Vector3::zeros();
         let (mut a_min, mut a_max) = (0.0f64, 1.0f64);
         for a in 0..3 {
-            let s = vol.spacing[a];
-            p0[a] = (self.source[a] - vol.origin[a]) / s + 0.5;
-            dir[a] = d[a] / s;
             let (lo, hi) = (clip.lo[a], clip.hi[a]);
             if dir[a].abs() < 1e-300 {
+                inv[a] = f64::INFINITY;
                 if p0[a] < lo || p0[a] > hi {
                     return None;
                 }
             } else {
-                let t0 = (lo - p0[a]) / dir[a];
-                let t1 = (hi - p0[a]) / dir[a];
+                inv[a] = 1.0 / dir[a];
+                let t0 = (lo - p0[a]) * inv[a];
+                let t1 = (hi - p0[a]) * inv[a];
                 a_min = a_min.max(t0.min(t1));
                 a_max = a_max.min(t0.max(t1));
             }
@@ -78,9 +94,10 @@ impl RayFrame {
         (a_min < a_max).then(|| Ray {
             p0,
             dir,
+            inv,
             a_min,
             a_max,
-            length: d.norm(),
+            length: dir.component_mul(&self.spacing).norm(),
         })
     }
 }
@@ -163,71 +180,6 @@ impl Clip {
     }
 }
 
-/// Visit every voxel the ray crosses with its *parametric* length (multiply by
-/// `ray.length` for mm; callers do it once per ray). Jacobs et al. 1998: parametric
-/// plane crossings advanced incrementally.
-///
-/// The loop state lives in scalars (next crossing, planes left inside the box, flat
-/// voxel offset moved by a signed stride per axis) rather than in arrays indexed by
-/// the chosen axis: measured 3-4x faster, since the branchy three-way choice is well
-/// predicted along a ray while array indexing serialises through memory.
-#[inline]
-fn siddon(vol: &VolumeView, ray: &Ray, mut visit: impl FnMut(usize, f64)) {
-    let n = vol.shape;
-    let strides = [(n[1] * n[2]) as isize, n[2] as isize, 1isize];
-    let mut next = [f64::INFINITY; 3];
-    let mut delta = [f64::INFINITY; 3];
-    let mut stride = [0isize; 3];
-    let mut left = [usize::MAX; 3];
-    let mut off = 0isize;
-    // Locate the entry voxel a tiny step inside the box, robust to the entry point
-    // sitting exactly on a boundary plane.
-    let a_probe = ray.a_min + 1e-9 * (ray.a_max - ray.a_min);
-    for a in 0..3 {
-        let x = ray.p0[a] + a_probe * ray.dir[a];
-        let i = (x.floor() as i64).clamp(0, n[a] as i64 - 1);
-        off += i as isize * strides[a];
-        if ray.dir[a] > 0.0 {
-            stride[a] = strides[a];
-            delta[a] = 1.0 / ray.dir[a];
-            next[a] = (i as f64 + 1.0 - ray.p0[a]) / ray.dir[a];
-            left[a] = n[a] - 1 - i as usize;
-        } else if ray.dir[a] < 0.0 {
-            stride[a] = -strides[a];
-            delta[a] = -1.0 / ray.dir[a];
-            next[a] = (i as f64 - ray.p0[a]) / ray.dir[a];
-            left[a] = i as usize;
-        }
-    }
-    let [mut n0, mut n1, mut n2] = next;
-    let [mut l0, mut l1, mut l2] = left;
-    let a_max = ray.a_max;
-    let mut a_cur = ray.a_min;
-    // One arm per axis: close the segment at that axis' crossing, then step across.
-    macro_rules! cross {
-        ($na:ident, $la:ident, $a:expr) => {{
-            let e = $na.min(a_max);
-            visit(off as usize, e - a_cur);
-            if e >= a_max || $la == 0 {
-                break;
-            }
-            a_cur = e;
-            $la -= 1;
-            off += stride[$a];
-            $na += delta[$a];
-        }};
-    }
-    loop {
-        if n0 <= n1 && n0 <= n2 {
-            cross!(n0, l0, 0)
-        } else if n1 <= n2 {
-            cross!(n1, l1, 1)
-        } else {
-            cross!(n2, l2, 2)
-        }
-    }
-}
-
 /// Line integral of the trilinear interpolant by the midpoint rule with
 /// `ceil(L / step)` equal sub-segments (exact for piecewise-constant-along-ray values).
 #[inline]
@@ -297,60 +249,83 @@ pub fn render(
         out.iter_mut().for_each(|x| *x = 0.0);
         return Ok(());
     };
-    let frames: Vec<RayFrame> = poses.iter().map(RayFrame::new).collect();
-    let pixel = |b: usize, u: usize, v: usize| -> f32 {
-        match frames[b].ray(vol, &clip, proj, u as f64, v as f64) {
-            None => 0.0,
-            Some(ray) => match method {
-                Method::Siddon => {
-                    let mut acc = 0.0f64;
-                    siddon(vol, &ray, |i, len| acc += vol.data[i] as f64 * len);
-                    (acc * ray.length) as f32
+    let frames: Vec<RayFrame> = poses.iter().map(|p| RayFrame::new(p, vol, proj)).collect();
+    let column = |b: usize, u: usize, v0: usize, out: &mut [f32]| {
+        let ray = |v: usize| frames[b].ray(&clip, u as f64, (v0 + v) as f64);
+        match method {
+            // Rays in packets of LANES consecutive pixels: neighbours, so their
+            // gathers share cache lines and their step counts nearly agree.
+            Method::Siddon => {
+                for (c, chunk) in out.chunks_mut(LANES).enumerate() {
+                    let mut walks = [Walk::default(); LANES];
+                    let mut at = [(0usize, 0f64); LANES];
+                    let mut k = 0;
+                    for (j, px) in chunk.iter_mut().enumerate() {
+                        *px = 0.0;
+                        if let Some(r) = ray(c * LANES + j) {
+                            walks[k] = Walk::new(vol, &r);
+                            at[k] = (j, r.length);
+                            k += 1;
+                        }
+                    }
+                    let mut sums = [0f64; LANES];
+                    siddon::integrate(vol.data, &walks[..k], &mut sums);
+                    for (&(j, length), s) in at[..k].iter().zip(sums) {
+                        chunk[j] = (s * length) as f32;
+                    }
                 }
-                Method::Trilinear { step } => trilinear_march(vol, &ray, step) as f32,
-            },
+            }
+            Method::Trilinear { step } => {
+                for (v, px) in out.iter_mut().enumerate() {
+                    *px = ray(v).map_or(0.0, |r| trilinear_march(vol, &r, step) as f32);
+                }
+            }
         }
     };
-    for_each_pixel_tiled(poses.len(), h, w, out, pixel);
+    for_each_column_tiled(poses.len(), h, w, out, column);
     check_output(out)
 }
 
-/// Side of the square pixel tiles rays are scheduled in.
-const TILE: usize = 8;
+/// Pixel tiles rays are scheduled in: `TILE_U` detector columns by `TILE_V` rows.
+/// Neighbouring rays cross neighbouring voxels, so a tile reuses the cache lines
+/// its first rays brought in. In the canonical views the detector's v axis runs
+/// along volume axis 2, the contiguous one, so a tall tile's rays share most lines
+/// (and a packet of consecutive v rays gathers from few lines); tiles are ordered
+/// down the image first, so the next tile a thread takes continues the same voxel
+/// columns while they are still in its cache. Measured on the chest CT at 128^2:
+/// 8x8 row-major tiles 57 ms, 4x32 column-major 47 ms (1 thread, no prefetch).
+const TILE_U: usize = 4;
+const TILE_V: usize = 32;
 
-/// Fill `out` (`(B, H, W)` row-major) with `pixel(b, u, v)`, in parallel over
-/// `TILE x TILE` pixel tiles: neighbouring rays cross neighbouring voxels, so a tile
-/// reuses cache lines a whole detector row would have evicted (a row of 128 rays
-/// through a 512^2 x 133 CT touches ~4 MB). Within a tile rays go down columns: in
-/// the canonical views the detector's v axis runs along volume axis 2, the
-/// contiguous one, so consecutive rays share most cache lines. Tiles are computed
-/// into a tile-major scratch buffer and then copied into place.
-fn for_each_pixel_tiled(
+/// Fill `out` (`(B, H, W)` row-major) by calling `column(b, u, v0, seg)` for the
+/// column segments `seg` = pixels `(v0.., u)` of each tile, in parallel over tiles.
+/// Tiles are computed into a tile-major, column-major scratch buffer, then copied.
+fn for_each_column_tiled(
     batch: usize,
     h: usize,
     w: usize,
     out: &mut [f32],
-    pixel: impl Fn(usize, usize, usize) -> f32 + Sync,
+    column: impl Fn(usize, usize, usize, &mut [f32]) + Sync,
 ) {
-    let (tv, tu) = (h.div_ceil(TILE), w.div_ceil(TILE));
-    let mut scratch = vec![0f32; batch * tv * tu * TILE * TILE];
+    let (tv, tu) = (h.div_ceil(TILE_V), w.div_ceil(TILE_U));
+    const TILE: usize = TILE_U * TILE_V;
+    let mut scratch = vec![0f32; batch * tv * tu * TILE];
     scratch
-        .par_chunks_mut(TILE * TILE)
+        .par_chunks_mut(TILE)
         .enumerate()
         .for_each(|(t, tile)| {
             let (b, r) = (t / (tv * tu), t % (tv * tu));
-            let (v0, u0) = (r / tu * TILE, r % tu * TILE);
-            for du in 0..TILE.min(w - u0) {
-                for dv in 0..TILE.min(h - v0) {
-                    tile[dv * TILE + du] = pixel(b, u0 + du, v0 + dv);
-                }
+            let (v0, u0) = (r % tv * TILE_V, r / tv * TILE_U);
+            let rows = TILE_V.min(h - v0);
+            for du in 0..TILE_U.min(w - u0) {
+                column(b, u0 + du, v0, &mut tile[du * TILE_V..][..rows]);
             }
         });
     out.par_chunks_mut(w).enumerate().for_each(|(row, line)| {
         let (b, v) = (row / h, row % h);
-        let base = (b * tv + v / TILE) * tu * TILE * TILE + v % TILE * TILE;
+        let base = (b * tu * tv + v / TILE_V) * TILE + v % TILE_V;
         for (u, px) in line.iter_mut().enumerate() {
-            *px = scratch[base + u / TILE * TILE * TILE + u % TILE];
+            *px = scratch[base + (u / TILE_U) * tv * TILE + (u % TILE_U) * TILE_V];
         }
     });
 }
@@ -427,7 +402,7 @@ pub fn render_labels(
         out.iter_mut().for_each(|x| *x = 0.0);
         return Ok(());
     };
-    let frames: Vec<RayFrame> = poses.iter().map(RayFrame::new).collect();
+    let frames: Vec<RayFrame> = poses.iter().map(|p| RayFrame::new(p, vol, proj)).collect();
     // Pixel-major scratch (B, H, W, L) so each row task owns a contiguous chunk;
     // transposed to (B, L, H, W) afterwards (cheap next to the traversal).
     let mut scratch = vec![0f32; out.len()];
@@ -439,11 +414,11 @@ pub fn render_labels(
             let frame = &frames[b];
             let mut acc = vec![0f64; nl];
             for u in 0..w {
-                let Some(ray) = frame.ray(vol, &clip, proj, u as f64, v as f64) else {
+                let Some(ray) = frame.ray(&clip, u as f64, v as f64) else {
                     continue;
                 };
                 acc.iter_mut().for_each(|a| *a = 0.0);
-                siddon(vol, &ray, |i, len| {
+                Walk::new(vol, &ray).visit(vol.data, |i, len| {
                     let c = lut[label_map[i] as usize];
                     if c != usize::MAX {
                         acc[c] += vol.data[i] as f64 * len;
@@ -575,6 +550,56 @@ mod tests {
     }
 
     #[test]
+    fn packet_and_scalar_siddon_agree() {
+        // random volume and poses, packets of every size 1..=LANES (idle lanes,
+        // rays of unequal length, axis-parallel rays through the canonical views)
+        let shape = [21, 17, 13];
+        let mut rng = crate::rng::Rng::new(7);
+        let data: Vec<f32> = (0..21 * 17 * 13).map(|_| rng.uniform() as f32).collect();
+        let vol = VolumeView::new(&data, shape, [1.3, 0.9, 2.1], [-13.0, -7.5, -12.0]).unwrap();
+        let proj = Projector::new(1000.0, (1.1, 0.7), (24, 40), None).unwrap();
+        let clip = Clip::occupied(&vol, 0).unwrap();
+        let mut poses = vec![
+            Pose::canonical_view(0.0, 700.0),
+            Pose::canonical_view(90.0, 650.0),
+        ];
+        for _ in 0..6 {
+            let w = Vector3::new(
+                rng.uniform() - 0.5,
+                rng.uniform() - 0.5,
+                rng.uniform() - 0.5,
+            );
+            let t = Vector3::new(
+                rng.uniform() * 6.0 - 3.0,
+                rng.uniform() * 6.0 - 3.0,
+                600.0 + rng.uniform() * 200.0,
+            );
+            poses.push(Pose::from_axis_angle(w * 2.0, t));
+        }
+        let mut checked = 0;
+        for (i, pose) in poses.iter().enumerate() {
+            let frame = RayFrame::new(pose, &vol, &proj);
+            let walks: Vec<Walk> = (0..proj.width * proj.height)
+                .filter_map(|p| frame.ray(&clip, (p % proj.width) as f64, (p / proj.width) as f64))
+                .map(|r| Walk::new(&vol, &r))
+                .collect();
+            assert!(walks.len() > 100, "pose {i}: {} rays hit", walks.len());
+            let n = 1 + i % LANES;
+            for chunk in walks.chunks(n) {
+                let mut got = [0f64; LANES];
+                siddon::integrate(vol.data, chunk, &mut got);
+                for (w, g) in chunk.iter().zip(got) {
+                    let mut want = 0.0;
+                    w.visit(vol.data, |i, len| want += vol.data[i] as f64 * len);
+                    assert_relative_eq!(g, want, epsilon = 1e-9, max_relative = 2e-6);
+                    checked += 1;
+                }
+            }
+        }
+        assert!(checked > 2000, "{checked}");
+    }
+
+    #[test]
     fn clip_box_is_the_non_zero_bounding_box() {
         // sparse random volumes, including empty ones and non-zeros on the faces
         let shape = [7, 9, 11];
@@ -633,7 +658,7 @@ mod tests {
         let vol = VolumeView::new(&data, [6, 7, 8], [4.0; 3], [-10.0, -12.0, -14.0]).unwrap();
         let pose =
             Pose::from_axis_angle(Vector3::new(0.2, 0.9, -0.3), Vector3::new(1.0, 2.0, 700.0));
-        let (h, w) = (TILE + 5, 2 * TILE + 3);
+        let (h, w) = (TILE_V + 5, 2 * TILE_U + 3);
         let proj = Projector::new(1000.0, (3.0, 3.0), (h, w), None).unwrap();
         let mut img = vec![0f32; 2 * h * w];
         let far = Pose::from_axis_angle(Vector3::zeros(), Vector3::new(9000.0, 0.0, 700.0));

@@ -1,0 +1,344 @@
+//! Siddon's exact radiological path (Jacobs et al. 1998: parametric plane crossings
+//! advanced incrementally), as one set-up ([`Walk`]) and two loops over it: a scalar
+//! one that hands each voxel to a closure (any per-voxel accumulation, e.g. per
+//! label), and an AVX2 one that integrates eight rays at once (the plain DRR).
+//!
+//! The loops visit the same voxels with the same parametric lengths; the packet loop
+//! only reorders the arithmetic across rays (and fuses multiply-adds), so the two
+//! agree to rounding.
+
+use super::Ray;
+use crate::volume::VolumeView;
+
+/// Dominant-axis voxels ahead of the current one that the loops prefetch. Rays of a
+/// large CT cross a new cache line at almost every step (the dominant axis is rarely
+/// the contiguous one) and hardware prefetchers stop at page boundaries; 32 steps
+/// cover the memory latency at a few ns per step (measured on the 512x512x133 chest
+/// CT: 1.5x with the scalar loop; 16-128 all within noise; no change on a 128^3
+/// volume, which stays in cache).
+const PREFETCH_AHEAD: f64 = 32.0;
+
+/// A ray set up for traversal in flat-index space.
+///
+/// The loop state lives in scalars per axis (next crossing, crossings left, signed
+/// stride) rather than in arrays indexed by the chosen axis: indexing by a runtime
+/// axis serialises through memory (measured 3-4x slower in the scalar loop).
+#[derive(Clone, Copy, Debug, Default)]
+pub(super) struct Walk {
+    /// Flat index of the entry voxel.
+    off: isize,
+    /// Signed flat-index step per crossing, per axis.
+    stride: [isize; 3],
+    /// Parameter of the next plane crossing per axis (+inf: none left).
+    next: [f64; 3],
+    /// Parameter between consecutive crossings per axis.
+    delta: [f64; 3],
+    /// Crossings left per axis strictly before the exit (one exactly at the exit
+    /// closes nothing), capped by the planes left inside the grid.
+    left: [usize; 3],
+    a_min: f64,
+    a_max: f64,
+    /// Flat-index offset of the voxel [`PREFETCH_AHEAD`] dominant-axis steps ahead.
+    ahead: isize,
+}
+
+impl Walk {
+    pub(super) fn new(vol: &VolumeView, ray: &Ray) -> Walk {
+        let n = vol.shape;
+        let strides = [(n[1] * n[2]) as isize, n[2] as isize, 1isize];
+        let mut w = Walk {
+            off: 0,
+            stride: [0; 3],
+            next: [f64::INFINITY; 3],
+            delta: [f64::INFINITY; 3],
+            left: [0; 3],
+            a_min: ray.a_min,
+            a_max: ray.a_max,
+            ahead: 0,
+        };
+        // Locate the entry voxel a tiny step inside the box, robust to the entry point
+        // sitting exactly on a boundary plane.
+        let a_probe = ray.a_min + 1e-9 * (ray.a_max - ray.a_min);
+        for a in 0..3 {
+            let x = ray.p0[a] + a_probe * ray.dir[a];
+            // `as` truncates: floor for x >= 0, and the clamp covers x < 0 (libm's
+            // floor/ceil/round are calls without SSE4.1, a tenth of a bone DRR).
+            let i = (x as i64).clamp(0, n[a] as i64 - 1);
+            w.off += i as isize * strides[a];
+            let inv = ray.inv[a];
+            let planes = if ray.dir[a] > 0.0 && inv.is_finite() {
+                w.stride[a] = strides[a];
+                w.delta[a] = inv;
+                w.next[a] = (i as f64 + 1.0 - ray.p0[a]) * inv;
+                n[a] - 1 - i as usize
+            } else if ray.dir[a] < 0.0 && inv.is_finite() {
+                w.stride[a] = -strides[a];
+                w.delta[a] = -inv;
+                w.next[a] = (i as f64 - ray.p0[a]) * inv;
+                i as usize
+            } else {
+                0
+            };
+            if w.next[a] < ray.a_max {
+                let y = (ray.a_max - w.next[a]) * ray.dir[a].abs(); // > 0
+                let before_exit = (y as usize + ((y as usize as f64) < y) as usize).max(1);
+                w.left[a] = planes.min(before_exit);
+            }
+            if w.left[a] == 0 {
+                w.next[a] = f64::INFINITY;
+            }
+        }
+        let scale = PREFETCH_AHEAD / ray.dir.abs().max();
+        w.ahead = (0..3)
+            .map(|a| (scale * ray.dir[a]) as isize * strides[a])
+            .sum();
+        w
+    }
+
+    /// Voxels the ray visits.
+    pub(super) fn steps(&self) -> usize {
+        1 + self.left.iter().sum::<usize>()
+    }
+
+    /// Visit every voxel the ray crosses with its *parametric* length (multiply by
+    /// `ray.length` for mm; callers do it once per ray).
+    ///
+    /// Branchy on purpose: the choice of the next plane is well predicted along a
+    /// ray, and a predicted branch keeps the loop-carried chain to one add, where a
+    /// select-based body chains compare, select and add (measured 2x slower for one
+    /// ray; the packet loop pays that chain once for eight rays).
+    #[inline]
+    pub(super) fn visit(&self, data: &[f32], mut visit: impl FnMut(usize, f64)) {
+        let [mut n0, mut n1, mut n2] = self.next;
+        let [mut l0, mut l1, mut l2] = self.left;
+        let (a_max, stride, delta) = (self.a_max, self.stride, self.delta);
+        let mut off = self.off;
+        let mut a_cur = self.a_min;
+        // One arm per axis: close the segment at that axis' crossing, then step across
+        // (the last segment ends at the exit, once no crossing is left).
+        macro_rules! cross {
+            ($na:ident, $la:ident, $a:expr) => {{
+                if $la == 0 {
+                    visit(off as usize, a_max - a_cur);
+                    break;
+                }
+                let e = $na.min(a_max);
+                visit(off as usize, e - a_cur);
+                prefetch(data, off + self.ahead);
+                a_cur = e;
+                $la -= 1;
+                off += stride[$a];
+                $na = if $la == 0 {
+                    f64::INFINITY
+                } else {
+                    $na + delta[$a]
+                };
+            }};
+        }
+        loop {
+            if n0 <= n1 && n0 <= n2 {
+                cross!(n0, l0, 0)
+            } else if n1 <= n2 {
+                cross!(n1, l1, 1)
+            } else {
+                cross!(n2, l2, 2)
+            }
+        }
+    }
+}
+
+#[inline(always)]
+fn prefetch(data: &[f32], at: isize) {
+    #[cfg(target_arch = "x86_64")]
+    // SAFETY: a prefetch is only a hint: it never faults, whatever the address
+    // (wrapping_offset keeps the pointer arithmetic itself defined).
+    unsafe {
+        use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
+        _mm_prefetch::<_MM_HINT_T0>(data.as_ptr().wrapping_offset(at) as *const i8)
+    };
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = (data, at);
+}
+
+/// Rays per call of [`integrate`]: two packets of eight.
+pub(super) const LANES: usize = 16;
+
+/// Parametric line integrals (sum of voxel value x parametric length) of up to
+/// [`LANES`] walks, into `out[..walks.len()]`: the AVX2 packet loop where the CPU has
+/// it (and flat indices fit in i32), else the scalar loop per walk.
+pub(super) fn integrate(data: &[f32], walks: &[Walk], out: &mut [f64]) {
+    debug_assert!(walks.len() <= LANES && out.len() >= walks.len());
+    #[cfg(target_arch = "x86_64")]
+    if walks.len() > 1 && data.len() <= i32::MAX as usize && avx2_fma() {
+        // SAFETY: the CPU supports AVX2 and FMA (checked above).
+        unsafe { avx2::integrate(data, walks, out) };
+        return;
+    }
+    for (w, o) in walks.iter().zip(out.iter_mut()) {
+        let mut acc = 0.0;
+        w.visit(data, |i, len| acc += data[i] as f64 * len);
+        *o = acc;
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+fn avx2_fma() -> bool {
+    use std::sync::OnceLock;
+    static HAS: OnceLock<bool> = OnceLock::new();
+    *HAS.get_or_init(|| {
+        std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+    })
+}
+
+#[cfg(target_arch = "x86_64")]
+mod avx2 {
+    //! Rays as packets of eight f32 lanes, two packets interleaved. Each iteration
+    //! every lane takes one Siddon step: the nearest crossing is chosen with compare
+    //! masks, the voxel is gathered, and the chosen axis advances. No branch depends
+    //! on the data, and the second packet gives the core independent work while the
+    //! first waits on its compare-select chain or a gather.
+    //!
+    //! Precision: parameters are f32 measured from the ray's entry, and each axis'
+    //! next crossing is recomputed as `first + count x delta` (one rounding, no drift
+    //! over hundreds of steps); products are summed in f64. Against the f64 scalar
+    //! loop the line integrals agree to ~1e-6 relative (tested).
+
+    use super::{prefetch, Walk};
+    use std::arch::x86_64::*;
+
+    /// One packet's state, lane `j` = walk `j`.
+    struct Packet {
+        /// Next crossing per axis (+inf when none is left).
+        n: [__m256; 3],
+        first: [__m256; 3],
+        delta: [__m256; 3],
+        /// Crossings taken / available per axis.
+        done: [__m256i; 3],
+        left: [__m256i; 3],
+        stride: [__m256i; 3],
+        off: __m256i,
+        /// Steps still to take (the voxel at `off` included); 0 = lane done.
+        steps: __m256i,
+        a_cur: __m256,
+        a_end: __m256,
+        acc: [__m256d; 2],
+        ahead: i32,
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    fn pack(walks: &[Walk]) -> Packet {
+        // Idle lanes (fewer than eight walks) take no step; their results are dropped.
+        let mut fl = [[f32::INFINITY; 8]; 7]; // first[3], delta[3], a_end
+        let mut il = [[0i32; 8]; 8]; // left[3], stride[3], off, steps
+        for (j, w) in walks.iter().enumerate() {
+            for a in 0..3 {
+                fl[a][j] = (w.next[a] - w.a_min) as f32;
+                fl[3 + a][j] = if w.left[a] > 0 {
+                    w.delta[a] as f32
+                } else {
+                    f32::INFINITY
+                };
+                il[a][j] = w.left[a] as i32;
+                il[3 + a][j] = w.stride[a] as i32;
+            }
+            fl[6][j] = (w.a_max - w.a_min) as f32;
+            il[6][j] = w.off as i32;
+            il[7][j] = w.steps() as i32;
+        }
+        // SAFETY: each row holds eight values.
+        let f = |r: &[f32; 8]| unsafe { _mm256_loadu_ps(r.as_ptr()) };
+        let i = |r: &[i32; 8]| unsafe { _mm256_loadu_si256(r.as_ptr() as *const __m256i) };
+        let first = [f(&fl[0]), f(&fl[1]), f(&fl[2])];
+        Packet {
+            n: first,
+            first,
+            delta: [f(&fl[3]), f(&fl[4]), f(&fl[5])],
+            done: [_mm256_setzero_si256(); 3],
+            left: [i(&il[0]), i(&il[1]), i(&il[2])],
+            stride: [i(&il[3]), i(&il[4]), i(&il[5])],
+            off: i(&il[6]),
+            steps: i(&il[7]),
+            a_cur: _mm256_setzero_ps(),
+            a_end: f(&fl[6]),
+            acc: [_mm256_setzero_pd(); 2],
+            ahead: walks[0].ahead as i32,
+        }
+    }
+
+    /// One Siddon step for every lane with steps left.
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    fn step(p: &mut Packet, data: &[f32]) {
+        let zero = _mm256_setzero_si256();
+        let active = _mm256_cmpgt_epi32(p.steps, zero);
+        let [n0, n1, n2] = p.n;
+        let e = _mm256_min_ps(_mm256_min_ps(n0, n1), _mm256_min_ps(n2, p.a_end));
+        let len = _mm256_and_ps(_mm256_sub_ps(e, p.a_cur), _mm256_castsi256_ps(active));
+        // SAFETY: every lane's `off` is a voxel it visits (in bounds, < i32::MAX): the
+        // state only advances while steps remain after the current one. Idle lanes
+        // read voxel 0 and add it times zero to a result that is dropped.
+        let v = unsafe { _mm256_i32gather_ps::<4>(data.as_ptr(), p.off) };
+        let prod = _mm256_mul_ps(v, len);
+        p.acc[0] = _mm256_add_pd(p.acc[0], _mm256_cvtps_pd(_mm256_castps256_ps128(prod)));
+        p.acc[1] = _mm256_add_pd(p.acc[1], _mm256_cvtps_pd(_mm256_extractf128_ps::<1>(prod)));
+        p.a_cur = e;
+        // The first and last lanes' lines ahead: eight neighbouring rays span one or
+        // two cache lines (measured 1.2x over the first lane alone on the chest CT).
+        prefetch(data, (_mm256_extract_epi32::<0>(p.off) + p.ahead) as isize);
+        prefetch(data, (_mm256_extract_epi32::<7>(p.off) + p.ahead) as isize);
+        // Nearest crossing: axis 0 wins ties, then axis 1 (as in the scalar loop).
+        let m0 = _mm256_and_ps(
+            _mm256_cmp_ps::<_CMP_LE_OQ>(n0, n1),
+            _mm256_cmp_ps::<_CMP_LE_OQ>(n0, n2),
+        );
+        let m1 = _mm256_andnot_ps(m0, _mm256_cmp_ps::<_CMP_LE_OQ>(n1, n2));
+        let m2 = _mm256_andnot_ps(
+            _mm256_or_ps(m0, m1),
+            _mm256_castsi256_ps(_mm256_cmpeq_epi32(zero, zero)),
+        );
+        p.steps = _mm256_add_epi32(p.steps, active); // active = -1 per taken step
+        let more = _mm256_cmpgt_epi32(p.steps, zero);
+        let inf = _mm256_set1_ps(f32::INFINITY);
+        for (a, m) in [m0, m1, m2].into_iter().enumerate() {
+            let mi = _mm256_and_si256(_mm256_castps_si256(m), more);
+            p.off = _mm256_add_epi32(p.off, _mm256_and_si256(mi, p.stride[a]));
+            p.done[a] = _mm256_sub_epi32(p.done[a], mi);
+            let n = _mm256_fmadd_ps(_mm256_cvtepi32_ps(p.done[a]), p.delta[a], p.first[a]);
+            let gone = _mm256_castsi256_ps(_mm256_cmpeq_epi32(p.done[a], p.left[a]));
+            p.n[a] = _mm256_blendv_ps(n, inf, gone);
+        }
+    }
+
+    /// See [`super::integrate`]; the caller checked AVX2, FMA and i32 indices.
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) fn integrate(data: &[f32], walks: &[Walk], out: &mut [f64]) {
+        let half = walks.len().min(8);
+        let (wa, wb) = walks.split_at(half);
+        let max_steps = |ws: &[Walk]| ws.iter().map(Walk::steps).max().unwrap_or(0);
+        let (sa, sb) = (max_steps(wa), max_steps(wb));
+        let mut pa = pack(wa);
+        let mut lanes = [0f64; 16];
+        let store = |p: &Packet, dst: &mut [f64]| {
+            // SAFETY: `dst` holds eight f64, two unaligned 4-lane stores.
+            unsafe {
+                _mm256_storeu_pd(dst.as_mut_ptr(), p.acc[0]);
+                _mm256_storeu_pd(dst.as_mut_ptr().add(4), p.acc[1]);
+            }
+        };
+        if wb.is_empty() {
+            (0..sa).for_each(|_| step(&mut pa, data));
+        } else {
+            let mut pb = pack(wb);
+            for _ in 0..sa.min(sb) {
+                step(&mut pa, data);
+                step(&mut pb, data);
+            }
+            (sb..sa).for_each(|_| step(&mut pa, data));
+            (sa..sb).for_each(|_| step(&mut pb, data));
+            store(&pb, &mut lanes[8..]);
+        }
+        store(&pa, &mut lanes[..8]);
+        out[..half].copy_from_slice(&lanes[..half]);
+        out[half..walks.len()].copy_from_slice(&lanes[8..8 + wb.len()]);
+    }
+}
