@@ -129,18 +129,29 @@ def count_steps(volume, pose, projector, method: str, step: float | None, stride
 
 
 # --------------------------------------------------------------------------- worker
-def _times(fn, repeat: int, warmup: int = 1, budget_s: float = 20.0, at_least: int = 5) -> tuple[float, float]:
-    """(median, min) seconds of ``repeat`` calls after ``warmup``; stops early (after
-    ``at_least`` calls) once ``budget_s`` is spent, so slow cases stay bounded."""
-    for _ in range(warmup):
-        fn()
-    ts: list[float] = []
-    start = time.perf_counter()
-    while len(ts) < repeat and (len(ts) < at_least or time.perf_counter() - start < budget_s):
-        t = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t)
-    return float(np.median(ts)), float(np.min(ts))
+def _interleaved(peer, ours: dict, peer_repeat: int, blocks: int = 3, warmup: int = 2) -> tuple[list[float], dict[str, list[float]]]:
+    """Times of ``peer()`` and of each of ours, taken in alternating blocks: ``blocks``
+    times, the peer ``peer_repeat / blocks`` times, then each ``ours[name] = (fn, k)``
+    ``warmup`` untimed + ``k / blocks`` timed times. On a shared machine the speed
+    drifts over tens of seconds (other tenants, memory bandwidth), so both sides of a
+    ratio are sampled across the same stretch; within a block each library reaches
+    its own steady state (right after a DiffDRR render, which allocates and frees
+    gigabytes, the next few renders of anything run slower)."""
+    t_peer: list[float] = []
+    t_ours: dict[str, list[float]] = {name: [] for name in ours}
+    peer()
+    for b in range(blocks):
+        for _ in range(peer_repeat * (b + 1) // blocks - peer_repeat * b // blocks):
+            t = time.perf_counter()
+            peer()
+            t_peer.append(time.perf_counter() - t)
+        for name, (fn, k) in ours.items():
+            for i in range(warmup + k * (b + 1) // blocks - k * b // blocks):
+                t = time.perf_counter()
+                fn()
+                if i >= warmup:
+                    t_ours[name].append(time.perf_counter() - t)
+    return t_peer, t_ours
 
 
 def worker(threads: int, repeat_diffdrr: int, repeat_kneereg: int, sizes: list[int]) -> list[dict]:
@@ -169,12 +180,16 @@ def worker(threads: int, repeat_diffdrr: int, repeat_kneereg: int, sizes: list[i
             proj = base.scaled(size / base.shape[0])
             drr, pose_rt = to_diffdrr(vol, pose, proj, renderer="siddon")
             ref = render(drr, pose_rt)[0]
-            t_diff, t_diff_min = _times(lambda: render(drr, pose_rt), repeat_diffdrr, budget_s=1e9, at_least=repeat_diffdrr)
+            # Siddon is the compared method; trilinear (no DiffDRR counterpart) is timed less
+            counts = {"siddon": repeat_kneereg, "trilinear": 3}
+            ours = {m: (lambda m=m: kneereg.render_drr(vol, pose, proj, method=m), k) for m, k in counts.items()}
+            t_peer, t_ours = _interleaved(lambda: render(drr, pose_rt), ours, repeat_diffdrr)
             del drr
+            t_diff, t_diff_min = float(np.median(t_peer)), float(np.min(t_peer))
             for method in ("siddon", "trilinear"):
                 img = kneereg.render_drr(vol, pose, proj, method=method)
                 rel = float(np.linalg.norm(img - ref) / np.linalg.norm(ref))
-                t_k, t_k_min = _times(lambda: kneereg.render_drr(vol, pose, proj, method=method), repeat_kneereg, warmup=2, budget_s=5.0)
+                t_k, t_k_min = float(np.median(t_ours[method])), float(np.min(t_ours[method]))
                 steps = count_steps(vol, pose, proj, method, None)
                 rows.append(
                     dict(
@@ -223,7 +238,8 @@ def main() -> None:
     rows = []
     for n in args.threads:
         # thread pools read these once, at first use: set them before the worker imports anything
-        env = dict(os.environ, RAYON_NUM_THREADS=str(n), OMP_NUM_THREADS=str(n), MKL_NUM_THREADS=str(n))
+        env = dict(os.environ, RAYON_NUM_THREADS=str(n), OMP_NUM_THREADS=str(n), MKL_NUM_THREADS=str(n),
+                   OPENBLAS_NUM_THREADS=str(n))
         cmd = [sys.executable, __file__, "--worker", str(n), "--repeat-diffdrr", str(args.repeat_diffdrr),
                "--repeat-kneereg", str(args.repeat_kneereg), "--sizes", *map(str, args.sizes)]
         out = subprocess.run(cmd, env=env, check=True, stdout=subprocess.PIPE, text=True).stdout
@@ -240,7 +256,9 @@ def main() -> None:
             "",
             f"`python benchmarks/drr.py` on {platform.processor() or platform.machine()}, {os.cpu_count()} logical CPUs, "
             f"kneereg {kneereg.__version__}, DiffDRR {diffdrr.__version__}, torch {torch.__version__} (CPU); "
-            f"medians of {args.repeat_kneereg} kneereg / {args.repeat_diffdrr} DiffDRR renders after warm-up; "
+            f"medians of {args.repeat_kneereg} kneereg Siddon (3 trilinear) / {args.repeat_diffdrr} DiffDRR renders, "
+            "taken in three alternating blocks (DiffDRR renders, then a warm-up and kneereg renders) so both sides of a "
+            "ratio sample the same stretch of a shared machine's drifting speed; "
             "both libraries render the same array, affine and pose in one process at the same thread count. "
             "The DiffDRR column is its Siddon renderer (the same time is repeated on the kneereg siddon and trilinear rows). "
             "Voxel steps: voxels crossed per ray (Siddon) or samples per ray (trilinear, step = half the finest spacing), "

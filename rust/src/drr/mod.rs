@@ -292,10 +292,11 @@ pub fn render(
 /// along volume axis 2, the contiguous one, so a tall tile's rays share most lines
 /// (and a packet of consecutive v rays gathers from few lines); tiles are ordered
 /// down the image first, so the next tile a thread takes continues the same voxel
-/// columns while they are still in its cache. Measured on the chest CT at 128^2:
-/// 8x8 row-major tiles 57 ms, 4x32 column-major 47 ms (1 thread, no prefetch).
+/// columns while they are still in its cache. Measured on the chest CT at 128^2
+/// (1 thread, scalar loop, no prefetch): 8x8 row-major tiles 57 ms, 4x32 column-major
+/// 47 ms. A column segment of TILE_V = LANES rays is one packet call.
 const TILE_U: usize = 4;
-const TILE_V: usize = 32;
+const TILE_V: usize = LANES;
 
 /// Fill `out` (`(B, H, W)` row-major) by calling `column(b, u, v0, seg)` for the
 /// column segments `seg` = pixels `(v0.., u)` of each tile, in parallel over tiles.

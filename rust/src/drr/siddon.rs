@@ -160,8 +160,10 @@ fn prefetch(data: &[f32], at: isize) {
     let _ = (data, at);
 }
 
-/// Rays per call of [`integrate`]: two packets of eight.
-pub(super) const LANES: usize = 16;
+/// Rays per call of [`integrate`]: eight packets of eight. More packets in flight
+/// hide more memory latency (chest CT at 128^2, 1 thread, 10th percentile of 60
+/// renders: 2 packets 15-18 ms, 4 packets 14-15 ms, 8 packets 13-14 ms).
+pub(super) const LANES: usize = 64;
 
 /// Parametric line integrals (sum of voxel value x parametric length) of up to
 /// [`LANES`] walks, into `out[..walks.len()]`: the AVX2 packet loop where the CPU has
@@ -192,58 +194,65 @@ fn avx2_fma() -> bool {
 
 #[cfg(target_arch = "x86_64")]
 mod avx2 {
-    //! Rays as packets of eight f32 lanes, two packets interleaved. Each iteration
-    //! every lane takes one Siddon step: the nearest crossing is chosen with compare
-    //! masks, the voxel is gathered, and the chosen axis advances. No branch depends
-    //! on the data, and the second packet gives the core independent work while the
-    //! first waits on its compare-select chain or a gather.
+    //! Rays as packets of eight f32 lanes, several packets stepped in turn. Each
+    //! iteration every lane takes one Siddon step: the nearest crossing is chosen with
+    //! compare masks, the voxel is gathered, and the chosen axis advances. No branch
+    //! depends on the data, and the other packets give the core independent work
+    //! while one waits on its compare-select chain or a gather.
     //!
     //! Precision: parameters are f32 measured from the ray's entry, and each axis'
     //! next crossing is recomputed as `first + count x delta` (one rounding, no drift
-    //! over hundreds of steps); products are summed in f64. Against the f64 scalar
+    //! over hundreds of steps); products are summed in f32 over FLUSH steps, then in
+    //! f64. Against the f64 scalar
     //! loop the line integrals agree to ~1e-6 relative (tested).
 
-    use super::{prefetch, Walk};
+    use super::{prefetch, Walk, LANES};
     use std::arch::x86_64::*;
 
     /// One packet's state, lane `j` = walk `j`.
     struct Packet {
-        /// Next crossing per axis (+inf when none is left).
+        /// Next crossing per axis (+inf on an axis with none).
         n: [__m256; 3],
         first: [__m256; 3],
         delta: [__m256; 3],
-        /// Crossings taken / available per axis.
+        /// Crossings taken per axis.
         done: [__m256i; 3],
-        left: [__m256i; 3],
         stride: [__m256i; 3],
         off: __m256i,
-        /// Steps still to take (the voxel at `off` included); 0 = lane done.
+        /// Steps still to take (the voxel at `off` included); <= 0: lane done.
         steps: __m256i,
         a_cur: __m256,
         a_end: __m256,
+        /// Sums of the last few steps (f32), flushed into `acc` (f64) every
+        /// [`FLUSH`] steps: f64 precision for the cost of an f32 add per step.
+        part: __m256,
         acc: [__m256d; 2],
         ahead: i32,
     }
 
+    /// Steps between flushes of the f32 partial sums.
+    const FLUSH: usize = 32;
+
     #[target_feature(enable = "avx2,fma")]
     fn pack(walks: &[Walk]) -> Packet {
         // Idle lanes (fewer than eight walks) take no step; their results are dropped.
+        // An axis without crossings keeps next = +inf through `inf + count x 0`.
         let mut fl = [[f32::INFINITY; 8]; 7]; // first[3], delta[3], a_end
-        let mut il = [[0i32; 8]; 8]; // left[3], stride[3], off, steps
+        fl[3..6].iter_mut().for_each(|r| *r = [0.0; 8]);
+        let mut il = [[0i32; 8]; 5]; // stride[3], off, steps
         for (j, w) in walks.iter().enumerate() {
             for a in 0..3 {
                 fl[a][j] = (w.next[a] - w.a_min) as f32;
                 fl[3 + a][j] = if w.left[a] > 0 {
                     w.delta[a] as f32
                 } else {
-                    f32::INFINITY
+                    0.0
                 };
-                il[a][j] = w.left[a] as i32;
-                il[3 + a][j] = w.stride[a] as i32;
+                il[a][j] = w.stride[a] as i32;
             }
             fl[6][j] = (w.a_max - w.a_min) as f32;
-            il[6][j] = w.off as i32;
-            il[7][j] = w.steps() as i32;
+            il[3][j] = w.off as i32;
+            il[4][j] = w.steps() as i32;
         }
         // SAFETY: each row holds eight values.
         let f = |r: &[f32; 8]| unsafe { _mm256_loadu_ps(r.as_ptr()) };
@@ -254,38 +263,44 @@ mod avx2 {
             first,
             delta: [f(&fl[3]), f(&fl[4]), f(&fl[5])],
             done: [_mm256_setzero_si256(); 3],
-            left: [i(&il[0]), i(&il[1]), i(&il[2])],
-            stride: [i(&il[3]), i(&il[4]), i(&il[5])],
-            off: i(&il[6]),
-            steps: i(&il[7]),
+            stride: [i(&il[0]), i(&il[1]), i(&il[2])],
+            off: i(&il[3]),
+            steps: i(&il[4]),
             a_cur: _mm256_setzero_ps(),
             a_end: f(&fl[6]),
+            part: _mm256_setzero_ps(),
             acc: [_mm256_setzero_pd(); 2],
-            ahead: walks[0].ahead as i32,
+            ahead: walks.first().map_or(0, |w| w.ahead as i32),
         }
     }
 
-    /// One Siddon step for every lane with steps left.
+    /// One Siddon step for every lane; lanes without steps left add nothing.
+    ///
+    /// A lane's state advances after its last step too (to no effect): the offsets
+    /// are clamped into the volume before the gather, which is what keeps every read
+    /// in bounds. A lane has exactly `steps` crossings before its exit, so while it
+    /// has steps left the nearest crossing is a real one (an axis past its last
+    /// crossing has moved beyond the exit); only f32 rounding within ~1e-7 of the
+    /// exit can reorder the final, zero-length step.
     #[inline]
     #[target_feature(enable = "avx2,fma")]
-    fn step(p: &mut Packet, data: &[f32]) {
+    fn step(p: &mut Packet, data: &[f32], last: __m256i) {
         let zero = _mm256_setzero_si256();
-        let active = _mm256_cmpgt_epi32(p.steps, zero);
+        let active = _mm256_castsi256_ps(_mm256_cmpgt_epi32(p.steps, zero));
         let [n0, n1, n2] = p.n;
         let e = _mm256_min_ps(_mm256_min_ps(n0, n1), _mm256_min_ps(n2, p.a_end));
-        let len = _mm256_and_ps(_mm256_sub_ps(e, p.a_cur), _mm256_castsi256_ps(active));
-        // SAFETY: every lane's `off` is a voxel it visits (in bounds, < i32::MAX): the
-        // state only advances while steps remain after the current one. Idle lanes
-        // read voxel 0 and add it times zero to a result that is dropped.
-        let v = unsafe { _mm256_i32gather_ps::<4>(data.as_ptr(), p.off) };
-        let prod = _mm256_mul_ps(v, len);
-        p.acc[0] = _mm256_add_pd(p.acc[0], _mm256_cvtps_pd(_mm256_castps256_ps128(prod)));
-        p.acc[1] = _mm256_add_pd(p.acc[1], _mm256_cvtps_pd(_mm256_extractf128_ps::<1>(prod)));
+        let at = _mm256_min_epi32(_mm256_max_epi32(p.off, zero), last);
+        // SAFETY: `at` is clamped to 0..=last, last = data.len() - 1 < i32::MAX.
+        let v = unsafe { _mm256_i32gather_ps::<4>(data.as_ptr(), at) };
+        // masking the product (not the length) keeps a NaN no lane visits out
+        let prod = _mm256_and_ps(_mm256_mul_ps(v, _mm256_sub_ps(e, p.a_cur)), active);
+        p.part = _mm256_add_ps(p.part, prod);
         p.a_cur = e;
         // The first and last lanes' lines ahead: eight neighbouring rays span one or
         // two cache lines (measured 1.2x over the first lane alone on the chest CT).
         prefetch(data, (_mm256_extract_epi32::<0>(p.off) + p.ahead) as isize);
         prefetch(data, (_mm256_extract_epi32::<7>(p.off) + p.ahead) as isize);
+        p.steps = _mm256_sub_epi32(p.steps, _mm256_set1_epi32(1));
         // Nearest crossing: axis 0 wins ties, then axis 1 (as in the scalar loop).
         let m0 = _mm256_and_ps(
             _mm256_cmp_ps::<_CMP_LE_OQ>(n0, n1),
@@ -296,49 +311,54 @@ mod avx2 {
             _mm256_or_ps(m0, m1),
             _mm256_castsi256_ps(_mm256_cmpeq_epi32(zero, zero)),
         );
-        p.steps = _mm256_add_epi32(p.steps, active); // active = -1 per taken step
-        let more = _mm256_cmpgt_epi32(p.steps, zero);
-        let inf = _mm256_set1_ps(f32::INFINITY);
         for (a, m) in [m0, m1, m2].into_iter().enumerate() {
-            let mi = _mm256_and_si256(_mm256_castps_si256(m), more);
+            let mi = _mm256_castps_si256(m);
             p.off = _mm256_add_epi32(p.off, _mm256_and_si256(mi, p.stride[a]));
-            p.done[a] = _mm256_sub_epi32(p.done[a], mi);
-            let n = _mm256_fmadd_ps(_mm256_cvtepi32_ps(p.done[a]), p.delta[a], p.first[a]);
-            let gone = _mm256_castsi256_ps(_mm256_cmpeq_epi32(p.done[a], p.left[a]));
-            p.n[a] = _mm256_blendv_ps(n, inf, gone);
+            p.done[a] = _mm256_sub_epi32(p.done[a], mi); // mi = -1 where taken
+            p.n[a] = _mm256_fmadd_ps(_mm256_cvtepi32_ps(p.done[a]), p.delta[a], p.first[a]);
         }
+    }
+
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    fn flush(p: &mut Packet) {
+        p.acc[0] = _mm256_add_pd(p.acc[0], _mm256_cvtps_pd(_mm256_castps256_ps128(p.part)));
+        p.acc[1] = _mm256_add_pd(
+            p.acc[1],
+            _mm256_cvtps_pd(_mm256_extractf128_ps::<1>(p.part)),
+        );
+        p.part = _mm256_setzero_ps();
     }
 
     /// See [`super::integrate`]; the caller checked AVX2, FMA and i32 indices.
     #[target_feature(enable = "avx2,fma")]
     pub(super) fn integrate(data: &[f32], walks: &[Walk], out: &mut [f64]) {
-        let half = walks.len().min(8);
-        let (wa, wb) = walks.split_at(half);
-        let max_steps = |ws: &[Walk]| ws.iter().map(Walk::steps).max().unwrap_or(0);
-        let (sa, sb) = (max_steps(wa), max_steps(wb));
-        let mut pa = pack(wa);
-        let mut lanes = [0f64; 16];
-        let store = |p: &Packet, dst: &mut [f64]| {
+        const P: usize = LANES / 8;
+        let steps = walks.iter().map(Walk::steps).max().unwrap_or(0);
+        let last = _mm256_set1_epi32(data.len() as i32 - 1);
+        let used = walks.len().div_ceil(8);
+        let mut packets: [Packet; P] = std::array::from_fn(|q| {
+            pack(&walks[(q * 8).min(walks.len())..((q + 1) * 8).min(walks.len())])
+        });
+        let packets = &mut packets[..used];
+        // All packets step together up to the longest ray (neighbours: nearly equal).
+        for s in 0..steps {
+            for p in packets.iter_mut() {
+                step(p, data, last);
+            }
+            if s % FLUSH == FLUSH - 1 {
+                packets.iter_mut().for_each(|p| flush(p));
+            }
+        }
+        let mut lanes = [0f64; LANES];
+        for (p, dst) in packets.iter_mut().zip(lanes.chunks_mut(8)) {
+            flush(p);
             // SAFETY: `dst` holds eight f64, two unaligned 4-lane stores.
             unsafe {
                 _mm256_storeu_pd(dst.as_mut_ptr(), p.acc[0]);
                 _mm256_storeu_pd(dst.as_mut_ptr().add(4), p.acc[1]);
             }
-        };
-        if wb.is_empty() {
-            (0..sa).for_each(|_| step(&mut pa, data));
-        } else {
-            let mut pb = pack(wb);
-            for _ in 0..sa.min(sb) {
-                step(&mut pa, data);
-                step(&mut pb, data);
-            }
-            (sb..sa).for_each(|_| step(&mut pa, data));
-            (sa..sb).for_each(|_| step(&mut pb, data));
-            store(&pb, &mut lanes[8..]);
         }
-        store(&pa, &mut lanes[..8]);
-        out[..half].copy_from_slice(&lanes[..half]);
-        out[half..walks.len()].copy_from_slice(&lanes[8..8 + wb.len()]);
+        out[..walks.len()].copy_from_slice(&lanes[..walks.len()]);
     }
 }
