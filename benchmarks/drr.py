@@ -17,8 +17,10 @@ one process, the same volumes and poses with both libraries:
 
 DiffDRR gets the identical array, affine and geometry through
 ``kneereg.baselines.diffdrr.to_diffdrr``; the worker checks the two Siddon images agree
-(relative L2) so the timed work is the same work. Medians are printed, with the ratio
-DiffDRR / kneereg, and written to ``benchmarks/results/drr.md``.
+(relative L2) so the timed work is the same work. The two are timed in alternating
+blocks (:func:`_interleaved`), since a shared machine's speed drifts over tens of
+seconds. Medians are printed, with the ratio DiffDRR / kneereg, and written to
+``benchmarks/results/drr.md``.
 
 Voxel steps: for Siddon, the number of voxels each ray crosses inside the box (1 + the
 voxel-plane crossings strictly inside the box), counted exactly in numpy on every 4th

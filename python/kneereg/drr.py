@@ -2,7 +2,9 @@
 
 A pixel ``img[v, u]`` is the line integral of attenuation along the ray from the source
 to pixel centre ``(u, v)`` inside the volume box. Rendering releases the GIL and runs
-in parallel over 8x8 pixel tiles (``RAYON_NUM_THREADS`` sets the thread count). A NaN
+in parallel over 4x64 pixel tiles (``RAYON_NUM_THREADS`` sets the thread count); on
+x86-64 CPUs with AVX2 Siddon traces 64 rays at a time in SIMD packets (the scalar loop
+elsewhere; both exact, agreeing to ~1e-7). A NaN
 or inf voxel that a ray reaches raises ``ValueError`` (``Volume`` rejects them up
 front; the core does not rescan the whole grid per render).
 """
