@@ -112,11 +112,11 @@ impl<'a> VolumeView<'a> {
                 return 0.0;
             }
             let c = x.clamp(0.0, (n[a] - 1) as f64);
-            let f = c.floor();
-            let i0 = (f as usize).min(n[a] - 1);
+            // c >= 0, so truncation is floor (f64::floor is a libm call without SSE4.1)
+            let i0 = (c as usize).min(n[a] - 1);
             base[a] = i0;
             next[a] = (i0 + 1).min(n[a] - 1);
-            frac[a] = (c - f) as f32;
+            frac[a] = (c - i0 as f64) as f32;
         }
         let d = self.data;
         let (s1, s2) = (n[1] * n[2], n[2]);

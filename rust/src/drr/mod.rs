@@ -13,8 +13,10 @@ use crate::volume::VolumeView;
 use nalgebra::Vector3;
 use rayon::prelude::*;
 use siddon::{Walk, LANES};
+use trilinear::March;
 
 mod siddon;
+mod trilinear;
 
 /// Which line-integral estimator to use.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -180,22 +182,6 @@ impl Clip {
     }
 }
 
-/// Line integral of the trilinear interpolant by the midpoint rule with
-/// `ceil(L / step)` equal sub-segments (exact for piecewise-constant-along-ray values).
-#[inline]
-fn trilinear_march(vol: &VolumeView, ray: &Ray, step: f64) -> f64 {
-    let seg = (ray.a_max - ray.a_min) * ray.length;
-    let count = (seg / step).ceil().max(1.0);
-    let da = (ray.a_max - ray.a_min) / count;
-    let offset = Vector3::new(0.5, 0.5, 0.5);
-    let mut acc = 0.0f64;
-    for s in 0..count as usize {
-        let a = ray.a_min + (s as f64 + 0.5) * da;
-        acc += vol.trilinear(&(ray.p0 + ray.dir * a - offset)) as f64;
-    }
-    acc * da * ray.length
-}
-
 fn check_method(method: Method, vol: &VolumeView) -> Result<()> {
     if let Method::Trilinear { step } = method {
         if !(step.is_finite() && step > 0.0) {
@@ -252,38 +238,54 @@ pub fn render(
     let frames: Vec<RayFrame> = poses.iter().map(|p| RayFrame::new(p, vol, proj)).collect();
     let column = |b: usize, u: usize, v0: usize, out: &mut [f32]| {
         let ray = |v: usize| frames[b].ray(&clip, u as f64, (v0 + v) as f64);
+        // Rays in packets of consecutive pixels: neighbours, so their gathers share
+        // cache lines and their step counts nearly agree.
         match method {
-            // Rays in packets of LANES consecutive pixels: neighbours, so their
-            // gathers share cache lines and their step counts nearly agree.
-            Method::Siddon => {
-                for (c, chunk) in out.chunks_mut(LANES).enumerate() {
-                    let mut walks = [Walk::default(); LANES];
-                    let mut at = [(0usize, 0f64); LANES];
-                    let mut k = 0;
-                    for (j, px) in chunk.iter_mut().enumerate() {
-                        *px = 0.0;
-                        if let Some(r) = ray(c * LANES + j) {
-                            walks[k] = Walk::new(vol, &r);
-                            at[k] = (j, r.length);
-                            k += 1;
-                        }
-                    }
-                    let mut sums = [0f64; LANES];
-                    siddon::integrate(vol.data, &walks[..k], &mut sums);
-                    for (&(j, length), s) in at[..k].iter().zip(sums) {
-                        chunk[j] = (s * length) as f32;
-                    }
-                }
-            }
-            Method::Trilinear { step } => {
-                for (v, px) in out.iter_mut().enumerate() {
-                    *px = ray(v).map_or(0.0, |r| trilinear_march(vol, &r, step) as f32);
-                }
-            }
+            Method::Siddon => packet_column::<Walk, LANES>(
+                out,
+                ray,
+                |r| Walk::new(vol, r),
+                |ws, sums| siddon::integrate(vol.data, ws, sums),
+            ),
+            Method::Trilinear { step } => packet_column::<March, { trilinear::LANES }>(
+                out,
+                ray,
+                |r| March::new(r, step),
+                |ms, sums| trilinear::integrate(vol, ms, sums),
+            ),
         }
     };
     for_each_column_tiled(poses.len(), h, w, out, column);
     check_output(out)
+}
+
+/// Fill a column segment `out` (pixel `v` has ray `ray(v)`, `None` = miss) in
+/// chunks of `L` rays: each hit is set up by `setup`, a chunk's parametric integrals
+/// come from `integrate`, and pixels get them times their ray's mm per unit parameter.
+fn packet_column<W: Copy + Default, const L: usize>(
+    out: &mut [f32],
+    ray: impl Fn(usize) -> Option<Ray>,
+    setup: impl Fn(&Ray) -> W,
+    integrate: impl Fn(&[W], &mut [f64]),
+) {
+    for (c, chunk) in out.chunks_mut(L).enumerate() {
+        let mut items = [W::default(); L];
+        let mut at = [(0usize, 0f64); L];
+        let mut k = 0;
+        for (j, px) in chunk.iter_mut().enumerate() {
+            *px = 0.0;
+            if let Some(r) = ray(c * L + j) {
+                items[k] = setup(&r);
+                at[k] = (j, r.length);
+                k += 1;
+            }
+        }
+        let mut sums = [0f64; L];
+        integrate(&items[..k], &mut sums);
+        for (&(j, length), s) in at[..k].iter().zip(sums) {
+            chunk[j] = (s * length) as f32;
+        }
+    }
 }
 
 /// Pixel tiles rays are scheduled in: `TILE_U` detector columns by `TILE_V` rows.
@@ -550,16 +552,13 @@ mod tests {
         assert!(render_labels(&vol, &labels, &[1, 1], &[pose], &proj, &mut per).is_err());
     }
 
-    #[test]
-    fn packet_and_scalar_siddon_agree() {
-        // random volume and poses, packets of every size 1..=LANES (idle lanes,
-        // rays of unequal length, axis-parallel rays through the canonical views)
+    /// Rays of random poses through a random volume, and the volume.
+    fn random_rays(seed: u64) -> (Vec<f32>, [usize; 3], Vec<Vec<Ray>>) {
         let shape = [21, 17, 13];
-        let mut rng = crate::rng::Rng::new(7);
+        let mut rng = crate::rng::Rng::new(seed);
         let data: Vec<f32> = (0..21 * 17 * 13).map(|_| rng.uniform() as f32).collect();
         let vol = VolumeView::new(&data, shape, [1.3, 0.9, 2.1], [-13.0, -7.5, -12.0]).unwrap();
         let proj = Projector::new(1000.0, (1.1, 0.7), (24, 40), None).unwrap();
-        let clip = Clip::occupied(&vol, 0).unwrap();
         let mut poses = vec![
             Pose::canonical_view(0.0, 700.0),
             Pose::canonical_view(90.0, 650.0),
@@ -577,16 +576,32 @@ mod tests {
             );
             poses.push(Pose::from_axis_angle(w * 2.0, t));
         }
+        let rays = poses
+            .iter()
+            .map(|pose| {
+                let frame = RayFrame::new(pose, &vol, &proj);
+                let clip = Clip::occupied(&vol, 1).unwrap();
+                (0..proj.width * proj.height)
+                    .filter_map(|p| {
+                        frame.ray(&clip, (p % proj.width) as f64, (p / proj.width) as f64)
+                    })
+                    .collect()
+            })
+            .collect();
+        (data, shape, rays)
+    }
+
+    #[test]
+    fn packet_and_scalar_loops_agree() {
+        // packets of every size (idle lanes, rays of unequal length, axis-parallel rays
+        // through the canonical views) against the scalar loops, Siddon and trilinear
+        let (data, shape, rays) = random_rays(7);
+        let vol = VolumeView::new(&data, shape, [1.3, 0.9, 2.1], [-13.0, -7.5, -12.0]).unwrap();
         let mut checked = 0;
-        for (i, pose) in poses.iter().enumerate() {
-            let frame = RayFrame::new(pose, &vol, &proj);
-            let walks: Vec<Walk> = (0..proj.width * proj.height)
-                .filter_map(|p| frame.ray(&clip, (p % proj.width) as f64, (p / proj.width) as f64))
-                .map(|r| Walk::new(&vol, &r))
-                .collect();
-            assert!(walks.len() > 100, "pose {i}: {} rays hit", walks.len());
-            let n = 1 + i % LANES;
-            for chunk in walks.chunks(n) {
+        for (i, rays) in rays.iter().enumerate() {
+            assert!(rays.len() > 100, "pose {i}: {} rays hit", rays.len());
+            let walks: Vec<Walk> = rays.iter().map(|r| Walk::new(&vol, r)).collect();
+            for chunk in walks.chunks(1 + i % LANES) {
                 let mut got = [0f64; LANES];
                 siddon::integrate(vol.data, chunk, &mut got);
                 for (w, g) in chunk.iter().zip(got) {
@@ -596,8 +611,19 @@ mod tests {
                     checked += 1;
                 }
             }
+            let marches: Vec<March> = rays.iter().map(|r| March::new(r, 0.7)).collect();
+            for chunk in marches.chunks(1 + i % trilinear::LANES) {
+                let mut got = [0f64; trilinear::LANES];
+                trilinear::integrate(&vol, chunk, &mut got);
+                let mut want = [0f64; 1];
+                for (m, g) in chunk.iter().zip(got) {
+                    trilinear::integrate(&vol, std::slice::from_ref(m), &mut want); // scalar
+                    assert_relative_eq!(g, want[0], epsilon = 1e-9, max_relative = 2e-5);
+                    checked += 1;
+                }
+            }
         }
-        assert!(checked > 2000, "{checked}");
+        assert!(checked > 4000, "{checked}");
     }
 
     #[test]

@@ -184,7 +184,7 @@ pub(super) fn integrate(data: &[f32], walks: &[Walk], out: &mut [f64]) {
 }
 
 #[cfg(target_arch = "x86_64")]
-fn avx2_fma() -> bool {
+pub(super) fn avx2_fma() -> bool {
     use std::sync::OnceLock;
     static HAS: OnceLock<bool> = OnceLock::new();
     *HAS.get_or_init(|| {
@@ -298,8 +298,14 @@ mod avx2 {
         p.a_cur = e;
         // The first and last lanes' lines ahead: eight neighbouring rays span one or
         // two cache lines (measured 1.2x over the first lane alone on the chest CT).
-        prefetch(data, _mm256_extract_epi32::<0>(p.off).wrapping_add(p.ahead) as isize);
-        prefetch(data, _mm256_extract_epi32::<7>(p.off).wrapping_add(p.ahead) as isize);
+        prefetch(
+            data,
+            _mm256_extract_epi32::<0>(p.off).wrapping_add(p.ahead) as isize,
+        );
+        prefetch(
+            data,
+            _mm256_extract_epi32::<7>(p.off).wrapping_add(p.ahead) as isize,
+        );
         p.steps = _mm256_sub_epi32(p.steps, _mm256_set1_epi32(1));
         // Nearest crossing: axis 0 wins ties, then axis 1 (as in the scalar loop).
         let m0 = _mm256_and_ps(
