@@ -3,8 +3,8 @@
 A pixel ``img[v, u]`` is the line integral of attenuation along the ray from the source
 to pixel centre ``(u, v)`` inside the volume box. Rendering releases the GIL and runs
 in parallel over 4x64 pixel tiles (``RAYON_NUM_THREADS`` sets the thread count); on
-x86-64 CPUs with AVX2 Siddon traces 64 rays at a time in SIMD packets (the scalar loop
-elsewhere; both exact, agreeing to ~1e-7). A NaN
+x86-64 CPUs with AVX2 both methods trace neighbouring rays in SIMD packets (scalar loops
+elsewhere; they agree to ~1e-7 for Siddon, ~1e-5 for trilinear). A NaN
 or inf voxel that a ray reaches raises ``ValueError`` (``Volume`` rejects them up
 front; the core does not rescan the whole grid per render).
 """
