@@ -18,6 +18,16 @@ use trilinear::March;
 mod siddon;
 mod trilinear;
 
+/// Whether the packet loops can run (checked once).
+#[cfg(target_arch = "x86_64")]
+fn has_avx2_fma() -> bool {
+    use std::sync::OnceLock;
+    static HAS: OnceLock<bool> = OnceLock::new();
+    *HAS.get_or_init(|| {
+        std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+    })
+}
+
 /// Which line-integral estimator to use.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub enum Method {

@@ -1,11 +1,12 @@
 //! Siddon's exact radiological path (Jacobs et al. 1998: parametric plane crossings
 //! advanced incrementally), as one set-up ([`Walk`]) and two loops over it: a scalar
 //! one that hands each voxel to a closure (any per-voxel accumulation, e.g. per
-//! label), and an AVX2 one that integrates eight rays at once (the plain DRR).
+//! label), and an AVX2 one that integrates packets of eight rays, up to [`LANES`] per
+//! call (the plain DRR).
 //!
-//! The loops visit the same voxels with the same parametric lengths; the packet loop
-//! only reorders the arithmetic across rays (and fuses multiply-adds), so the two
-//! agree to rounding.
+//! The loops visit the same voxels with the same parametric lengths (the packet loop
+//! in f32, so a crossing within ~1e-7 of the exit may swap with the final, zero-length
+//! step); the line integrals agree to ~1e-7 relative.
 
 use super::Ray;
 use crate::volume::VolumeView;
@@ -171,7 +172,7 @@ pub(super) const LANES: usize = 64;
 pub(super) fn integrate(data: &[f32], walks: &[Walk], out: &mut [f64]) {
     debug_assert!(walks.len() <= LANES && out.len() >= walks.len());
     #[cfg(target_arch = "x86_64")]
-    if walks.len() > 1 && data.len() <= i32::MAX as usize && avx2_fma() {
+    if walks.len() > 1 && data.len() <= i32::MAX as usize && super::has_avx2_fma() {
         // SAFETY: the CPU supports AVX2 and FMA (checked above).
         unsafe { avx2::integrate(data, walks, out) };
         return;
@@ -181,15 +182,6 @@ pub(super) fn integrate(data: &[f32], walks: &[Walk], out: &mut [f64]) {
         w.visit(data, |i, len| acc += data[i] as f64 * len);
         *o = acc;
     }
-}
-
-#[cfg(target_arch = "x86_64")]
-pub(super) fn avx2_fma() -> bool {
-    use std::sync::OnceLock;
-    static HAS: OnceLock<bool> = OnceLock::new();
-    *HAS.get_or_init(|| {
-        std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
-    })
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -203,8 +195,8 @@ mod avx2 {
     //! Precision: parameters are f32 measured from the ray's entry, and each axis'
     //! next crossing is recomputed as `first + count x delta` (one rounding, no drift
     //! over hundreds of steps); products are summed in f32 over FLUSH steps, then in
-    //! f64. Against the f64 scalar
-    //! loop the line integrals agree to ~1e-6 relative (tested).
+    //! f64. Against the f64 scalar loop the line integrals agree to ~1e-6 relative
+    //! (tested).
 
     use super::{prefetch, Walk, LANES};
     use std::arch::x86_64::*;
