@@ -16,6 +16,8 @@ use siddon::{Walk, LANES};
 use trilinear::March;
 
 mod siddon;
+#[cfg(target_arch = "x86_64")]
+mod sums;
 mod trilinear;
 
 /// Whether the packet loops can run (checked once).

@@ -198,6 +198,7 @@ mod avx2 {
     //! f64. Against the f64 scalar loop the line integrals agree to ~1e-6 relative
     //! (tested).
 
+    use super::super::sums::{Sums, FLUSH};
     use super::{prefetch, Walk, LANES};
     use std::arch::x86_64::*;
 
@@ -215,15 +216,9 @@ mod avx2 {
         steps: __m256i,
         a_cur: __m256,
         a_end: __m256,
-        /// Sums of the last few steps (f32), flushed into `acc` (f64) every
-        /// [`FLUSH`] steps: f64 precision for the cost of an f32 add per step.
-        part: __m256,
-        acc: [__m256d; 2],
+        sums: Sums,
         ahead: i32,
     }
-
-    /// Steps between flushes of the f32 partial sums.
-    const FLUSH: usize = 32;
 
     #[target_feature(enable = "avx2,fma")]
     fn pack(walks: &[Walk]) -> Packet {
@@ -260,8 +255,7 @@ mod avx2 {
             steps: i(&il[4]),
             a_cur: _mm256_setzero_ps(),
             a_end: f(&fl[6]),
-            part: _mm256_setzero_ps(),
-            acc: [_mm256_setzero_pd(); 2],
+            sums: Sums::new(),
             ahead: walks.first().map_or(0, |w| w.ahead as i32),
         }
     }
@@ -286,7 +280,7 @@ mod avx2 {
         let v = unsafe { _mm256_i32gather_ps::<4>(data.as_ptr(), at) };
         // masking the product (not the length) keeps a NaN no lane visits out
         let prod = _mm256_and_ps(_mm256_mul_ps(v, _mm256_sub_ps(e, p.a_cur)), active);
-        p.part = _mm256_add_ps(p.part, prod);
+        p.sums.add(prod);
         p.a_cur = e;
         // The first and last lanes' lines ahead: eight neighbouring rays span one or
         // two cache lines (measured 1.2x over the first lane alone on the chest CT).
@@ -317,17 +311,6 @@ mod avx2 {
         }
     }
 
-    #[inline]
-    #[target_feature(enable = "avx2,fma")]
-    fn flush(p: &mut Packet) {
-        p.acc[0] = _mm256_add_pd(p.acc[0], _mm256_cvtps_pd(_mm256_castps256_ps128(p.part)));
-        p.acc[1] = _mm256_add_pd(
-            p.acc[1],
-            _mm256_cvtps_pd(_mm256_extractf128_ps::<1>(p.part)),
-        );
-        p.part = _mm256_setzero_ps();
-    }
-
     /// See [`super::integrate`]; the caller checked AVX2, FMA and i32 indices.
     #[target_feature(enable = "avx2,fma")]
     pub(super) fn integrate(data: &[f32], walks: &[Walk], out: &mut [f64]) {
@@ -345,17 +328,12 @@ mod avx2 {
                 step(p, data, last);
             }
             if s % FLUSH == FLUSH - 1 {
-                packets.iter_mut().for_each(|p| flush(p));
+                packets.iter_mut().for_each(|p| p.sums.flush());
             }
         }
         let mut lanes = [0f64; LANES];
         for (p, dst) in packets.iter_mut().zip(lanes.chunks_mut(8)) {
-            flush(p);
-            // SAFETY: `dst` holds eight f64, two unaligned 4-lane stores.
-            unsafe {
-                _mm256_storeu_pd(dst.as_mut_ptr(), p.acc[0]);
-                _mm256_storeu_pd(dst.as_mut_ptr().add(4), p.acc[1]);
-            }
+            p.sums.store(dst);
         }
         out[..walks.len()].copy_from_slice(&lanes[..walks.len()]);
     }

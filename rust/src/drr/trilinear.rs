@@ -75,6 +75,7 @@ pub(super) fn integrate(vol: &VolumeView, marches: &[March], out: &mut [f64]) {
 
 #[cfg(target_arch = "x86_64")]
 mod avx2 {
+    use super::super::sums::{Sums, FLUSH};
     use super::{March, LANES};
     use crate::volume::VolumeView;
     use std::arch::x86_64::*;
@@ -83,11 +84,8 @@ mod avx2 {
         start: [__m256; 3],
         step: [__m256; 3],
         count: __m256i,
-        part: __m256,
-        acc: [__m256d; 2],
+        sums: Sums,
     }
-
-    const FLUSH: usize = 32;
 
     #[target_feature(enable = "avx2,fma")]
     fn pack(ms: &[March]) -> Packet {
@@ -106,8 +104,7 @@ mod avx2 {
             start: [f(&fl[0]), f(&fl[1]), f(&fl[2])],
             step: [f(&fl[3]), f(&fl[4]), f(&fl[5])],
             count: unsafe { _mm256_loadu_si256(count.as_ptr() as *const __m256i) },
-            part: _mm256_setzero_ps(),
-            acc: [_mm256_setzero_pd(); 2],
+            sums: Sums::new(),
         }
     }
 
@@ -162,18 +159,7 @@ mod avx2 {
         let c0 = lerp(row(base), row(b01), fr[1]);
         let c1 = lerp(row(b10), row(b11), fr[1]);
         let v = _mm256_and_ps(lerp(c0, c1, fr[0]), active);
-        p.part = _mm256_add_ps(p.part, v);
-    }
-
-    #[inline]
-    #[target_feature(enable = "avx2,fma")]
-    fn flush(p: &mut Packet) {
-        p.acc[0] = _mm256_add_pd(p.acc[0], _mm256_cvtps_pd(_mm256_castps256_ps128(p.part)));
-        p.acc[1] = _mm256_add_pd(
-            p.acc[1],
-            _mm256_cvtps_pd(_mm256_extractf128_ps::<1>(p.part)),
-        );
-        p.part = _mm256_setzero_ps();
+        p.sums.add(v);
     }
 
     /// See [`super::integrate`]; the caller checked AVX2, FMA and i32 indices.
@@ -197,17 +183,12 @@ mod avx2 {
                 sample(p, vol.data, &g, s as i32);
             }
             if s % FLUSH == FLUSH - 1 {
-                packets.iter_mut().for_each(|p| flush(p));
+                packets.iter_mut().for_each(|p| p.sums.flush());
             }
         }
         let mut lanes = [0f64; LANES];
         for (p, dst) in packets.iter_mut().zip(lanes.chunks_mut(8)) {
-            flush(p);
-            // SAFETY: `dst` holds eight f64, two unaligned 4-lane stores.
-            unsafe {
-                _mm256_storeu_pd(dst.as_mut_ptr(), p.acc[0]);
-                _mm256_storeu_pd(dst.as_mut_ptr().add(4), p.acc[1]);
-            }
+            p.sums.store(dst);
         }
         for (j, (o, m)) in out.iter_mut().zip(ms).enumerate() {
             *o = lanes[j] * m.da;
