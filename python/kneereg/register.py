@@ -74,7 +74,6 @@ class Registration:
     refinement: dict | None = None  # similarity before/after, improved, reason (refine=True)
     hypotheses: list[dict] | None = None  # with refinement and several global hypotheses: each one's outcome
 
-
     def pose_world(self, bone_to_world: np.ndarray) -> np.ndarray | None:
         """The (4, 4) CT-world -> camera pose, given the CT's bone(CT)-frame -> world map."""
         if self.pose_ct is None:

@@ -20,6 +20,13 @@ mod siddon;
 mod sums;
 mod trilinear;
 
+/// `ceil(x)` for a finite `x >= 0`, without libm: `f64::ceil` is a call, not an
+/// instruction, in the baseline x86-64 target (no SSE4.1), and ray set-up runs it per ray.
+fn ceil_nonneg(x: f64) -> usize {
+    let t = x as usize;
+    t + ((t as f64) < x) as usize
+}
+
 /// Whether the packet loops can run (checked once).
 #[cfg(target_arch = "x86_64")]
 fn has_avx2_fma() -> bool {
@@ -55,8 +62,8 @@ struct Ray {
 
 /// Per-pose, per-volume constants: the source and the detector mapping in shifted
 /// index space. The direction to pixel `(u, v)` is affine in `(u, v)`, so a ray
-/// costs a few multiply-adds and three divisions (measured: setting up rays was
-/// half the time of a 128x128 bone DRR when each did two dozen divisions).
+/// costs a few multiply-adds and three divisions (sampled with perf: ray set-up with
+/// two dozen divisions and libm calls per ray was ~30% of a 128x128 bone DRR).
 struct RayFrame {
     p0: Vector3<f64>,
     /// Direction (index units) = `d0 + u du + v dv`.
@@ -627,15 +634,20 @@ mod tests {
             for chunk in marches.chunks(1 + i % trilinear::LANES) {
                 let mut got = [0f64; trilinear::LANES];
                 trilinear::integrate(&vol, chunk, &mut got);
-                let mut want = [0f64; 1];
                 for (m, g) in chunk.iter().zip(got) {
-                    trilinear::integrate(&vol, std::slice::from_ref(m), &mut want); // scalar
-                    assert_relative_eq!(g, want[0], epsilon = 1e-9, max_relative = 2e-5);
+                    assert_relative_eq!(g, m.scalar(&vol), epsilon = 1e-9, max_relative = 2e-5);
                     checked += 1;
                 }
             }
         }
         assert!(checked > 4000, "{checked}");
+    }
+
+    #[test]
+    fn ceil_without_libm() {
+        for x in [0.0, 1e-12, 0.5, 1.0, 1.0 + 1e-12, 2.5, 7.0, 1e6 + 0.25] {
+            assert_eq!(ceil_nonneg(x), x.ceil() as usize, "{x}");
+        }
     }
 
     #[test]

@@ -63,7 +63,7 @@ impl Walk {
         for a in 0..3 {
             let x = ray.p0[a] + a_probe * ray.dir[a];
             // `as` truncates: floor for x >= 0, and the clamp covers x < 0 (libm's
-            // floor/ceil/round are calls without SSE4.1, a tenth of a bone DRR).
+            // floor/ceil/round are calls without SSE4.1: ~6% of a bone DRR, with perf).
             let i = (x as i64).clamp(0, n[a] as i64 - 1);
             w.off += i as isize * strides[a];
             let inv = ray.inv[a];
@@ -81,9 +81,8 @@ impl Walk {
                 0
             };
             if w.next[a] < ray.a_max {
-                let y = (ray.a_max - w.next[a]) * ray.dir[a].abs(); // > 0
-                let before_exit = (y as usize + ((y as usize as f64) < y) as usize).max(1);
-                w.left[a] = planes.min(before_exit);
+                let before_exit = super::ceil_nonneg((ray.a_max - w.next[a]) * ray.dir[a].abs());
+                w.left[a] = planes.min(before_exit.max(1));
             }
             if w.left[a] == 0 {
                 w.next[a] = f64::INFINITY;

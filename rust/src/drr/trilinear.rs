@@ -3,7 +3,7 @@
 //! piecewise constant along the ray). A scalar loop over [`VolumeView::trilinear`]
 //! and an AVX2 loop that marches eight rays per packet (eight gathers per sample,
 //! positions `start + i x step` recomputed per sample, f32 partial sums flushed to
-//! f64); they agree to ~1e-6 relative (tested).
+//! f64); they agree to ~1e-5 relative (tested).
 
 use super::Ray;
 use crate::volume::VolumeView;
@@ -24,9 +24,7 @@ pub(super) struct March {
 impl March {
     pub(super) fn new(ray: &Ray, step_mm: f64) -> March {
         let seg = (ray.a_max - ray.a_min) * ray.length;
-        let c = seg / step_mm;
-        // ceil without a libm call (no SSE4.1 in the baseline target); c >= 0
-        let count = (c as usize + ((c as usize as f64) < c) as usize).max(1);
+        let count = super::ceil_nonneg(seg / step_mm).max(1);
         let da = (ray.a_max - ray.a_min) / count as f64;
         let a0 = ray.a_min + 0.5 * da;
         let off = Vector3::new(0.5, 0.5, 0.5);
@@ -41,7 +39,7 @@ impl March {
     }
 
     /// Parametric line integral (multiply by the ray's length in mm).
-    fn scalar(&self, vol: &VolumeView) -> f64 {
+    pub(super) fn scalar(&self, vol: &VolumeView) -> f64 {
         let mut acc = 0.0f64;
         for s in 0..self.count {
             let t = s as f64;
