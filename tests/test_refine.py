@@ -118,9 +118,33 @@ def test_invariant_to_intensity_scale_and_offset(femur, points):
     # the similarity itself: closed forms
     rng = np.random.default_rng(0)
     x = rng.normal(size=(32, 32))
-    for kind in ("ncc", "gradncc", "ncc+gradncc"):
+    for kind in ("ncc", "gradncc", "ncc+gradncc", "lgradncc"):
         assert similarity(x, 3.0 * x - 7.0, kind) == pytest.approx(1.0, abs=1e-12)
         assert similarity(x, -x, kind) == pytest.approx(-1.0, abs=1e-12)
+
+
+def test_lgradncc_ignores_a_smooth_gain_field(femur, points):
+    """A radiograph's display map and soft tissue scale the bone's contrast differently
+    across the image. Closed form: the image is the true DRR times a gain that doubles
+    across the field; local gradient NCC must stay near 1 there and find the pose, while
+    the global gradient NCC (one gain for the whole image) drops."""
+    truth = _truth(femur, 30.0)
+    drr = render_drr(femur, truth, PROJ).astype(np.float64)
+    h, w = drr.shape
+    gain = np.linspace(0.6, 1.4, w)[None, :] * np.linspace(1.3, 0.7, h)[:, None]
+    img = drr * gain + 0.2 * drr.max() * np.linspace(0, 1, h)[:, None]  # + a ramp offset
+    local = similarity(img, drr, "lgradncc", local_sigma=1.5)
+    assert local > 0.999
+    assert 1.0 - similarity(img, drr, "gradncc") > 10 * (1.0 - local)
+    start = _perturb(truth, _centre(femur), 5.0, 5.0, seed=4)
+    res = refine_pose(img, femur, start, PROJ, similarity="lgradncc", local_sigma=(6.0, 3.0, 1.5), max_iters=(20, 12, 12))
+    assert res.success, res.reason
+    assert _mtre(points, res.pose, truth) < 0.5
+    # one window per level, validated
+    with pytest.raises(ValueError, match="local_sigma"):
+        refine_pose(img, femur, start, PROJ, similarity="lgradncc", local_sigma=(6.0, 3.0))
+    with pytest.raises(ValueError, match="local_sigma"):
+        similarity(img, drr, "lgradncc", local_sigma=0.0)
 
 
 def test_no_improvement_falls_back_to_the_start(femur):

@@ -56,7 +56,7 @@ from .geometry import Pose, Projector, rotation_matrix
 from .io.ct import MU_WATER, hu_to_mu
 from .labels import sample_points
 from .metrics import SUCCESS_MM, pose_errors
-from .refine import bone_contrast, refine_pose
+from .refine import SIMILARITIES, bone_contrast, refine_pose
 from .volume import Volume
 
 __all__ = [
@@ -373,7 +373,7 @@ def add_capture_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--bone", default=d.bone, choices=sorted(BONE_LABELS))
     g.add_argument("--diffdrr-max-steps", type=int, default=d.diffdrr_max_steps)
     g.add_argument("--diffdrr-patience", type=int, default=d.diffdrr_patience, help="stop DiffDRR after this many steps without NCC gain (off by default: the protocol)")
-    g.add_argument("--similarity", default="gradncc", choices=["ncc", "gradncc", "ncc+gradncc"], help="kneereg refinement similarity")
+    g.add_argument("--similarity", default="gradncc", choices=list(SIMILARITIES), help="similarity of the refinement-alone rows (the global rows use the registrar's, kneereg.register.REFINE_DEFAULTS)")
     g.add_argument("--threads", type=int, default=None, help="torch threads for DiffDRR")
     g.add_argument("--out-dir", default=d.out_dir)
     g.add_argument("--quiet", action="store_true")

@@ -224,7 +224,7 @@ def run_evaluation(cfg: EvalConfig) -> dict:
     return {"table": table, "summaries": summaries, "rows": rows}
 
 
-def registrar_global_solver(bone: str, patient_seed: int, spacing: float, model: str | None = None, refine: bool = True) -> Any:
+def registrar_global_solver(bone: str, patient_seed: int, spacing: float, model: str | None = None, refine: bool = True, refine_options: dict | None = None) -> Any:
     """A ``global_solver(image, projector) -> Pose`` for :mod:`kneereg.capture`: the
     shipped model's correspondence + PnP solve on the study's phantom, in its CT frame.
 
@@ -237,7 +237,7 @@ def registrar_global_solver(bone: str, patient_seed: int, spacing: float, model:
     from .phantom import make_knee
     from .register import Registrar, default_model_path
 
-    reg = Registrar(model or default_model_path(bone), refine=refine, refine_volume="contrast")
+    reg = Registrar(model or default_model_path(bone), refine=refine, refine_volume="contrast", refine_options=refine_options)
     knee = make_knee(patient_seed, spacing=spacing)
     ct = reg.prepare_arrays(knee.hu, knee.labels, knee.spacing, knee.origin, bone)
 

@@ -78,10 +78,14 @@ from .volume import Volume
 
 __all__ = ["RefineResult", "refine_pose", "SIMILARITIES", "similarity", "bone_contrast"]
 
-Similarity = Literal["ncc", "gradncc", "ncc+gradncc"]
-SIMILARITIES: tuple[str, ...] = ("ncc", "gradncc", "ncc+gradncc")
+Similarity = Literal["ncc", "gradncc", "ncc+gradncc", "lgradncc"]
+SIMILARITIES: tuple[str, ...] = ("ncc", "gradncc", "ncc+gradncc", "lgradncc")
 
 _EPS_STD = 1e-9  # a feature whose spread is below this (relative) is flat: no signal
+# lgradncc: a window's variance is floored at (this x the feature's spread over the ROI)^2,
+# so windows without structure (flat DRR outside the bone, noise-only image regions)
+# are not blown up to unit variance
+_LOCAL_FLOOR = 0.1
 _MIN_VISIBLE = 0.5  # share of bone points that must project into the image
 
 
@@ -300,12 +304,23 @@ def _zscore(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return xc / np.where(ok, n, 1.0)[:, None], ok
 
 
+def _local_standardize(x: np.ndarray, mask: np.ndarray, sigma: float) -> np.ndarray:
+    """``(x - mean_w) / std_w`` of a ``(B, h, w)`` batch, mean and variance in a Gaussian
+    window of ``sigma`` pixels, the variance floored at ``(_LOCAL_FLOOR * std over mask)^2``."""
+    win = (0, sigma, sigma)
+    mu = ndimage.gaussian_filter(x, win, mode="nearest")
+    var = np.maximum(ndimage.gaussian_filter(x * x, win, mode="nearest") - mu * mu, 0.0)
+    floor = _LOCAL_FLOOR**2 * x[:, mask].var(axis=1)[:, None, None]
+    return (x - mu) / np.sqrt(var + floor + 1e-300)
+
+
 class _Features:
     """Maps a batch of images ``(B, h, w)`` to weighted z-scored feature vectors whose
     inner product with the target's is the similarity (see the module doc)."""
 
-    def __init__(self, similarity: str, mask: np.ndarray, blur: float, weight: float):
-        self.kinds = {"ncc": ["i"], "gradncc": ["gx", "gy"], "ncc+gradncc": ["i", "gx", "gy"]}[similarity]
+    def __init__(self, similarity: str, mask: np.ndarray, blur: float, weight: float, local_sigma: float = 2.0):
+        self.kinds = {"ncc": ["i"], "gradncc": ["gx", "gy"], "ncc+gradncc": ["i", "gx", "gy"], "lgradncc": ["gx", "gy"]}[similarity]
+        self.local_sigma = local_sigma if similarity == "lgradncc" else 0.0
         if similarity == "ncc+gradncc":
             self.weights = [np.sqrt(0.5), np.sqrt(0.25), np.sqrt(0.25)]
         else:
@@ -320,13 +335,10 @@ class _Features:
             x = ndimage.gaussian_filter(x, (0, self.blur, self.blur), mode="nearest")
         parts, ok = [], np.ones(len(x), dtype=bool)
         for kind, wgt in zip(self.kinds, self.weights):
-            if kind == "i":
-                f = x[:, self.mask]  # (B, M)
-            elif kind == "gx":
-                f = np.gradient(x, axis=2)[:, self.mask]
-            else:
-                f = np.gradient(x, axis=1)[:, self.mask]
-            z, good = _zscore(f)
+            m = x if kind == "i" else np.gradient(x, axis=2 if kind == "gx" else 1)
+            if self.local_sigma > 0:
+                m = _local_standardize(m, self.mask, self.local_sigma)
+            z, good = _zscore(m[:, self.mask])  # (B, M)
             parts.append(wgt * z)
             ok &= good
         return np.concatenate(parts, axis=1), ok
@@ -384,6 +396,12 @@ def _roi(drr: np.ndarray, projector: Projector, margin_mm: float) -> np.ndarray:
 # ----------------------------------------------------------------------------- API
 
 
+def _check_local_sigma(sigma: float) -> float:
+    if not (np.isfinite(sigma) and sigma > 0):
+        raise ValueError(f"local_sigma: expected a window size > 0 (pixels), got {sigma!r}")
+    return float(sigma)
+
+
 def bone_contrast(volume: Volume, tissue_mu: float = 0.02) -> Volume:
     """The bone's attenuation in excess of the tissue around it: ``max(mu - tissue_mu,
     0)`` on the bone's (non-zero) voxels.
@@ -410,6 +428,7 @@ def similarity(
     kind: str = "ncc",
     mask: np.ndarray | None = None,
     blur: float = 0.0,
+    local_sigma: float = 2.0,
 ) -> float:
     """The similarity :func:`refine_pose` maximises, of one ``(H, W)`` image pair.
 
@@ -421,7 +440,7 @@ def similarity(
     if a.shape != b.shape or a.ndim != 2:
         raise ValueError(f"image, drr: expected two (H, W) arrays of one shape, got {a.shape} and {b.shape}")
     m = np.ones(a.shape, dtype=bool) if mask is None else np.asarray(mask, dtype=bool)
-    feats = _Features(kind, m, blur, 1.0)
+    feats = _Features(kind, m, blur, 1.0, _check_local_sigma(local_sigma))
     fa, oka = feats(a[None])
     fb, okb = feats(b[None])
     if not (oka[0] and okb[0]):
@@ -437,6 +456,7 @@ def refine_pose(
     view_poses: Sequence[Pose | np.ndarray] | None = None,
     *,
     similarity: Similarity = "gradncc",
+    local_sigma: float | Sequence[float] = 2.0,
     levels: Sequence[float] = (0.25, 0.5, 1.0),
     max_iters: int | Sequence[int] = (20, 12, 6),
     blur: float | Sequence[float] = (1.0, 1.0, 0.5),
@@ -505,6 +525,7 @@ def refine_pose(
         raise ValueError(f"levels: expected scale factors in (0, 1], got {levels!r}")
     iters = [int(i) for i in _per_level(max_iters, len(levels), "max_iters")]
     blurs = [float(b) for b in _per_level(blur, len(levels), "blur")]
+    local_sigmas = [_check_local_sigma(s) for s in _per_level(local_sigma, len(levels), "local_sigma")]
     T0 = (init_pose if isinstance(init_pose, Pose) else Pose.from_matrix(init_pose)).matrix
     init = Pose.from_matrix(T0)
 
@@ -522,7 +543,7 @@ def refine_pose(
     n_views = len(ims)
     vw = 1.0 / np.sqrt(n_views)  # views weigh equally: similarity = mean over views
 
-    def level_objective(f: float, T: np.ndarray, blur_px: float, extra_roi: list[np.ndarray] | None = None) -> tuple[_Objective, list[np.ndarray], float]:
+    def level_objective(f: float, T: np.ndarray, blur_px: float, local_sigma: float, extra_roi: list[np.ndarray] | None = None) -> tuple[_Objective, list[np.ndarray], float]:
         lps = [p.scaled(f) for p in projs]
         depth = float((T[:3, :3] @ bone.centroid + T[:3, 3])[2])
         foot = max(min(lp.pixel_spacing) for lp in lps) * depth / min(lp.sdd for lp in lps)  # mm at the bone
@@ -543,7 +564,7 @@ def refine_pose(
             if keep.sum() < 16:
                 raise _Fail(f"view {j}: fewer than 16 usable pixels at level {f}")
             rois.append(keep)
-            feats = _Features(similarity, keep, blur_px, vw)
+            feats = _Features(similarity, keep, blur_px, vw, local_sigma)
             tgt, ok = feats(img[None])
             if not ok[0]:
                 raise _Fail(f"view {j}: the image is flat inside the region of interest at level {f}")
@@ -556,9 +577,9 @@ def refine_pose(
     history: list[float] = []
     renders = 0
     try:
-        for f, n_it, blur_px in zip(levels, iters, blurs):
+        for f, n_it, blur_px, lsig in zip(levels, iters, blurs, local_sigmas):
             t_lvl = time.perf_counter()
-            obj, _, foot = level_objective(f, T, blur_px)
+            obj, _, foot = level_objective(f, T, blur_px, lsig)
             # Jacobian reuse only on the finest level: there the start is close, J barely
             # changes and renders are dearest; on coarse levels it cost capture range
             reuse = 0.5 if f == levels[-1] else np.inf
@@ -567,8 +588,8 @@ def refine_pose(
             it_levels.append(n_done)
             t_levels.append(time.perf_counter() - t_lvl)
         # before / after on the same finest-level pixels: the union of both poses' ROIs
-        _, roi_init, _ = level_objective(levels[-1], T0, blurs[-1])
-        obj, _, _ = level_objective(levels[-1], T, blurs[-1], extra_roi=roi_init)
+        _, roi_init, _ = level_objective(levels[-1], T0, blurs[-1], local_sigmas[-1])
+        obj, _, _ = level_objective(levels[-1], T, blurs[-1], local_sigmas[-1], extra_roi=roi_init)
         r, ok = obj.residuals(np.stack([T0, T]))
         renders += obj.renders
         before, after = (1.0 - _cost(r, ok)).tolist()

@@ -101,6 +101,18 @@ def _hash_arrays(*parts: object) -> str:
     return h.hexdigest()[:32]
 
 
+REFINE_DEFAULTS: dict = {"similarity": "lgradncc", "local_sigma": (6.0, 3.0, 1.5), "max_iters": (20, 12, 12)}
+"""The registrar's refinement options. Local gradient NCC (a window of 6, 3, 1.5 pixels
+of the 0.25, 0.5, 1 levels) instead of :func:`~kneereg.refine.refine_pose`'s global
+``"gradncc"``: in a whole-knee radiograph the display map and the soft tissue scale the
+bone's contrast differently across the image, and one global gain cannot follow that.
+Measured on validation phantoms (patients 3 and 7, 16 global solves each, realistic
+radiographs): global + refinement median mTRE 12.0 -> 6.8 mm, SR 25 -> 38%; on bone-only
+DRRs 1.4 -> 0.7 mm, SR 75 -> 88%. The wide first window keeps most of the global NCC's
+capture range (refinement alone from 20 mm / 20 deg, bone-only DRRs: 69-88% vs 75-88%);
+the fine level needs more iterations (12, not 6) to converge."""
+
+
 class Registrar:
     """Register CTs to radiographs with a trained :class:`CorrespondenceModel`.
 
@@ -134,6 +146,9 @@ class Registrar:
             more than ``hypothesis_margin`` (``Registration.hypotheses`` lists all).
         refine_volume: ``"contrast"`` (bone attenuation in excess of soft tissue: for
             radiographs) or ``"attenuation"`` (the bone-only DRR's own volume).
+        refine_options: keyword arguments for :func:`kneereg.refine.refine_pose`
+            (``similarity``, ``local_sigma``, ``levels``, ``max_iters``, ...), laid over
+            :data:`REFINE_DEFAULTS` (local gradient NCC: see there why).
         cache_dir: where CT features are cached (``None``: memory only).
         seed: point sampling and RANSAC seed.
         threads: torch CPU threads for the encoders during registration (restored
@@ -163,6 +178,7 @@ class Registrar:
         min_distinct_points: int = 24,
         refine: bool = False,
         refine_volume: str = "contrast",
+        refine_options: dict | None = None,
         min_similarity: float | None = None,
         hypotheses: int = 3,
         hypothesis_margin: float = 0.02,
@@ -194,6 +210,10 @@ class Registrar:
             raise ValueError(f"refine_volume: expected 'contrast' or 'attenuation', got {refine_volume!r}")
         self.refine = bool(refine)
         self.refine_volume = refine_volume
+        self.refine_options = {**REFINE_DEFAULTS, **(refine_options or {})}
+        bad = {"images", "volume", "init_pose", "projectors", "view_poses"} & set(self.refine_options)
+        if bad:
+            raise ValueError(f"refine_options: {sorted(bad)} are set by the registrar, not options")
         if min_similarity is not None and not -1.0 <= float(min_similarity) <= 1.0:
             raise ValueError(f"min_similarity: expected None or a similarity in [-1, 1], got {min_similarity}")
         self.min_similarity = None if min_similarity is None else float(min_similarity)
@@ -434,7 +454,7 @@ class Registrar:
 
         t = time.perf_counter()
         vol = bone_contrast(ct.bone.volume) if self.refine_volume == "contrast" else ct.bone.volume
-        rr = refine_pose(list(images), vol, out.pose, list(projectors), view_poses=list(rel) if len(images) > 1 else None)
+        rr = refine_pose(list(images), vol, out.pose, list(projectors), view_poses=list(rel) if len(images) > 1 else None, **self.refine_options)
         out.timings_ms["refine_ms"] = (time.perf_counter() - t) * 1e3
         kept = bool(rr.success and rr.improved)
         out.refinement = {"applied": kept, "reason": rr.reason, "similarity_before": rr.similarity_before, "similarity_after": rr.similarity_after}
