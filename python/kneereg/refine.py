@@ -12,7 +12,24 @@ the intensities), ``"gradncc"`` (mean NCC of the two image-gradient components, 
 ignores smooth soft-tissue background) and ``"ncc+gradncc"`` (their mean). All are
 computed over a mask: the user's ``mask`` and, by default, a region of interest around
 the bone's projected silhouette (``roi_margin_mm``), fixed per pyramid level so the
-objective does not change while a level is optimised.
+objective does not change while a level is optimised. ``"lgradncc"`` (local gradient
+NCC) first standardises each gradient component in a Gaussian window of
+``local_sigma`` pixels (one value per level allowed), so it is invariant to a gain and
+offset that vary smoothly across the image -- what a display map (gamma) and the soft
+tissue do to the bone's contrast in a whole-knee radiograph, and what one global gain
+cannot follow. Measured on whole-knee validation phantoms (noise, blur, gamma 0.6;
+starts 2 mm / 2 deg from the truth): median mTRE 5.3 mm with ``"gradncc"``, 1.8 mm with
+``"lgradncc"`` at 1.5 px; it is the registrar's default
+(:data:`kneereg.register.REFINE_DEFAULTS`). ``"gradncc"`` stays this function's
+default for its wider capture range from far user starts on bone-only images.
+
+**What limits single-view depth.** A 1 mm depth error changes the femur's projected
+size by ~0.05 px on the 128^2, 1.6 mm detector, so any model mismatch at that scale
+(the unmodelled soft tissue and bones, the display map, detector blur applied to photon
+counts) becomes mm of depth. Photon noise is not the limit: the Cramer-Rao bound of the
+depth at the phantoms' 2e4 photons per pixel is ~0.03 mm with the whole CT as the model
+and ~0.1 mm for the femur alone (background known) -- the remaining error is model
+mismatch, and a second view is what removes it today.
 
 **Objective as least squares.** With ``z(x) = (x - mean x) / ||x - mean x||`` over the
 masked pixels, ``NCC(a, b) = <z(a), z(b)>`` and ``||z(a) - z(b)||^2 = 2 (1 - NCC)``.
@@ -480,8 +497,11 @@ def refine_pose(
             shape must equal its projector's.
         view_poses: ``(4, 4)`` reference camera -> view camera per image (the first is
             usually the identity); required with several images.
-        similarity: ``"ncc"``, ``"gradncc"`` (default; robust to soft tissue) or
-            ``"ncc+gradncc"``.
+        similarity: ``"ncc"``, ``"gradncc"`` (default; robust to soft tissue),
+            ``"ncc+gradncc"`` or ``"lgradncc"`` (local gradient NCC, for whole-knee
+            radiographs; see the module doc).
+        local_sigma: ``"lgradncc"``'s Gaussian window (pixels of each level; one value
+            or one per level).
         levels: detector scale factors, coarse to fine (``Projector.scaled``).
         max_iters: LM iterations per level (one value or one per level).
         blur: Gaussian sigma (pixels of the level) applied to image and DRR per level.
