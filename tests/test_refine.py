@@ -190,3 +190,17 @@ def test_bad_input(femur):
     assert not res.success and "outside" in res.reason and res.pose is res.initial_pose
     behind = Pose(truth.R, truth.t * np.array([1, 1, -1]))
     assert not refine_pose(img, femur, behind, PROJ).success
+
+
+def test_batched_gaussian_equals_scipy():
+    """The OpenCV batch filter the similarities use is scipy's ``gaussian_filter`` (edges
+    replicated, 4-sigma kernel) on every image, including batches above OpenCV's
+    128-channel limit."""
+    from scipy import ndimage
+
+    from kneereg.refine import _gauss
+
+    rng = np.random.default_rng(3)
+    for b, sigma in ((1, 0.5), (3, 1.5), (600, 2.0)):
+        x = rng.normal(size=(b, 21, 34))
+        np.testing.assert_allclose(_gauss(x, sigma), ndimage.gaussian_filter(x, (0, sigma, sigma), mode="nearest"), atol=1e-12)

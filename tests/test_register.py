@@ -39,9 +39,12 @@ def test_global_solve_then_refinement(setup):
         refined.append(pose_errors(ct.points, ref.pose, truth).mtre)
         if ref.hypotheses is not None:  # several global poses were refined: the rule that picked one
             sims = [h["similarity"] if h["similarity"] is not None else -np.inf for h in ref.hypotheses]
-            assert 2 <= len(sims) <= reg.hypotheses
-            first_refined = ref.hypotheses[0]["inliers"] == int(sum(int(i.sum()) for i in ref.inliers))
-            assert first_refined or max(sims[1:]) > sims[0] + reg.hypothesis_margin
+            spins = [h["spin_deg"] for h in ref.hypotheses]
+            # the consensus hypotheses (spin 0), then the best one turned by each spin
+            assert spins[-len(reg.spin_deg):] == list(reg.spin_deg)
+            assert 1 + len(reg.spin_deg) <= len(sims) <= reg.hypotheses + len(reg.spin_deg)
+            k = [np.allclose(h["pose_ct"], ref.pose_ct.matrix) for h in ref.hypotheses].index(True)
+            assert k == 0 or (sims[k] == max(sims[1:]) and sims[k] > sims[0] + reg.hypothesis_margin)
     # chance for a match within 3 px is the 3-px disc over the bone's silhouette
     # (~28 px^2 / ~2000 px^2, about 1.5%); a pose from random matches is >50 mm off
     assert np.mean(accs) > 0.2, accs
@@ -129,3 +132,15 @@ def test_similarity_verification_rejects_a_pose_that_does_not_explain_the_image(
     assert "similarity" in bad.reason
     with pytest.raises(ValueError, match="min_similarity"):
         Registrar(reg.model, min_similarity=2.0)
+
+
+def test_long_axis_is_the_principal_direction():
+    """The spin hypotheses turn about the bone's long axis: closed form on an elongated
+    point cloud along a known direction."""
+    from kneereg.register import _long_axis
+
+    rng = np.random.default_rng(0)
+    d = np.array([0.3, -0.5, 0.81])
+    d /= np.linalg.norm(d)
+    pts = rng.normal(size=(4000, 3)) * 5.0 + rng.uniform(-80, 80, size=(4000, 1)) * d + 17.0
+    assert abs(float(_long_axis(pts) @ d)) > 0.999

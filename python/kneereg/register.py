@@ -18,7 +18,7 @@ import contextlib
 import hashlib
 import os
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Iterator, Sequence
 
@@ -27,7 +27,7 @@ import torch
 
 from . import _core
 from .data.bone import BoneSample, prepare_bone
-from .geometry import Pose, Projector
+from .geometry import Pose, Projector, rotation_matrix
 from .labels import sample_points
 from .models.model import CorrespondenceModel
 from .pnp import PnPResult, solve_pnp, solve_pnp_multiview
@@ -72,13 +72,20 @@ class Registration:
     timings_ms: dict[str, float] = field(default_factory=dict)
     pnp: PnPResult | None = None
     refinement: dict | None = None  # similarity before/after, improved, reason (refine=True)
-    hypotheses: list[dict] | None = None  # with refinement and several global hypotheses: each one's outcome
+    hypotheses: list[dict] | None = None  # with refinement and several global hypotheses: each one's outcome and pose_ct (4x4 list)
 
     def pose_world(self, bone_to_world: np.ndarray) -> np.ndarray | None:
         """The (4, 4) CT-world -> camera pose, given the CT's bone(CT)-frame -> world map."""
         if self.pose_ct is None:
             return None
         return self.pose_ct.matrix @ np.linalg.inv(bone_to_world)
+
+
+def _long_axis(points: np.ndarray) -> np.ndarray:
+    """Unit principal axis (largest spread) of ``(N, 3)`` points about their mean."""
+    p = np.asarray(points, dtype=np.float64)
+    p = p - p.mean(axis=0)
+    return np.linalg.eigh(p.T @ p)[1][:, -1]
 
 
 def _verified_similarity(r: Registration) -> float:
@@ -144,6 +151,16 @@ class Registrar:
             (a mirrored or rotated femur often wins the first vote) -- and the one with
             the best consensus is returned unless another reaches a similarity higher by
             more than ``hypothesis_margin`` (``Registration.hypotheses`` lists all).
+        spin_deg: with refinement, the best consensus is also refined from copies of
+            itself turned by these angles about the bone's long axis (the principal
+            axis of its points, through its centroid), which compete like the other
+            hypotheses. The femur's weakest direction in the embedding is its rotation
+            about the shaft: measured on validation phantoms (patients 3 and 7,
+            whole-knee radiographs, 6 poses each) the global poses' rotation errors
+            (7-130 deg) lay about the long axis (|cos| 0.92-0.99), and these four spins
+            took two-view global + refinement from SR 42% to 92% (median 7.7 -> 0.34
+            mm), single view from 25% to 58%. ``()`` turns it off; each spin costs one
+            refinement.
         refine_volume: ``"contrast"`` (bone attenuation in excess of soft tissue: for
             radiographs) or ``"attenuation"`` (the bone-only DRR's own volume).
         refine_options: keyword arguments for :func:`kneereg.refine.refine_pose`
@@ -182,6 +199,7 @@ class Registrar:
         min_similarity: float | None = None,
         hypotheses: int = 3,
         hypothesis_margin: float = 0.02,
+        spin_deg: Sequence[float] = (-40.0, -20.0, 20.0, 40.0),
         cache_dir: str | os.PathLike | None = None,
         seed: int = 0,
         device: str = "cpu",
@@ -221,6 +239,9 @@ class Registrar:
             raise ValueError(f"hypotheses: expected >= 1, got {hypotheses}")
         self.hypotheses = int(hypotheses)
         self.hypothesis_margin = float(hypothesis_margin)
+        self.spin_deg = tuple(float(a) for a in spin_deg)
+        if not all(np.isfinite(self.spin_deg)):
+            raise ValueError(f"spin_deg: expected finite angles in degrees, got {spin_deg!r}")
         self.cache_dir = None if cache_dir is None else Path(cache_dir)
         self.seed = int(seed)
         self.threads = threads
@@ -386,6 +407,7 @@ class Registrar:
             candidates.append(cand)
             # the next hypothesis: the best consensus among the matches no earlier one explains
             keep = [k & ~i for k, i in zip(keep, cand.inliers)]
+        spins = [0.0] * len(candidates)
         timings["pnp_ms"] = (time.perf_counter() - t1) * 1e3
         if not candidates:
             assert first_failure is not None
@@ -395,6 +417,18 @@ class Registrar:
             t = time.perf_counter()
             for c in candidates:
                 self._refine(c, images, projectors, ct, rel)
+            if self.spin_deg:
+                axis, base = _long_axis(ct.points), candidates[0]
+                assert base.pose is not None
+                for a in self.spin_deg:
+                    # the refined best consensus turned about the long axis through the
+                    # bone centroid (the prepared frame's origin), refined again
+                    # (no PnP covariance: the turned pose is not the PnP solution)
+                    spun = replace(base, pose=Pose(base.pose.R @ rotation_matrix(axis * np.deg2rad(a)), base.pose.t), refinement=None,
+                                   covariance=None, std_rotation_deg=None, std_translation_mm=None, pnp=None, timings_ms={})
+                    self._refine(spun, images, projectors, ct, rel)
+                    candidates.append(spun)
+                    spins.append(a)
             timings["refine_ms"] = (time.perf_counter() - t) * 1e3
         out = candidates[0]
         if len(candidates) > 1:
@@ -404,7 +438,11 @@ class Registrar:
             k = 1 + int(np.argmax(sims[1:]))
             if sims[k] > sims[0] + self.hypothesis_margin:
                 out = candidates[k]
-            out.hypotheses = [{"similarity": v if np.isfinite(v) else None, "inliers": int(sum(int(i.sum()) for i in c.inliers)), "success": c.success, "reason": c.reason} for c, v in zip(candidates, sims)]
+            out.hypotheses = [
+                {"similarity": v if np.isfinite(v) else None, "inliers": int(sum(int(i.sum()) for i in c.inliers)), "success": c.success, "reason": c.reason,
+                 "spin_deg": a, "pose_ct": (c.pose.matrix @ ct.bone.ct_to_bone).tolist() if c.pose is not None else None}
+                for c, v, a in zip(candidates, sims, spins)
+            ]
         out.timings_ms = timings
         timings["total_ms"] = (time.perf_counter() - t0) * 1e3
         if out.pose is not None:
