@@ -112,6 +112,16 @@ def test_register_cli_writes_world_pose(setup, tmp_path):
         err = np.linalg.norm((x @ np.asarray(doc["matrix"]).T - x @ T_true.T)[:, :3], axis=1).mean()
         assert err < 60.0  # same frame (a frame mix-up is off by >= the 250 mm shift)
         assert (tmp_path / "ov.png").stat().st_size > 0
+    # with refinement and a spin: every hypothesis' pose is written in the same world
+    # frame as "matrix", and the returned pose is one of them
+    rc = main(["register", "--ct", str(tmp_path / "ct.nii.gz"), "--labels", str(tmp_path / "seg.nii.gz"), "--bone", "femur", "--xray", str(tmp_path / "ap.npy"),
+               "--out", str(tmp_path / "refined.json"), "--refine", "--hypotheses", "1", "--spin-deg", "30"])
+    doc = json.loads((tmp_path / "refined.json").read_text())
+    if doc["success"]:
+        hyps = doc["hypotheses"]
+        assert [h["spin_deg"] for h in hyps] == [0.0, 30.0]
+        assert any(np.allclose(h["matrix"], doc["matrix"]) for h in hyps)
+        assert all("pose_ct" not in h for h in hyps)
 
 
 def test_similarity_verification_rejects_a_pose_that_does_not_explain_the_image(setup):
