@@ -18,10 +18,14 @@ NCC) first standardises each gradient component in a Gaussian window of
 offset that vary smoothly across the image -- what a display map (gamma) and the soft
 tissue do to the bone's contrast in a whole-knee radiograph, and what one global gain
 cannot follow. Measured on whole-knee validation phantoms (noise, blur, gamma 0.6;
-starts 2 mm / 2 deg from the truth): median mTRE 5.3 mm with ``"gradncc"``, 1.8 mm with
-``"lgradncc"`` at 1.5 px; it is the registrar's default
-(:data:`kneereg.register.REFINE_DEFAULTS`). ``"gradncc"`` stays this function's
-default for its wider capture range from far user starts on bone-only images.
+starts 2 mm / 2 deg from the truth, 18 per setting): median mTRE 5.3 mm with
+``"gradncc"``, 1.8 mm with ``"lgradncc"`` at 1.5 px on every level, 4.9 mm with windows
+of 6 / 3 / 1.5 px -- the wide coarse windows buy back capture range (bone-only DRRs from
+20 mm / 20 deg: 69-88% vs 6-19% at 1.5 px) and, in the registrar's pipeline with its
+spin hypotheses, more successes (single view 50% vs 33%, two views 92% vs 83%), so
+those windows are the registrar's default (:data:`kneereg.register.REFINE_DEFAULTS`).
+``"gradncc"`` stays this function's default for its widest capture range from far user
+starts on bone-only images.
 
 **What limits single-view depth.** A 1 mm depth error changes the femur's projected
 size by ~0.05 px on the 128^2, 1.6 mm detector, so any model mismatch at that scale

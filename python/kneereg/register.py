@@ -116,8 +116,11 @@ bone's contrast differently across the image, and one global gain cannot follow 
 Measured on validation phantoms (patients 3 and 7, 16 global solves each, realistic
 radiographs): global + refinement median mTRE 12.0 -> 6.8 mm, SR 25 -> 38%; on bone-only
 DRRs 1.4 -> 0.7 mm, SR 75 -> 88%. The wide first window keeps most of the global NCC's
-capture range (refinement alone from 20 mm / 20 deg, bone-only DRRs: 69-88% vs 75-88%);
-the fine level needs more iterations (12, not 6) to converge."""
+capture range (refinement alone from 20 mm / 20 deg, bone-only DRRs: 69-88% vs 75-88%;
+1.5 px on every level: 6-19%) at a cost in precision from near starts (see the
+:mod:`kneereg.refine` doc); with the spin hypotheses it beat 1.5 px everywhere (single
+view SR 50% vs 33%, two views 92% vs 83%, patients 3 and 7). The fine level needs more
+iterations (12, not 6) to converge."""
 
 
 class Registrar:
@@ -159,8 +162,9 @@ class Registrar:
             whole-knee radiographs, 6 poses each) the global poses' rotation errors
             (7-130 deg) lay about the long axis (|cos| 0.92-0.99), and these four spins
             took two-view global + refinement from SR 42% to 92% (median 7.7 -> 0.34
-            mm), single view from 25% to 58%. ``()`` turns it off; each spin costs one
-            refinement.
+            mm), single view from 25% to 50% (median 9.0 -> 5.5 mm). ``()`` turns it
+            off; each spin costs one refinement. ``refine_from`` (a user's start) does
+            not spin.
         refine_volume: ``"contrast"`` (bone attenuation in excess of soft tissue: for
             radiographs) or ``"attenuation"`` (the bone-only DRR's own volume).
         refine_options: keyword arguments for :func:`kneereg.refine.refine_pose`
