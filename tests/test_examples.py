@@ -14,6 +14,7 @@ ROOT = Path(__file__).resolve().parents[1]
     "script, args, expect",
     [
         ("examples/register_single_view.py", ["--out-dir", "{tmp}"], "success="),
+        ("examples/register_single_view.py", ["--radiograph", "--refine", "--out-dir", "{tmp}"], "refinement:"),
         ("examples/register_two_views.py", [], "two views"),
         ("examples/evaluate.py", ["--patients", "1", "--poses", "1"], "median mTRE"),
     ],
