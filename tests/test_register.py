@@ -142,6 +142,13 @@ def test_similarity_verification_rejects_a_pose_that_does_not_explain_the_image(
     assert "similarity" in bad.reason
     with pytest.raises(ValueError, match="min_similarity"):
         Registrar(reg.model, min_similarity=2.0)
+    with pytest.raises(ValueError, match="unknown.*'local_sigmaa'"):
+        Registrar(reg.model, refine_options={"local_sigmaa": 2.0})
+    with pytest.raises(ValueError, match="set by the registrar"):
+        Registrar(reg.model, refine_options={"volume": None})
+    with pytest.raises(ValueError, match="spin_deg"):
+        Registrar(reg.model, spin_deg=[20.0, float("nan")])
+    assert Registrar(reg.model, spin_deg=None).spin_deg == ()
 
 
 def test_long_axis_is_the_principal_direction():

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
+import inspect
 import os
 import time
 from dataclasses import dataclass, field, replace
@@ -162,7 +163,7 @@ class Registrar:
             whole-knee radiographs, 6 poses each) the global poses' rotation errors
             (7-130 deg) lay about the long axis (|cos| 0.92-0.99), and these four spins
             took two-view global + refinement from SR 42% to 92% (median 7.7 -> 0.34
-            mm), single view from 25% to 50% (median 9.0 -> 5.5 mm). ``()`` turns it
+            mm), single view from 25% to 50% (median 9.0 -> 5.5 mm). ``()`` or None turns it
             off; each spin costs one refinement. ``refine_from`` (a user's start) does
             not spin.
         refine_volume: ``"contrast"`` (bone attenuation in excess of soft tissue: for
@@ -203,7 +204,7 @@ class Registrar:
         min_similarity: float | None = None,
         hypotheses: int = 3,
         hypothesis_margin: float = 0.02,
-        spin_deg: Sequence[float] = (-40.0, -20.0, 20.0, 40.0),
+        spin_deg: Sequence[float] | None = (-40.0, -20.0, 20.0, 40.0),
         cache_dir: str | os.PathLike | None = None,
         seed: int = 0,
         device: str = "cpu",
@@ -233,9 +234,15 @@ class Registrar:
         self.refine = bool(refine)
         self.refine_volume = refine_volume
         self.refine_options = {**REFINE_DEFAULTS, **(refine_options or {})}
-        bad = {"images", "volume", "init_pose", "projectors", "view_poses"} & set(self.refine_options)
+        from .refine import refine_pose
+
+        own = {"images", "volume", "init_pose", "projectors", "view_poses"}
+        bad = own & set(self.refine_options)
         if bad:
             raise ValueError(f"refine_options: {sorted(bad)} are set by the registrar, not options")
+        unknown = set(self.refine_options) - set(inspect.signature(refine_pose).parameters)
+        if unknown:
+            raise ValueError(f"refine_options: unknown {sorted(unknown)}; expected keyword arguments of kneereg.refine.refine_pose")
         if min_similarity is not None and not -1.0 <= float(min_similarity) <= 1.0:
             raise ValueError(f"min_similarity: expected None or a similarity in [-1, 1], got {min_similarity}")
         self.min_similarity = None if min_similarity is None else float(min_similarity)
@@ -243,7 +250,7 @@ class Registrar:
             raise ValueError(f"hypotheses: expected >= 1, got {hypotheses}")
         self.hypotheses = int(hypotheses)
         self.hypothesis_margin = float(hypothesis_margin)
-        self.spin_deg = tuple(float(a) for a in spin_deg)
+        self.spin_deg = tuple(float(a) for a in (spin_deg or ()))
         if not all(np.isfinite(self.spin_deg)):
             raise ValueError(f"spin_deg: expected finite angles in degrees, got {spin_deg!r}")
         self.cache_dir = None if cache_dir is None else Path(cache_dir)
