@@ -17,9 +17,12 @@ ROOT = Path(__file__).resolve().parents[1]
         ("examples/register_single_view.py", ["--radiograph", "--refine", "--out-dir", "{tmp}"], "refinement:"),
         ("examples/register_two_views.py", [], "two views"),
         ("examples/evaluate.py", ["--patients", "1", "--poses", "1"], "median mTRE"),
+        ("examples/evaluate_llp26.py", ["--subjects", "4", "--poses", "1"], "radiograph 1 view(s): median mTRE"),
     ],
 )
 def test_example_runs(script, args, expect, tmp_path):
+    if "llp26" in script:
+        pytest.importorskip("musculoskeletal.models")  # the LLP26 shape model (the llp26 extra)
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     out = subprocess.run(
         [sys.executable, str(ROOT / script), *[a.format(tmp=tmp_path) for a in args]],
