@@ -23,7 +23,7 @@ from kneereg.io.ct import hu_to_mu
 from kneereg.metrics import SUCCESS_MM, pose_errors
 from kneereg.models.model import CorrespondenceModel
 from kneereg.phantom.llp26 import make_llp26_knee, subject_split
-from kneereg.register import Registrar, default_model_path
+from kneereg.register import SPIN_DEFAULTS, Registrar, default_model_path
 
 ap = argparse.ArgumentParser()
 ap.add_argument("--subjects", type=int, nargs="+", default=[4, 9, 14], help="held-out LLP26 subjects")
@@ -38,7 +38,7 @@ for s in args.subjects:
         raise SystemExit(f"subject {s} is in the training split; held out: 4, 9, 14, 19, 22, 25")
 
 model = CorrespondenceModel.load(default_model_path("femur"))
-opts = dict(refine=True, spin_deg=() if args.no_spins else (-40.0, -20.0, 20.0, 40.0), refine_options=None if args.similarity is None else {"similarity": args.similarity})
+opts = dict(refine=True, spin_deg=() if args.no_spins else SPIN_DEFAULTS, refine_options=None if args.similarity is None else {"similarity": args.similarity})
 # bone-only DRRs are refined against the bone's own attenuation, radiographs against its
 # contrast over soft tissue
 regs = {"drr": Registrar(model, refine_volume="attenuation", **opts), "radiograph": Registrar(model, refine_volume="contrast", **opts)}

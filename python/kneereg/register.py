@@ -32,6 +32,7 @@ from .geometry import Pose, Projector, rotation_matrix
 from .labels import sample_points
 from .models.model import CorrespondenceModel
 from .pnp import PnPResult, solve_pnp, solve_pnp_multiview
+from .volume import Volume
 
 __all__ = ["PreparedCT", "Registration", "Registrar", "default_model_path"]
 
@@ -108,6 +109,9 @@ def _hash_arrays(*parts: object) -> str:
             h.update(repr(p).encode())
     return h.hexdigest()[:32]
 
+
+SPIN_DEFAULTS: tuple[float, ...] = (-40.0, -20.0, 20.0, 40.0)
+"""The registrar's default ``spin_deg`` (see :class:`Registrar`)."""
 
 REFINE_DEFAULTS: dict = {"similarity": "lgradncc", "local_sigma": (6.0, 3.0, 1.5), "max_iters": (20, 12, 12)}
 """The registrar's refinement options. Local gradient NCC (a window of 6, 3, 1.5 pixels
@@ -204,7 +208,7 @@ class Registrar:
         min_similarity: float | None = None,
         hypotheses: int = 3,
         hypothesis_margin: float = 0.02,
-        spin_deg: Sequence[float] | None = (-40.0, -20.0, 20.0, 40.0),
+        spin_deg: Sequence[float] | None = SPIN_DEFAULTS,
         cache_dir: str | os.PathLike | None = None,
         seed: int = 0,
         device: str = "cpu",
@@ -418,7 +422,7 @@ class Registrar:
             candidates.append(cand)
             # the next hypothesis: the best consensus among the matches no earlier one explains
             keep = [k & ~i for k, i in zip(keep, cand.inliers)]
-        spins = [0.0] * len(candidates)
+        spins: list[float] = [0.0] * len(candidates)
         timings["pnp_ms"] = (time.perf_counter() - t1) * 1e3
         if not candidates:
             assert first_failure is not None
@@ -426,20 +430,21 @@ class Registrar:
             return first_failure
         if use_refine:
             t = time.perf_counter()
+            vol = self._refine_volume(ct)
             for c in candidates:
-                self._refine(c, images, projectors, ct, rel)
+                self._refine(c, images, projectors, vol, rel)
             if self.spin_deg:
                 axis, base = _long_axis(ct.points), candidates[0]
                 assert base.pose is not None
-                for a in self.spin_deg:
+                for deg in self.spin_deg:
                     # the refined best consensus turned about the long axis through the
                     # bone centroid (the prepared frame's origin), refined again
                     # (no PnP covariance: the turned pose is not the PnP solution)
-                    spun = replace(base, pose=Pose(base.pose.R @ rotation_matrix(axis * np.deg2rad(a)), base.pose.t), refinement=None,
+                    spun = replace(base, pose=Pose(base.pose.R @ rotation_matrix(axis * np.deg2rad(deg)), base.pose.t), refinement=None,
                                    covariance=None, std_rotation_deg=None, std_translation_mm=None, pnp=None, timings_ms={})
-                    self._refine(spun, images, projectors, ct, rel)
+                    self._refine(spun, images, projectors, vol, rel)
                     candidates.append(spun)
-                    spins.append(a)
+                    spins.append(deg)
             timings["refine_ms"] = (time.perf_counter() - t) * 1e3
         out = candidates[0]
         if len(candidates) > 1:
@@ -497,12 +502,17 @@ class Registrar:
         pose = Pose.from_matrix(res.pose)
         return Registration(True, "ok", pose, None, res.covariance, res.std_rotation_deg, res.std_translation_mm, full(inliers), matches, timings, res)
 
-    def _refine(self, out: Registration, images: Sequence[np.ndarray], projectors: Sequence[Projector], ct: PreparedCT, rel: Sequence[np.ndarray]) -> None:
-        """Intensity refinement of ``out.pose`` in place, kept only if it improved."""
-        from .refine import bone_contrast, refine_pose
+    def _refine_volume(self, ct: PreparedCT) -> Volume:
+        """What the refinement renders: the bone's contrast over soft tissue, or its attenuation."""
+        from .refine import bone_contrast
+
+        return bone_contrast(ct.bone.volume) if self.refine_volume == "contrast" else ct.bone.volume
+
+    def _refine(self, out: Registration, images: Sequence[np.ndarray], projectors: Sequence[Projector], vol: Volume, rel: Sequence[np.ndarray]) -> None:
+        """Intensity refinement of ``out.pose`` against ``vol`` in place, kept only if it improved."""
+        from .refine import refine_pose
 
         t = time.perf_counter()
-        vol = bone_contrast(ct.bone.volume) if self.refine_volume == "contrast" else ct.bone.volume
         rr = refine_pose(list(images), vol, out.pose, list(projectors), view_poses=list(rel) if len(images) > 1 else None, **self.refine_options)
         out.timings_ms["refine_ms"] = (time.perf_counter() - t) * 1e3
         kept = bool(rr.success and rr.improved)
@@ -520,7 +530,7 @@ class Registrar:
         bone frame -> camera): no correspondences, just :mod:`kneereg.refine`."""
         rel = [np.eye(4)] + [Pose.from_matrix(v).matrix for v in (view_poses or [])]
         out = Registration(True, "init", init_pose, None, None, None, None, [], [], {})
-        self._refine(out, images, projectors, ct, rel)
+        self._refine(out, images, projectors, self._refine_volume(ct), rel)
         if not out.refinement or not out.refinement["applied"]:
             out.success = False
             out.reason = f"refinement did not improve the initial pose: {out.refinement['reason'] if out.refinement else ''}"
