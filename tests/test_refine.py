@@ -171,6 +171,41 @@ def test_far_start_is_never_a_confident_worse_pose(femur, points):
             assert res.pose is res.initial_pose and res.reason
 
 
+def test_fix_depth_keeps_the_centroid_depth(femur, points):
+    """Fixed depth: the bone centroid's camera z is exactly the start's on those levels;
+    freed on the last level, the clean DRR's depth offset is recovered."""
+    truth = _truth(femur, 20.0)
+    img = render_drr(femur, truth, PROJ)
+    c = _centre(femur)
+    start = _perturb(truth, c, 2.0, 2.0, seed=4)
+    start = Pose(start.R, start.t + np.array([0.0, 0.0, 4.0]))
+    z0 = (start.R @ c + start.t)[2]
+    held = refine_pose(img, femur, start, PROJ, fix_depth=True)
+    assert held.improved, held.reason
+    assert abs((held.refined_pose.R @ c + held.refined_pose.t)[2] - z0) < 1e-6  # rounding over the steps
+    assert _mtre(points, held.refined_pose, start) > 0.5  # the other five parameters moved
+    freed = refine_pose(img, femur, start, PROJ, fix_depth=(True, True, False))
+    assert freed.success, freed.reason
+    assert _mtre(points, freed.pose, truth) < 1.0
+    with pytest.raises(ValueError, match="fix_depth"):
+        refine_pose(img, femur, start, PROJ, fix_depth=(True, False))
+
+
+@pytest.mark.parametrize("area", [False, True])
+def test_area_drr_is_the_images_resampling(femur, area):
+    """With ``area_drr`` a coarse level's DRR is the full-resolution DRR area-averaged
+    like the image, so at the true pose the coarse similarity is exactly 1; one ray
+    per coarse pixel gives a (slightly) different image."""
+    truth = _truth(femur, 10.0)
+    img = render_drr(femur, truth, PROJ)
+    res = refine_pose(img, femur, truth, PROJ, levels=(0.25,), max_iters=1, blur=0.0, area_drr=area)
+    at_truth = res.history[0]
+    if area:
+        assert at_truth == pytest.approx(1.0, abs=1e-9)
+    else:
+        assert at_truth < 1.0 - 1e-4
+
+
 def test_bad_input(femur):
     truth = _truth(femur, 0.0)
     img = render_drr(femur, truth, PROJ)

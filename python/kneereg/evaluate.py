@@ -224,7 +224,7 @@ def run_evaluation(cfg: EvalConfig) -> dict:
     return {"table": table, "summaries": summaries, "rows": rows}
 
 
-def registrar_global_solver(bone: str, patient_seed: int, spacing: float, model: str | None = None, refine: bool = True, refine_options: dict | None = None) -> Any:
+def registrar_global_solver(bone: str, patient_seed: int, spacing: float, model: str | None = None, refine: bool = True, refine_options: dict | None = None, **registrar_options: Any) -> Any:
     """A ``global_solver(image, projector) -> Pose`` for :mod:`kneereg.capture`: the
     shipped model's correspondence + PnP solve on the study's phantom, in its CT frame.
 
@@ -233,11 +233,12 @@ def registrar_global_solver(bone: str, patient_seed: int, spacing: float, model:
     similar kept -- and says so (``solve.refines = True``), so the study does not
     refine again. A failed solve returns the AP view at the default distance (a naive
     guess, scored like any other pose), so the study reports it as the failure it is.
+    ``registrar_options`` go to :class:`~kneereg.register.Registrar`.
     """
     from .phantom import make_knee
     from .register import Registrar, default_model_path
 
-    reg = Registrar(model or default_model_path(bone), refine=refine, refine_volume="contrast", refine_options=refine_options)
+    reg = Registrar(model or default_model_path(bone), refine=refine, refine_volume="contrast", refine_options=refine_options, **registrar_options)
     knee = make_knee(patient_seed, spacing=spacing)
     ct = reg.prepare_arrays(knee.hu, knee.labels, knee.spacing, knee.origin, bone)
 

@@ -30,10 +30,21 @@ starts on bone-only images.
 **What limits single-view depth.** A 1 mm depth error changes the femur's projected
 size by ~0.05 px on the 128^2, 1.6 mm detector, so any model mismatch at that scale
 (the unmodelled soft tissue and bones, the display map, detector blur applied to photon
-counts) becomes mm of depth. Photon noise is not the limit: the Cramer-Rao bound of the
-depth at the phantoms' 2e4 photons per pixel is ~0.03 mm with the whole CT as the model
-and ~0.1 mm for the femur alone (background known) -- the remaining error is model
-mismatch, and a second view is what removes it today.
+counts) becomes mm of depth. Photon noise alone is not the limit: the Cramer-Rao bound
+of the depth at the phantoms' 2e4 photons per pixel is ~0.03 mm with the whole CT as
+the model and ~0.1 mm for the femur alone (background known). Measured on whole-knee
+validation phantoms (similarity scanned along the ray through the centroid, the true
+pose otherwise): only the full-resolution level's optimum sits at the true depth (within
+1-2 mm); the 0.25 and 0.5 levels' sit 3-10 mm off (soft tissue and the other bones
+dominate the blurred edges; on bone-only images the point-sampled coarse DRR also
+shifts it, see ``area_drr``), and the full-resolution valley is too shallow under noise
+and blur (0.02-0.04 over +-10 mm) for LM or a depth scan to cross from there. After
+the registrar's global solve + refinement, a candidate shifted only in depth (+-12 mm)
+lies within 1.3 mm median of the truth (16 of 18 cases < 5 mm) -- in-plane position and
+rotation are right, depth is what is off -- but no score tried (local gradient NCC of
+1.5-6 px windows, 0.5 / 1 levels, blur 0.5-2, denoised images, a quadratic fit of the
+profile) picked it reliably (median 2.5-4.5 mm). A second view is what removes it
+today; ``fix_depth`` helps when the start's depth is already good.
 
 **Objective as least squares.** With ``z(x) = (x - mean x) / ||x - mean x||`` over the
 masked pixels, ``NCC(a, b) = <z(a), z(b)>`` and ``||z(a) - z(b)||^2 = 2 (1 - NCC)``.
@@ -301,7 +312,10 @@ def _visible_share(bone: _Bone, T: np.ndarray, projector: Projector) -> float:
 
 
 def _resample(img: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
-    """Area-average ``img`` onto the ``Projector.scaled`` grid of ``shape`` (same field)."""
+    """Area-average ``img`` (``(H, W)`` or a ``(B, H, W)`` batch) onto the
+    ``Projector.scaled`` grid of ``shape`` (same field)."""
+    if img.ndim == 3:
+        return np.stack([_resample(a, shape) for a in img]) if len(img) else img[:, : shape[0], : shape[1]]
     H, W = img.shape
     h, w = shape
     if (h, w) == (H, W):
@@ -384,10 +398,19 @@ class _Features:
 
 @dataclass
 class _LevelView:
-    projector: Projector
+    projector: Projector  # the level's detector grid
     view: np.ndarray  # (4, 4) reference camera -> this view's camera
     features: _Features
     target: np.ndarray  # (M,) weighted z-scored features of the image
+    render_projector: Projector | None = None  # render here and _resample onto ``projector`` (None: render on it)
+
+    def drr(self, volume: Volume, poses: np.ndarray) -> np.ndarray:
+        """``(B, h, w)`` DRRs of ``(B, 4, 4)`` reference-camera poses on the level's grid,
+        through the same resampling as the image when ``render_projector`` is set."""
+        if self.render_projector is None:
+            return np.asarray(render_drr(volume, np.ascontiguousarray(self.view @ poses), self.projector))
+        full = np.asarray(render_drr(volume, np.ascontiguousarray(self.view @ poses), self.render_projector), dtype=np.float64)
+        return _resample(full, self.projector.shape)
 
 
 class _Objective:
@@ -403,7 +426,7 @@ class _Objective:
         call per view."""
         out = []
         for lv in self.views:
-            out.append(render_drr(self.volume, np.ascontiguousarray(lv.view @ poses), lv.projector))
+            out.append(lv.drr(self.volume, poses))
             self.renders += len(poses)
         return out
 
@@ -502,6 +525,8 @@ def refine_pose(
     roi_margin_mm: float | None = 30.0,
     min_similarity: float | None = None,
     volume_pyramid: bool = True,
+    fix_depth: bool | Sequence[bool] = False,
+    area_drr: bool = False,
     diff_step: float = 1.0,
     xtol: float = 0.02,
     ftol: float = 1e-7,
@@ -533,6 +558,22 @@ def refine_pose(
         min_similarity: if given, a refined pose scoring below it is rejected.
         volume_pyramid: render coarse levels from a block-averaged volume whose voxels
             match the level's pixel footprint at the bone (faster, same image).
+        fix_depth: per level (or one value), keep the bone centroid's depth (camera z)
+            fixed on that level and refine the other five parameters -- for starts
+            whose depth is already good (a previous frame, a second modality): the
+            coarse levels' depth optimum is biased by what the bone volume does not
+            model (see the module doc). Measured from 2 mm / 2 deg starts on whole-knee
+            validation radiographs with ``(True, True, False)`` and the registrar's
+            options: median mTRE 8.8 -> 1.9 mm, SR 28 -> 100% (18 trials); from the
+            global solve, whose depth is poor, it loses (SR 39 -> 33%).
+        area_drr: render the coarse levels' DRRs at the images' full resolution and
+            area-average them exactly like the images, instead of one ray per coarse
+            pixel. The point-sampled coarse DRR is a slightly different image (sharper,
+            aliased), and its depth optimum sits 1-10 mm off even on a bone-only DRR;
+            this removes that (bone-only, 2 mm starts: median 0.10 -> 0.00 mm;
+            whole-knee: 8.8 -> 6.5 mm) at ~0.25 s more per refinement. Off by
+            default: it did not change the registrar's results (global + refinement,
+            18 validation cases: SR 39% either way) and doubles the coarse levels' time.
         diff_step: finite-difference step as a share of the level's pixel footprint
             at the bone (mm-equivalent units of the parameterisation).
         xtol: stop a level when the step is below ``xtol`` x footprint.
@@ -567,6 +608,7 @@ def refine_pose(
     iters = [int(i) for i in _per_level(max_iters, len(levels), "max_iters")]
     blurs = [float(b) for b in _per_level(blur, len(levels), "blur")]
     local_sigmas = [_check_local_sigma(s) for s in _per_level(local_sigma, len(levels), "local_sigma")]
+    fixed = [bool(b) for b in _per_level(fix_depth, len(levels), "fix_depth")]
     T0 = (init_pose if isinstance(init_pose, Pose) else Pose.from_matrix(init_pose)).matrix
     init = Pose.from_matrix(T0)
 
@@ -588,16 +630,19 @@ def refine_pose(
         lps = [p.scaled(f) for p in projs]
         depth = float((T[:3, :3] @ bone.centroid + T[:3, 3])[2])
         foot = max(min(lp.pixel_spacing) for lp in lps) * depth / min(lp.sdd for lp in lps)  # mm at the bone
+        area = area_drr and f < 1.0
         lvol = vol
         if volume_pyramid:
-            k = int(np.floor(0.5 * foot / float(vol.spacing.min())))  # voxel <= half a pixel
+            rfoot = foot * f if area else foot  # the rays' spacing at the bone
+            k = int(np.floor(0.5 * rfoot / float(vol.spacing.min())))  # voxel <= half a ray spacing
             lvol = _downsample_volume(vol, k)
         lviews, rois = [], []
         for j, (a, lp, V, m) in enumerate(zip(ims, lps, views, masks)):
             img = _resample(a, lp.shape)
             keep = np.ones(lp.shape, dtype=bool) if m is None else _resample(m.astype(np.float64), lp.shape) > 0.5
+            lv = _LevelView(lp, V, None, None, projs[j] if area else None)  # type: ignore[arg-type]
             if roi_margin_mm is not None:
-                drr0 = render_drr(lvol, Pose.from_matrix(V @ T), lp)
+                drr0 = lv.drr(lvol, T[None])[0]
                 roi = _roi(drr0, lp, roi_margin_mm)
                 if extra_roi is not None:
                     roi |= extra_roi[j]
@@ -609,7 +654,8 @@ def refine_pose(
             tgt, ok = feats(img[None])
             if not ok[0]:
                 raise _Fail(f"view {j}: the image is flat inside the region of interest at level {f}")
-            lviews.append(_LevelView(lp, V, feats, tgt[0]))
+            lv.features, lv.target = feats, tgt[0]
+            lviews.append(lv)
         return _Objective(lvol, lviews), rois, foot
 
     T = T0.copy()
@@ -618,13 +664,15 @@ def refine_pose(
     history: list[float] = []
     renders = 0
     try:
-        for f, n_it, blur_px, lsig in zip(levels, iters, blurs, local_sigmas):
+        for f, n_it, blur_px, lsig, fix in zip(levels, iters, blurs, local_sigmas, fixed):
             t_lvl = time.perf_counter()
             obj, _, foot = level_objective(f, T, blur_px, lsig)
+            finest = f == levels[-1]
             # Jacobian reuse only on the finest level: there the start is close, J barely
             # changes and renders are dearest; on coarse levels it cost capture range
-            reuse = 0.5 if f == levels[-1] else np.inf
-            T, n_done = _lm(obj, T, bone, n_it, h=diff_step * foot, max_step=8.0 * foot, xtol=xtol * foot, ftol=ftol, history=history, reuse_gain=reuse)
+            reuse = 0.5 if finest else np.inf
+            free = np.array([True] * 5 + [not fix])
+            T, n_done = _lm(obj, T, bone, n_it, h=diff_step * foot, max_step=8.0 * foot, xtol=xtol * foot, ftol=ftol, history=history, reuse_gain=reuse, free=free)
             renders += obj.renders
             it_levels.append(n_done)
             t_levels.append(time.perf_counter() - t_lvl)
@@ -679,6 +727,7 @@ def _lm(
     history: list[float],
     lam0: float = 1e-3,
     reuse_gain: float = 0.5,
+    free: np.ndarray | None = None,
 ) -> tuple[np.ndarray, int]:
     """Levenberg-Marquardt on one level; returns the pose and the iterations run.
 
@@ -687,7 +736,8 @@ def _lm(
     10}``) in a second batch, and keeps the best. The Jacobian is reused for the next
     iteration when the accepted step's gain ratio (actual / predicted decrease) exceeds
     ``reuse_gain``: the model was good, and near the optimum J barely changes, so the
-    fine levels mostly cost 3 renders per iteration instead of 15.
+    fine levels mostly cost 3 renders per iteration instead of 15. ``free`` (bool (6,))
+    restricts the step to those parameters (the others are neither probed nor moved).
     """
     r0, ok0 = obj.residuals(T[None])
     if not ok0[0]:
@@ -696,7 +746,9 @@ def _lm(
     c0 = float(0.5 * r0 @ r0)
     history.append(1.0 - c0)
     lam = lam0
-    eye = np.eye(6)
+    idx = np.flatnonzero(np.ones(6, dtype=bool) if free is None else free)
+    k = len(idx)
+    eye = np.eye(6)[idx]  # (k, 6): the free parameters' unit steps
     J: np.ndarray | None = None
     fresh = False  # J was computed at the current pose
     n = 0
@@ -704,11 +756,11 @@ def _lm(
         if J is None:
             # central differences: forward ones are biased by O(h r'') which near the
             # optimum (small r) swamps J^T r -- measured to stall LM at ~2 mm mTRE
-            probes = np.stack([_step_pose(T, sg * h * eye[i], bone) for sg in (1.0, -1.0) for i in range(6)])  # (12, 4, 4)
+            probes = np.stack([_step_pose(T, sg * h * e, bone) for sg in (1.0, -1.0) for e in eye])  # (2k, 4, 4)
             rp, okp = obj.residuals(probes)
             if not okp.all():
                 raise _Fail("the bone leaves the region of interest under a small perturbation")
-            J = ((rp[:6] - rp[6:]) / (2 * h)).T  # (M, 6)
+            J = ((rp[:k] - rp[k:]) / (2 * h)).T  # (M, k)
             fresh = True
         g = J.T @ r0
         H = J.T @ J
@@ -722,7 +774,7 @@ def _lm(
                 s = -g / (d + lm * d)
             ns = np.linalg.norm(s)
             steps.append(s * min(1.0, max_step / ns) if ns > 0 else s)
-        cand = np.stack([_step_pose(T, s, bone) for s in steps])
+        cand = np.stack([_step_pose(T, s @ eye, bone) for s in steps])
         rc, okc = obj.residuals(cand)
         costs = _cost(rc, okc)
         b = int(np.argmin(costs))
