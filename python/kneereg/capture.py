@@ -272,13 +272,15 @@ def run_capture_study(cfg: CaptureConfig | None = None, global_solver: GlobalSol
 
 
 def summarize_capture(rows: Sequence[dict]) -> list[dict]:
-    """Per (method, condition, Delta): ``n``, ``sr``, ``median_mtre``, ``median_time``."""
+    """Per (method, condition, Delta): ``n``, ``sr``, ``median_mtre``, ``median_in_plane``,
+    ``median_depth`` (mm: the error's detector-parallel and along-ray parts, see
+    :func:`kneereg.metrics.pose_errors`), ``median_rotation_deg``, ``median_time``."""
     keys = sorted({(r["method"], r["condition"], r["delta"]) for r in rows}, key=lambda k: (k[1], k[0], -1 if k[2] is None else k[2]))
     out = []
     for m, c, d in keys:
         sel = [r for r in rows if (r["method"], r["condition"], r["delta"]) == (m, c, d)]
-        out.append(dict(method=m, condition=c, delta=d, n=len(sel), sr=float(np.mean([r["success"] for r in sel])),
-                        median_mtre=float(np.median([r["mtre"] for r in sel])), median_time=float(np.median([r["time"] for r in sel]))))
+        med = {f"median_{k}": float(np.median([r[k] for r in sel])) for k in ("mtre", "in_plane", "depth", "rotation_deg", "time")}
+        out.append(dict(method=m, condition=c, delta=d, n=len(sel), sr=float(np.mean([r["success"] for r in sel])), **med))
     return out
 
 
@@ -293,12 +295,16 @@ def _markdown(result: dict) -> str:
         f"and shifted Delta mm in a random direction. Success = mTRE < {SUCCESS_MM} mm. Times on the machine that ran "
         "it (wall clock, shared 2-core CPU). See `kneereg.capture` for the protocol.",
         "",
-        "| condition | method | Delta | n | success rate | median mTRE (mm) | median time (s) |",
-        "|---|---|---|---|---|---|---|",
+        "Medians over all trials; in-plane and depth are the error's detector-parallel and along-ray "
+        "parts (`kneereg.metrics.pose_errors`): one view pins down depth worst.",
+        "",
+        "| condition | method | Delta | n | success rate | median mTRE (mm) | in-plane (mm) | depth (mm) | rotation (deg) | median time (s) |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for s in result["summary"]:
         d = "-" if s["delta"] is None else f"{s['delta']:g}"
-        lines.append(f"| {s['condition']} | {s['method']} | {d} | {s['n']} | {100 * s['sr']:.0f}% | {s['median_mtre']:.2f} | {s['median_time']:.2f} |")
+        lines.append(f"| {s['condition']} | {s['method']} | {d} | {s['n']} | {100 * s['sr']:.0f}% | {s['median_mtre']:.2f} | "
+                     f"{s['median_in_plane']:.2f} | {s['median_depth']:.2f} | {s['median_rotation_deg']:.2f} | {s['median_time']:.2f} |")
     return "\n".join(lines) + "\n"
 
 
