@@ -184,7 +184,8 @@ def _register_main(a: argparse.Namespace) -> int:
             euler_zxy_deg=wp.euler_zxy(degrees=True).tolist(),
             rotation_vector_rad=wp.rotvec.tolist(),
             covariance=None if out.covariance is None else np.asarray(out.covariance).tolist(),
-            covariance_order="rotation vector (rad, camera frame) then translation (mm, camera frame)",
+            covariance_order="rotation vector (rad, camera frame) then translation (mm, camera frame) of the bone centroid",
+            covariance_source="the global PnP solve's inlier scatter (local, not an error bound; see docs/registration.md)",
             std_rotation_deg=None if out.std_rotation_deg is None else np.asarray(out.std_rotation_deg).tolist(),
             std_translation_mm=None if out.std_translation_mm is None else np.asarray(out.std_translation_mm).tolist(),
         )
