@@ -41,7 +41,7 @@ model = CorrespondenceModel.load(default_model_path("femur"))
 opts = dict(refine=True, spin_deg=() if args.no_spins else SPIN_DEFAULTS, refine_options=None if args.similarity is None else {"similarity": args.similarity})
 # bone-only DRRs are refined against the bone's own attenuation, radiographs against its
 # contrast over soft tissue
-regs = {"drr": Registrar(model, refine_volume="attenuation", **opts), "radiograph": Registrar(model, refine_volume="contrast", **opts)}
+regs = {"drr": Registrar(model, refine_volume="attenuation", **opts), "radiograph": Registrar(model, refine_volume="tissue", **opts)}
 proj = kneereg.Projector()
 errors: dict[str, list[float]] = {c: [] for c in regs}
 for s in args.subjects:

@@ -34,7 +34,7 @@ args = ap.parse_args()
 knee = make_knee(args.seed)  # CT (HU), labels, landmarks
 # refine against the bone's contrast over soft tissue for a radiograph, its own
 # attenuation for a bone-only DRR
-reg = Registrar(default_model_path(args.bone), refine=args.refine, refine_volume="contrast" if args.radiograph else "attenuation")
+reg = Registrar(default_model_path(args.bone), refine=args.refine, refine_volume="tissue" if args.radiograph else "attenuation")
 ct = reg.prepare_arrays(knee.hu, knee.labels, knee.spacing, knee.origin, args.bone)  # embed the CT once
 
 projector = kneereg.Projector()  # 128x128, sdd 1000 mm, 1.6 mm pixels

@@ -239,3 +239,71 @@ def test_batched_gaussian_equals_scipy():
     for b, sigma in ((1, 0.5), (3, 1.5), (600, 2.0)):
         x = rng.normal(size=(b, 21, 34))
         np.testing.assert_allclose(_gauss(x, sigma), ndimage.gaussian_filter(x, (0, sigma, sigma), mode="nearest"), atol=1e-12)
+
+
+def test_tissue_context_is_the_ct_without_the_other_bones():
+    """``tissue_context + bone_contrast(bone)`` is, on the bone's box, the CT's
+    attenuation with every other bone replaced by water (closed form)."""
+    from kneereg.data.bone import prepare_bone, tissue_context
+    from kneereg.io.ct import MU_WATER, hu_to_mu
+    from kneereg.phantom import make_knee
+
+    k = make_knee(1, spacing=3.0)
+    sample = prepare_bone(k.hu, k.labels, k.spacing, k.origin, "femur")
+    ctx = tissue_context(k.hu, k.labels, k.spacing, k.origin, sample, margin_mm=12.0)
+    assert np.allclose(ctx.spacing, sample.volume.spacing)
+    off = (sample.volume.origin - ctx.origin) / ctx.spacing
+    np.testing.assert_allclose(off, np.round(off), atol=1e-6)
+    assert (np.round(off) > 0).all()  # the margin grew the box
+    # the expected volume, straight from the CT arrays
+    mu = hu_to_mu(k.hu)
+    expected = np.where(np.isin(k.labels, [2, 3, 4]), np.float32(MU_WATER), mu)
+    centroid = -sample.ct_to_bone[:3, 3]
+    lo = np.round((sample.volume.origin + centroid - k.origin) / k.spacing).astype(int)
+    sl = tuple(slice(a, a + n) for a, n in zip(lo, sample.volume.shape))
+    o = np.round(off).astype(int)
+    inner = tuple(slice(a, a + n) for a, n in zip(o, sample.volume.shape))
+    model = ctx.data[inner] + bone_contrast(sample.volume).data
+    femur = sample.volume.data > 0
+    # bone voxels: their attenuation (marrow below water's is the contrast volume's 0, i.e. water)
+    np.testing.assert_allclose(model[femur], np.maximum(expected[sl][femur], MU_WATER), atol=1e-6)
+    np.testing.assert_allclose(model[~femur], np.where(k.labels[sl] == 1, np.float32(MU_WATER), expected[sl])[~femur], atol=1e-6)
+    with pytest.raises(ValueError, match="margin_mm"):
+        tissue_context(k.hu, k.labels, k.spacing, k.origin, sample, margin_mm=-1.0)
+
+
+def _bone_in_tissue() -> tuple[Volume, Volume]:
+    """An asymmetric bone inside a block of soft tissue with an oblique fat layer and
+    a skin edge (the tissue as a context on the bone's lattice)."""
+    sp = 2.0
+    n = (60, 56, 80)
+    x, y, z = np.meshgrid(*[(np.arange(k) - (k - 1) / 2) * sp for k in n], indexing="ij")
+    bone = (((x / 12) ** 2 + (y / 10) ** 2 < 1) & (z > -30)) | ((((x + 6) / 16) ** 2 + (y / 14) ** 2 + ((z + 40) / 14) ** 2) < 1)
+    body = (x / 52) ** 2 + (y / 48) ** 2 < 1
+    tissue = np.where(body, np.where(x + 0.5 * z > 20, 0.017, 0.021), 0.0)
+    tissue = np.where(bone, 0.0, tissue).astype(np.float32)
+    bone_v = 0.012 * bone.astype(np.float32)  # the bone's contrast over tissue
+    ctx = Volume(tissue + 0.02 * bone.astype(np.float32), sp)  # tissue, bone voxels as water
+    return Volume(bone_v, sp), ctx
+
+
+def test_context_refinement_recovers_the_pose():
+    bone, ctx = _bone_in_tissue()
+    pts = kneereg.sample_points(bone, 500, seed=0).astype(np.float64)
+    full = Volume(bone.data + ctx.data, 2.0)
+    truth = _truth(bone, 30.0)
+    img = render_drr(full, truth, PROJ)
+    start = _perturb(truth, _centre(bone), 3.0, 3.0, seed=5)
+    res = refine_pose(img, bone, start, PROJ, context=ctx, similarity="lgradncc", local_sigma=(6.0, 3.0, 1.5), max_iters=(20, 12, 12))
+    assert res.success, res.reason
+    assert _mtre(pts, res.pose, truth) < 0.5
+    # without the tissue the oblique fat layer and the skin pull the bone away (measured 20 mm)
+    alone = refine_pose(img, bone, start, PROJ, similarity="lgradncc", local_sigma=(6.0, 3.0, 1.5), max_iters=(20, 12, 12))
+    assert _mtre(pts, alone.pose, truth) > 2.0
+    # the lattice is checked
+    with pytest.raises(ValueError, match="lattice"):
+        refine_pose(img, bone, start, PROJ, context=Volume(ctx.data, 2.5))
+    with pytest.raises(ValueError, match="lattice"):
+        refine_pose(img, bone, start, PROJ, context=Volume(ctx.data, 2.0, ctx.origin + 0.7))
+    with pytest.raises(ValueError, match="cover"):
+        refine_pose(img, bone, start, PROJ, context=Volume(ctx.data[:30], 2.0, ctx.origin))

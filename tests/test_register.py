@@ -115,7 +115,7 @@ def test_register_cli_writes_world_pose(setup, tmp_path):
     # with refinement and a spin: every hypothesis' pose is written in the same world
     # frame as "matrix", and the returned pose is one of them
     rc = main(["register", "--ct", str(tmp_path / "ct.nii.gz"), "--labels", str(tmp_path / "seg.nii.gz"), "--bone", "femur", "--xray", str(tmp_path / "ap.npy"),
-               "--out", str(tmp_path / "refined.json"), "--refine", "--hypotheses", "1", "--spin-deg", "30"])
+               "--out", str(tmp_path / "refined.json"), "--refine", "--refine-volume", "attenuation", "--hypotheses", "1", "--spin-deg", "30"])
     doc = json.loads((tmp_path / "refined.json").read_text())
     if doc["success"]:
         hyps = doc["hypotheses"]

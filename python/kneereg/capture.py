@@ -25,10 +25,12 @@ Protocol (issue 7; DESIGN.md "Metrics"):
 * **Methods.** ``kneereg``: :func:`kneereg.refine.refine_pose` from the start.
   ``diffdrr``: :func:`kneereg.baselines.diffdrr_registration.register_diffdrr` (NCC +
   Adam, Euler ZXY, lr 0.1 rad / 5 mm, stop at NCC > 0.999 or 250 steps, rotation
-  about the bone centroid). ``global``: a ``global_solver(images, projectors, view_poses) -> Pose``
-  callable (the lead wires :class:`kneereg.register.Registrar`) followed by
-  ``refine_pose``; it needs no start, so it is reported once per condition (Delta
-  "-").
+  about the bone centroid). ``global``: a ``global_solver(images, projectors,
+  view_poses, condition=...) -> Pose`` callable (the lead wires
+  :class:`kneereg.register.Registrar`, whose refinement renders the bone volume above
+  for ``clean`` and the bone over the CT's soft tissue for ``realistic``,
+  ``refine_volume="tissue"``) followed by ``refine_pose``; it needs no start, so it is
+  reported once per condition (Delta "-").
 * **Metrics.** mTRE over ``n_points`` density-sampled bone points
   (:func:`kneereg.metrics.pose_errors`); success = mTRE < 5 mm. A kneereg result
   that fell back (``success=False``) is scored at the pose it returned -- the start --
@@ -259,7 +261,7 @@ def run_capture_study(cfg: CaptureConfig | None = None, global_solver: GlobalSol
                 for cond in per_view[0]:
                     imgs, projs = [v[cond] for v in per_view], [proj] * nv
                     t0 = time.perf_counter()
-                    g = global_solver(imgs, projs, rel)
+                    g = global_solver(imgs, projs, rel, condition=cond)
                     if getattr(global_solver, "refines", False):  # the solver already refined (kneereg.Registrar)
                         record(method, cond, None, trial, truth, None, g, time.perf_counter() - t0)
                         continue

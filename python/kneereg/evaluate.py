@@ -225,12 +225,14 @@ def run_evaluation(cfg: EvalConfig) -> dict:
 
 
 def registrar_global_solver(bone: str, patient_seed: int, spacing: float, model: str | None = None, refine: bool = True, refine_options: dict | None = None, **registrar_options: Any) -> Any:
-    """A ``global_solver(image, projector) -> Pose`` for :mod:`kneereg.capture`: the
-    shipped model's correspondence + PnP solve on the study's phantom, in its CT frame.
+    """A ``global_solver(image, projector, view_poses, condition) -> Pose`` for
+    :mod:`kneereg.capture`: the shipped model's correspondence + PnP solve on the
+    study's phantom, in its CT frame.
 
     With ``refine`` (default) the solver is the registrar's whole pipeline -- several
-    global hypotheses, each refined against the bone's contrast volume, the most
-    similar kept -- and says so (``solve.refines = True``), so the study does not
+    global hypotheses, each refined, the most similar kept; against the bone's contrast
+    volume for the ``"clean"`` condition and the bone over the CT's soft tissue
+    (``refine_volume="tissue"``) for ``"realistic"`` radiographs -- and says so (``solve.refines = True``), so the study does not
     refine again. A failed solve returns the AP view at the default distance (a naive
     guess, scored like any other pose), so the study reports it as the failure it is.
     ``registrar_options`` go to :class:`~kneereg.register.Registrar`.
@@ -238,14 +240,20 @@ def registrar_global_solver(bone: str, patient_seed: int, spacing: float, model:
     from .phantom import make_knee
     from .register import Registrar, default_model_path
 
-    reg = Registrar(model or default_model_path(bone), refine=refine, refine_volume="contrast", refine_options=refine_options, **registrar_options)
+    # the refinement renders what the image holds: the bone's contrast for the clean
+    # (bone-only contrast) DRRs, the bone over the CT's soft tissue for radiographs
+    path = model or default_model_path(bone)
+    regs = {cond: Registrar(path, refine=refine, refine_volume=vol, refine_options=refine_options, **registrar_options) for cond, vol in (("clean", "contrast"), ("realistic", "tissue"))}
     knee = make_knee(patient_seed, spacing=spacing)
-    ct = reg.prepare_arrays(knee.hu, knee.labels, knee.spacing, knee.origin, bone)
+    cts = {cond: r.prepare_arrays(knee.hu, knee.labels, knee.spacing, knee.origin, bone) for cond, r in regs.items()}
 
-    def solve(image: np.ndarray | list[np.ndarray], projector: Projector | list[Projector], view_poses: list[np.ndarray] | None = None) -> Pose:
+    def solve(image: np.ndarray | list[np.ndarray], projector: Projector | list[Projector], view_poses: list[np.ndarray] | None = None, condition: str = "realistic") -> Pose:
         images = image if isinstance(image, list) else [image]
         projectors = projector if isinstance(projector, list) else [projector]
-        out = reg.register(images, projectors, ct, view_poses=view_poses)
+        if condition not in regs:
+            raise ValueError(f"condition: expected one of {sorted(regs)}, got {condition!r}")
+        ct = cts[condition]
+        out = regs[condition].register(images, projectors, ct, view_poses=view_poses)
         return out.pose_ct if out.success and out.pose_ct is not None else Pose.canonical_view(0.0, 700.0)
 
     solve.refines = refine  # type: ignore[attr-defined]

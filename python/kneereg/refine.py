@@ -527,6 +527,7 @@ def refine_pose(
     volume_pyramid: bool = True,
     fix_depth: bool | Sequence[bool] = False,
     area_drr: bool = False,
+    context: Volume | None = None,
     diff_step: float = 1.0,
     xtol: float = 0.02,
     ftol: float = 1e-7,
@@ -574,6 +575,11 @@ def refine_pose(
             whole-knee: 8.8 -> 6.5 mm) at ~0.25 s more per refinement. Off by
             default: it did not change the registrar's results (global + refinement,
             18 validation cases: SR 39% either way) and doubles the coarse levels' time.
+        context: attenuation rendered with the bone and moving with it, on the same
+            voxel lattice as ``volume`` and covering it -- the soft tissue around the
+            bone, so that the DRR holds what the radiograph holds there (see
+            :func:`kneereg.data.bone.tissue_context`); the bone's voxels are added to
+            it. The region of interest and the rotation centre stay the bone's.
         diff_step: finite-difference step as a share of the level's pixel footprint
             at the bone (mm-equivalent units of the parameterisation).
         xtol: stop a level when the step is below ``xtol`` x footprint.
@@ -613,7 +619,8 @@ def refine_pose(
     init = Pose.from_matrix(T0)
 
     bone = _bone(volume)
-    vol = _crop(volume)
+    bone_vol = _crop(volume)
+    vol = bone_vol if context is None else _with_context(bone_vol, context)
 
     def fail(reason: str, before: float = float("nan")) -> RefineResult:
         return RefineResult(init, False, reason, before, float("nan"), False, time=time.perf_counter() - t_start, initial_pose=init, levels=tuple(levels))
@@ -642,7 +649,7 @@ def refine_pose(
             keep = np.ones(lp.shape, dtype=bool) if m is None else _resample(m.astype(np.float64), lp.shape) > 0.5
             lv = _LevelView(lp, V, None, None, projs[j] if area else None)  # type: ignore[arg-type]
             if roi_margin_mm is not None:
-                drr0 = lv.drr(lvol, T[None])[0]
+                drr0 = np.asarray(render_drr(bone_vol, Pose.from_matrix(V @ T), lp))  # the bone's own silhouette
                 roi = _roi(drr0, lp, roi_margin_mm)
                 if extra_roi is not None:
                     roi |= extra_roi[j]
@@ -709,6 +716,24 @@ def refine_pose(
     )
     res.time = time.perf_counter() - t_start
     return res
+
+
+def _with_context(bone: Volume, context: Volume) -> Volume:
+    """``context`` with ``bone`` added on its voxels (same lattice, ``bone`` inside)."""
+    if not isinstance(context, Volume):
+        raise ValueError(f"context: expected a kneereg.Volume, got {type(context).__name__}")
+    if not np.allclose(bone.spacing, context.spacing, rtol=1e-6, atol=1e-9):
+        raise ValueError(f"context: spacing {tuple(context.spacing)} differs from the volume's {tuple(bone.spacing)}; both must share one voxel lattice")
+    off = (bone.origin - context.origin) / context.spacing
+    k = np.round(off).astype(int)
+    if not np.allclose(off, k, atol=1e-3):
+        raise ValueError(f"context: its voxels are offset from the volume's by {np.round(off - np.floor(off), 3).tolist()} voxels; both must share one voxel lattice")
+    hi = k + np.asarray(bone.shape)
+    if (k < 0).any() or (hi > np.asarray(context.shape)).any():
+        raise ValueError(f"context: covers voxels [0, {list(context.shape)}) but the bone spans [{k.tolist()}, {hi.tolist()}) of its lattice; it must cover the bone")
+    d = context.data.astype(np.float32, copy=True)
+    d[tuple(slice(a, b) for a, b in zip(k, hi))] += bone.data
+    return Volume(d, tuple(context.spacing), context.origin)
 
 
 class _Fail(Exception):

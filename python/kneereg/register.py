@@ -56,6 +56,7 @@ class PreparedCT:
     points: np.ndarray  # (N, 3) float32, prepared bone frame (mm)
     features: np.ndarray  # (N, d) float32
     key: str  # content hash (CT, labels, bone, model, sampling)
+    context: Volume | None = None  # soft tissue around the bone (refine_volume="tissue")
 
 
 @dataclass
@@ -170,8 +171,16 @@ class Registrar:
             mm), single view from 25% to 50% (median 9.0 -> 5.5 mm). ``()`` or None turns it
             off; each spin costs one refinement. ``refine_from`` (a user's start) does
             not spin.
-        refine_volume: ``"contrast"`` (bone attenuation in excess of soft tissue: for
-            radiographs) or ``"attenuation"`` (the bone-only DRR's own volume).
+        refine_volume: what the refinement renders. ``"tissue"`` (default, for
+            radiographs): the bone's contrast over soft tissue plus the CT's soft tissue
+            around it (:func:`kneereg.data.bone.tissue_context`; the other bones left
+            out, since they move on their own). ``"contrast"``: the bone's contrast
+            alone. ``"attenuation"``: the bone's attenuation (bone-only DRRs). The soft
+            tissue is most of what a femur-only DRR does not explain in a radiograph:
+            measured on whole-knee validation radiographs (patients 3, 7, 9; 18 global
+            solves), global + refinement SR 39 -> 61%, median 5.3 -> 3.4 mm with
+            ``"tissue"``; refinement alone from 2 mm starts 6.4 -> 2.3 mm, and 4.9 ->
+            2.4 mm when the radiograph's knee is flexed 15 deg more than the CT's.
         refine_options: keyword arguments for :func:`kneereg.refine.refine_pose`
             (``similarity``, ``local_sigma``, ``levels``, ``max_iters``, ...), laid over
             :data:`REFINE_DEFAULTS` (local gradient NCC: see there why).
@@ -203,7 +212,7 @@ class Registrar:
         min_inlier_ratio: float = 0.05,
         min_distinct_points: int = 24,
         refine: bool = False,
-        refine_volume: str = "contrast",
+        refine_volume: str = "tissue",
         refine_options: dict | None = None,
         min_similarity: float | None = None,
         hypotheses: int = 3,
@@ -233,14 +242,14 @@ class Registrar:
         self.ransac_iterations = int(ransac_iterations)
         self.min_inlier_ratio = float(min_inlier_ratio)
         self.min_distinct_points = int(min_distinct_points)
-        if refine_volume not in ("contrast", "attenuation"):
-            raise ValueError(f"refine_volume: expected 'contrast' or 'attenuation', got {refine_volume!r}")
+        if refine_volume not in ("contrast", "attenuation", "tissue"):
+            raise ValueError(f"refine_volume: expected 'contrast', 'attenuation' or 'tissue', got {refine_volume!r}")
         self.refine = bool(refine)
         self.refine_volume = refine_volume
         self.refine_options = {**REFINE_DEFAULTS, **(refine_options or {})}
         from .refine import refine_pose
 
-        own = {"images", "volume", "init_pose", "projectors", "view_poses"}
+        own = {"images", "volume", "init_pose", "projectors", "view_poses", "context"}
         bad = own & set(self.refine_options)
         if bad:
             raise ValueError(f"refine_options: {sorted(bad)} are set by the registrar, not options")
@@ -316,6 +325,10 @@ class Registrar:
 
                 with atomic_path(path, suffix=".npz") as tmp:
                     np.savez(tmp, points=prepared.points, features=prepared.features)
+        if self.refine_volume == "tissue":
+            from .data.bone import tissue_context
+
+            prepared.context = tissue_context(hu, labels, spacing, origin, sample)
         self._memory[key] = prepared
         return prepared
 
@@ -502,18 +515,23 @@ class Registrar:
         pose = Pose.from_matrix(res.pose)
         return Registration(True, "ok", pose, None, res.covariance, res.std_rotation_deg, res.std_translation_mm, full(inliers), matches, timings, res)
 
-    def _refine_volume(self, ct: PreparedCT) -> Volume:
-        """What the refinement renders: the bone's contrast over soft tissue, or its attenuation."""
+    def _refine_volume(self, ct: PreparedCT) -> tuple[Volume, Volume | None]:
+        """What the refinement renders: the bone (its contrast over soft tissue, or its
+        attenuation) and the context rendered with it (the soft tissue, or None)."""
         from .refine import bone_contrast
 
-        return bone_contrast(ct.bone.volume) if self.refine_volume == "contrast" else ct.bone.volume
+        if self.refine_volume == "attenuation":
+            return ct.bone.volume, None
+        if self.refine_volume == "tissue" and ct.context is None:
+            raise ValueError("refine_volume='tissue' needs the CT's soft tissue: prepare the CT with this registrar")
+        return bone_contrast(ct.bone.volume), ct.context if self.refine_volume == "tissue" else None
 
-    def _refine(self, out: Registration, images: Sequence[np.ndarray], projectors: Sequence[Projector], vol: Volume, rel: Sequence[np.ndarray]) -> None:
-        """Intensity refinement of ``out.pose`` against ``vol`` in place, kept only if it improved."""
+    def _refine(self, out: Registration, images: Sequence[np.ndarray], projectors: Sequence[Projector], vols: tuple[Volume, Volume | None], rel: Sequence[np.ndarray]) -> None:
+        """Intensity refinement of ``out.pose`` against ``vols`` (bone, context) in place, kept only if it improved."""
         from .refine import refine_pose
 
         t = time.perf_counter()
-        rr = refine_pose(list(images), vol, out.pose, list(projectors), view_poses=list(rel) if len(images) > 1 else None, **self.refine_options)
+        rr = refine_pose(list(images), vols[0], out.pose, list(projectors), view_poses=list(rel) if len(images) > 1 else None, context=vols[1], **self.refine_options)
         out.timings_ms["refine_ms"] = (time.perf_counter() - t) * 1e3
         kept = bool(rr.success and rr.improved)
         out.refinement = {"applied": kept, "reason": rr.reason, "similarity_before": rr.similarity_before, "similarity_after": rr.similarity_after}

@@ -37,7 +37,7 @@ from pathlib import Path
 import numpy as np
 from scipy import ndimage
 
-from ..io.ct import hu_to_mu
+from ..io.ct import MU_WATER, hu_to_mu
 from ..volume import Volume
 
 #: DESIGN.md label values.
@@ -247,6 +247,44 @@ def prepare_bone(
         full = Volume(mu, sp, org - centroid)
         full_labels = np.where(mask | ~np.isin(lab, values), lab, 0).astype(np.uint8)
     return BoneSample(name, values, grid, float(grid_spacing), volume, crop_labels, ct_to_bone, full, full_labels)
+
+
+def tissue_context(
+    hu_or_mu: np.ndarray,
+    labels: np.ndarray,
+    spacing: Sequence[float] | float,
+    origin: Sequence[float] | np.ndarray | None,
+    sample: BoneSample,
+    margin_mm: float = 50.0,
+    units: str = "hu",
+) -> Volume:
+    """The soft tissue around a prepared bone: what a radiograph shows besides it.
+
+    The CT's attenuation in ``sample.volume``'s box grown by ``margin_mm`` (clipped to
+    the CT), every labelled voxel (any bone, this one included) set to water, in the
+    prepared frame and on ``sample.volume``'s voxel lattice -- so that
+    ``context + bone_contrast(sample.volume)`` is the CT with the other bones replaced
+    by soft tissue (:func:`kneereg.refine.refine_pose`'s ``context``). The soft tissue
+    of the thigh moves with the femur to first order; the other bones do not, so they
+    are left out.
+    """
+    data = np.asarray(hu_or_mu)
+    lab = np.asarray(labels)
+    if data.shape != lab.shape or data.ndim != 3:
+        raise ValueError(f"hu_or_mu, labels: expected two 3-D arrays of one shape, got {data.shape} and {lab.shape}")
+    if not (np.isfinite(margin_mm) and margin_mm >= 0):
+        raise ValueError(f"margin_mm: expected a margin >= 0 (mm), got {margin_mm!r}")
+    sp = np.broadcast_to(np.asarray(spacing, dtype=np.float64), (3,)).copy()
+    org = -(np.asarray(data.shape) - 1) / 2 * sp if origin is None else np.asarray(origin, dtype=np.float64).reshape(3)
+    centroid = -sample.ct_to_bone[:3, 3]
+    lo_b = np.round((sample.volume.origin + centroid - org) / sp).astype(int)  # the bone crop in CT voxel indices
+    pad = np.ceil(margin_mm / sp).astype(int)
+    lo = np.maximum(lo_b - pad, 0)
+    hi = np.minimum(lo_b + np.asarray(sample.volume.shape) + pad, data.shape)
+    sl = tuple(slice(int(a), int(b)) for a, b in zip(lo, hi))
+    mu = _as_mu(data[sl], units)
+    mu = np.where(lab[sl] > 0, np.float32(MU_WATER), mu).astype(np.float32)
+    return Volume(np.ascontiguousarray(mu), sp, org + lo * sp - centroid)
 
 
 def resample_to_grid(volume: Volume, grid_size: int, grid_spacing: float, antialias: bool = True) -> np.ndarray:
