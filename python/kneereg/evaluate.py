@@ -224,7 +224,7 @@ def run_evaluation(cfg: EvalConfig) -> dict:
     return {"table": table, "summaries": summaries, "rows": rows}
 
 
-def registrar_global_solver(bone: str, patient_seed: int, spacing: float, model: str | None = None, refine: bool = True, refine_options: dict | None = None, **registrar_options: Any) -> Any:
+def registrar_global_solver(bone: str, patient_seed: int, spacing: float, model: str | None = None, refine: bool = True, refine_options: dict | None = None, refine_volumes: dict[str, str] | None = None, **registrar_options: Any) -> Any:
     """A ``global_solver(image, projector, view_poses, condition) -> Pose`` for
     :mod:`kneereg.capture`: the shipped model's correspondence + PnP solve on the
     study's phantom, in its CT frame.
@@ -235,7 +235,8 @@ def registrar_global_solver(bone: str, patient_seed: int, spacing: float, model:
     (``refine_volume="tissue"``) for ``"realistic"`` radiographs -- and says so (``solve.refines = True``), so the study does not
     refine again. A failed solve returns the AP view at the default distance (a naive
     guess, scored like any other pose), so the study reports it as the failure it is.
-    ``registrar_options`` go to :class:`~kneereg.register.Registrar`.
+    ``refine_volumes`` overrides the volume per condition; ``registrar_options`` go to
+    :class:`~kneereg.register.Registrar`.
     """
     from .phantom import make_knee
     from .register import Registrar, default_model_path
@@ -243,7 +244,8 @@ def registrar_global_solver(bone: str, patient_seed: int, spacing: float, model:
     # the refinement renders what the image holds: the bone's contrast for the clean
     # (bone-only contrast) DRRs, the bone over the CT's soft tissue for radiographs
     path = model or default_model_path(bone)
-    regs = {cond: Registrar(path, refine=refine, refine_volume=vol, refine_options=refine_options, **registrar_options) for cond, vol in (("clean", "contrast"), ("realistic", "tissue"))}
+    vols = {"clean": "contrast", "realistic": "tissue", **(refine_volumes or {})}
+    regs = {cond: Registrar(path, refine=refine, refine_volume=vol, refine_options=refine_options, **registrar_options) for cond, vol in vols.items()}
     knee = make_knee(patient_seed, spacing=spacing)
     cts = {cond: r.prepare_arrays(knee.hu, knee.labels, knee.spacing, knee.origin, bone) for cond, r in regs.items()}
 

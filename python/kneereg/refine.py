@@ -27,6 +27,13 @@ those windows are the registrar's default (:data:`kneereg.register.REFINE_DEFAUL
 ``"gradncc"`` stays this function's default for its widest capture range from far user
 starts on bone-only images.
 
+**Context.** ``context`` is attenuation rendered with the bone and moving with it --
+the CT's soft tissue around the bone (:func:`kneereg.data.bone.tissue_context`) -- so
+the DRR shows what the radiograph shows there; the region of interest and the rotation
+centre stay the bone's. With it, what is left unmodelled is the other bones (which move
+on their own), the display map, blur and noise (measured gains: the registrar's
+``refine_volume``).
+
 **What limits single-view depth.** A 1 mm depth error changes the femur's projected
 size by ~0.05 px on the 128^2, 1.6 mm detector, so any model mismatch at that scale
 (the unmodelled soft tissue and bones, the display map, detector blur applied to photon
@@ -638,18 +645,19 @@ def refine_pose(
         depth = float((T[:3, :3] @ bone.centroid + T[:3, 3])[2])
         foot = max(min(lp.pixel_spacing) for lp in lps) * depth / min(lp.sdd for lp in lps)  # mm at the bone
         area = area_drr and f < 1.0
-        lvol = vol
+        lvol, lbone = vol, bone_vol
         if volume_pyramid:
             rfoot = foot * f if area else foot  # the rays' spacing at the bone
             k = int(np.floor(0.5 * rfoot / float(vol.spacing.min())))  # voxel <= half a ray spacing
             lvol = _downsample_volume(vol, k)
+            lbone = lvol if context is None else _downsample_volume(bone_vol, k)
         lviews, rois = [], []
         for j, (a, lp, V, m) in enumerate(zip(ims, lps, views, masks)):
             img = _resample(a, lp.shape)
             keep = np.ones(lp.shape, dtype=bool) if m is None else _resample(m.astype(np.float64), lp.shape) > 0.5
             lv = _LevelView(lp, V, None, None, projs[j] if area else None)  # type: ignore[arg-type]
             if roi_margin_mm is not None:
-                drr0 = np.asarray(render_drr(bone_vol, Pose.from_matrix(V @ T), lp))  # the bone's own silhouette
+                drr0 = np.asarray(render_drr(lbone, Pose.from_matrix(V @ T), lp))  # the bone's own silhouette
                 roi = _roi(drr0, lp, roi_margin_mm)
                 if extra_roi is not None:
                     roi |= extra_roi[j]
