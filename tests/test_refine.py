@@ -270,6 +270,9 @@ def test_tissue_context_is_the_ct_without_the_other_bones():
     np.testing.assert_allclose(model[~femur], np.where(k.labels[sl] == 1, np.float32(MU_WATER), expected[sl])[~femur], atol=1e-6)
     with pytest.raises(ValueError, match="margin_mm"):
         tissue_context(k.hu, k.labels, k.spacing, k.origin, sample, margin_mm=-1.0)
+    # towards coarser voxels: block means over the same field
+    c2 = tissue_context(k.hu, k.labels, k.spacing, k.origin, sample, margin_mm=12.0, voxel_mm=6.0)
+    assert np.allclose(c2.spacing, 6.0) and np.allclose(c2.data.sum() * 8, ctx.data.sum(), rtol=1e-5)
 
 
 def _bone_in_tissue() -> tuple[Volume, Volume]:
@@ -300,10 +303,13 @@ def test_context_refinement_recovers_the_pose():
     # without the tissue the oblique fat layer and the skin pull the bone away (measured 20 mm)
     alone = refine_pose(img, bone, start, PROJ, similarity="lgradncc", local_sigma=(6.0, 3.0, 1.5), max_iters=(20, 12, 12))
     assert _mtre(pts, alone.pose, truth) > 2.0
-    # the lattice is checked
-    with pytest.raises(ValueError, match="lattice"):
-        refine_pose(img, bone, start, PROJ, context=Volume(ctx.data, 2.5))
-    with pytest.raises(ValueError, match="lattice"):
-        refine_pose(img, bone, start, PROJ, context=Volume(ctx.data, 2.0, ctx.origin + 0.7))
-    with pytest.raises(ValueError, match="cover"):
-        refine_pose(img, bone, start, PROJ, context=Volume(ctx.data[:30], 2.0, ctx.origin))
+    # a context on coarser voxels is rendered separately and summed: an image of the
+    # bone over that context is explained as well
+    c2 = ctx.block_mean(2)
+    img2 = np.asarray(render_drr(bone, truth, PROJ)) + np.asarray(render_drr(c2, truth, PROJ))
+    coarse = refine_pose(img2, bone, start, PROJ, context=c2, similarity="lgradncc", local_sigma=(6.0, 3.0, 1.5), max_iters=(20, 12, 12))
+    assert coarse.success and _mtre(pts, coarse.pose, truth) < 1.0  # in-plane exact; depth converges slowest (measured 0.6 mm)
+    with pytest.raises(ValueError, match="context"):
+        refine_pose(img, bone, start, PROJ, context=np.zeros((4, 4, 4)))
+    with pytest.raises(ValueError, match="NaN"):
+        refine_pose(img, bone, start, PROJ, context=Volume(np.full((4, 4, 4), np.nan, np.float32), 2.0))

@@ -279,15 +279,8 @@ def _crop(volume: Volume) -> Volume:
 
 
 def _downsample_volume(volume: Volume, k: int) -> Volume:
-    """Block mean over ``k^3`` voxels (line integrals are preserved to first order)."""
-    if k <= 1:
-        return volume
-    s = np.asarray(volume.shape)
-    pad = (-s) % k
-    d = np.pad(volume.data, [(0, p) for p in pad])
-    n = d.shape
-    d = d.reshape(n[0] // k, k, n[1] // k, k, n[2] // k, k).mean(axis=(1, 3, 5), dtype=np.float64)
-    return Volume(d.astype(np.float32), tuple(volume.spacing * k), volume.origin + (k - 1) / 2 * volume.spacing)
+    """Block mean over ``k^3`` voxels (``k <= 1``: the volume itself)."""
+    return volume if k <= 1 else volume.block_mean(k)
 
 
 def _step_pose(T: np.ndarray, p: np.ndarray, bone: _Bone) -> np.ndarray:
@@ -411,20 +404,23 @@ class _LevelView:
     target: np.ndarray  # (M,) weighted z-scored features of the image
     render_projector: Projector | None = None  # render here and _resample onto ``projector`` (None: render on it)
 
-    def drr(self, volume: Volume, poses: np.ndarray) -> np.ndarray:
-        """``(B, h, w)`` DRRs of ``(B, 4, 4)`` reference-camera poses on the level's grid,
-        through the same resampling as the image when ``render_projector`` is set."""
-        if self.render_projector is None:
-            return np.asarray(render_drr(volume, np.ascontiguousarray(self.view @ poses), self.projector))
-        full = np.asarray(render_drr(volume, np.ascontiguousarray(self.view @ poses), self.render_projector), dtype=np.float64)
-        return _resample(full, self.projector.shape)
+    def drr(self, volumes: list[Volume], poses: np.ndarray) -> np.ndarray:
+        """``(B, h, w)`` DRRs (summed over ``volumes``: line integrals add) of ``(B, 4,
+        4)`` reference-camera poses on the level's grid, through the same resampling as
+        the image when ``render_projector`` is set."""
+        T = np.ascontiguousarray(self.view @ poses)
+        proj = self.projector if self.render_projector is None else self.render_projector
+        out = np.asarray(render_drr(volumes[0], T, proj), dtype=np.float64)
+        for v in volumes[1:]:
+            out = out + np.asarray(render_drr(v, T, proj), dtype=np.float64)
+        return out if self.render_projector is None else _resample(out, self.projector.shape)
 
 
 class _Objective:
     """Residuals of a batch of reference-camera poses over all views of one level."""
 
-    def __init__(self, volume: Volume, views: list[_LevelView]):
-        self.volume = volume
+    def __init__(self, volumes: list[Volume], views: list[_LevelView]):
+        self.volumes = volumes
         self.views = views
         self.renders = 0
 
@@ -433,7 +429,7 @@ class _Objective:
         call per view."""
         out = []
         for lv in self.views:
-            out.append(lv.drr(self.volume, poses))
+            out.append(lv.drr(self.volumes, poses))
             self.renders += len(poses)
         return out
 
@@ -582,11 +578,12 @@ def refine_pose(
             whole-knee: 8.8 -> 6.5 mm) at ~0.25 s more per refinement. Off by
             default: it did not change the registrar's results (global + refinement,
             18 validation cases: SR 39% either way) and doubles the coarse levels' time.
-        context: attenuation rendered with the bone and moving with it, on the same
-            voxel lattice as ``volume`` and covering it -- the soft tissue around the
-            bone, so that the DRR holds what the radiograph holds there (see
-            :func:`kneereg.data.bone.tissue_context`); the bone's voxels are added to
-            it. The region of interest and the rotation centre stay the bone's.
+        context: attenuation rendered with the bone and moving with it, in the bone's
+            frame -- the soft tissue around the bone, so that the DRR holds what the
+            radiograph holds there (see :func:`kneereg.data.bone.tissue_context`). On
+            the bone's voxel lattice and covering it, the bone is added to it (one
+            render per pose); otherwise (e.g. coarser voxels) both are rendered and
+            summed. The region of interest and the rotation centre stay the bone's.
         diff_step: finite-difference step as a share of the level's pixel footprint
             at the bone (mm-equivalent units of the parameterisation).
         xtol: stop a level when the step is below ``xtol`` x footprint.
@@ -627,7 +624,7 @@ def refine_pose(
 
     bone = _bone(volume)
     bone_vol = _crop(volume)
-    vol = bone_vol if context is None else _with_context(bone_vol, context)
+    vols = [bone_vol] if context is None else _with_context(bone_vol, context)
 
     def fail(reason: str, before: float = float("nan")) -> RefineResult:
         return RefineResult(init, False, reason, before, float("nan"), False, time=time.perf_counter() - t_start, initial_pose=init, levels=tuple(levels))
@@ -645,12 +642,15 @@ def refine_pose(
         depth = float((T[:3, :3] @ bone.centroid + T[:3, 3])[2])
         foot = max(min(lp.pixel_spacing) for lp in lps) * depth / min(lp.sdd for lp in lps)  # mm at the bone
         area = area_drr and f < 1.0
-        lvol, lbone = vol, bone_vol
+        lvols, lbone = vols, bone_vol
         if volume_pyramid:
             rfoot = foot * f if area else foot  # the rays' spacing at the bone
-            k = int(np.floor(0.5 * rfoot / float(vol.spacing.min())))  # voxel <= half a ray spacing
-            lvol = _downsample_volume(vol, k)
-            lbone = lvol if context is None else _downsample_volume(bone_vol, k)
+
+            def coarse(v: Volume) -> Volume:
+                return _downsample_volume(v, int(np.floor(0.5 * rfoot / float(v.spacing.min()))))  # voxel <= half a ray spacing
+
+            lvols = [coarse(v) for v in vols]
+            lbone = lvols[0] if vols[0] is bone_vol else coarse(bone_vol)
         lviews, rois = [], []
         for j, (a, lp, V, m) in enumerate(zip(ims, lps, views, masks)):
             img = _resample(a, lp.shape)
@@ -671,7 +671,7 @@ def refine_pose(
                 raise _Fail(f"view {j}: the image is flat inside the region of interest at level {f}")
             lv.features, lv.target = feats, tgt[0]
             lviews.append(lv)
-        return _Objective(lvol, lviews), rois, foot
+        return _Objective(lvols, lviews), rois, foot
 
     T = T0.copy()
     it_levels: list[int] = []
@@ -726,22 +726,24 @@ def refine_pose(
     return res
 
 
-def _with_context(bone: Volume, context: Volume) -> Volume:
-    """``context`` with ``bone`` added on its voxels (same lattice, ``bone`` inside)."""
+def _with_context(bone: Volume, context: Volume) -> list[Volume]:
+    """The volumes to render for ``bone`` over ``context``: one, ``context`` with the bone
+    added on its voxels, when both share a voxel lattice and ``context`` covers the bone
+    (one render per pose); else both, rendered separately and summed (e.g. a context
+    downsampled to coarser voxels than the bone)."""
     if not isinstance(context, Volume):
         raise ValueError(f"context: expected a kneereg.Volume, got {type(context).__name__}")
-    if not np.allclose(bone.spacing, context.spacing, rtol=1e-6, atol=1e-9):
-        raise ValueError(f"context: spacing {tuple(context.spacing)} differs from the volume's {tuple(bone.spacing)}; both must share one voxel lattice")
-    off = (bone.origin - context.origin) / context.spacing
-    k = np.round(off).astype(int)
-    if not np.allclose(off, k, atol=1e-3):
-        raise ValueError(f"context: its voxels are offset from the volume's by {np.round(off - np.floor(off), 3).tolist()} voxels; both must share one voxel lattice")
-    hi = k + np.asarray(bone.shape)
-    if (k < 0).any() or (hi > np.asarray(context.shape)).any():
-        raise ValueError(f"context: covers voxels [0, {list(context.shape)}) but the bone spans [{k.tolist()}, {hi.tolist()}) of its lattice; it must cover the bone")
-    d = context.data.astype(np.float32, copy=True)
-    d[tuple(slice(a, b) for a, b in zip(k, hi))] += bone.data
-    return Volume(d, tuple(context.spacing), context.origin)
+    if not np.isfinite(context.data).all():
+        raise ValueError("context: contains NaN or inf")
+    if np.allclose(bone.spacing, context.spacing, rtol=1e-6, atol=1e-9):
+        off = (bone.origin - context.origin) / context.spacing
+        k = np.round(off).astype(int)
+        hi = k + np.asarray(bone.shape)
+        if np.allclose(off, k, atol=1e-3) and (k >= 0).all() and (hi <= np.asarray(context.shape)).all():
+            d = context.data.astype(np.float32, copy=True)
+            d[tuple(slice(a, b) for a, b in zip(k, hi))] += bone.data
+            return [Volume(d, tuple(context.spacing), context.origin)]
+    return [bone, context]
 
 
 class _Fail(Exception):

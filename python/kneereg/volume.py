@@ -77,5 +77,19 @@ class Volume:
     def core_args(self) -> tuple[np.ndarray, tuple[float, float, float], tuple[float, float, float]]:
         return self.data, tuple(self.spacing), tuple(self.origin)  # type: ignore[return-value]
 
+    def block_mean(self, k: int) -> "Volume":
+        """The mean over ``k^3`` voxel blocks (zero-padded at the far edges): voxels ``k``
+        times larger over the same field; line integrals are preserved to first order."""
+        k = int(k)
+        if k < 1:
+            raise ValueError(f"k: expected a block size >= 1, got {k}")
+        if k == 1:
+            return self
+        pad = (-np.asarray(self.shape)) % k
+        d = np.pad(self.data, [(0, int(p)) for p in pad])
+        n = d.shape
+        d = d.reshape(n[0] // k, k, n[1] // k, k, n[2] // k, k).mean(axis=(1, 3, 5), dtype=np.float64)
+        return Volume(d.astype(np.float32), tuple(self.spacing * k), self.origin + (k - 1) / 2 * self.spacing)
+
     def __repr__(self) -> str:
         return f"Volume(shape={self.shape}, spacing={tuple(self.spacing)}, origin={tuple(np.round(self.origin, 3))})"

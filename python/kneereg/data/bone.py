@@ -257,6 +257,7 @@ def tissue_context(
     sample: BoneSample,
     margin_mm: float = 50.0,
     units: str = "hu",
+    voxel_mm: float | None = 1.5,
 ) -> Volume:
     """The soft tissue around a prepared bone: what a radiograph shows besides it.
 
@@ -266,7 +267,10 @@ def tissue_context(
     ``context + bone_contrast(sample.volume)`` is the CT with the other bones replaced
     by soft tissue (:func:`kneereg.refine.refine_pose`'s ``context``). The soft tissue
     of the thigh moves with the femur to first order; the other bones do not, so they
-    are left out.
+    are left out. A CT finer than ``voxel_mm`` is block-averaged towards it (soft
+    tissue is smooth, and the context holds most of the rendered voxels: at 1 mm a
+    femur's context is ~5 M voxels); the refinement then renders the two volumes
+    separately. ``None`` keeps the CT's voxels.
     """
     data = np.asarray(hu_or_mu)
     lab = np.asarray(labels)
@@ -284,7 +288,12 @@ def tissue_context(
     sl = tuple(slice(int(a), int(b)) for a, b in zip(lo, hi))
     mu = _as_mu(data[sl], units)
     mu = np.where(lab[sl] > 0, np.float32(MU_WATER), mu).astype(np.float32)
-    return Volume(np.ascontiguousarray(mu), sp, org + lo * sp - centroid)
+    out = Volume(np.ascontiguousarray(mu), sp, org + lo * sp - centroid)
+    if voxel_mm is not None:
+        if not (np.isfinite(voxel_mm) and voxel_mm > 0):
+            raise ValueError(f"voxel_mm: expected a voxel size > 0 (mm) or None, got {voxel_mm!r}")
+        out = out.block_mean(max(1, int(np.floor(voxel_mm / float(sp.max()) + 1e-9))))
+    return out
 
 
 def resample_to_grid(volume: Volume, grid_size: int, grid_spacing: float, antialias: bool = True) -> np.ndarray:
