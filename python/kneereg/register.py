@@ -179,8 +179,10 @@ class Registrar:
             tissue is most of what a femur-only DRR does not explain in a radiograph:
             measured on whole-knee validation radiographs, global + refinement with
             ``"tissue"``: SR 39 -> 61%, median 5.3 -> 3.4 mm (patients 3, 7, 9; 18
-            solves) and SR 35 -> 70%, median 6.4 -> 2.4 mm (patients 11-17; 20); refinement alone from 2 mm starts 6.4 -> 2.3 mm, and 4.9 ->
-            2.4 mm when the radiograph's knee is flexed 15 deg more than the CT's.
+            solves) and SR 35 -> 70%, median 6.4 -> 2.4 mm (patients 11-17; 20);
+            refinement alone from 2 mm starts 6.4 -> 2.3 mm; 4.9 -> 2.4 mm when the
+            radiograph's knee is flexed 15 deg more than the CT's, 5.5 / 4.3 -> 2.3 mm
+            when its soft tissue attenuates 10% more / less than the CT's.
         refine_options: keyword arguments for :func:`kneereg.refine.refine_pose`
             (``similarity``, ``local_sigma``, ``levels``, ``max_iters``, ...), laid over
             :data:`REFINE_DEFAULTS` (local gradient NCC: see there why).
