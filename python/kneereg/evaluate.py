@@ -243,18 +243,22 @@ def registrar_global_solver(bone: str, patient_seed: int, spacing: float, model:
 
     # the refinement renders what the image holds: the bone's contrast for the clean
     # (bone-only contrast) DRRs, the bone over the CT's soft tissue for radiographs
-    path = model or default_model_path(bone)
+    from .models.model import CorrespondenceModel
+
+    net = CorrespondenceModel.load(model or default_model_path(bone))  # loaded once, shared
     vols = {"clean": "contrast", "realistic": "tissue", **(refine_volumes or {})}
-    regs = {cond: Registrar(path, refine=refine, refine_volume=vol, refine_options=refine_options, **registrar_options) for cond, vol in vols.items()}
+    regs = {cond: Registrar(net, refine=refine, refine_volume=vol, refine_options=refine_options, **registrar_options) for cond, vol in vols.items()}
     knee = make_knee(patient_seed, spacing=spacing)
-    cts = {cond: r.prepare_arrays(knee.hu, knee.labels, knee.spacing, knee.origin, bone) for cond, r in regs.items()}
+    # one embedding of the CT serves every registrar (same model and sampling); prepared
+    # by a "tissue" one when there is one, so it carries the soft tissue
+    preparer = next((r for r in regs.values() if r.refine_volume == "tissue"), next(iter(regs.values())))
+    ct = preparer.prepare_arrays(knee.hu, knee.labels, knee.spacing, knee.origin, bone)
 
     def solve(image: np.ndarray | list[np.ndarray], projector: Projector | list[Projector], view_poses: list[np.ndarray] | None = None, condition: str = "realistic") -> Pose:
         images = image if isinstance(image, list) else [image]
         projectors = projector if isinstance(projector, list) else [projector]
         if condition not in regs:
             raise ValueError(f"condition: expected one of {sorted(regs)}, got {condition!r}")
-        ct = cts[condition]
         out = regs[condition].register(images, projectors, ct, view_poses=view_poses)
         return out.pose_ct if out.success and out.pose_ct is not None else Pose.canonical_view(0.0, 700.0)
 

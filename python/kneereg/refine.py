@@ -278,11 +278,6 @@ def _crop(volume: Volume) -> Volume:
     return Volume(np.ascontiguousarray(volume.data[sl]), tuple(volume.spacing), volume.origin + lo * volume.spacing)
 
 
-def _downsample_volume(volume: Volume, k: int) -> Volume:
-    """Block mean over ``k^3`` voxels (``k <= 1``: the volume itself)."""
-    return volume if k <= 1 else volume.block_mean(k)
-
-
 def _step_pose(T: np.ndarray, p: np.ndarray, bone: _Bone) -> np.ndarray:
     """``T`` (4, 4) moved by ``p = (rho w, d)``: rotate by exp(w) about the bone
     centroid (camera axes), then translate the centroid by ``d`` mm."""
@@ -314,14 +309,14 @@ def _visible_share(bone: _Bone, T: np.ndarray, projector: Projector) -> float:
 def _resample(img: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
     """Area-average ``img`` (``(H, W)`` or a ``(B, H, W)`` batch) onto the
     ``Projector.scaled`` grid of ``shape`` (same field)."""
-    if img.ndim == 3:
-        return np.stack([_resample(a, shape) for a in img]) if len(img) else img[:, : shape[0], : shape[1]]
-    H, W = img.shape
+    H, W = img.shape[-2:]
     h, w = shape
     if (h, w) == (H, W):
         return img
     if H % h == 0 and W % w == 0:
-        return img.reshape(h, H // h, w, W // w).mean(axis=(1, 3))
+        return img.reshape(*img.shape[:-2], h, H // h, w, W // w).mean(axis=(-3, -1))
+    if img.ndim == 3:
+        return np.stack([_resample(a, shape) for a in img])
     sy, sx = H / h, W / w
     sm = ndimage.gaussian_filter(img, (0.42 * sy, 0.42 * sx))  # ~ the box of one coarse pixel
     v = (np.arange(h) + 0.5) * sy - 0.5
@@ -647,7 +642,7 @@ def refine_pose(
             rfoot = foot * f if area else foot  # the rays' spacing at the bone
 
             def coarse(v: Volume) -> Volume:
-                return _downsample_volume(v, int(np.floor(0.5 * rfoot / float(v.spacing.min()))))  # voxel <= half a ray spacing
+                return v.block_mean(max(1, int(np.floor(0.5 * rfoot / float(v.spacing.min())))))  # voxel <= half a ray spacing
 
             lvols = [coarse(v) for v in vols]
             lbone = lvols[0] if vols[0] is bone_vol else coarse(bone_vol)
@@ -655,7 +650,6 @@ def refine_pose(
         for j, (a, lp, V, m) in enumerate(zip(ims, lps, views, masks)):
             img = _resample(a, lp.shape)
             keep = np.ones(lp.shape, dtype=bool) if m is None else _resample(m.astype(np.float64), lp.shape) > 0.5
-            lv = _LevelView(lp, V, None, None, projs[j] if area else None)  # type: ignore[arg-type]
             if roi_margin_mm is not None:
                 drr0 = np.asarray(render_drr(lbone, Pose.from_matrix(V @ T), lp))  # the bone's own silhouette
                 roi = _roi(drr0, lp, roi_margin_mm)
@@ -669,8 +663,7 @@ def refine_pose(
             tgt, ok = feats(img[None])
             if not ok[0]:
                 raise _Fail(f"view {j}: the image is flat inside the region of interest at level {f}")
-            lv.features, lv.target = feats, tgt[0]
-            lviews.append(lv)
+            lviews.append(_LevelView(lp, V, feats, tgt[0], projs[j] if area else None))
         return _Objective(lvols, lviews), rois, foot
 
     T = T0.copy()

@@ -127,6 +127,15 @@ def resolve_labels(bone: str | int | Sequence[int], label_values: Mapping[str, i
     return "labels" + "-".join(map(str, values)), values
 
 
+def _spacing_origin(shape: tuple[int, ...], spacing: Sequence[float] | float, origin: Sequence[float] | np.ndarray | None, source: str = "CT") -> tuple[np.ndarray, np.ndarray]:
+    """``(3,)`` spacing (checked > 0) and origin (default: the grid centred on 0) in mm."""
+    sp = np.broadcast_to(np.asarray(spacing, dtype=np.float64), (3,)).copy()
+    if not (np.isfinite(sp).all() and (sp > 0).all()):
+        raise ValueError(f"{source}: spacing must be three values > 0 mm, got {spacing!r}")
+    org = -(np.asarray(shape) - 1) / 2 * sp if origin is None else np.asarray(origin, dtype=np.float64).reshape(3)
+    return sp, org
+
+
 def _as_mu(data: np.ndarray, units: str) -> np.ndarray:
     if units == "auto":
         lo, hi = float(np.min(data)), float(np.max(data))
@@ -195,10 +204,7 @@ def prepare_bone(
         raise ValueError(f"grid_spacing must be > 0 mm, got {grid_spacing!r}")
     if not margin_mm >= 0:
         raise ValueError(f"margin_mm must be >= 0, got {margin_mm!r}")
-    sp = np.broadcast_to(np.asarray(spacing, dtype=np.float64), (3,)).copy()
-    if not (np.isfinite(sp).all() and (sp > 0).all()):
-        raise ValueError(f"{source}: spacing must be three values > 0 mm, got {spacing!r}")
-    org = -(np.asarray(data.shape) - 1) / 2 * sp if origin is None else np.asarray(origin, dtype=np.float64).reshape(3)
+    sp, org = _spacing_origin(data.shape, spacing, origin, source)
     name, values = resolve_labels(bone, label_values)
 
     mask = np.isin(lab, values)  # (I, J, K) bool
@@ -278,8 +284,7 @@ def tissue_context(
         raise ValueError(f"hu_or_mu, labels: expected two 3-D arrays of one shape, got {data.shape} and {lab.shape}")
     if not (np.isfinite(margin_mm) and margin_mm >= 0):
         raise ValueError(f"margin_mm: expected a margin >= 0 (mm), got {margin_mm!r}")
-    sp = np.broadcast_to(np.asarray(spacing, dtype=np.float64), (3,)).copy()
-    org = -(np.asarray(data.shape) - 1) / 2 * sp if origin is None else np.asarray(origin, dtype=np.float64).reshape(3)
+    sp, org = _spacing_origin(data.shape, spacing, origin)
     centroid = -sample.ct_to_bone[:3, 3]
     lo_b = np.round((sample.volume.origin + centroid - org) / sp).astype(int)  # the bone crop in CT voxel indices
     pad = np.ceil(margin_mm / sp).astype(int)
