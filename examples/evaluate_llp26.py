@@ -32,6 +32,7 @@ ap.add_argument("--views", type=int, default=1, choices=[1, 2], help="1: AP-like
 ap.add_argument("--similarity", default=None, help="refinement similarity (default: the registrar's)")
 ap.add_argument("--no-spins", action="store_true", help="no spin hypotheses about the long axis")
 ap.add_argument("--seed", type=int, default=777)
+ap.add_argument("--psf-px", type=float, default=1.0, help="detector blur the radiographs' refinement models (default: the simulated detector's, 1 px; 0: none)")
 args = ap.parse_args()
 for s in args.subjects:
     if subject_split(s) != "held_out":
@@ -40,8 +41,9 @@ for s in args.subjects:
 model = CorrespondenceModel.load(default_model_path("femur"))
 opts = dict(refine=True, spin_deg=() if args.no_spins else SPIN_DEFAULTS, refine_options=None if args.similarity is None else {"similarity": args.similarity})
 # bone-only DRRs are refined against the bone's own attenuation, radiographs against its
-# contrast over soft tissue
-regs = {"drr": Registrar(model, refine_volume="attenuation", **opts), "radiograph": Registrar(model, refine_volume="tissue", **opts)}
+# contrast over soft tissue, seen through the detector's (known, calibrated) blur
+radio = {**opts, "refine_options": {**(opts["refine_options"] or {}), "psf_px": args.psf_px}}
+regs = {"drr": Registrar(model, refine_volume="attenuation", **opts), "radiograph": Registrar(model, refine_volume="tissue", **radio)}
 proj = kneereg.Projector()
 errors: dict[str, list[float]] = {c: [] for c in regs}
 for s in args.subjects:

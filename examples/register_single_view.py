@@ -32,9 +32,10 @@ ap.add_argument("--refine", action="store_true", help="global pose, then intensi
 args = ap.parse_args()
 
 knee = make_knee(args.seed)  # CT (HU), labels, landmarks
-# refine against the bone's contrast over soft tissue for a radiograph, its own
-# attenuation for a bone-only DRR
-reg = Registrar(default_model_path(args.bone), refine=args.refine, refine_volume="tissue" if args.radiograph else "attenuation")
+# refine against the bone's contrast over soft tissue, seen through the detector's
+# (calibrated) 1 px blur, for a radiograph; its own attenuation for a bone-only DRR
+reg = Registrar(default_model_path(args.bone), refine=args.refine, refine_volume="tissue" if args.radiograph else "attenuation",
+                refine_options={"psf_px": 1.0} if args.radiograph else None)
 ct = reg.prepare_arrays(knee.hu, knee.labels, knee.spacing, knee.origin, args.bone)  # embed the CT once
 
 projector = kneereg.Projector()  # 128x128, sdd 1000 mm, 1.6 mm pixels

@@ -313,3 +313,47 @@ def test_context_refinement_recovers_the_pose():
         refine_pose(img, bone, start, PROJ, context=np.zeros((4, 4, 4)))
     with pytest.raises(ValueError, match="NaN"):
         refine_pose(img, bone, start, PROJ, context=Volume(np.full((4, 4, 4), np.nan, np.float32), 2.0))
+
+
+def _detector_blur(L: np.ndarray, sigma: float) -> np.ndarray:
+    """The detector's blur of an attenuation image: blur the counts, take the log again."""
+    from scipy import ndimage
+
+    return -np.log(ndimage.gaussian_filter(np.exp(-np.asarray(L, dtype=np.float64)), sigma, mode="nearest"))
+
+
+def test_psf_models_the_detector_blur():
+    """With ``psf_px`` the DRR is blurred like the detector blurs the image (photon
+    counts, not line integrals): at the true pose the finest level's DRR *is* the
+    image (similarity 1), and the refinement converges on it."""
+    bone, ctx = _bone_in_tissue()
+    pts = kneereg.sample_points(bone, 500, seed=0).astype(np.float64)
+    full = Volume(bone.data + ctx.data, 2.0)
+    truth = _truth(bone, 30.0)
+    img = _detector_blur(render_drr(full, truth, PROJ), 2.0)
+    opts = dict(context=ctx, similarity="lgradncc", levels=(1.0,), max_iters=1, blur=0.0, local_sigma=1.5)
+    assert refine_pose(img, bone, truth, PROJ, psf_px=2.0, **opts).history[0] == pytest.approx(1.0, abs=1e-9)
+    assert refine_pose(img, bone, truth, PROJ, psf_px=2.0, psf_counts=False, **opts).history[0] < 1.0 - 1e-4
+    assert refine_pose(img, bone, truth, PROJ, **opts).history[0] < 1.0 - 1e-3
+    start = _perturb(truth, _centre(bone), 2.0, 2.0, seed=7)
+    res = refine_pose(img, bone, start, PROJ, context=ctx, psf_px=2.0, similarity="lgradncc", local_sigma=(6.0, 3.0, 1.5), max_iters=(20, 12, 20))
+    assert res.success and _mtre(pts, res.pose, truth) < 0.3
+    for bad in (-1.0, np.nan):
+        with pytest.raises(ValueError, match="psf_px"):
+            refine_pose(img, bone, start, PROJ, psf_px=bad)
+
+
+def test_fine_level_converges_to_the_exact_pose():
+    """Near the optimum the fine level's secant Jacobian (one-footprint differences)
+    underestimates the sharp valley: steps get tiny while still removing most of the
+    cost. The LM then shortens its difference step instead of stopping; on a noise-free
+    image it reaches the exact pose (stopping on step size alone left 0.1-0.8 mm)."""
+    bone, ctx = _bone_in_tissue()
+    pts = kneereg.sample_points(bone, 500, seed=0).astype(np.float64)
+    full = Volume(bone.data + ctx.data, 2.0)
+    for az, seed in ((30.0, 0), (60.0, 1)):
+        truth = _truth(bone, az)
+        img = render_drr(full, truth, PROJ)
+        start = _perturb(truth, _centre(bone), 0.5, 0.5, seed=seed)
+        res = refine_pose(img, bone, start, PROJ, context=ctx, similarity="lgradncc", levels=(1.0,), max_iters=30, blur=0.5, local_sigma=1.5)
+        assert res.success and _mtre(pts, res.pose, truth) < 0.05, (az, _mtre(pts, res.pose, truth))

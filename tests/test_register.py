@@ -146,6 +146,8 @@ def test_similarity_verification_rejects_a_pose_that_does_not_explain_the_image(
         Registrar(reg.model, refine_options={"local_sigmaa": 2.0})
     with pytest.raises(ValueError, match="set by the registrar"):
         Registrar(reg.model, refine_options={"volume": None})
+    with pytest.raises(ValueError, match="psf_px"):
+        Registrar(reg.model, refine_options={"psf_px": -0.5})
     with pytest.raises(ValueError, match="spin_deg"):
         Registrar(reg.model, spin_deg=[20.0, float("nan")])
     assert Registrar(reg.model, spin_deg=None).spin_deg == ()

@@ -147,7 +147,7 @@ def _register_main(a: argparse.Namespace) -> int:
     for path in a.xray:
         # given options win; else a DICOM's tags, else DESIGN.md defaults at the image's shape
         rads.append(read_radiograph(path, (lambda shape: projector_from_args(a, shape)) if projector_given(a) else None))
-    reg = Registrar(a.model or default_model_path(a.bone), n_points=a.points, matching=a.matching, threshold_px=a.threshold, cache_dir=a.cache_dir, refine=a.refine, refine_volume=a.refine_volume, min_similarity=a.min_similarity, hypotheses=a.hypotheses, **({} if a.spin_deg is None else {"spin_deg": a.spin_deg}), refine_options=None if a.similarity is None else {"similarity": a.similarity})
+    reg = Registrar(a.model or default_model_path(a.bone), n_points=a.points, matching=a.matching, threshold_px=a.threshold, cache_dir=a.cache_dir, refine=a.refine, refine_volume=a.refine_volume, min_similarity=a.min_similarity, hypotheses=a.hypotheses, **({} if a.spin_deg is None else {"spin_deg": a.spin_deg}), refine_options={**({} if a.similarity is None else {"similarity": a.similarity}), **({} if a.psf_px is None else {"psf_px": a.psf_px})} or None)
     prepared = reg.prepare_arrays(ct.hu, ct.labels, ct.spacing, ct.origin, a.bone, label_values=_parse_label_values(a.label))
     view_poses = [read_pose_json(v) for v in (a.view_pose or [])]
     images, projectors = [r.image for r in rads], [r.projector for r in rads]
@@ -224,6 +224,7 @@ def _add_register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--spin-deg", type=float, nargs="*", default=None, metavar="DEG", help="with --refine: also refine the best global pose turned by these angles about the bone's long axis (default: kneereg.register.SPIN_DEFAULTS; no angles: off)")
     p.add_argument("--refine-volume", default="tissue", choices=["tissue", "contrast", "attenuation"], help="with --refine: what the DRRs show -- the bone over the CT's soft tissue (radiographs), the bone's contrast, or its attenuation (bone-only DRRs) (default %(default)s)")
     p.add_argument("--similarity", default=None, choices=list(SIMILARITIES), help="with --refine: image similarity (default: the registrar's, local gradient NCC)")
+    p.add_argument("--psf-px", type=float, default=None, help="with --refine: the detector's blur (Gaussian sigma, pixels; measure it once with an edge phantom), modelled in the DRRs (default: none)")
     p.add_argument("--init", help="start pose JSON (world -> camera): skip the global solve, refine from it (implies --refine)")
     p.add_argument("--out", required=True, help="pose JSON")
     p.add_argument("--overlay", help="PNG of the projected bone silhouette over the first radiograph")

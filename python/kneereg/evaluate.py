@@ -224,7 +224,17 @@ def run_evaluation(cfg: EvalConfig) -> dict:
     return {"table": table, "summaries": summaries, "rows": rows}
 
 
-def registrar_global_solver(bone: str, patient_seed: int, spacing: float, model: str | None = None, refine: bool = True, refine_options: dict | None = None, refine_volumes: dict[str, str] | None = None, **registrar_options: Any) -> Any:
+def registrar_global_solver(
+    bone: str,
+    patient_seed: int,
+    spacing: float,
+    model: str | None = None,
+    refine: bool = True,
+    refine_options: dict | None = None,
+    refine_volumes: dict[str, str] | None = None,
+    psf_px: float = 0.0,
+    **registrar_options: Any,
+) -> Any:
     """A ``global_solver(image, projector, view_poses, condition) -> Pose`` for
     :mod:`kneereg.capture`: the shipped model's correspondence + PnP solve on the
     study's phantom, in its CT frame.
@@ -235,7 +245,10 @@ def registrar_global_solver(bone: str, patient_seed: int, spacing: float, model:
     (``refine_volume="tissue"``) for ``"realistic"`` radiographs -- and says so (``solve.refines = True``), so the study does not
     refine again. A failed solve returns the AP view at the default distance (a naive
     guess, scored like any other pose), so the study reports it as the failure it is.
-    ``refine_volumes`` overrides the volume per condition; ``registrar_options`` go to
+    ``refine_volumes`` overrides the volume per condition; ``psf_px`` is the realistic
+    radiographs' detector blur (:attr:`kneereg.capture.CaptureConfig.blur_px`), which
+    that condition's refinement models (``refine_pose(psf_px=...)``: a calibrated
+    detector property, like its pixel size); ``registrar_options`` go to
     :class:`~kneereg.register.Registrar`.
     """
     from .phantom import make_knee
@@ -247,7 +260,11 @@ def registrar_global_solver(bone: str, patient_seed: int, spacing: float, model:
 
     net = CorrespondenceModel.load(model or default_model_path(bone))  # loaded once, shared
     vols = {"clean": "contrast", "realistic": "tissue", **(refine_volumes or {})}
-    regs = {cond: Registrar(net, refine=refine, refine_volume=vol, refine_options=refine_options, **registrar_options) for cond, vol in vols.items()}
+    psf = {"realistic": {"psf_px": psf_px}} if psf_px else {}
+    regs = {
+        cond: Registrar(net, refine=refine, refine_volume=vol, refine_options={**(refine_options or {}), **psf.get(cond, {})}, **registrar_options)
+        for cond, vol in vols.items()
+    }
     knee = make_knee(patient_seed, spacing=spacing)
     # one embedding of the CT serves every registrar (same model and sampling); prepared
     # by a "tissue" one when there is one, so it carries the soft tissue
@@ -270,7 +287,10 @@ def _evaluate_main(a: argparse.Namespace) -> int:
     if a.capture_range:
         from .capture import capture_main
 
-        solver = registrar_global_solver(a.bone, a.patient_seed, a.spacing) if "global" in a.methods else None
+        from .capture import config_from_args
+
+        # the realistic radiographs' detector blur is known to their refinement (calibration)
+        solver = registrar_global_solver(a.bone, a.patient_seed, a.spacing, psf_px=config_from_args(a).blur_px) if "global" in a.methods else None
         return capture_main(a, solver)
     cfg = EvalConfig.from_yaml(a.config, a.overrides) if a.config else EvalConfig.from_dict({}, a.overrides)
     return _run_and_print(cfg)

@@ -31,13 +31,13 @@ starts on bone-only images.
 the CT's soft tissue around the bone (:func:`kneereg.data.bone.tissue_context`) -- so
 the DRR shows what the radiograph shows there; the region of interest and the rotation
 centre stay the bone's. With it, what is left unmodelled is the other bones (which move
-on their own), the display map, blur and noise (measured gains: the registrar's
-``refine_volume``).
+on their own), the display map and noise (measured gains: the registrar's
+``refine_volume``); ``psf_px`` models the detector's blur.
 
 **What limits single-view depth.** A 1 mm depth error changes the femur's projected
 size by ~0.05 px on the 128^2, 1.6 mm detector, so any model mismatch at that scale
-(the unmodelled soft tissue and bones, the display map, detector blur applied to photon
-counts) becomes mm of depth. Photon noise alone is not the limit: the Cramer-Rao bound
+(the other bones, the display map, detector blur when not modelled by ``psf_px``)
+becomes mm of depth. Photon noise alone is not the limit: the Cramer-Rao bound
 of the depth at the phantoms' 2e4 photons per pixel is ~0.03 mm with the whole CT as
 the model and ~0.1 mm for the femur alone (background known). Measured on whole-knee
 validation phantoms (similarity scanned along the ray through the centroid, the true
@@ -52,6 +52,33 @@ rotation are right, depth is what is off -- but no score tried (local gradient N
 1.5-6 px windows, 0.5 / 1 levels, blur 0.5-2, denoised images, a quadratic fit of the
 profile) picked it reliably (median 2.5-4.5 mm). A second view is what removes it
 today; ``fix_depth`` helps when the start's depth is already good.
+
+**What the single-view error is made of (diagnosis).** Refining the tissue model from
+2 mm / 2 deg starts on whole-knee validation radiographs (patients 3, 7, 9; 18 starts)
+with one degradation at a time: noise only 0.52 mm median mTRE, detector blur only
+0.69, display map (gamma 0.6) only 2.26, the other bones only 1.19; all together 2.32
+(the noise-free, blur-free, linear image of the tissue model: 0.02). Each is removed by
+modelling it: detector blur by ``psf_px`` (blur only: 0.69 -> 0.08 mm), the display map
+by inverting it (the true gamma: 2.26 -> 0.03 mm) -- but together they compound, and
+removing one or two moved the combined figure little (2.1-2.3 mm), so the other bones
+and photon noise are what is left. Inside the registrar's pipeline (global solve with
+hypotheses, then refinement; patients 3, 7, 9, 18 cases per row, success = mTRE < 5
+mm) the detector blur matters most:
+
+=================  ===============  ===============  ===============
+image blur (px)    no blur model    ``psf_px=1``     right ``psf_px``
+=================  ===============  ===============  ===============
+0.5                89%, 1.08 mm     94%, 1.62 mm     89%, 0.98 mm
+1.0                61%, 3.37 mm     83%, 1.82 mm     (same)
+1.5                44%, 5.76 mm     56%, 4.39 mm     67%, 2.72 mm
+=================  ===============  ===============  ===============
+
+(median mTRE; the LM stop rule below changed between some of these runs; at blur 1
+it alone moved 61% to 67%). On 20 cases of four other patients (blur 1): 75% either
+way, median 2.45 -> 1.90 mm with ``psf_px=1``. A wrong blur model costs less than
+none at 0.5-1.5 px, but the right one is best, so the blur is a calibrated input, not
+a default: estimating it from the image by the similarity was biased by the pose error
+(+0.25-0.5 px at the converged poses, more further away) and did not help.
 
 **Objective as least squares.** With ``z(x) = (x - mean x) / ||x - mean x||`` over the
 masked pixels, ``NCC(a, b) = <z(a), z(b)>`` and ``||z(a) - z(b)||^2 = 2 (1 - NCC)``.
@@ -79,7 +106,11 @@ their O(h r'') bias swamps ``J^T r`` near the optimum and LM stalled at ~2 mm mT
 clean DRRs; central differences reach ~0.02 mm. The difference step (a level's pixel
 footprint at the bone) smooths the cost like the pyramid does. On the finest level the
 Jacobian is reused while the LM gain ratio stays > 0.5, so most fine iterations cost 3
-renders (the damped candidates) instead of 15. Similarity and features are numpy on
+renders (the damped candidates) instead of 15. A step below ``xtol`` ends a level only
+when its gain ratio is below 2: the secant Jacobian (h = one footprint) underestimates
+the fine level's sharp valley, so near the optimum steps are tiny yet remove far more
+cost than predicted (gain 10-100), and stopping on step size alone left 0.2-0.5 mm on
+noise-free images (from 0.5 mm starts: 0.37 -> 0.005 mm, 0.44 -> 0.17 mm with noise). Similarity and features are numpy on
 ``(B, h, w)`` batches (~10% of the time), so no Rust similarity kernel is needed.
 
 **Result.** :class:`RefineResult` reports the similarity before and after (on the same
@@ -398,6 +429,8 @@ class _LevelView:
     features: _Features
     target: np.ndarray  # (M,) weighted z-scored features of the image
     render_projector: Projector | None = None  # render here and _resample onto ``projector`` (None: render on it)
+    psf: float = 0.0  # detector blur (Gaussian sigma, pixels of the render grid) applied to the DRR
+    psf_counts: bool = True  # blur the photon counts exp(-L) (the detector's physics), else L
 
     def drr(self, volumes: list[Volume], poses: np.ndarray) -> np.ndarray:
         """``(B, h, w)`` DRRs (summed over ``volumes``: line integrals add) of ``(B, 4,
@@ -408,6 +441,8 @@ class _LevelView:
         out = np.asarray(render_drr(volumes[0], T, proj), dtype=np.float64)
         for v in volumes[1:]:
             out = out + np.asarray(render_drr(v, T, proj), dtype=np.float64)
+        if self.psf > 0:  # on the render grid, before any resampling (like the detector)
+            out = -np.log(_gauss(np.exp(-out), self.psf)) if self.psf_counts else _gauss(out, self.psf)
         return out if self.render_projector is None else _resample(out, self.projector.shape)
 
 
@@ -526,7 +561,9 @@ def refine_pose(
     fix_depth: bool | Sequence[bool] = False,
     area_drr: bool = False,
     context: Volume | None = None,
-    diff_step: float = 1.0,
+    psf_px: float = 0.0,
+    psf_counts: bool = True,
+    diff_step: float | Sequence[float] = 1.0,
     xtol: float = 0.02,
     ftol: float = 1e-7,
 ) -> RefineResult:
@@ -579,8 +616,17 @@ def refine_pose(
             the bone's voxel lattice and covering it, the bone is added to it (one
             render per pose); otherwise (e.g. coarser voxels) both are rendered and
             summed. The region of interest and the rotation centre stay the bone's.
+        psf_px: the detector's blur, a Gaussian sigma in pixels of the full-resolution
+            image (0: none). The DRR is blurred like the detector blurs the radiograph
+            -- the photon counts ``exp(-L)``, not the line integrals (``psf_counts``)
+            -- so at the true pose the DRR is the image's blurred edge profile, not
+            a sharp one. A detector property like the pixel size: measure it once (an
+            edge phantom) and pass it. Measured: see the module doc.
+        psf_counts: blur ``exp(-DRR)`` (the detector's physics; needs the DRR in
+            attenuation units, i.e. with the ``context``) rather than the DRR itself.
         diff_step: finite-difference step as a share of the level's pixel footprint
-            at the bone (mm-equivalent units of the parameterisation).
+            at the bone (mm-equivalent units of the parameterisation); one value or one
+            per level.
         xtol: stop a level when the step is below ``xtol`` x footprint.
         ftol: stop a level when the relative cost decrease is below this.
 
@@ -614,6 +660,11 @@ def refine_pose(
     blurs = [float(b) for b in _per_level(blur, len(levels), "blur")]
     local_sigmas = [_check_local_sigma(s) for s in _per_level(local_sigma, len(levels), "local_sigma")]
     fixed = [bool(b) for b in _per_level(fix_depth, len(levels), "fix_depth")]
+    hs = [float(h) for h in _per_level(diff_step, len(levels), "diff_step")]
+    if not (np.isfinite(psf_px) and psf_px >= 0):
+        raise ValueError(f"psf_px: expected the detector blur as a Gaussian sigma >= 0 (pixels), got {psf_px!r}")
+    if any(not (np.isfinite(h) and h > 0) for h in hs):
+        raise ValueError(f"diff_step: expected steps > 0 (shares of a pixel footprint), got {diff_step!r}")
     T0 = (init_pose if isinstance(init_pose, Pose) else Pose.from_matrix(init_pose)).matrix
     init = Pose.from_matrix(T0)
 
@@ -663,7 +714,7 @@ def refine_pose(
             tgt, ok = feats(img[None])
             if not ok[0]:
                 raise _Fail(f"view {j}: the image is flat inside the region of interest at level {f}")
-            lviews.append(_LevelView(lp, V, feats, tgt[0], projs[j] if area else None))
+            lviews.append(_LevelView(lp, V, feats, tgt[0], projs[j] if area else None, psf_px if area else psf_px * f, psf_counts))
         return _Objective(lvols, lviews), rois, foot
 
     T = T0.copy()
@@ -672,7 +723,7 @@ def refine_pose(
     history: list[float] = []
     renders = 0
     try:
-        for f, n_it, blur_px, lsig, fix in zip(levels, iters, blurs, local_sigmas, fixed):
+        for f, n_it, blur_px, lsig, fix, hstep in zip(levels, iters, blurs, local_sigmas, fixed, hs):
             t_lvl = time.perf_counter()
             obj, _, foot = level_objective(f, T, blur_px, lsig)
             finest = f == levels[-1]
@@ -680,7 +731,7 @@ def refine_pose(
             # changes and renders are dearest; on coarse levels it cost capture range
             reuse = 0.5 if finest else np.inf
             free = np.array([True] * 5 + [not fix])
-            T, n_done = _lm(obj, T, bone, n_it, h=diff_step * foot, max_step=8.0 * foot, xtol=xtol * foot, ftol=ftol, history=history, reuse_gain=reuse, free=free)
+            T, n_done = _lm(obj, T, bone, n_it, h=hstep * foot, max_step=8.0 * foot, xtol=xtol * foot, ftol=ftol, history=history, reuse_gain=reuse, free=free)
             renders += obj.renders
             it_levels.append(n_done)
             t_levels.append(time.perf_counter() - t_lvl)
@@ -739,6 +790,9 @@ def _with_context(bone: Volume, context: Volume) -> list[Volume]:
     return [bone, context]
 
 
+_SMALL_STEP_GAIN = 2.0  # gain ratio below which a step under xtol means converged
+
+
 class _Fail(Exception):
     """Internal: refinement cannot proceed; becomes ``success=False`` with the reason."""
 
@@ -778,17 +832,18 @@ def _lm(
     k = len(idx)
     eye = np.eye(6)[idx]  # (k, 6): the free parameters' unit steps
     J: np.ndarray | None = None
+    hc = h  # the current difference step (shrinks near the optimum, see below)
     fresh = False  # J was computed at the current pose
     n = 0
     for n in range(1, max_iters + 1):
         if J is None:
             # central differences: forward ones are biased by O(h r'') which near the
             # optimum (small r) swamps J^T r -- measured to stall LM at ~2 mm mTRE
-            probes = np.stack([_step_pose(T, sg * h * e, bone) for sg in (1.0, -1.0) for e in eye])  # (2k, 4, 4)
+            probes = np.stack([_step_pose(T, sg * hc * e, bone) for sg in (1.0, -1.0) for e in eye])  # (2k, 4, 4)
             rp, okp = obj.residuals(probes)
             if not okp.all():
                 raise _Fail("the bone leaves the region of interest under a small perturbation")
-            J = ((rp[:k] - rp[k:]) / (2 * h)).T  # (M, k)
+            J = ((rp[:k] - rp[k:]) / (2 * hc)).T  # (M, k)
             fresh = True
         g = J.T @ r0
         H = J.T @ J
@@ -814,11 +869,17 @@ def _lm(
             T, r0, c0 = cand[b], rc[b], float(costs[b])
             lam = float(max(lams[b], 1e-7))
             history.append(1.0 - c0)
-            if np.linalg.norm(s) < xtol or dec < ftol:
+            # a small step ends the level only where the quadratic model predicted its
+            # decrease: a tiny step that removes far more (gain ratio >> 1) is the secant
+            # Jacobian (h = one footprint) underestimating a sharp valley, not
+            # convergence -- stopping there left 0.2-0.5 mm on noise-free images
+            if dec < ftol or (np.linalg.norm(s) < xtol and gain < _SMALL_STEP_GAIN):
                 break
             fresh = False
             if gain < reuse_gain:
                 J = None
+            elif gain > _SMALL_STEP_GAIN and np.linalg.norm(s) < 0.25 * hc and hc > h / 8:
+                hc, J = 0.5 * hc, None  # closer than the secant sees: difference over a shorter step
         elif not fresh:
             J = None  # a stale Jacobian may be the reason: renew it before damping more
         else:

@@ -185,7 +185,11 @@ class Registrar:
             when its soft tissue attenuates 10% more / less than the CT's.
         refine_options: keyword arguments for :func:`kneereg.refine.refine_pose`
             (``similarity``, ``local_sigma``, ``levels``, ``max_iters``, ...), laid over
-            :data:`REFINE_DEFAULTS` (local gradient NCC: see there why).
+            :data:`REFINE_DEFAULTS` (local gradient NCC: see there why). For
+            radiographs pass the detector's blur, ``{"psf_px": sigma}`` (a calibrated
+            Gaussian sigma in pixels; ``kneereg register --psf-px``): on validation
+            radiographs blurred 1 px it took global + refinement from 61% to 83%
+            success (median 3.4 -> 1.8 mm; see the :mod:`kneereg.refine` doc).
         cache_dir: where CT features are cached (``None``: memory only).
         seed: point sampling and RANSAC seed.
         threads: torch CPU threads for the encoders during registration (restored
@@ -258,6 +262,9 @@ class Registrar:
         unknown = set(self.refine_options) - set(inspect.signature(refine_pose).parameters)
         if unknown:
             raise ValueError(f"refine_options: unknown {sorted(unknown)}; expected keyword arguments of kneereg.refine.refine_pose")
+        psf = self.refine_options.get("psf_px", 0.0)
+        if not (isinstance(psf, (int, float)) and np.isfinite(psf) and psf >= 0):
+            raise ValueError(f"refine_options['psf_px']: expected the detector blur as a Gaussian sigma >= 0 (pixels), got {psf!r}")
         if min_similarity is not None and not -1.0 <= float(min_similarity) <= 1.0:
             raise ValueError(f"min_similarity: expected None or a similarity in [-1, 1], got {min_similarity}")
         self.min_similarity = None if min_similarity is None else float(min_similarity)
