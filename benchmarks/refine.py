@@ -13,7 +13,12 @@ sod 700 mm), with
   Adam 0.1 rad / 5 mm, Euler ZXY, stop at NCC > 0.999 or 250 steps).
 
 Prints median wall time per registration, the ratio DiffDRR / kneereg and the final
-mTRE of each, and writes ``benchmarks/results/refine.md``. Thread counts
+mTRE of each, and writes ``benchmarks/results/refine.md``. A third line times kneereg
+alone on a realistic whole-knee radiograph of the same truth (``realistic_radiograph``:
+all bones, soft tissue, noise, 1 px blur, gamma) with the registrar's refinement
+(local gradient NCC, the bone over the CT's soft tissue, ``psf_px=1``) from the same
+start -- the case the registrar refines for; DiffDRR diverges there (capture study),
+so it gets no ratio. Thread counts
 (``RAYON_NUM_THREADS``, ``OMP_NUM_THREADS``, torch) are set before anything is imported.
 """
 
@@ -47,8 +52,9 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(a.threads)
     import kneereg
     from kneereg.baselines.diffdrr_registration import register_diffdrr
-    from kneereg.capture import CaptureConfig, _truth, perturb_pose
-    from kneereg.io.ct import hu_to_mu
+    from kneereg.capture import CaptureConfig, _truth, perturb_pose, realistic_radiograph
+    from kneereg.io.ct import MU_WATER, hu_to_mu
+    from kneereg.register import REFINE_DEFAULTS
     from kneereg.metrics import pose_errors
     from kneereg.phantom import make_knee
     from kneereg.refine import bone_contrast, refine_pose
@@ -56,6 +62,9 @@ def main(argv: list[str] | None = None) -> int:
     knee = make_knee(0, spacing=a.spacing)
     mu = hu_to_mu(knee.hu)
     bone = bone_contrast(kneereg.Volume(np.where(knee.labels == 1, mu, 0), knee.spacing, knee.origin))
+    # the registrar's "tissue" model on the CT's lattice: every bone voxel water, the femur's contrast on top
+    context = kneereg.Volume(np.where(knee.labels > 0, np.float32(MU_WATER), mu), knee.spacing, knee.origin)
+    whole = kneereg.Volume(mu, knee.spacing, knee.origin)
     pts = kneereg.sample_points(bone, 2000, seed=0)
     idx = np.argwhere(bone.data > 0)
     centre = (bone.origin + idx * bone.spacing).T @ bone.data[tuple(idx.T)] / bone.data[tuple(idx.T)].sum()
@@ -72,14 +81,22 @@ def main(argv: list[str] | None = None) -> int:
             t0 = time.perf_counter()
             kr = refine_pose(img, bone, start, proj)
             times.append(time.perf_counter() - t0)
+        radiograph = realistic_radiograph(whole, truth, proj, np.random.default_rng(case))
+        rtimes = []
+        for _ in range(a.repeat_kneereg):
+            t0 = time.perf_counter()
+            rr = refine_pose(radiograph, bone, start, proj, context=context, psf_px=1.0, **REFINE_DEFAULTS)
+            rtimes.append(time.perf_counter() - t0)
         t0 = time.perf_counter()
         dr = register_diffdrr(img, bone, start, proj, centre=centre)
         td = time.perf_counter() - t0
         row = dict(case=case, start=pose_errors(pts, start, truth).mtre, k_time=float(np.median(times)), k_mtre=pose_errors(pts, kr.pose, truth).mtre,
-                   k_renders=kr.renders, d_time=td, d_mtre=pose_errors(pts, dr.pose, truth).mtre, d_steps=dr.steps)
+                   k_renders=kr.renders, d_time=td, d_mtre=pose_errors(pts, dr.pose, truth).mtre, d_steps=dr.steps,
+                   r_time=float(np.median(rtimes)), r_mtre=pose_errors(pts, rr.pose, truth).mtre, r_renders=rr.renders)
         rows.append(row)
         print(f"case {case}: start mTRE {row['start']:.1f} mm | kneereg {row['k_time']:.3f} s, mTRE {row['k_mtre']:.3f} mm, {kr.renders} DRRs "
-              f"| DiffDRR {td:.1f} s ({dr.steps} steps), mTRE {row['d_mtre']:.3f} mm | ratio {td / row['k_time']:.0f}x", flush=True)
+              f"| DiffDRR {td:.1f} s ({dr.steps} steps), mTRE {row['d_mtre']:.3f} mm | ratio {td / row['k_time']:.0f}x "
+              f"| realistic: kneereg {row['r_time']:.3f} s, mTRE {row['r_mtre']:.3f} mm", flush=True)
     kt = float(np.median([r["k_time"] for r in rows]))
     dt = float(np.median([r["d_time"] for r in rows]))
     lines = [
@@ -92,6 +109,7 @@ def main(argv: list[str] | None = None) -> int:
         "|---|---|---|---|",
         f"| kneereg refine_pose | {kt:.3f} | {np.median([r['k_mtre'] for r in rows]):.3f} | {np.median([r['k_renders'] for r in rows]):.0f} DRRs |",
         f"| DiffDRR NCC + Adam | {dt:.2f} | {np.median([r['d_mtre'] for r in rows]):.3f} | {np.median([r['d_steps'] for r in rows]):.0f} steps |",
+        f"| kneereg, realistic radiograph (registrar's refinement) | {np.median([r['r_time'] for r in rows]):.3f} | {np.median([r['r_mtre'] for r in rows]):.3f} | {np.median([r['r_renders'] for r in rows]):.0f} DRRs |",
         "",
         f"Speed ratio DiffDRR / kneereg: **{dt / kt:.0f}x** (median times).",
         "",

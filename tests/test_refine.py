@@ -357,3 +357,31 @@ def test_fine_level_converges_to_the_exact_pose():
         start = _perturb(truth, _centre(bone), 0.5, 0.5, seed=seed)
         res = refine_pose(img, bone, start, PROJ, context=ctx, similarity="lgradncc", levels=(1.0,), max_iters=30, blur=0.5, local_sigma=1.5)
         assert res.success and _mtre(pts, res.pose, truth) < 0.05, (az, _mtre(pts, res.pose, truth))
+
+
+def test_display_gamma_is_estimated_and_undone():
+    """A radiograph shown as ``(L / L_max) ** gamma``: the estimate at the true pose is
+    the grid's gamma, and :func:`linearize_display` gives back ``L / L_max`` exactly."""
+    from kneereg.refine import GAMMA_GRID, estimate_display_gamma, linearize_display
+
+    bone, ctx = _bone_in_tissue()
+    full = Volume(bone.data + ctx.data, 2.0)
+    truth = _truth(bone, 20.0)
+    L = np.asarray(render_drr(full, truth, PROJ), dtype=np.float64)
+    for gamma in (GAMMA_GRID[10], GAMMA_GRID[24], GAMMA_GRID[33]):  # 0.50, 1.0, 1.59
+        shown = (L / L.max()) ** gamma
+        assert estimate_display_gamma(shown, bone, truth, PROJ, context=ctx) == pytest.approx(gamma)
+        np.testing.assert_allclose(linearize_display(shown, gamma), L / L.max(), atol=1e-9)
+    # at a refined pose (0.5 mm / 0.5 deg off) the map is still within two grid steps;
+    # the misfit grows with the pose error (3 mm: up to 1.6x), hence the registrar
+    # estimates it after refining
+    for seed in range(3):
+        near = _perturb(truth, _centre(bone), 0.5, 0.5, seed=seed)
+        est = estimate_display_gamma((L / L.max()) ** 0.6, bone, near, PROJ, context=ctx)
+        assert abs(np.log(est / 0.6)) < 0.12, est
+    with pytest.raises(ValueError, match="flat"):
+        estimate_display_gamma(np.ones_like(L), bone, truth, PROJ, context=ctx)
+    with pytest.raises(ValueError, match="gamma"):
+        linearize_display(L, 0.0)
+    with pytest.raises(ValueError, match="differs from its projector"):
+        estimate_display_gamma(L[:50], bone, truth, PROJ)

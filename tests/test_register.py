@@ -163,3 +163,30 @@ def test_long_axis_is_the_principal_direction():
     d /= np.linalg.norm(d)
     pts = rng.normal(size=(4000, 3)) * 5.0 + rng.uniform(-80, 80, size=(4000, 1)) * d + 17.0
     assert abs(float(_long_axis(pts) @ d)) > 0.999
+
+
+def test_radiograph_display_map_is_estimated_and_undone(setup):
+    """A tissue registrar refines a realistic radiograph (display gamma 0.6), estimates
+    the map at the refined pose, undoes it and refines again; the report nests that pass."""
+    from kneereg.capture import realistic_radiograph
+    from kneereg.io.ct import hu_to_mu
+
+    reg, knee, _ = setup
+    tissue = Registrar(reg.model, refine_volume="tissue", refine_options={"psf_px": 1.0})
+    ct = tissue.prepare_arrays(knee.hu, knee.labels, knee.spacing, knee.origin, "femur")
+    proj = kneereg.Projector()
+    truth = kneereg.sample_training_pose(np.random.default_rng(11), sod=700.0)
+    whole = kneereg.Volume(hu_to_mu(knee.hu), knee.spacing, knee.origin)
+    image = realistic_radiograph(whole, kneereg.Pose.from_matrix(truth.matrix @ ct.bone.ct_to_bone), proj, np.random.default_rng(1), gamma=0.6)
+    near = truth @ kneereg.Pose.from_axis_angle(np.radians([1.0, -0.5, 0.5]), [1.0, -1.0, 1.0])
+    out = tissue.refine_from([image], [proj], ct, near)
+    rep = out.refinement
+    assert rep is not None and "linearized" in rep and rep["linearized"]["similarity_after"] is not None
+    assert 0.4 < rep["display_gamma"] < 0.9, rep["display_gamma"]
+    err = pose_errors(ct.points, out.pose, truth)
+    assert out.success and err.in_plane < 1.0 and err.mtre < 5.0, err  # one view: depth is the weak part
+    # bone-only DRRs are left alone; a bad exponent is refused up front
+    assert "display_gamma" not in (reg.refine_from([kneereg.render_drr(ct.bone.volume, truth, proj)], [proj], ct, near).refinement or {})
+    for bad in (0.0, -1.0, "gamma", float("nan")):
+        with pytest.raises(ValueError, match="display_gamma"):
+            Registrar(reg.model, display_gamma=bad)

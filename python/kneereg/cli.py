@@ -134,6 +134,19 @@ def _parse_label_values(items: list[str] | None) -> dict[str, int] | None:
     return {**base, **out}
 
 
+def _display_gamma(text: str) -> float | str | None:
+    """``--display-gamma``: "auto", "none" or a positive exponent."""
+    if text in ("auto", "none"):
+        return None if text == "none" else "auto"
+    try:
+        g = float(text)
+    except ValueError:
+        raise SystemExit(f"--display-gamma: expected auto, none or an exponent > 0, got {text!r}") from None
+    if not (g > 0 and g < float("inf")):
+        raise SystemExit(f"--display-gamma: expected auto, none or an exponent > 0, got {text!r}")
+    return g
+
+
 def _register_main(a: argparse.Namespace) -> int:
     from .io.atomic import atomic_path
     from .io.ct import load_ct
@@ -147,7 +160,7 @@ def _register_main(a: argparse.Namespace) -> int:
     for path in a.xray:
         # given options win; else a DICOM's tags, else DESIGN.md defaults at the image's shape
         rads.append(read_radiograph(path, (lambda shape: projector_from_args(a, shape)) if projector_given(a) else None))
-    reg = Registrar(a.model or default_model_path(a.bone), n_points=a.points, matching=a.matching, threshold_px=a.threshold, cache_dir=a.cache_dir, refine=a.refine, refine_volume=a.refine_volume, min_similarity=a.min_similarity, hypotheses=a.hypotheses, **({} if a.spin_deg is None else {"spin_deg": a.spin_deg}), refine_options={**({} if a.similarity is None else {"similarity": a.similarity}), **({} if a.psf_px is None else {"psf_px": a.psf_px})} or None)
+    reg = Registrar(a.model or default_model_path(a.bone), n_points=a.points, matching=a.matching, threshold_px=a.threshold, cache_dir=a.cache_dir, refine=a.refine, refine_volume=a.refine_volume, min_similarity=a.min_similarity, hypotheses=a.hypotheses, **({} if a.spin_deg is None else {"spin_deg": a.spin_deg}), display_gamma=_display_gamma(a.display_gamma), refine_options={**({} if a.similarity is None else {"similarity": a.similarity}), **({} if a.psf_px is None else {"psf_px": a.psf_px})} or None)
     prepared = reg.prepare_arrays(ct.hu, ct.labels, ct.spacing, ct.origin, a.bone, label_values=_parse_label_values(a.label))
     view_poses = [read_pose_json(v) for v in (a.view_pose or [])]
     images, projectors = [r.image for r in rads], [r.projector for r in rads]
@@ -225,6 +238,7 @@ def _add_register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--refine-volume", default="tissue", choices=["tissue", "contrast", "attenuation"], help="with --refine: what the DRRs show -- the bone over the CT's soft tissue (radiographs), the bone's contrast, or its attenuation (bone-only DRRs) (default %(default)s)")
     p.add_argument("--similarity", default=None, choices=list(SIMILARITIES), help="with --refine: image similarity (default: the registrar's, local gradient NCC)")
     p.add_argument("--psf-px", type=float, default=None, help="with --refine: the detector's blur (Gaussian sigma, pixels; measure it once with an edge phantom), modelled in the DRRs (default: none)")
+    p.add_argument("--display-gamma", default="auto", metavar="auto|none|GAMMA", help="with --refine: the radiograph's display map (image ~ attenuation ** GAMMA), undone before a second refinement pass; auto estimates it (radiographs only) (default %(default)s)")
     p.add_argument("--init", help="start pose JSON (world -> camera): skip the global solve, refine from it (implies --refine)")
     p.add_argument("--out", required=True, help="pose JSON")
     p.add_argument("--overlay", help="PNG of the projected bone silhouette over the first radiograph")

@@ -59,9 +59,10 @@ with one degradation at a time: noise only 0.52 mm median mTRE, detector blur on
 0.69, display map (gamma 0.6) only 2.26, the other bones only 1.19; all together 2.32
 (the noise-free, blur-free, linear image of the tissue model: 0.02). Each is removed by
 modelling it: detector blur by ``psf_px`` (blur only: 0.69 -> 0.08 mm), the display map
-by inverting it (the true gamma: 2.26 -> 0.03 mm) -- but together they compound, and
-removing one or two moved the combined figure little (2.1-2.3 mm), so the other bones
-and photon noise are what is left. Inside the registrar's pipeline (global solve with
+by inverting it (the true gamma: 2.26 -> 0.03 mm; :func:`linearize_display`,
+estimated by :func:`estimate_display_gamma`) -- but together they compound, and from
+these 2 mm starts removing one or two moved the combined figure little (2.1-2.3 mm;
+the coarse levels' depth bias dominates there). Inside the registrar's pipeline (global solve with
 hypotheses, then refinement; patients 3, 7, 9, 18 cases per row, success = mTRE < 5
 mm) the detector blur matters most:
 
@@ -69,16 +70,18 @@ mm) the detector blur matters most:
 image blur (px)    no blur model    ``psf_px=1``     right ``psf_px``
 =================  ===============  ===============  ===============
 0.5                89%, 1.08 mm     94%, 1.62 mm     89%, 0.98 mm
-1.0                61%, 3.37 mm     83%, 1.82 mm     (same)
+1.0                67%, 2.41 mm     83%, 1.82 mm     (same)
 1.5                44%, 5.76 mm     56%, 4.39 mm     67%, 2.72 mm
 =================  ===============  ===============  ===============
 
 (median mTRE; the LM stop rule below changed between some of these runs; at blur 1
-it alone moved 61% to 67%). On 20 cases of four other patients (blur 1): 75% either
+it alone moved 61%, 3.37 mm to 67%, 2.41 mm). On 20 cases of four other patients (blur 1): 75% either
 way, median 2.45 -> 1.90 mm with ``psf_px=1``. A wrong blur model costs less than
 none at 0.5-1.5 px, but the right one is best, so the blur is a calibrated input, not
 a default: estimating it from the image by the similarity was biased by the pose error
-(+0.25-0.5 px at the converged poses, more further away) and did not help.
+(+0.25-0.5 px at the converged poses, more further away) and did not help. Undoing the
+display map on top (the registrar's ``display_gamma="auto"``) took blur 1 from 83% /
+1.82 mm to 89% / 1.19 mm.
 
 **Objective as least squares.** With ``z(x) = (x - mean x) / ||x - mean x||`` over the
 masked pixels, ``NCC(a, b) = <z(a), z(b)>`` and ``||z(a) - z(b)||^2 = 2 (1 - NCC)``.
@@ -147,7 +150,7 @@ from .drr import render_drr
 from .geometry import Pose, Projector, rotation_matrix
 from .volume import Volume
 
-__all__ = ["RefineResult", "refine_pose", "SIMILARITIES", "similarity", "bone_contrast"]
+__all__ = ["RefineResult", "refine_pose", "SIMILARITIES", "similarity", "bone_contrast", "estimate_display_gamma", "linearize_display"]
 
 Similarity = Literal["ncc", "gradncc", "ncc+gradncc", "lgradncc"]
 SIMILARITIES: tuple[str, ...] = ("ncc", "gradncc", "ncc+gradncc", "lgradncc")
@@ -436,14 +439,22 @@ class _LevelView:
         """``(B, h, w)`` DRRs (summed over ``volumes``: line integrals add) of ``(B, 4,
         4)`` reference-camera poses on the level's grid, through the same resampling as
         the image when ``render_projector`` is set."""
-        T = np.ascontiguousarray(self.view @ poses)
         proj = self.projector if self.render_projector is None else self.render_projector
-        out = np.asarray(render_drr(volumes[0], T, proj), dtype=np.float64)
-        for v in volumes[1:]:
-            out = out + np.asarray(render_drr(v, T, proj), dtype=np.float64)
-        if self.psf > 0:  # on the render grid, before any resampling (like the detector)
-            out = -np.log(_gauss(np.exp(-out), self.psf)) if self.psf_counts else _gauss(out, self.psf)
+        out = _drr(volumes, self.view @ poses, proj, self.psf, self.psf_counts)  # blurred on the render grid, like the detector
         return out if self.render_projector is None else _resample(out, self.projector.shape)
+
+
+def _drr(volumes: list[Volume], poses: np.ndarray, projector: Projector, psf: float = 0.0, counts: bool = True) -> np.ndarray:
+    """``(B, h, w)`` DRRs of ``(B, 4, 4)`` camera poses summed over ``volumes`` (line
+    integrals add), blurred by the detector's ``psf`` (pixels; of ``exp(-L)`` when
+    ``counts``)."""
+    T = np.ascontiguousarray(poses)
+    out = np.asarray(render_drr(volumes[0], T, projector), dtype=np.float64)
+    for v in volumes[1:]:
+        out = out + np.asarray(render_drr(v, T, projector), dtype=np.float64)
+    if psf > 0:
+        out = -np.log(_gauss(np.exp(-out), psf)) if counts else _gauss(out, psf)
+    return out
 
 
 class _Objective:
@@ -540,6 +551,84 @@ def similarity(
     if not (oka[0] and okb[0]):
         return float("nan")
     return float(fa[0] @ fb[0])
+
+
+GAMMA_GRID: np.ndarray = np.geomspace(0.25, 4.0, 49)
+"""Display exponents :func:`estimate_display_gamma` tries (ratio ~1.06 apart)."""
+
+
+def linearize_display(image: np.ndarray, gamma: float) -> np.ndarray:
+    """Undo a power-law display map: ``((image - min) / (max - min)) ** (1 / gamma)``.
+
+    A radiograph shown as ``(L / L_max) ** gamma`` (``L`` the line integral) becomes
+    ``L / L_max`` again; ``gamma = 1`` only rescales. Returns float64 ``(H, W)``.
+    """
+    a = np.asarray(image, dtype=np.float64)
+    if a.ndim != 2 or not np.isfinite(a).all():
+        raise ValueError(f"image: expected a finite (H, W) array, got shape {a.shape}")
+    if not (np.isfinite(gamma) and gamma > 0):
+        raise ValueError(f"gamma: expected a display exponent > 0, got {gamma!r}")
+    lo, hi = float(a.min()), float(a.max())
+    if hi <= lo:
+        raise ValueError("image: flat, no display map to undo")
+    return ((a - lo) / (hi - lo)) ** (1.0 / float(gamma))
+
+
+def estimate_display_gamma(
+    images: np.ndarray | Sequence[np.ndarray],
+    volume: Volume,
+    pose: Pose | np.ndarray,
+    projectors: Projector | Sequence[Projector],
+    view_poses: Sequence[Pose | np.ndarray] | None = None,
+    *,
+    context: Volume | None = None,
+    psf_px: float = 0.0,
+    roi_margin_mm: float = 30.0,
+    grid: Sequence[float] | None = None,
+) -> float:
+    """The power-law display map of radiograph(s), from a DRR at an approximate pose.
+
+    Picks the ``gamma`` in ``grid`` (:data:`GAMMA_GRID`) whose
+    :func:`linearize_display` image correlates best (intensity NCC over the bone's
+    region of interest, all views pooled) with the DRR of ``volume`` (+ ``context``,
+    blurred by ``psf_px``) at ``pose`` -- the DRR is attenuation, so the right gamma
+    makes the relation linear. Intensities are large-scale (soft-tissue thickness, the
+    bone), so a pose a few mm / deg off still gives the map. Why: a display map bends
+    the bone's edge profiles, and local gradient NCC cannot follow a gain that jumps
+    with the attenuation at an edge (measured in the :mod:`kneereg.refine` doc).
+    """
+    ims = _as_images(images)
+    projs = _as_list(projectors, Projector, "projectors")
+    if len(projs) == 1 and len(ims) > 1:
+        projs = projs * len(ims)
+    if len(projs) != len(ims):
+        raise ValueError(f"projectors: expected one per image ({len(ims)}), got {len(projs)}")
+    views = _as_view_poses(view_poses, len(ims))
+    T = (pose if isinstance(pose, Pose) else Pose.from_matrix(pose)).matrix
+    bone_vol = _crop(volume)
+    vols = [bone_vol] if context is None else _with_context(bone_vol, context)
+    xs, ys = [], []
+    for j, (a, p, V) in enumerate(zip(ims, projs, views)):
+        if a.shape != p.shape:
+            raise ValueError(f"images[{j}]: shape {a.shape} differs from its projector's (H, W) = {p.shape}")
+        drr = _drr(vols, (V @ T)[None], p, float(psf_px))[0]
+        roi = _roi(np.asarray(render_drr(bone_vol, Pose.from_matrix(V @ T), p)), p, roi_margin_mm)
+        lo, hi = float(a.min()), float(a.max())
+        if hi <= lo:
+            raise ValueError(f"images[{j}]: flat, no display map to estimate")
+        xs.append(((a - lo) / (hi - lo))[roi])
+        ys.append(drr[roi])
+    x, y = np.concatenate(xs), np.concatenate(ys)
+    if y.std() <= 0:
+        raise ValueError("the DRR is flat inside the region of interest: no display map to estimate")
+    g = np.asarray(GAMMA_GRID if grid is None else grid, dtype=np.float64)
+    yz = (y - y.mean()) / y.std()
+    scores = []
+    for gamma in g:
+        v = x ** (1.0 / gamma)
+        sd = v.std()
+        scores.append(-np.inf if sd <= 0 else float(((v - v.mean()) / sd) @ yz))
+    return float(g[int(np.argmax(scores))])
 
 
 def refine_pose(

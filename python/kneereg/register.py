@@ -171,6 +171,18 @@ class Registrar:
             mm), single view from 25% to 50% (median 9.0 -> 5.5 mm). ``()`` or None turns it
             off; each spin costs one refinement. ``refine_from`` (a user's start) does
             not spin.
+        display_gamma: the radiograph's display map, ``image ~ attenuation **
+            gamma``. After the refinement the map is undone
+            (:func:`kneereg.refine.linearize_display`) and the chosen pose refined once
+            more: a display map bends the bone's edge profiles, which local gradient
+            NCC cannot follow (refinement from 2 mm starts, display map the only
+            degradation: 1.6-2.3 mm median mTRE, 0.03 mm with it undone). ``"auto"``
+            (default) estimates it at the refined pose for radiographs
+            (``refine_volume="tissue"``; :func:`kneereg.refine.estimate_display_gamma`)
+            and leaves bone-only DRRs alone; a number is used as given; None skips it.
+            Measured on validation radiographs (gamma 0.6, blur 1 px, ``psf_px=1``):
+            single view SR 83 -> 89%, median 1.82 -> 1.19 mm (patients 3, 7, 9; 18
+            cases), the true gamma giving 89% / 1.23 mm; costs one refinement.
         refine_volume: what the refinement renders. ``"tissue"`` (default, for
             radiographs): the bone's contrast over soft tissue plus the CT's soft tissue
             around it (:func:`kneereg.data.bone.tissue_context`; the other bones left
@@ -188,8 +200,8 @@ class Registrar:
             :data:`REFINE_DEFAULTS` (local gradient NCC: see there why). For
             radiographs pass the detector's blur, ``{"psf_px": sigma}`` (a calibrated
             Gaussian sigma in pixels; ``kneereg register --psf-px``): on validation
-            radiographs blurred 1 px it took global + refinement from 61% to 83%
-            success (median 3.4 -> 1.8 mm; see the :mod:`kneereg.refine` doc).
+            radiographs blurred 1 px it took global + refinement from 67% to 83%
+            success (median 2.4 -> 1.8 mm; see the :mod:`kneereg.refine` doc).
         cache_dir: where CT features are cached (``None``: memory only).
         seed: point sampling and RANSAC seed.
         threads: torch CPU threads for the encoders during registration (restored
@@ -224,6 +236,7 @@ class Registrar:
         hypotheses: int = 3,
         hypothesis_margin: float = 0.02,
         spin_deg: Sequence[float] | None = SPIN_DEFAULTS,
+        display_gamma: float | str | None = "auto",
         cache_dir: str | os.PathLike | None = None,
         seed: int = 0,
         device: str = "cpu",
@@ -273,6 +286,9 @@ class Registrar:
         self.hypotheses = int(hypotheses)
         self.hypothesis_margin = float(hypothesis_margin)
         self.spin_deg = tuple(float(a) for a in (spin_deg or ()))
+        if not (display_gamma is None or display_gamma == "auto" or (isinstance(display_gamma, (int, float)) and np.isfinite(display_gamma) and display_gamma > 0)):
+            raise ValueError(f"display_gamma: expected 'auto', None or an exponent > 0, got {display_gamma!r}")
+        self.display_gamma = display_gamma
         if not all(np.isfinite(self.spin_deg)):
             raise ValueError(f"spin_deg: expected finite angles in degrees, got {spin_deg!r}")
         self.cache_dir = None if cache_dir is None else Path(cache_dir)
@@ -467,7 +483,6 @@ class Registrar:
                     self._refine(spun, images, projectors, vol, rel)
                     candidates.append(spun)
                     spins.append(deg)
-            timings["refine_ms"] = (time.perf_counter() - t) * 1e3
         out = candidates[0]
         if len(candidates) > 1:
             # another hypothesis replaces the best consensus only if it is clearly more
@@ -481,6 +496,9 @@ class Registrar:
                  "spin_deg": a, "pose_ct": (c.pose.matrix @ ct.bone.ct_to_bone).tolist() if c.pose is not None else None}
                 for c, v, a in zip(candidates, sims, spins)
             ]
+        if use_refine:
+            self._refine_linearized(out, images, projectors, vol, rel)
+            timings["refine_ms"] = (time.perf_counter() - t) * 1e3
         out.timings_ms = timings
         timings["total_ms"] = (time.perf_counter() - t0) * 1e3
         if out.pose is not None:
@@ -535,6 +553,28 @@ class Registrar:
             raise ValueError("refine_volume='tissue' needs the CT's soft tissue: prepare the CT with this registrar")
         return bone_contrast(ct.bone.volume), ct.context if self.refine_volume == "tissue" else None
 
+    def _refine_linearized(self, out: Registration, images: Sequence[np.ndarray], projectors: Sequence[Projector], vols: tuple[Volume, Volume | None], rel: Sequence[np.ndarray]) -> None:
+        """Undo the radiographs' display map and refine ``out`` again (in place).
+
+        ``display_gamma="auto"`` estimates the map for radiographs (``refine_volume=
+        "tissue"``: the DRR is attenuation there) at ``out``'s refined pose -- at the
+        global poses the estimate was unreliable (0.5-4 for a true 0.6), near the truth
+        it is within ~20% -- a number uses it as given, None (or bone-only DRRs) skips it.
+        """
+        from .refine import estimate_display_gamma, linearize_display
+
+        g = self.display_gamma
+        if g is None or out.pose is None or (g == "auto" and self.refine_volume != "tissue"):
+            return
+        if g == "auto":
+            g = estimate_display_gamma(list(images), vols[0], out.pose, list(projectors), view_poses=list(rel) if len(images) > 1 else None,
+                                       context=vols[1], psf_px=float(self.refine_options.get("psf_px", 0.0)))
+        first = out.refinement or {}
+        self._refine(out, [linearize_display(a, float(g)) for a in images], projectors, vols, rel)
+        second = out.refinement or {}
+        # the report keeps the first pass and nests the second (on the linearised images)
+        out.refinement = {**first, "applied": bool(first.get("applied") or second.get("applied")), "display_gamma": float(g), "linearized": second}
+
     def _refine(self, out: Registration, images: Sequence[np.ndarray], projectors: Sequence[Projector], vols: tuple[Volume, Volume | None], rel: Sequence[np.ndarray]) -> None:
         """Intensity refinement of ``out.pose`` against ``vols`` (bone, context) in place, kept only if it improved."""
         from .refine import refine_pose
@@ -557,7 +597,9 @@ class Registrar:
         bone frame -> camera): no correspondences, just :mod:`kneereg.refine`."""
         rel = [np.eye(4)] + [Pose.from_matrix(v).matrix for v in (view_poses or [])]
         out = Registration(True, "init", init_pose, None, None, None, None, [], [], {})
-        self._refine(out, images, projectors, self._refine_volume(ct), rel)
+        vols = self._refine_volume(ct)
+        self._refine(out, images, projectors, vols, rel)
+        self._refine_linearized(out, images, projectors, vols, rel)
         if not out.refinement or not out.refinement["applied"]:
             out.success = False
             out.reason = f"refinement did not improve the initial pose: {out.refinement['reason'] if out.refinement else ''}"
