@@ -190,3 +190,5 @@ def test_radiograph_display_map_is_estimated_and_undone(setup):
     for bad in (0.0, -1.0, "gamma", float("nan")):
         with pytest.raises(ValueError, match="display_gamma"):
             Registrar(reg.model, display_gamma=bad)
+    with pytest.raises(ValueError, match="context_voxel_mm"):
+        Registrar(reg.model, context_voxel_mm=0.0)

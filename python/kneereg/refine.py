@@ -239,6 +239,21 @@ def _as_images(images) -> list[np.ndarray]:
     return out
 
 
+def _as_views(images, projectors, view_poses) -> tuple[list[np.ndarray], list[Projector], list[np.ndarray]]:
+    """Images, one projector per image (one given: shared) of the image's shape, and
+    the views' poses (identity for one image)."""
+    ims = _as_images(images)
+    projs = _as_list(projectors, Projector, "projectors")
+    if len(projs) == 1 and len(ims) > 1:
+        projs = projs * len(ims)
+    if len(projs) != len(ims):
+        raise ValueError(f"projectors: expected one per image ({len(ims)}), got {len(projs)}")
+    for i, (a, p) in enumerate(zip(ims, projs)):
+        if a.shape != p.shape:
+            raise ValueError(f"images[{i}]: shape {a.shape} differs from its projector's (H, W) = {p.shape}")
+    return ims, projs, _as_view_poses(view_poses, len(ims))
+
+
 def _as_view_poses(view_poses, n: int) -> list[np.ndarray]:
     if view_poses is None:
         if n != 1:
@@ -568,10 +583,15 @@ def linearize_display(image: np.ndarray, gamma: float) -> np.ndarray:
         raise ValueError(f"image: expected a finite (H, W) array, got shape {a.shape}")
     if not (np.isfinite(gamma) and gamma > 0):
         raise ValueError(f"gamma: expected a display exponent > 0, got {gamma!r}")
+    return _unit_range(a, "image") ** (1.0 / float(gamma))
+
+
+def _unit_range(a: np.ndarray, name: str) -> np.ndarray:
+    """``(a - min) / (max - min)``; a flat image has no display map."""
     lo, hi = float(a.min()), float(a.max())
     if hi <= lo:
-        raise ValueError("image: flat, no display map to undo")
-    return ((a - lo) / (hi - lo)) ** (1.0 / float(gamma))
+        raise ValueError(f"{name}: flat, no display map to estimate or undo")
+    return (a - lo) / (hi - lo)
 
 
 def estimate_display_gamma(
@@ -597,26 +617,15 @@ def estimate_display_gamma(
     the bone's edge profiles, and local gradient NCC cannot follow a gain that jumps
     with the attenuation at an edge (measured in the :mod:`kneereg.refine` doc).
     """
-    ims = _as_images(images)
-    projs = _as_list(projectors, Projector, "projectors")
-    if len(projs) == 1 and len(ims) > 1:
-        projs = projs * len(ims)
-    if len(projs) != len(ims):
-        raise ValueError(f"projectors: expected one per image ({len(ims)}), got {len(projs)}")
-    views = _as_view_poses(view_poses, len(ims))
+    ims, projs, views = _as_views(images, projectors, view_poses)
     T = (pose if isinstance(pose, Pose) else Pose.from_matrix(pose)).matrix
     bone_vol = _crop(volume)
     vols = [bone_vol] if context is None else _with_context(bone_vol, context)
     xs, ys = [], []
     for j, (a, p, V) in enumerate(zip(ims, projs, views)):
-        if a.shape != p.shape:
-            raise ValueError(f"images[{j}]: shape {a.shape} differs from its projector's (H, W) = {p.shape}")
         drr = _drr(vols, (V @ T)[None], p, float(psf_px))[0]
         roi = _roi(np.asarray(render_drr(bone_vol, Pose.from_matrix(V @ T), p)), p, roi_margin_mm)
-        lo, hi = float(a.min()), float(a.max())
-        if hi <= lo:
-            raise ValueError(f"images[{j}]: flat, no display map to estimate")
-        xs.append(((a - lo) / (hi - lo))[roi])
+        xs.append(_unit_range(a, f"images[{j}]")[roi])
         ys.append(drr[roi])
     x, y = np.concatenate(xs), np.concatenate(ys)
     if y.std() <= 0:
@@ -727,18 +736,9 @@ def refine_pose(
             empty volume, inconsistent numbers of images/projectors/view poses/masks.
     """
     t_start = time.perf_counter()
-    ims = _as_images(images)
     if not isinstance(volume, Volume):
         raise ValueError(f"volume: expected a kneereg.Volume, got {type(volume).__name__}")
-    projs = _as_list(projectors, Projector, "projectors")
-    if len(projs) == 1 and len(ims) > 1:
-        projs = projs * len(ims)
-    if len(projs) != len(ims):
-        raise ValueError(f"projectors: expected one per image ({len(ims)}), got {len(projs)}")
-    for i, (a, p) in enumerate(zip(ims, projs)):
-        if a.shape != p.shape:
-            raise ValueError(f"images[{i}]: shape {a.shape} differs from its projector's (H, W) = {p.shape}")
-    views = _as_view_poses(view_poses, len(ims))
+    ims, projs, views = _as_views(images, projectors, view_poses)
     masks = _as_masks(mask, [a.shape for a in ims])
     if similarity not in SIMILARITIES:
         raise ValueError(f"similarity: expected one of {SIMILARITIES}, got {similarity!r}")

@@ -209,6 +209,12 @@ class Registrar:
             and on a 2-core machine with any other load torch's intra-op threads spin
             against it (measured: 35 ms with 1 thread vs 840 ms with 2 for a patella
             registration while another process ran).
+        context_voxel_mm: the soft-tissue context's voxels are block-averaged towards
+            this size when the CT is finer (:func:`kneereg.data.bone.tissue_context`);
+            None keeps the CT's. Coarser renders faster (the context holds most of the
+            rendered voxels) but loses what the radiograph shows: 4 mm on the 2 mm
+            validation phantoms took single-view SR from 89% to 78% (median 1.19 ->
+            3.09 mm), for no time saved there.
 
     Example::
 
@@ -241,6 +247,7 @@ class Registrar:
         seed: int = 0,
         device: str = "cpu",
         threads: int | None = 1,
+        context_voxel_mm: float | None = 1.5,
     ) -> None:
         if not isinstance(model, CorrespondenceModel):
             model = CorrespondenceModel.load(model, map_location=device)
@@ -289,6 +296,9 @@ class Registrar:
         if not (display_gamma is None or display_gamma == "auto" or (isinstance(display_gamma, (int, float)) and np.isfinite(display_gamma) and display_gamma > 0)):
             raise ValueError(f"display_gamma: expected 'auto', None or an exponent > 0, got {display_gamma!r}")
         self.display_gamma = display_gamma
+        if context_voxel_mm is not None and not (np.isfinite(context_voxel_mm) and context_voxel_mm > 0):
+            raise ValueError(f"context_voxel_mm: expected None or a voxel size > 0 (mm), got {context_voxel_mm!r}")
+        self.context_voxel_mm = context_voxel_mm
         if not all(np.isfinite(self.spin_deg)):
             raise ValueError(f"spin_deg: expected finite angles in degrees, got {spin_deg!r}")
         self.cache_dir = None if cache_dir is None else Path(cache_dir)
@@ -353,7 +363,7 @@ class Registrar:
         if self.refine_volume == "tissue":
             from .data.bone import tissue_context
 
-            prepared.context = tissue_context(hu, labels, spacing, origin, sample)
+            prepared.context = tissue_context(hu, labels, spacing, origin, sample, voxel_mm=self.context_voxel_mm)
         self._memory[key] = prepared
         return prepared
 
