@@ -135,16 +135,13 @@ def _parse_label_values(items: list[str] | None) -> dict[str, int] | None:
 
 
 def _display_gamma(text: str) -> float | str | None:
-    """``--display-gamma``: "auto", "none" or a positive exponent."""
+    """``--display-gamma``: "auto", "none" or an exponent (validated by the Registrar)."""
     if text in ("auto", "none"):
         return None if text == "none" else "auto"
     try:
-        g = float(text)
+        return float(text)
     except ValueError:
-        raise SystemExit(f"--display-gamma: expected auto, none or an exponent > 0, got {text!r}") from None
-    if not (g > 0 and g < float("inf")):
-        raise SystemExit(f"--display-gamma: expected auto, none or an exponent > 0, got {text!r}")
-    return g
+        raise ValueError(f"--display-gamma: expected auto, none or an exponent > 0, got {text!r}") from None
 
 
 def _register_main(a: argparse.Namespace) -> int:

@@ -260,9 +260,8 @@ def registrar_global_solver(
 
     net = CorrespondenceModel.load(model or default_model_path(bone))  # loaded once, shared
     vols = {"clean": "contrast", "realistic": "tissue", **(refine_volumes or {})}
-    psf = {"realistic": {"psf_px": psf_px}} if psf_px else {}
     regs = {
-        cond: Registrar(net, refine=refine, refine_volume=vol, refine_options={**(refine_options or {}), **psf.get(cond, {})}, **registrar_options)
+        cond: Registrar(net, refine=refine, refine_volume=vol, refine_options={**(refine_options or {}), **({"psf_px": psf_px} if cond == "realistic" and psf_px else {})}, **registrar_options)
         for cond, vol in vols.items()
     }
     knee = make_knee(patient_seed, spacing=spacing)

@@ -516,6 +516,16 @@ def _roi(drr: np.ndarray, projector: Projector, margin_mm: float) -> np.ndarray:
 # ----------------------------------------------------------------------------- API
 
 
+def _check_psf(psf_px: float) -> float:
+    try:
+        v = float(psf_px)
+    except (TypeError, ValueError):
+        v = float("nan")
+    if not (np.isfinite(v) and v >= 0):
+        raise ValueError(f"psf_px: expected the detector blur as a Gaussian sigma >= 0 (pixels), got {psf_px!r}")
+    return v
+
+
 def _check_local_sigma(sigma: float) -> float:
     if not (np.isfinite(sigma) and sigma > 0):
         raise ValueError(f"local_sigma: expected a window size > 0 (pixels), got {sigma!r}")
@@ -612,8 +622,9 @@ def estimate_display_gamma(
     :func:`linearize_display` image correlates best (intensity NCC over the bone's
     region of interest, all views pooled) with the DRR of ``volume`` (+ ``context``,
     blurred by ``psf_px``) at ``pose`` -- the DRR is attenuation, so the right gamma
-    makes the relation linear. Intensities are large-scale (soft-tissue thickness, the
-    bone), so a pose a few mm / deg off still gives the map. Why: a display map bends
+    makes the relation linear. The pose matters: 0.5 mm / 0.5 deg off the estimate stays
+    within ~12%, 3 mm off it was up to 1.6x on a test phantom, and at global poses 0.5-4
+    for a true 0.6 -- so estimate it at a refined pose (the registrar does). Why: a display map bends
     the bone's edge profiles, and local gradient NCC cannot follow a gain that jumps
     with the attenuation at an edge (measured in the :mod:`kneereg.refine` doc).
     """
@@ -628,15 +639,12 @@ def estimate_display_gamma(
         xs.append(_unit_range(a, f"images[{j}]")[roi])
         ys.append(drr[roi])
     x, y = np.concatenate(xs), np.concatenate(ys)
-    if y.std() <= 0:
+    zy, ok = _zscore(y[None])
+    if not ok[0]:
         raise ValueError("the DRR is flat inside the region of interest: no display map to estimate")
     g = np.asarray(GAMMA_GRID if grid is None else grid, dtype=np.float64)
-    yz = (y - y.mean()) / y.std()
-    scores = []
-    for gamma in g:
-        v = x ** (1.0 / gamma)
-        sd = v.std()
-        scores.append(-np.inf if sd <= 0 else float(((v - v.mean()) / sd) @ yz))
+    zx, okx = _zscore(x[None] ** (1.0 / g[:, None]))  # (G, M): one linearised image per exponent
+    scores = np.where(okx, zx @ zy[0], -np.inf)
     return float(g[int(np.argmax(scores))])
 
 
@@ -750,8 +758,7 @@ def refine_pose(
     local_sigmas = [_check_local_sigma(s) for s in _per_level(local_sigma, len(levels), "local_sigma")]
     fixed = [bool(b) for b in _per_level(fix_depth, len(levels), "fix_depth")]
     hs = [float(h) for h in _per_level(diff_step, len(levels), "diff_step")]
-    if not (np.isfinite(psf_px) and psf_px >= 0):
-        raise ValueError(f"psf_px: expected the detector blur as a Gaussian sigma >= 0 (pixels), got {psf_px!r}")
+    _check_psf(psf_px)
     if any(not (np.isfinite(h) and h > 0) for h in hs):
         raise ValueError(f"diff_step: expected steps > 0 (shares of a pixel footprint), got {diff_step!r}")
     T0 = (init_pose if isinstance(init_pose, Pose) else Pose.from_matrix(init_pose)).matrix

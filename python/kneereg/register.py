@@ -273,7 +273,7 @@ class Registrar:
         self.refine = bool(refine)
         self.refine_volume = refine_volume
         self.refine_options = {**REFINE_DEFAULTS, **(refine_options or {})}
-        from .refine import refine_pose
+        from .refine import _check_psf, refine_pose
 
         own = {"images", "volume", "init_pose", "projectors", "view_poses", "context"}
         bad = own & set(self.refine_options)
@@ -282,9 +282,7 @@ class Registrar:
         unknown = set(self.refine_options) - set(inspect.signature(refine_pose).parameters)
         if unknown:
             raise ValueError(f"refine_options: unknown {sorted(unknown)}; expected keyword arguments of kneereg.refine.refine_pose")
-        psf = self.refine_options.get("psf_px", 0.0)
-        if not (isinstance(psf, (int, float)) and np.isfinite(psf) and psf >= 0):
-            raise ValueError(f"refine_options['psf_px']: expected the detector blur as a Gaussian sigma >= 0 (pixels), got {psf!r}")
+        _check_psf(self.refine_options.get("psf_px", 0.0))  # fail before any CT work, with refine_pose's message
         if min_similarity is not None and not -1.0 <= float(min_similarity) <= 1.0:
             raise ValueError(f"min_similarity: expected None or a similarity in [-1, 1], got {min_similarity}")
         self.min_similarity = None if min_similarity is None else float(min_similarity)
@@ -578,11 +576,12 @@ class Registrar:
             return
         if g == "auto":
             g = estimate_display_gamma(list(images), vols[0], out.pose, list(projectors), view_poses=list(rel) if len(images) > 1 else None,
-                                       context=vols[1], psf_px=float(self.refine_options.get("psf_px", 0.0)))
+                                       context=vols[1], psf_px=self.refine_options.get("psf_px", 0.0))
         first = out.refinement or {}
         self._refine(out, [linearize_display(a, float(g)) for a in images], projectors, vols, rel)
         second = out.refinement or {}
-        # the report keeps the first pass and nests the second (on the linearised images)
+        # the report keeps the first pass and nests the second (on the linearised images);
+        # ``hypotheses`` keep the poses they were chosen among, before this pass
         out.refinement = {**first, "applied": bool(first.get("applied") or second.get("applied")), "display_gamma": float(g), "linearized": second}
 
     def _refine(self, out: Registration, images: Sequence[np.ndarray], projectors: Sequence[Projector], vols: tuple[Volume, Volume | None], rel: Sequence[np.ndarray]) -> None:
