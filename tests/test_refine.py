@@ -243,7 +243,8 @@ def test_batched_gaussian_equals_scipy():
 
 def test_tissue_context_is_the_ct_without_the_other_bones():
     """``tissue_context + bone_contrast(bone)`` is, on the bone's box, the CT's
-    attenuation with every other bone replaced by water (closed form)."""
+    attenuation with every other bone replaced by water (closed form); the bone's own
+    voxels the crop dropped keep their attenuation."""
     from kneereg.data.bone import prepare_bone, tissue_context
     from kneereg.io.ct import MU_WATER, hu_to_mu
     from kneereg.phantom import make_knee
@@ -267,7 +268,9 @@ def test_tissue_context_is_the_ct_without_the_other_bones():
     femur = sample.volume.data > 0
     # bone voxels: their attenuation (marrow below water's is the contrast volume's 0, i.e. water)
     np.testing.assert_allclose(model[femur], np.maximum(expected[sl][femur], MU_WATER), atol=1e-6)
-    np.testing.assert_allclose(model[~femur], np.where(k.labels[sl] == 1, np.float32(MU_WATER), expected[sl])[~femur], atol=1e-6)
+    # elsewhere the CT, except the femur's voxels the prepared crop dropped (past the
+    # model's box), which keep their attenuation: they move with the bone
+    np.testing.assert_allclose(model[~femur], expected[sl][~femur], atol=1e-6)
     with pytest.raises(ValueError, match="margin_mm"):
         tissue_context(k.hu, k.labels, k.spacing, k.origin, sample, margin_mm=-1.0)
     # towards coarser voxels: block means over the same field
@@ -385,3 +388,79 @@ def test_display_gamma_is_estimated_and_undone():
         linearize_display(L, 0.0)
     with pytest.raises(ValueError, match="differs from its projector"):
         estimate_display_gamma(L[:50], bone, truth, PROJ)
+
+
+def test_other_bones_complete_the_ct():
+    """``tissue_context + bone_contrast(bone) + sum(other_bones)`` is the CT on the
+    context's box: every voxel's attenuation, bone voxels floored at water (closed
+    form); the tibia and fibula form one rigid group and the bone itself is not one."""
+    from kneereg.data.bone import other_bones, prepare_bone, tissue_context
+    from kneereg.io.ct import MU_WATER, hu_to_mu
+    from kneereg.phantom import make_knee
+
+    k = make_knee(1, spacing=3.0)
+    sample = prepare_bone(k.hu, k.labels, k.spacing, k.origin, "femur")
+    ctx = tissue_context(k.hu, k.labels, k.spacing, k.origin, sample, margin_mm=30.0, voxel_mm=None)
+    others = other_bones(k.hu, k.labels, k.spacing, k.origin, sample, margin_mm=30.0)
+    assert [n for n, _ in others] == ["tibia+fibula", "patella"]
+    for _, v in others:
+        assert v.shape == ctx.shape and np.allclose(v.origin, ctx.origin) and (v.data >= 0).all()
+    o = np.round((sample.volume.origin - ctx.origin) / ctx.spacing).astype(int)
+    total = ctx.data + sum(v.data for _, v in others)
+    total[tuple(slice(a, a + n) for a, n in zip(o, sample.volume.shape))] += bone_contrast(sample.volume).data
+    centroid = -sample.ct_to_bone[:3, 3]
+    lo = np.round((ctx.origin + centroid - k.origin) / k.spacing).astype(int)
+    sl = tuple(slice(a, a + n) for a, n in zip(lo, ctx.shape))
+    mu, lab = hu_to_mu(k.hu)[sl], k.labels[sl]
+    expected = np.where(lab > 0, np.maximum(mu, MU_WATER), mu)
+    beyond = lab == 1  # the femur past its prepared crop keeps its attenuation in the context
+    beyond[tuple(slice(a, a + n) for a, n in zip(o, sample.volume.shape))] &= sample.volume.data == 0
+    assert beyond.any()  # this femur's shaft is longer than the model's box
+    expected[beyond] = mu[beyond]
+    np.testing.assert_allclose(total, expected, atol=1e-6)
+    # a user's label map without a patella: that group is skipped, not an error
+    names = [n for n, _ in other_bones(k.hu, k.labels, k.spacing, k.origin, sample, label_values={"femur": 1, "tibia": 2, "fibula": 3})]
+    assert names == ["tibia+fibula"]
+
+
+def test_fixed_volumes_join_every_drr():
+    """Attenuation that does not move with the bone (another bone at its own pose),
+    given as ``fixed``, is added to every DRR: the image is then reproduced exactly at
+    the truth (similarity 1) and the refinement recovers the pose; without it the
+    other bone is unexplained structure."""
+    bone, _ = _bone_in_tissue()
+    pts = kneereg.sample_points(bone, 500, seed=0).astype(np.float64)
+    other = Volume(np.ascontiguousarray(bone.data[::-1, :, ::-1]) * 1.5, 2.0, bone.origin + np.array([24.0, 0.0, -70.0]))  # a second bone below
+    truth = _truth(bone, 30.0)
+    P = truth @ Pose.from_axis_angle(np.radians([0.0, 10.0, 0.0]), [0.0, 0.0, 0.0])  # its own pose
+    img = render_drr(bone, truth, PROJ) + render_drr(other, P, PROJ)
+    opts = dict(similarity="ncc", levels=(1.0,), max_iters=0, blur=0.0)
+    at_truth = refine_pose(img, bone, truth, PROJ, fixed=[(other, P)], **opts)
+    assert at_truth.similarity_before > 1.0 - 1e-9
+    assert refine_pose(img, bone, truth, PROJ, **opts).similarity_before < 0.99
+    start = _perturb(truth, _centre(bone), 2.0, 2.0, seed=3)
+    res = refine_pose(img, bone, start, PROJ, fixed=[(other, P)], similarity="ncc", max_iters=(20, 12, 20))
+    assert res.success and _mtre(pts, res.pose, truth) < 0.1, _mtre(pts, res.pose, truth)
+    alone = refine_pose(img, bone, start, PROJ, similarity="ncc", max_iters=(20, 12, 20))
+    assert _mtre(pts, alone.pose, truth) > 1.0  # the unexplained bone pulls the intensity NCC away
+    with pytest.raises(ValueError, match=r"fixed\[0\]"):
+        refine_pose(img, bone, start, PROJ, fixed=[other])
+
+
+def test_level_range_and_baseline():
+    """``level_range`` runs part of the pyramid (similarities on its last level);
+    ``baseline_pose`` is what the result must beat and falls back to."""
+    bone, _ = _bone_in_tissue()
+    truth = _truth(bone, 30.0)
+    img = render_drr(bone, truth, PROJ)
+    start = _perturb(truth, _centre(bone), 2.0, 2.0, seed=4)
+    coarse = refine_pose(img, bone, start, PROJ, level_range=(0, 2))
+    assert coarse.levels == (0.25, 0.5) and len(coarse.iterations_per_level) == 2 and coarse.success
+    fine = refine_pose(img, bone, coarse.pose, PROJ, level_range=(2, 3), baseline_pose=start)
+    assert fine.levels == (1.0,) and fine.success and fine.similarity_after > fine.similarity_before
+    # no iteration cannot beat the truth as baseline: the baseline comes back
+    back = refine_pose(img, bone, start, PROJ, max_iters=0, baseline_pose=truth)
+    assert not back.success and "baseline" in back.reason and np.allclose(back.pose.matrix, truth.matrix)
+    for bad in ((2, 2), (0, 4), (-1, 1)):
+        with pytest.raises(ValueError, match="level_range"):
+            refine_pose(img, bone, start, PROJ, level_range=bad)

@@ -185,6 +185,10 @@ def test_radiograph_display_map_is_estimated_and_undone(setup):
     assert 0.4 < rep["display_gamma"] < 0.9, rep["display_gamma"]
     err = pose_errors(ct.points, out.pose, truth)
     assert out.success and err.in_plane < 1.0 and err.mtre < 5.0, err  # one view: depth is the weak part
+    # the other bones were placed by their own refinements, reported as a move from the CT's posture
+    assert set(rep["other_bones"]) == {name for name, _ in ct.others} and "tibia+fibula" in rep["other_bones"]
+    for placed in rep["other_bones"].values():
+        assert np.asarray(placed["pose_from_posture"]).shape == (4, 4)
     # bone-only DRRs are left alone; a bad exponent is refused up front
     assert "display_gamma" not in (reg.refine_from([kneereg.render_drr(ct.bone.volume, truth, proj)], [proj], ct, near).refinement or {})
     for bad in (0.0, -1.0, "gamma", float("nan")):
@@ -192,3 +196,30 @@ def test_radiograph_display_map_is_estimated_and_undone(setup):
             Registrar(reg.model, display_gamma=bad)
     with pytest.raises(ValueError, match="context_voxel_mm"):
         Registrar(reg.model, context_voxel_mm=0.0)
+    for kw in ({"other_bones": "all"}, {"finish": 0}, {"finish": 1.5}):
+        with pytest.raises(ValueError, match=next(iter(kw))):
+            Registrar(reg.model, **kw)
+
+
+def test_screening_finishes_only_the_best_hypotheses(setup):
+    """``finish=2``: every hypothesis is refined on the coarse levels, only the best
+    consensus and the most similar other at full resolution; only finished ones compete."""
+    reg, _, ct = setup
+    screen = Registrar(reg.model, refine_volume="attenuation", refine=True, finish=2)
+    proj = kneereg.Projector()
+    truth = kneereg.sample_training_pose(np.random.default_rng(7))
+    out = screen.register([kneereg.render_drr(ct.bone.volume, truth, proj)], [proj], screen.prepare_arrays(*_knee_arrays(setup)))
+    hyp = out.hypotheses
+    assert hyp is not None and len(hyp) > 2
+    done = [h for h in hyp if h["finished"]]
+    assert len(done) == 2 and hyp[0]["finished"]
+    assert all(h["similarity"] is None for h in hyp if not h["finished"]) and all(h["screen_similarity"] is not None for h in hyp)
+    others = [h["screen_similarity"] for h in hyp[1:]]
+    assert [h for h in hyp[1:] if h["finished"]][0]["screen_similarity"] == max(others)
+    assert out.refinement is not None and "screen" in out.refinement  # the finished pass nests its screening
+    assert out.success and pose_errors(ct.points, out.pose, truth).in_plane < 5.0
+
+
+def _knee_arrays(setup):
+    _, knee, _ = setup
+    return knee.hu, knee.labels, knee.spacing, knee.origin, "femur"

@@ -18,7 +18,10 @@ Protocol (issue 7; DESIGN.md "Metrics"):
   photon counts ``N = photons * exp(-L)`` of the Siddon line integral ``L``, a
   Gaussian detector blur of ``blur_px`` pixels, Poisson noise, the log transform
   ``-log(N / photons)``, then a display mapping ``(L / max L) ** gamma`` -- a
-  nonlinear, monotone intensity map no affine similarity undoes exactly.
+  nonlinear, monotone intensity map no affine similarity undoes exactly. With
+  ``flexion_deg`` the radiograph's knee is flexed that much more than the CT's (the
+  same patient's phantom rebuilt at the new flexion, femur aligned): the tibia, fibula,
+  patella and the leg's soft tissue no longer sit where the CT has them.
 * **Bone volume** (what every method renders): the bone's attenuation in excess of
   water inside its label (:func:`kneereg.refine.bone_contrast`) -- its contrast against
   soft tissue. The same volume goes to kneereg and DiffDRR.
@@ -104,6 +107,7 @@ class CaptureConfig:
     photons: float = 2e4  # realistic: unattenuated photons per pixel
     blur_px: float = 1.0  # realistic: detector blur (Gaussian sigma, pixels)
     gamma: float = 0.6  # realistic: display mapping exponent
+    flexion_deg: float = 0.0  # realistic: the radiograph's knee is flexed this much more than the CT's (the femur's pose is the truth)
     n_points: int = 2000  # mTRE points
     refine: dict[str, Any] = field(default_factory=dict)  # extra refine_pose kwargs
     diffdrr_max_steps: int = 250
@@ -196,6 +200,16 @@ def run_capture_study(cfg: CaptureConfig | None = None, global_solver: GlobalSol
     knee = make_knee(cfg.patient_seed, spacing=cfg.spacing)
     mu = hu_to_mu(knee.hu)
     knee_vol = Volume(mu, knee.spacing, knee.origin)
+    offset = np.zeros(3)  # the radiograph's knee frame -> the CT's, a translation (the femur is fixed in both)
+    if cfg.flexion_deg:
+        from dataclasses import replace
+
+        from .phantom.params import KneeParams
+
+        p = KneeParams.sample(cfg.patient_seed)
+        flexed = make_knee(replace(p, flexion=p.flexion + cfg.flexion_deg), spacing=cfg.spacing)
+        offset = np.asarray(flexed.landmarks["medial_epicondyle"]) - np.asarray(knee.landmarks["medial_epicondyle"])
+        knee_vol = Volume(hu_to_mu(flexed.hu), flexed.spacing, flexed.origin)
     bone_mu = Volume(np.where(knee.labels == BONE_LABELS[cfg.bone], mu, 0), knee.spacing, knee.origin)
     bone = bone_contrast(bone_mu, MU_WATER)
     points = sample_points(bone, cfg.n_points, seed=cfg.seed)
@@ -222,7 +236,7 @@ def run_capture_study(cfg: CaptureConfig | None = None, global_solver: GlobalSol
         if "clean" in cfg.conditions:
             out["clean"] = render_drr(bone, truth, proj)
         if "realistic" in cfg.conditions:
-            out["realistic"] = realistic_radiograph(knee_vol, truth, proj, noise_rng, cfg.photons, cfg.blur_px, cfg.gamma)
+            out["realistic"] = realistic_radiograph(knee_vol, Pose(truth.R, truth.t - truth.R @ offset), proj, noise_rng, cfg.photons, cfg.blur_px, cfg.gamma)
         return out
 
     n_max = max(cfg.trials, cfg.trials_diffdrr if "diffdrr" in methods else 0)
@@ -378,6 +392,7 @@ def add_capture_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--seed", type=int, default=d.seed)
     g.add_argument("--patient-seed", type=int, default=d.patient_seed)
     g.add_argument("--spacing", type=float, default=d.spacing, help="phantom voxel size, mm (default %(default)s)")
+    g.add_argument("--flexion-deg", type=float, default=d.flexion_deg, help="realistic radiographs of the knee flexed this much more than the CT's (default %(default)s)")
     g.add_argument("--bone", default=d.bone, choices=sorted(BONE_LABELS))
     g.add_argument("--diffdrr-max-steps", type=int, default=d.diffdrr_max_steps)
     g.add_argument("--diffdrr-patience", type=int, default=d.diffdrr_patience, help="stop DiffDRR after this many steps without NCC gain (off by default: the protocol)")
@@ -392,7 +407,7 @@ def config_from_args(a: argparse.Namespace) -> CaptureConfig:
         deltas=tuple(a.deltas), trials=a.trials, trials_diffdrr=a.trials_diffdrr,
         deltas_diffdrr=None if a.deltas_diffdrr is None else tuple(a.deltas_diffdrr), trials_global=a.trials_global,
         methods=tuple(a.methods), conditions=tuple(a.conditions), seed=a.seed, patient_seed=a.patient_seed,
-        spacing=a.spacing, bone=a.bone, diffdrr_max_steps=a.diffdrr_max_steps, diffdrr_patience=a.diffdrr_patience,
+        spacing=a.spacing, flexion_deg=a.flexion_deg, bone=a.bone, diffdrr_max_steps=a.diffdrr_max_steps, diffdrr_patience=a.diffdrr_patience,
         refine={"similarity": a.similarity}, threads=a.threads, out_dir=a.out_dir, verbose=not a.quiet,
     )
 

@@ -32,7 +32,13 @@ the CT's soft tissue around the bone (:func:`kneereg.data.bone.tissue_context`) 
 the DRR shows what the radiograph shows there; the region of interest and the rotation
 centre stay the bone's. With it, what is left unmodelled is the other bones (which move
 on their own), the display map and noise (measured gains: the registrar's
-``refine_volume``); ``psf_px`` models the detector's blur.
+``refine_volume``); ``psf_px`` models the detector's blur. ``fixed`` adds attenuation at
+poses of its own -- the other bones, placed by refining each of them with this bone
+held (the registrar's ``other_bones``) -- rendered once per level and added to every
+DRR. Measured from 2 mm / 2 deg starts on whole-knee validation radiographs with the
+display map undone and the blur modelled: median mTRE 2.20 mm with the other bones in
+the image, 0.79 without them, 0.89 without noise -- the other bones were the largest
+remaining mismatch.
 
 **What limits single-view depth.** A 1 mm depth error changes the femur's projected
 size by ~0.05 px on the 128^2, 1.6 mm detector, so any model mismatch at that scale
@@ -175,8 +181,8 @@ class RefineResult:
             could not be refined, see ``reason``.
         reason: a short human-readable explanation.
         similarity_before, similarity_after: similarity (mean over views, in [-1, 1]) at
-            the initial and at the refined pose, on the same finest-level pixels; NaN
-            when it could not be evaluated.
+            the initial (or ``baseline_pose``) and at the refined pose, on the same
+            pixels of the last level run; NaN when it could not be evaluated.
         improved: ``similarity_after > similarity_before``.
         iterations: LM iterations summed over levels.
         iterations_per_level, time_per_level: per pyramid level (s).
@@ -449,24 +455,27 @@ class _LevelView:
     render_projector: Projector | None = None  # render here and _resample onto ``projector`` (None: render on it)
     psf: float = 0.0  # detector blur (Gaussian sigma, pixels of the render grid) applied to the DRR
     psf_counts: bool = True  # blur the photon counts exp(-L) (the detector's physics), else L
+    background: np.ndarray | None = None  # (h, w) line integrals on the render grid of what does not move with the bone
 
     def drr(self, volumes: list[Volume], poses: np.ndarray) -> np.ndarray:
         """``(B, h, w)`` DRRs (summed over ``volumes``: line integrals add) of ``(B, 4,
         4)`` reference-camera poses on the level's grid, through the same resampling as
         the image when ``render_projector`` is set."""
         proj = self.projector if self.render_projector is None else self.render_projector
-        out = _drr(volumes, self.view @ poses, proj, self.psf, self.psf_counts)  # blurred on the render grid, like the detector
+        out = _drr(volumes, self.view @ poses, proj, self.psf, self.psf_counts, self.background)  # blurred on the render grid, like the detector
         return out if self.render_projector is None else _resample(out, self.projector.shape)
 
 
-def _drr(volumes: list[Volume], poses: np.ndarray, projector: Projector, psf: float = 0.0, counts: bool = True) -> np.ndarray:
+def _drr(volumes: list[Volume], poses: np.ndarray, projector: Projector, psf: float = 0.0, counts: bool = True, background: np.ndarray | None = None) -> np.ndarray:
     """``(B, h, w)`` DRRs of ``(B, 4, 4)`` camera poses summed over ``volumes`` (line
-    integrals add), blurred by the detector's ``psf`` (pixels; of ``exp(-L)`` when
-    ``counts``)."""
+    integrals add) plus the static ``background`` line integrals, blurred by the
+    detector's ``psf`` (pixels; of ``exp(-L)`` when ``counts``)."""
     T = np.ascontiguousarray(poses)
     out = np.asarray(render_drr(volumes[0], T, projector), dtype=np.float64)
     for v in volumes[1:]:
         out = out + np.asarray(render_drr(v, T, projector), dtype=np.float64)
+    if background is not None:
+        out = out + background
     if psf > 0:
         out = -np.log(_gauss(np.exp(-out), psf)) if counts else _gauss(out, psf)
     return out
@@ -615,13 +624,15 @@ def estimate_display_gamma(
     psf_px: float = 0.0,
     roi_margin_mm: float = 30.0,
     grid: Sequence[float] | None = None,
+    fixed: Sequence[tuple[Volume, Pose | np.ndarray]] | None = None,
 ) -> float:
     """The power-law display map of radiograph(s), from a DRR at an approximate pose.
 
     Picks the ``gamma`` in ``grid`` (:data:`GAMMA_GRID`) whose
     :func:`linearize_display` image correlates best (intensity NCC over the bone's
     region of interest, all views pooled) with the DRR of ``volume`` (+ ``context``,
-    blurred by ``psf_px``) at ``pose`` -- the DRR is attenuation, so the right gamma
+    blurred by ``psf_px``, plus the ``fixed`` volumes at their poses as in
+    :func:`refine_pose`) at ``pose`` -- the DRR is attenuation, so the right gamma
     makes the relation linear. The pose matters: 0.5 mm / 0.5 deg off the estimate stays
     within ~12%, 3 mm off it was up to 1.6x on a test phantom, and at global poses 0.5-4
     for a true 0.6 -- so estimate it at a refined pose (the registrar does). Why: a display map bends
@@ -632,9 +643,10 @@ def estimate_display_gamma(
     T = (pose if isinstance(pose, Pose) else Pose.from_matrix(pose)).matrix
     bone_vol = _crop(volume)
     vols = [bone_vol] if context is None else _with_context(bone_vol, context)
+    statics = _as_fixed(fixed)
     xs, ys = [], []
     for j, (a, p, V) in enumerate(zip(ims, projs, views)):
-        drr = _drr(vols, (V @ T)[None], p, float(psf_px))[0]
+        drr = _drr(vols, (V @ T)[None], p, float(psf_px), background=_static_drr(statics, V, p))[0]
         roi = _roi(np.asarray(render_drr(bone_vol, Pose.from_matrix(V @ T), p)), p, roi_margin_mm)
         xs.append(_unit_range(a, f"images[{j}]")[roi])
         ys.append(drr[roi])
@@ -672,6 +684,9 @@ def refine_pose(
     diff_step: float | Sequence[float] = 1.0,
     xtol: float = 0.02,
     ftol: float = 1e-7,
+    level_range: tuple[int, int] | None = None,
+    baseline_pose: Pose | np.ndarray | None = None,
+    fixed: Sequence[tuple[Volume, Pose | np.ndarray]] | None = None,
 ) -> RefineResult:
     """Refine a bone pose by maximising the similarity of radiograph(s) and DRRs.
 
@@ -735,6 +750,17 @@ def refine_pose(
             per level.
         xtol: stop a level when the step is below ``xtol`` x footprint.
         ftol: stop a level when the relative cost decrease is below this.
+        level_range: run only ``levels[a:b]`` for ``(a, b)`` (per-level options keep
+            indexing the whole ``levels``), e.g. ``(0, 2)`` to screen a start on the
+            coarse levels and ``(2, 3)`` to finish it; the similarities are then
+            measured on level ``b - 1``. None: all levels.
+        baseline_pose: the pose the refined one must beat, and the one returned when it
+            does not (default ``init_pose``) -- to finish from a screened pose while
+            still comparing with, and falling back to, the global solve's.
+        fixed: ``(volume, pose)`` pairs (bone -> reference camera) of attenuation that
+            the radiograph shows but that does not move with the bone -- the other
+            bones at their own poses; rendered once per level and added to every DRR
+            (before the detector blur).
 
     Returns:
         :class:`RefineResult`; ``result.pose`` is bone -> reference camera.
@@ -756,20 +782,26 @@ def refine_pose(
     iters = [int(i) for i in _per_level(max_iters, len(levels), "max_iters")]
     blurs = [float(b) for b in _per_level(blur, len(levels), "blur")]
     local_sigmas = [_check_local_sigma(s) for s in _per_level(local_sigma, len(levels), "local_sigma")]
-    fixed = [bool(b) for b in _per_level(fix_depth, len(levels), "fix_depth")]
+    fix_levels = [bool(b) for b in _per_level(fix_depth, len(levels), "fix_depth")]
     hs = [float(h) for h in _per_level(diff_step, len(levels), "diff_step")]
     _check_psf(psf_px)
     if any(not (np.isfinite(h) and h > 0) for h in hs):
         raise ValueError(f"diff_step: expected steps > 0 (shares of a pixel footprint), got {diff_step!r}")
     T0 = (init_pose if isinstance(init_pose, Pose) else Pose.from_matrix(init_pose)).matrix
     init = Pose.from_matrix(T0)
+    base = init if baseline_pose is None else (baseline_pose if isinstance(baseline_pose, Pose) else Pose.from_matrix(baseline_pose))
+    Tb = base.matrix
+    a, b = (0, len(levels)) if level_range is None else (int(level_range[0]), int(level_range[1]))
+    if not 0 <= a < b <= len(levels):
+        raise ValueError(f"level_range: expected (a, b) with 0 <= a < b <= {len(levels)} (the number of levels), got {level_range!r}")
 
     bone = _bone(volume)
     bone_vol = _crop(volume)
     vols = [bone_vol] if context is None else _with_context(bone_vol, context)
+    statics = _as_fixed(fixed)
 
     def fail(reason: str, before: float = float("nan")) -> RefineResult:
-        return RefineResult(init, False, reason, before, float("nan"), False, time=time.perf_counter() - t_start, initial_pose=init, levels=tuple(levels))
+        return RefineResult(base, False, reason, before, float("nan"), False, time=time.perf_counter() - t_start, initial_pose=init, levels=tuple(levels[a:b]))
 
     for i, (p, V) in enumerate(zip(projs, views)):
         share = _visible_share(bone, V @ T0, p)
@@ -784,7 +816,7 @@ def refine_pose(
         depth = float((T[:3, :3] @ bone.centroid + T[:3, 3])[2])
         foot = max(min(lp.pixel_spacing) for lp in lps) * depth / min(lp.sdd for lp in lps)  # mm at the bone
         area = area_drr and f < 1.0
-        lvols, lbone = vols, bone_vol
+        lvols, lbone, lstatic = vols, bone_vol, statics
         if volume_pyramid:
             rfoot = foot * f if area else foot  # the rays' spacing at the bone
 
@@ -793,6 +825,7 @@ def refine_pose(
 
             lvols = [coarse(v) for v in vols]
             lbone = lvols[0] if vols[0] is bone_vol else coarse(bone_vol)
+            lstatic = [(coarse(v), P) for v, P in statics]
         lviews, rois = [], []
         for j, (a, lp, V, m) in enumerate(zip(ims, lps, views, masks)):
             img = _resample(a, lp.shape)
@@ -810,7 +843,9 @@ def refine_pose(
             tgt, ok = feats(img[None])
             if not ok[0]:
                 raise _Fail(f"view {j}: the image is flat inside the region of interest at level {f}")
-            lviews.append(_LevelView(lp, V, feats, tgt[0], projs[j] if area else None, psf_px if area else psf_px * f, psf_counts))
+            rproj = projs[j] if area else lp
+            bg = _static_drr(lstatic, V, rproj)
+            lviews.append(_LevelView(lp, V, feats, tgt[0], projs[j] if area else None, psf_px if area else psf_px * f, psf_counts, bg))
         return _Objective(lvols, lviews), rois, foot
 
     T = T0.copy()
@@ -819,7 +854,7 @@ def refine_pose(
     history: list[float] = []
     renders = 0
     try:
-        for f, n_it, blur_px, lsig, fix, hstep in zip(levels, iters, blurs, local_sigmas, fixed, hs):
+        for f, n_it, blur_px, lsig, fix, hstep in list(zip(levels, iters, blurs, local_sigmas, fix_levels, hs))[a:b]:
             t_lvl = time.perf_counter()
             obj, _, foot = level_objective(f, T, blur_px, lsig)
             finest = f == levels[-1]
@@ -831,10 +866,11 @@ def refine_pose(
             renders += obj.renders
             it_levels.append(n_done)
             t_levels.append(time.perf_counter() - t_lvl)
-        # before / after on the same finest-level pixels: the union of both poses' ROIs
-        _, roi_init, _ = level_objective(levels[-1], T0, blurs[-1], local_sigmas[-1])
-        obj, _, _ = level_objective(levels[-1], T, blurs[-1], local_sigmas[-1], extra_roi=roi_init)
-        r, ok = obj.residuals(np.stack([T0, T]))
+        # before / after on the same last-level pixels: the union of both poses' ROIs
+        last = b - 1
+        _, roi_init, _ = level_objective(levels[last], Tb, blurs[last], local_sigmas[last])
+        obj, _, _ = level_objective(levels[last], T, blurs[last], local_sigmas[last], extra_roi=roi_init)
+        r, ok = obj.residuals(np.stack([Tb, T]))
         renders += obj.renders
         before, after = (1.0 - _cost(r, ok)).tolist()
     except _Fail as e:
@@ -843,12 +879,13 @@ def refine_pose(
     refined = Pose.from_matrix(T)
     improved = bool(np.isfinite(after) and (not np.isfinite(before) or after > before))
     vis = min(_visible_share(bone, V @ T, p) for p, V in zip(projs, views))
+    kept = "kept the initial pose" if baseline_pose is None else "kept the baseline pose"
     if not improved:
-        pose, accepted, reason = init, False, f"similarity did not improve ({before:.4f} -> {after:.4f}); kept the initial pose"
+        pose, accepted, reason = base, False, f"similarity did not improve ({before:.4f} -> {after:.4f}); {kept}"
     elif vis < _MIN_VISIBLE:
-        pose, accepted, reason = init, False, f"the refined pose moves the bone out of the image ({100 * vis:.0f}% inside); kept the initial pose"
+        pose, accepted, reason = base, False, f"the refined pose moves the bone out of the image ({100 * vis:.0f}% inside); {kept}"
     elif min_similarity is not None and after < min_similarity:
-        pose, accepted, reason = init, False, f"similarity {after:.4f} below min_similarity {min_similarity}; kept the initial pose"
+        pose, accepted, reason = base, False, f"similarity {after:.4f} below min_similarity {min_similarity}; {kept}"
     else:
         pose, accepted, reason = refined, True, f"similarity improved {before:.4f} -> {after:.4f}"
     res = RefineResult(
@@ -859,11 +896,36 @@ def refine_pose(
         renders=renders,
         initial_pose=init,
         refined_pose=refined,
-        levels=tuple(levels),
+        levels=tuple(levels[a:b]),
         history=history,
     )
     res.time = time.perf_counter() - t_start
     return res
+
+
+def _as_fixed(fixed) -> list[tuple[Volume, np.ndarray]]:
+    """``fixed`` as ``[(cropped volume, (4, 4) pose)]``, checked."""
+    out = []
+    for i, item in enumerate(fixed or ()):
+        try:
+            v, P = item
+        except (TypeError, ValueError):
+            raise ValueError(f"fixed[{i}]: expected a (Volume, pose) pair, got {type(item).__name__}") from None
+        if not isinstance(v, Volume):
+            raise ValueError(f"fixed[{i}]: expected a kneereg.Volume, got {type(v).__name__}")
+        if not np.isfinite(v.data).all():
+            raise ValueError(f"fixed[{i}]: the volume contains NaN or inf")
+        M = (P if isinstance(P, Pose) else Pose.from_matrix(P)).matrix
+        if np.any(v.data != 0):
+            out.append((_crop(v), M))
+    return out
+
+
+def _static_drr(statics: list[tuple[Volume, np.ndarray]], view: np.ndarray, projector: Projector) -> np.ndarray | None:
+    """Line integrals of the static volumes (reference-camera poses) in one view."""
+    if not statics:
+        return None
+    return sum(np.asarray(render_drr(v, Pose.from_matrix(view @ P), projector), dtype=np.float64) for v, P in statics)
 
 
 def _with_context(bone: Volume, context: Volume) -> list[Volume]:
@@ -950,7 +1012,7 @@ def _lm(
             try:
                 s = np.linalg.solve(H + lm * np.diag(d), -g)
             except np.linalg.LinAlgError:
-                s = -g / (d + lm * d)
+                s = np.where(d > 0, -g / np.maximum(d * (1.0 + lm), 1e-300), 0.0)  # a parameter without effect does not move
             ns = np.linalg.norm(s)
             steps.append(s * min(1.0, max_step / ns) if ns > 0 else s)
         cand = np.stack([_step_pose(T, s @ eye, bone) for s in steps])

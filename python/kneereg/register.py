@@ -57,6 +57,7 @@ class PreparedCT:
     features: np.ndarray  # (N, d) float32
     key: str  # content hash (CT, labels, bone, model, sampling)
     context: Volume | None = None  # soft tissue around the bone (refine_volume="tissue")
+    others: list[tuple[str, Volume]] = field(default_factory=list)  # the other bones' contrast at the CT posture (other_bones)
 
 
 @dataclass
@@ -91,12 +92,14 @@ def _long_axis(points: np.ndarray) -> np.ndarray:
     return np.linalg.eigh(p.T @ p)[1][:, -1]
 
 
-def _verified_similarity(r: Registration) -> float:
+def _verified_similarity(r: Registration, screen: bool = False) -> float:
     """The similarity a refined candidate reached (the global pose's if refinement was
-    not kept); -inf for failed candidates, so a success always outranks them."""
-    if not r.success or not r.refinement:
+    not kept; ``screen``: on the screening levels); -inf for failed candidates, so a
+    success always outranks them."""
+    rep = (r.refinement or {}).get("screen", r.refinement) if screen else r.refinement
+    if not r.success or not rep:
         return float("-inf")
-    v = r.refinement["similarity_after"] if r.refinement["applied"] else r.refinement["similarity_before"]
+    v = rep["similarity_after"] if rep["applied"] else rep["similarity_before"]
     return float(v) if np.isfinite(v) else float("-inf")
 
 
@@ -109,6 +112,13 @@ def _hash_arrays(*parts: object) -> str:
         else:
             h.update(repr(p).encode())
     return h.hexdigest()[:32]
+
+
+def _refine_levels(options: dict) -> int:
+    """How many pyramid levels a refinement with ``options`` runs."""
+    from .refine import refine_pose
+
+    return len(options.get("levels", inspect.signature(refine_pose).parameters["levels"].default))
 
 
 SPIN_DEFAULTS: tuple[float, ...] = (-40.0, -20.0, 20.0, 40.0)
@@ -215,6 +225,36 @@ class Registrar:
             rendered voxels) but loses what the radiograph shows: 4 mm on the 2 mm
             validation phantoms took single-view SR from 89% to 78% (median 1.19 ->
             3.09 mm), for no time saved there.
+        finish: with refinement, screen every hypothesis on the coarse pyramid levels
+            (all but the last) and refine only the best consensus and the ``finish - 1``
+            most similar others at full resolution (each still compared with, and
+            falling back to, its own start); the rest do not compete. None (default)
+            refines every hypothesis on all levels. Measured (global + refinement, single
+            view, validation patients; ``finish=2`` vs None): realistic radiographs 94% /
+            1.31 mm vs 100% / 0.90 mm (patients 3, 7, 9; 18 cases) and 100% / 1.12 vs 100%
+            / 1.23 mm (patients 11-17; 20), 3.4-4.1 s vs 5.4-6.4 s per registration;
+            bone-only DRRs 100% / 0.29 vs 100% / 0.12 mm, 1.5 vs 2.7 s: ~35% faster, a
+            little less precise (the coarse similarities of good hypotheses lie within
+            ~0.01 of each other, so the screen's ranking is partly chance).
+        other_bones: radiographs (``refine_volume="tissue"``) show the CT's other bones
+            too (:func:`kneereg.data.bone.other_bones`: tibia + fibula as one rigid
+            group, the patella, the femur), which the tissue context replaces by water.
+            ``"refine"`` (default): after the hypotheses are chosen, each group is placed
+            by its own refinement from the CT's posture relative to the chosen pose (this
+            bone, its context and the other groups held fixed; a group whose
+            refinement does not improve stays at the posture), and the last pass
+            renders them there (``refine_pose(fixed=...)``); the report lists each
+            group's move (``refinement["other_bones"]``). ``"posture"``: they move with
+            this bone at the CT's posture -- right only for a knee held exactly as in
+            the CT. None: left out. Measured (global + refinement, single view,
+            realistic validation radiographs, SR and median mTRE): patients 11-17 (20
+            cases) None 85% / 2.22 mm, ``"refine"`` 100% / 0.76 mm; patients 3, 7, 9
+            (18) 89% / 1.19 -> 94% / 0.95 mm (with the bone's shaft past the model's
+            box kept in the context, :func:`~kneereg.data.bone.tissue_context`). With
+            the radiograph's knee flexed 15 deg more than the CT's (patients 3, 7, 9,
+            ``finish=2``): None 44% / 5.6 mm, ``"refine"`` 56% / 4.7 mm, ``"posture"``
+            11% / 8.3 mm -- a posture change is hard for every variant, and assuming the
+            CT's posture is worst. Costs ~0.3-0.7 s.
 
     Example::
 
@@ -248,6 +288,8 @@ class Registrar:
         device: str = "cpu",
         threads: int | None = 1,
         context_voxel_mm: float | None = 1.5,
+        finish: int | None = None,
+        other_bones: str | None = "refine",
     ) -> None:
         if not isinstance(model, CorrespondenceModel):
             model = CorrespondenceModel.load(model, map_location=device)
@@ -297,6 +339,12 @@ class Registrar:
         if context_voxel_mm is not None and not (np.isfinite(context_voxel_mm) and context_voxel_mm > 0):
             raise ValueError(f"context_voxel_mm: expected None or a voxel size > 0 (mm), got {context_voxel_mm!r}")
         self.context_voxel_mm = context_voxel_mm
+        if finish is not None and not (isinstance(finish, (int, np.integer)) and finish >= 1):
+            raise ValueError(f"finish: expected None or a number of hypotheses >= 1, got {finish!r}")
+        self.finish = None if finish is None else int(finish)
+        if other_bones not in (None, "refine", "posture"):
+            raise ValueError(f"other_bones: expected 'refine', 'posture' or None, got {other_bones!r}")
+        self.other_bones = other_bones
         if not all(np.isfinite(self.spin_deg)):
             raise ValueError(f"spin_deg: expected finite angles in degrees, got {spin_deg!r}")
         self.cache_dir = None if cache_dir is None else Path(cache_dir)
@@ -361,7 +409,18 @@ class Registrar:
         if self.refine_volume == "tissue":
             from .data.bone import tissue_context
 
-            prepared.context = tissue_context(hu, labels, spacing, origin, sample, voxel_mm=self.context_voxel_mm)
+            from .data.bone import other_bones
+
+            others = other_bones(hu, labels, spacing, origin, sample, label_values=label_values) if self.other_bones else []
+            if self.other_bones == "posture" and others:
+                # a rigid knee: the other bones move with this one, inside its context
+                raw = tissue_context(hu, labels, spacing, origin, sample, voxel_mm=None)
+                ctx = Volume(raw.data + sum(v.data for _, v in others), tuple(raw.spacing), raw.origin)
+                vm = self.context_voxel_mm
+                prepared.context = ctx if vm is None else ctx.block_mean(max(1, int(np.floor(vm / float(ctx.spacing.max()) + 1e-9))))
+            else:
+                prepared.context = tissue_context(hu, labels, spacing, origin, sample, voxel_mm=self.context_voxel_mm)
+                prepared.others = others
         self._memory[key] = prepared
         return prepared
 
@@ -477,8 +536,13 @@ class Registrar:
         if use_refine:
             t = time.perf_counter()
             vol = self._refine_volume(ct)
+            n_levels = _refine_levels(self.refine_options)
+            n_hyp = len(candidates) + (len(self.spin_deg) if self.spin_deg else 0)
+            screen = self.finish is not None and n_levels > 1 and n_hyp > self.finish
+            coarse = (0, n_levels - 1) if screen else None
+            starts = [c.pose for c in candidates]  # what each hypothesis's refinement must beat
             for c in candidates:
-                self._refine(c, images, projectors, vol, rel)
+                self._refine(c, images, projectors, vol, rel, level_range=coarse)
             if self.spin_deg:
                 axis, base = _long_axis(ct.points), candidates[0]
                 assert base.pose is not None
@@ -488,24 +552,39 @@ class Registrar:
                     # (no PnP covariance: the turned pose is not the PnP solution)
                     spun = replace(base, pose=Pose(base.pose.R @ rotation_matrix(axis * np.deg2rad(deg)), base.pose.t), refinement=None,
                                    covariance=None, std_rotation_deg=None, std_translation_mm=None, pnp=None, timings_ms={})
-                    self._refine(spun, images, projectors, vol, rel)
+                    starts.append(spun.pose)
+                    self._refine(spun, images, projectors, vol, rel, level_range=coarse)
                     candidates.append(spun)
                     spins.append(deg)
+            finished = list(range(len(candidates)))
+            if screen:
+                # finish the best consensus and the most similar others at full resolution,
+                # each compared with (and falling back to) its own start
+                assert self.finish is not None
+                coarse_sims = [_verified_similarity(c) for c in candidates]
+                others = sorted(range(1, len(candidates)), key=lambda i: -coarse_sims[i])
+                finished = [0] + others[: self.finish - 1]
+                for i in finished:
+                    c, screened = candidates[i], candidates[i].refinement
+                    self._refine(c, images, projectors, vol, rel, level_range=(n_levels - 1, n_levels), baseline=starts[i])
+                    assert c.refinement is not None
+                    c.refinement["screen"] = screened
         out = candidates[0]
         if len(candidates) > 1:
             # another hypothesis replaces the best consensus only if it is clearly more
             # similar: on a near-symmetric bone (patella) two unconverged poses score alike
-            sims = [_verified_similarity(c) for c in candidates]
+            sims = [_verified_similarity(c) if i in finished else float("-inf") for i, c in enumerate(candidates)]
             k = 1 + int(np.argmax(sims[1:]))
             if sims[k] > sims[0] + self.hypothesis_margin:
                 out = candidates[k]
             out.hypotheses = [
                 {"similarity": v if np.isfinite(v) else None, "inliers": int(sum(int(i.sum()) for i in c.inliers)), "success": c.success, "reason": c.reason,
-                 "spin_deg": a, "pose_ct": (c.pose.matrix @ ct.bone.ct_to_bone).tolist() if c.pose is not None else None}
-                for c, v, a in zip(candidates, sims, spins)
+                 "spin_deg": a, "finished": k in finished, "screen_similarity": _verified_similarity(c, screen=True) if screen else None,
+                 "pose_ct": (c.pose.matrix @ ct.bone.ct_to_bone).tolist() if c.pose is not None else None}
+                for k, (c, v, a) in enumerate(zip(candidates, sims, spins))
             ]
         if use_refine:
-            self._refine_linearized(out, images, projectors, vol, rel)
+            self._refine_linearized(out, images, projectors, vol, rel, self._placed_others(ct))
             timings["refine_ms"] = (time.perf_counter() - t) * 1e3
         out.timings_ms = timings
         timings["total_ms"] = (time.perf_counter() - t0) * 1e3
@@ -561,7 +640,8 @@ class Registrar:
             raise ValueError("refine_volume='tissue' needs the CT's soft tissue: prepare the CT with this registrar")
         return bone_contrast(ct.bone.volume), ct.context if self.refine_volume == "tissue" else None
 
-    def _refine_linearized(self, out: Registration, images: Sequence[np.ndarray], projectors: Sequence[Projector], vols: tuple[Volume, Volume | None], rel: Sequence[np.ndarray]) -> None:
+    def _refine_linearized(self, out: Registration, images: Sequence[np.ndarray], projectors: Sequence[Projector], vols: tuple[Volume, Volume | None], rel: Sequence[np.ndarray],
+                           others: list[tuple[str, Volume]] | None = None) -> None:
         """Undo the radiographs' display map and refine ``out`` again (in place).
 
         ``display_gamma="auto"`` estimates the map for radiographs (``refine_volume=
@@ -572,24 +652,62 @@ class Registrar:
         from .refine import estimate_display_gamma, linearize_display
 
         g = self.display_gamma
-        if g is None or out.pose is None or (g == "auto" and self.refine_volume != "tissue"):
+        if out.pose is None:
             return
+        others = others or []
+        if g is None or (g == "auto" and self.refine_volume != "tissue"):
+            if not others:
+                return
+            g = 1.0
+        at_posture = [(v, out.pose) for _, v in others]
         if g == "auto":
             g = estimate_display_gamma(list(images), vols[0], out.pose, list(projectors), view_poses=list(rel) if len(images) > 1 else None,
-                                       context=vols[1], psf_px=self.refine_options.get("psf_px", 0.0))
+                                       context=vols[1], psf_px=self.refine_options.get("psf_px", 0.0), fixed=at_posture)
         first = out.refinement or {}
-        self._refine(out, [linearize_display(a, float(g)) for a in images], projectors, vols, rel)
+        lin = [linearize_display(a, float(g)) for a in images]
+        placed, report = self._refine_others(out.pose, others, lin, projectors, vols, rel)
+        self._refine(out, lin, projectors, vols, rel, fixed=placed)
         second = out.refinement or {}
         # the report keeps the first pass and nests the second (on the linearised images);
         # ``hypotheses`` keep the poses they were chosen among, before this pass
         out.refinement = {**first, "applied": bool(first.get("applied") or second.get("applied")), "display_gamma": float(g), "linearized": second}
+        if report:
+            out.refinement["other_bones"] = report
 
-    def _refine(self, out: Registration, images: Sequence[np.ndarray], projectors: Sequence[Projector], vols: tuple[Volume, Volume | None], rel: Sequence[np.ndarray]) -> None:
-        """Intensity refinement of ``out.pose`` against ``vols`` (bone, context) in place, kept only if it improved."""
+    def _placed_others(self, ct: PreparedCT) -> list[tuple[str, Volume]]:
+        """The other bones to place by refinement: radiographs (``refine_volume="tissue"``)
+        with ``other_bones="refine"``; bone-only DRRs hold none."""
+        return ct.others if self.other_bones == "refine" and self.refine_volume == "tissue" else []
+
+    def _refine_others(self, pose: Pose, others: list[tuple[str, Volume]], images: Sequence[np.ndarray], projectors: Sequence[Projector],
+                       vols: tuple[Volume, Volume | None], rel: Sequence[np.ndarray]) -> tuple[list[tuple[Volume, Pose]], dict]:
+        """Place the other bones: each group refined in turn from the CT posture (relative
+        to ``pose``), with this bone, its context and the other groups held where they
+        are; a group keeps the CT posture when its refinement does not improve."""
+        from .refine import refine_pose
+
+        placed = [(v, pose) for _, v in others]
+        report: dict[str, dict] = {}
+        me = [(vols[0], pose)] + ([(vols[1], pose)] if vols[1] is not None else [])
+        for i, (name, v) in enumerate(others):
+            rr = refine_pose(list(images), v, pose, list(projectors), view_poses=list(rel) if len(images) > 1 else None,
+                             fixed=me + placed[:i] + placed[i + 1 :], **self.refine_options)
+            kept = bool(rr.success and rr.improved)
+            if kept:
+                placed[i] = (v, rr.pose)
+            report[name] = {"applied": kept, "reason": rr.reason, "pose_from_posture": (np.linalg.inv(pose.matrix) @ placed[i][1].matrix).tolist()}
+        return placed, report
+
+    def _refine(self, out: Registration, images: Sequence[np.ndarray], projectors: Sequence[Projector], vols: tuple[Volume, Volume | None], rel: Sequence[np.ndarray],
+                level_range: tuple[int, int] | None = None, baseline: Pose | None = None, fixed: list | None = None) -> None:
+        """Intensity refinement of ``out.pose`` against ``vols`` (bone, context) in place,
+        kept only if it improved on ``baseline`` (default: ``out.pose``); ``level_range``
+        runs part of the pyramid (:func:`~kneereg.refine.refine_pose`)."""
         from .refine import refine_pose
 
         t = time.perf_counter()
-        rr = refine_pose(list(images), vols[0], out.pose, list(projectors), view_poses=list(rel) if len(images) > 1 else None, context=vols[1], **self.refine_options)
+        rr = refine_pose(list(images), vols[0], out.pose, list(projectors), view_poses=list(rel) if len(images) > 1 else None, context=vols[1],
+                         level_range=level_range, baseline_pose=baseline, fixed=fixed, **self.refine_options)
         out.timings_ms["refine_ms"] = (time.perf_counter() - t) * 1e3
         kept = bool(rr.success and rr.improved)
         out.refinement = {"applied": kept, "reason": rr.reason, "similarity_before": rr.similarity_before, "similarity_after": rr.similarity_after}
@@ -608,7 +726,7 @@ class Registrar:
         out = Registration(True, "init", init_pose, None, None, None, None, [], [], {})
         vols = self._refine_volume(ct)
         self._refine(out, images, projectors, vols, rel)
-        self._refine_linearized(out, images, projectors, vols, rel)
+        self._refine_linearized(out, images, projectors, vols, rel, self._placed_others(ct))
         if not out.refinement or not out.refinement["applied"]:
             out.success = False
             out.reason = f"refinement did not improve the initial pose: {out.refinement['reason'] if out.refinement else ''}"

@@ -271,7 +271,9 @@ def tissue_context(
     the CT), every labelled voxel (any bone, this one included) set to water, in the
     prepared frame and on ``sample.volume``'s voxel lattice -- so that
     ``context + bone_contrast(sample.volume)`` is the CT with the other bones replaced
-    by soft tissue (:func:`kneereg.refine.refine_pose`'s ``context``). The soft tissue
+    by soft tissue (:func:`kneereg.refine.refine_pose`'s ``context``); the bone's own
+    voxels beyond ``sample.volume`` (a shaft longer than the model's box) keep their
+    attenuation, since they move with it. The soft tissue
     of the thigh moves with the femur to first order; the other bones do not, so they
     are left out. A CT finer than ``voxel_mm`` is block-averaged towards it (soft
     tissue is smooth, and the context holds most of the rendered voxels: at 1 mm a
@@ -285,19 +287,82 @@ def tissue_context(
     if not (np.isfinite(margin_mm) and margin_mm >= 0):
         raise ValueError(f"margin_mm: expected a margin >= 0 (mm), got {margin_mm!r}")
     sp, org = _spacing_origin(data.shape, spacing, origin)
-    centroid = -sample.ct_to_bone[:3, 3]
-    lo_b = np.round((sample.volume.origin + centroid - org) / sp).astype(int)  # the bone crop in CT voxel indices
-    pad = np.ceil(margin_mm / sp).astype(int)
-    lo = np.maximum(lo_b - pad, 0)
-    hi = np.minimum(lo_b + np.asarray(sample.volume.shape) + pad, data.shape)
-    sl = tuple(slice(int(a), int(b)) for a, b in zip(lo, hi))
+    sl, org_b = _context_box(data.shape, sp, org, sample, margin_mm)
     mu = _as_mu(data[sl], units)
-    mu = np.where(lab[sl] > 0, np.float32(MU_WATER), mu).astype(np.float32)
-    out = Volume(np.ascontiguousarray(mu), sp, org + lo * sp - centroid)
+    lab = lab[sl]
+    # the bone's own voxels beyond its prepared crop (the shaft past the model's box) are
+    # the same rigid bone: they keep their attenuation, or the crop's cut would show as an edge
+    beyond = np.isin(lab, sample.labels)
+    o = np.round((sample.volume.origin - org_b) / sp).astype(int)  # >= 0: the context box holds the crop
+    crop = tuple(slice(int(a), int(a + n)) for a, n in zip(o, sample.volume.shape))
+    beyond[crop] &= sample.volume.data == 0
+    mu = np.where((lab > 0) & ~beyond, np.float32(MU_WATER), mu).astype(np.float32)
+    out = Volume(np.ascontiguousarray(mu), sp, org_b)
     if voxel_mm is not None:
         if not (np.isfinite(voxel_mm) and voxel_mm > 0):
             raise ValueError(f"voxel_mm: expected a voxel size > 0 (mm) or None, got {voxel_mm!r}")
         out = out.block_mean(max(1, int(np.floor(voxel_mm / float(sp.max()) + 1e-9))))
+    return out
+
+
+def _context_box(shape: tuple[int, ...], sp: np.ndarray, org: np.ndarray, sample: BoneSample, margin_mm: float) -> tuple[tuple[slice, ...], np.ndarray]:
+    """The CT voxels of ``sample.volume``'s box grown by ``margin_mm`` (clipped to the
+    CT), and that sub-grid's origin in the prepared frame."""
+    centroid = -sample.ct_to_bone[:3, 3]
+    lo_b = np.round((sample.volume.origin + centroid - org) / sp).astype(int)  # the bone crop in CT voxel indices
+    pad = np.ceil(margin_mm / sp).astype(int)
+    lo = np.maximum(lo_b - pad, 0)
+    hi = np.minimum(lo_b + np.asarray(sample.volume.shape) + pad, shape)
+    return tuple(slice(int(a), int(b)) for a, b in zip(lo, hi)), org + lo * sp - centroid
+
+
+OTHER_BONE_GROUPS: tuple[tuple[str, ...], ...] = (("tibia", "fibula"), ("patella",), ("femur",))
+"""The rigid groups :func:`other_bones` splits a knee into (the fibula moves with the tibia)."""
+
+
+def other_bones(
+    hu_or_mu: np.ndarray,
+    labels: np.ndarray,
+    spacing: Sequence[float] | float,
+    origin: Sequence[float] | np.ndarray | None,
+    sample: BoneSample,
+    margin_mm: float = 50.0,
+    units: str = "hu",
+    groups: Sequence[Sequence[str]] = OTHER_BONE_GROUPS,
+    label_values: Mapping[str, int] | None = None,
+) -> list[tuple[str, Volume]]:
+    """The other bones near a prepared bone, as rigid groups: what
+    :func:`tissue_context` replaced by water.
+
+    For each group of ``groups`` that shares no label with ``sample``, the group's
+    contrast over water, ``max(mu - MU_WATER, 0)`` on its labelled voxels, in the box of
+    :func:`tissue_context` (the bone's box grown by ``margin_mm``), in the prepared frame
+    at the CT's posture -- so ``context + bone_contrast(bone) + sum(others)`` is the CT
+    (up to marrow below water). Returns ``[(name, Volume)]``, names joined by ``"+"``;
+    groups with no voxel in the box are left out.
+    """
+    data = np.asarray(hu_or_mu)
+    lab = np.asarray(labels)
+    if data.shape != lab.shape or data.ndim != 3:
+        raise ValueError(f"hu_or_mu, labels: expected two 3-D arrays of one shape, got {data.shape} and {lab.shape}")
+    if not (np.isfinite(margin_mm) and margin_mm >= 0):
+        raise ValueError(f"margin_mm: expected a margin >= 0 (mm), got {margin_mm!r}")
+    sp, org = _spacing_origin(data.shape, spacing, origin)
+    sl, org_b = _context_box(data.shape, sp, org, sample, margin_mm)
+    mu = _as_mu(data[sl], units)
+    lab = lab[sl]
+    mine = set(sample.labels)
+    out = []
+    for group in groups:
+        table = dict(BONES if label_values is None else label_values)
+        values = sorted({int(table[name]) for name in group if name in table})  # a group the user's labels lack is skipped
+        if not values or mine & set(values):
+            continue
+        inside = np.isin(lab, values)
+        if not inside.any():
+            continue
+        d = np.where(inside, np.clip(mu - np.float32(MU_WATER), 0, None), 0).astype(np.float32)
+        out.append(("+".join(group), Volume(np.ascontiguousarray(d), sp, org_b)))
     return out
 
 
