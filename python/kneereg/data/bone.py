@@ -280,16 +280,7 @@ def tissue_context(
     femur's context is ~5 M voxels); the refinement then renders the two volumes
     separately. ``None`` keeps the CT's voxels.
     """
-    data = np.asarray(hu_or_mu)
-    lab = np.asarray(labels)
-    if data.shape != lab.shape or data.ndim != 3:
-        raise ValueError(f"hu_or_mu, labels: expected two 3-D arrays of one shape, got {data.shape} and {lab.shape}")
-    if not (np.isfinite(margin_mm) and margin_mm >= 0):
-        raise ValueError(f"margin_mm: expected a margin >= 0 (mm), got {margin_mm!r}")
-    sp, org = _spacing_origin(data.shape, spacing, origin)
-    sl, org_b = _context_box(data.shape, sp, org, sample, margin_mm)
-    mu = _as_mu(data[sl], units)
-    lab = lab[sl]
+    mu, lab, sp, org_b = _context_arrays(hu_or_mu, labels, spacing, origin, sample, margin_mm, units)
     # the bone's own voxels beyond its prepared crop (the shaft past the model's box) are
     # the same rigid bone: they keep their attenuation, or the crop's cut would show as an edge
     beyond = np.isin(lab, sample.labels)
@@ -303,6 +294,22 @@ def tissue_context(
             raise ValueError(f"voxel_mm: expected a voxel size > 0 (mm) or None, got {voxel_mm!r}")
         out = out.block_mean(max(1, int(np.floor(voxel_mm / float(sp.max()) + 1e-9))))
     return out
+
+
+def _context_arrays(hu_or_mu: np.ndarray, labels: np.ndarray, spacing: Sequence[float] | float, origin: Sequence[float] | np.ndarray | None,
+                    sample: BoneSample, margin_mm: float, units: str) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Attenuation and labels on the box of :func:`_context_box` (checked), its voxel
+    size and its origin in the prepared frame."""
+    data = np.asarray(hu_or_mu)
+    lab = np.asarray(labels)
+    if data.shape != lab.shape or data.ndim != 3:
+        raise ValueError(f"hu_or_mu, labels: expected two 3-D arrays of one shape, got {data.shape} and {lab.shape}")
+    if not (np.isfinite(margin_mm) and margin_mm >= 0):
+        raise ValueError(f"margin_mm: expected a margin >= 0 (mm), got {margin_mm!r}")
+    sp, org = _spacing_origin(data.shape, spacing, origin)
+    sl, org_b = _context_box(data.shape, sp, org, sample, margin_mm)
+    mu = _as_mu(data[sl], units)
+    return mu, lab[sl], sp, org_b
 
 
 def _context_box(shape: tuple[int, ...], sp: np.ndarray, org: np.ndarray, sample: BoneSample, margin_mm: float) -> tuple[tuple[slice, ...], np.ndarray]:
@@ -341,16 +348,7 @@ def other_bones(
     (up to marrow below water). Returns ``[(name, Volume)]``, names joined by ``"+"``;
     groups with no voxel in the box are left out.
     """
-    data = np.asarray(hu_or_mu)
-    lab = np.asarray(labels)
-    if data.shape != lab.shape or data.ndim != 3:
-        raise ValueError(f"hu_or_mu, labels: expected two 3-D arrays of one shape, got {data.shape} and {lab.shape}")
-    if not (np.isfinite(margin_mm) and margin_mm >= 0):
-        raise ValueError(f"margin_mm: expected a margin >= 0 (mm), got {margin_mm!r}")
-    sp, org = _spacing_origin(data.shape, spacing, origin)
-    sl, org_b = _context_box(data.shape, sp, org, sample, margin_mm)
-    mu = _as_mu(data[sl], units)
-    lab = lab[sl]
+    mu, lab, sp, org_b = _context_arrays(hu_or_mu, labels, spacing, origin, sample, margin_mm, units)
     mine = set(sample.labels)
     out = []
     for group in groups:
