@@ -16,7 +16,8 @@ Prints median wall time per registration, the ratio DiffDRR / kneereg and the fi
 mTRE of each, and writes ``benchmarks/results/refine.md``. A third line times kneereg
 alone on a realistic whole-knee radiograph of the same truth (``realistic_radiograph``:
 all bones, soft tissue, noise, 1 px blur, gamma) with the registrar's refinement
-(local gradient NCC, the bone over the CT's soft tissue, ``psf_px=1``) from the same
+(local gradient NCC, the bone over the CT's soft tissue as the registrar prepares it,
+``psf_px=1``; one pass, without the registrar's display-map pass or other bones) from the same
 start -- the case the registrar refines for; DiffDRR diverges there (capture study),
 so it gets no ratio. Thread counts
 (``RAYON_NUM_THREADS``, ``OMP_NUM_THREADS``, torch) are set before anything is imported.
@@ -53,8 +54,8 @@ def main(argv: list[str] | None = None) -> int:
     import kneereg
     from kneereg.baselines.diffdrr_registration import register_diffdrr
     from kneereg.capture import CaptureConfig, _truth, perturb_pose, realistic_radiograph
-    from kneereg.io.ct import MU_WATER, hu_to_mu
-    from kneereg.register import REFINE_DEFAULTS
+    from kneereg.io.ct import hu_to_mu
+    from kneereg.register import REFINE_DEFAULTS, Registrar, default_model_path
     from kneereg.metrics import pose_errors
     from kneereg.phantom import make_knee
     from kneereg.refine import bone_contrast, refine_pose
@@ -62,8 +63,10 @@ def main(argv: list[str] | None = None) -> int:
     knee = make_knee(0, spacing=a.spacing)
     mu = hu_to_mu(knee.hu)
     bone = bone_contrast(kneereg.Volume(np.where(knee.labels == 1, mu, 0), knee.spacing, knee.origin))
-    # the registrar's "tissue" model on the CT's lattice: every bone voxel water, the femur's contrast on top
-    context = kneereg.Volume(np.where(knee.labels > 0, np.float32(MU_WATER), mu), knee.spacing, knee.origin)
+    # the registrar's own "tissue" model: the femur's contrast over the soft tissue of its
+    # box + 50 mm (kneereg.data.bone.tissue_context), in the prepared frame
+    ct = Registrar(default_model_path("femur"), refine_volume="tissue").prepare_arrays(knee.hu, knee.labels, knee.spacing, knee.origin, "femur")
+    prepared_bone, to_prepared = bone_contrast(ct.bone.volume), ct.bone.ct_to_bone
     whole = kneereg.Volume(mu, knee.spacing, knee.origin)
     pts = kneereg.sample_points(bone, 2000, seed=0)
     idx = np.argwhere(bone.data > 0)
@@ -85,14 +88,14 @@ def main(argv: list[str] | None = None) -> int:
         rtimes = []
         for _ in range(a.repeat_kneereg):
             t0 = time.perf_counter()
-            rr = refine_pose(radiograph, bone, start, proj, context=context, psf_px=1.0, **REFINE_DEFAULTS)
+            rr = refine_pose(radiograph, prepared_bone, start.matrix @ np.linalg.inv(to_prepared), proj, context=ct.context, psf_px=1.0, **REFINE_DEFAULTS)
             rtimes.append(time.perf_counter() - t0)
         t0 = time.perf_counter()
         dr = register_diffdrr(img, bone, start, proj, centre=centre)
         td = time.perf_counter() - t0
         row = dict(case=case, start=pose_errors(pts, start, truth).mtre, k_time=float(np.median(times)), k_mtre=pose_errors(pts, kr.pose, truth).mtre,
                    k_renders=kr.renders, d_time=td, d_mtre=pose_errors(pts, dr.pose, truth).mtre, d_steps=dr.steps,
-                   r_time=float(np.median(rtimes)), r_mtre=pose_errors(pts, rr.pose, truth).mtre, r_renders=rr.renders)
+                   r_time=float(np.median(rtimes)), r_mtre=pose_errors(pts, kneereg.Pose.from_matrix(rr.pose.matrix @ to_prepared), truth).mtre, r_renders=rr.renders)
         rows.append(row)
         print(f"case {case}: start mTRE {row['start']:.1f} mm | kneereg {row['k_time']:.3f} s, mTRE {row['k_mtre']:.3f} mm, {kr.renders} DRRs "
               f"| DiffDRR {td:.1f} s ({dr.steps} steps), mTRE {row['d_mtre']:.3f} mm | ratio {td / row['k_time']:.0f}x "

@@ -223,3 +223,18 @@ def test_screening_finishes_only_the_best_hypotheses(setup):
 def _knee_arrays(setup):
     _, knee, _ = setup
     return knee.hu, knee.labels, knee.spacing, knee.origin, "femur"
+
+
+def test_last_pass_widens_only_the_finest_window(setup):
+    """The last pass (linearised radiograph, other bones placed) widens the finest
+    level's local window to LAST_PASS_FINE_SIGMA, for any number of levels, and the
+    user's ``last_pass_options`` win."""
+    from kneereg.register import LAST_PASS_FINE_SIGMA, REFINE_DEFAULTS
+
+    reg, _, _ = setup
+    assert Registrar(reg.model)._last_pass_options()["local_sigma"] == (*REFINE_DEFAULTS["local_sigma"][:-1], LAST_PASS_FINE_SIGMA)
+    two = Registrar(reg.model, refine_options={"levels": (0.5, 1.0), "local_sigma": 2.0, "max_iters": 10})
+    assert two._last_pass_options()["local_sigma"] == (2.0, LAST_PASS_FINE_SIGMA)
+    wide = Registrar(reg.model, refine_options={"local_sigma": 5.0})
+    assert wide._last_pass_options()["local_sigma"] == (5.0, 5.0, 5.0)  # never narrower
+    assert Registrar(reg.model, last_pass_options={"local_sigma": 1.0})._last_pass_options()["local_sigma"] == 1.0

@@ -121,6 +121,10 @@ def _refine_levels(options: dict) -> int:
     return len(options.get("levels", inspect.signature(refine_pose).parameters["levels"].default))
 
 
+LAST_PASS_FINE_SIGMA = 3.0
+"""The local window (pixels) of the last pass's finest level (see ``Registrar``'s
+``last_pass_options``)."""
+
 SPIN_DEFAULTS: tuple[float, ...] = (-40.0, -20.0, 20.0, 40.0)
 """The registrar's default ``spin_deg`` (see :class:`Registrar`)."""
 
@@ -257,6 +261,17 @@ class Registrar:
             hard for every variant, and assuming the CT's posture is worst (moving the
             soft tissue nearest each group with it was tried: 50% / 5.0 mm, the seams
             between rigidly moved pieces of tissue show as edges). Costs ~0.3-0.7 s.
+        last_pass_options: :func:`~kneereg.refine.refine_pose` options for the last
+            pass (on the linearised radiograph, other bones placed), laid over
+            ``refine_options``. By default that pass widens the finest level's local
+            window to :data:`LAST_PASS_FINE_SIGMA` (3 px, from 1.5): with the display
+            map undone and the other bones in the DRR little unmodelled structure is
+            left, and a wider window averages more noise. Measured (single view,
+            realistic validation radiographs): patients 11-17 100% / 0.76 -> 100% /
+            0.46 mm, patients 3, 7, 9 94% / 0.95 -> 100% / 0.79 mm (2.25 px: 100% /
+            0.92); two views unchanged (0.08 / 0.07 mm, 9 cases). Intensity NCC instead
+            (``{"similarity": "ncc"}``) had a lower median but lost a case at 19 mm
+            (95%).
 
     Example::
 
@@ -292,6 +307,7 @@ class Registrar:
         context_voxel_mm: float | None = 1.5,
         finish: int | None = None,
         other_bones: str | None = "refine",
+        last_pass_options: dict | None = None,
     ) -> None:
         if not isinstance(model, CorrespondenceModel):
             model = CorrespondenceModel.load(model, map_location=device)
@@ -347,6 +363,7 @@ class Registrar:
         if other_bones not in (None, "refine", "posture"):
             raise ValueError(f"other_bones: expected 'refine', 'posture' or None, got {other_bones!r}")
         self.other_bones = other_bones
+        self.last_pass_options = dict(last_pass_options or {})
         if not all(np.isfinite(self.spin_deg)):
             raise ValueError(f"spin_deg: expected finite angles in degrees, got {spin_deg!r}")
         self.cache_dir = None if cache_dir is None else Path(cache_dir)
@@ -668,13 +685,24 @@ class Registrar:
         first = out.refinement or {}
         lin = [linearize_display(a, float(g)) for a in images]
         placed, report = self._refine_others(out.pose, others, lin, projectors, vols, rel)
-        self._refine(out, lin, projectors, vols, rel, fixed=placed)
+        self._refine(out, lin, projectors, vols, rel, fixed=placed, options=self._last_pass_options())
         second = out.refinement or {}
         # the report keeps the first pass and nests the second (on the linearised images);
         # ``hypotheses`` keep the poses they were chosen among, before this pass
         out.refinement = {**first, "applied": bool(first.get("applied") or second.get("applied")), "display_gamma": float(g), "linearized": second}
         if report:
             out.refinement["other_bones"] = report
+
+    def _last_pass_options(self) -> dict:
+        """The last pass's refinement options: the finest level's local window widened to
+        :data:`LAST_PASS_FINE_SIGMA` (see ``last_pass_options``), then the user's."""
+        from .refine import refine_pose
+
+        n = _refine_levels(self.refine_options)
+        ls = self.refine_options.get("local_sigma", inspect.signature(refine_pose).parameters["local_sigma"].default)
+        per = [float(x) for x in (ls if isinstance(ls, (list, tuple)) else [ls] * n)]
+        per[-1] = max(per[-1], LAST_PASS_FINE_SIGMA)
+        return {"local_sigma": tuple(per), **self.last_pass_options}
 
     def _placed_others(self, ct: PreparedCT) -> list[tuple[str, Volume]]:
         """The other bones to place by refinement: radiographs (``refine_volume="tissue"``)
@@ -701,15 +729,16 @@ class Registrar:
         return placed, report
 
     def _refine(self, out: Registration, images: Sequence[np.ndarray], projectors: Sequence[Projector], vols: tuple[Volume, Volume | None], rel: Sequence[np.ndarray],
-                level_range: tuple[int, int] | None = None, baseline: Pose | None = None, fixed: list | None = None) -> None:
+                level_range: tuple[int, int] | None = None, baseline: Pose | None = None, fixed: list | None = None, options: dict | None = None) -> None:
         """Intensity refinement of ``out.pose`` against ``vols`` (bone, context) in place,
         kept only if it improved on ``baseline`` (default: ``out.pose``); ``level_range``
         runs part of the pyramid (:func:`~kneereg.refine.refine_pose`)."""
         from .refine import refine_pose
 
         t = time.perf_counter()
+        opts = {"level_range": level_range, **self.refine_options, **(options or {})}
         rr = refine_pose(list(images), vols[0], out.pose, list(projectors), view_poses=list(rel) if len(images) > 1 else None, context=vols[1],
-                         level_range=level_range, baseline_pose=baseline, fixed=fixed, **self.refine_options)
+                         baseline_pose=baseline, fixed=fixed, **opts)
         out.timings_ms["refine_ms"] = (time.perf_counter() - t) * 1e3
         kept = bool(rr.success and rr.improved)
         out.refinement = {"applied": kept, "reason": rr.reason, "similarity_before": rr.similarity_before, "similarity_after": rr.similarity_after}
