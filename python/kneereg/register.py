@@ -256,9 +256,11 @@ class Registrar:
             (18) 89% / 1.19 -> 94% / 0.95 mm (with the bone's shaft past the model's
             box kept in the context, :func:`~kneereg.data.bone.tissue_context`). With
             the radiograph's knee flexed 15 deg more than the CT's (patients 3, 7, 9;
-            ``kneereg.capture.CaptureConfig.flexion_deg``): None 56% / 4.7 mm,
-            ``"refine"`` 67% / 3.7 mm, ``"posture"`` 17% / 8.0 mm -- a posture change is
-            hard for every variant, and assuming the CT's posture is worst (moving the
+            ``kneereg.capture.CaptureConfig.flexion_deg``): None 67% / 4.1 mm,
+            ``"refine"`` 56% / 3.9 mm (before the last pass's wider window 56% / 4.7 and
+            67% / 3.7: no clear difference in 18 cases), ``"posture"`` 17% / 8.0 mm -- a
+            posture change is hard for every variant, and assuming the CT's posture is
+            worst (moving the
             soft tissue nearest each group with it was tried: 50% / 5.0 mm, the seams
             between rigidly moved pieces of tissue show as edges). Costs ~0.3-0.7 s.
         last_pass_options: :func:`~kneereg.refine.refine_pose` options for the last
