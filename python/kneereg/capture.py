@@ -179,6 +179,24 @@ def _methods(cfg: CaptureConfig, global_solver: GlobalSolver | None) -> list[str
     return out
 
 
+def flexed_knee(patient_seed: int, flexion_deg: float, spacing: float, knee: Any = None) -> tuple[Volume, np.ndarray]:
+    """The phantom of ``patient_seed`` rebuilt with its knee flexed ``flexion_deg`` more,
+    as whole-CT attenuation, and the translation ``offset`` from the CT's frame to the
+    flexed one's (the femur is fixed in both, up to voxelisation): a pose ``(R, t)`` of
+    the CT's femur is ``(R, t - R @ offset)`` of the flexed volume. ``knee``: the
+    unflexed phantom, if already built."""
+    from dataclasses import replace
+
+    from .phantom import make_knee
+    from .phantom.params import KneeParams
+
+    p = KneeParams.sample(patient_seed)
+    knee = knee if knee is not None else make_knee(p, spacing=spacing)
+    flexed = make_knee(replace(p, flexion=p.flexion + float(flexion_deg)), spacing=spacing)
+    offset = np.asarray(flexed.landmarks["medial_epicondyle"], dtype=np.float64) - np.asarray(knee.landmarks["medial_epicondyle"], dtype=np.float64)
+    return Volume(hu_to_mu(flexed.hu), flexed.spacing, flexed.origin), offset
+
+
 def run_capture_study(cfg: CaptureConfig | None = None, global_solver: GlobalSolver | None = None) -> dict:
     """Run the study; returns ``{"config", "rows", "summary"}`` (see the module doc).
 
@@ -199,17 +217,9 @@ def run_capture_study(cfg: CaptureConfig | None = None, global_solver: GlobalSol
     methods = _methods(cfg, global_solver)
     knee = make_knee(cfg.patient_seed, spacing=cfg.spacing)
     mu = hu_to_mu(knee.hu)
-    knee_vol = Volume(mu, knee.spacing, knee.origin)
-    offset = np.zeros(3)  # the radiograph's knee frame -> the CT's, a translation (the femur is fixed in both)
+    knee_vol, offset = Volume(mu, knee.spacing, knee.origin), np.zeros(3)
     if cfg.flexion_deg:
-        from dataclasses import replace
-
-        from .phantom.params import KneeParams
-
-        p = KneeParams.sample(cfg.patient_seed)
-        flexed = make_knee(replace(p, flexion=p.flexion + cfg.flexion_deg), spacing=cfg.spacing)
-        offset = np.asarray(flexed.landmarks["medial_epicondyle"]) - np.asarray(knee.landmarks["medial_epicondyle"])
-        knee_vol = Volume(hu_to_mu(flexed.hu), flexed.spacing, flexed.origin)
+        knee_vol, offset = flexed_knee(cfg.patient_seed, cfg.flexion_deg, cfg.spacing, knee)
     bone_mu = Volume(np.where(knee.labels == BONE_LABELS[cfg.bone], mu, 0), knee.spacing, knee.origin)
     bone = bone_contrast(bone_mu, MU_WATER)
     points = sample_points(bone, cfg.n_points, seed=cfg.seed)
