@@ -260,9 +260,9 @@ class Registrar:
             ``"refine"`` 56% / 3.9 mm (before the last pass's wider window 56% / 4.7 and
             67% / 3.7: no clear difference in 18 cases), ``"posture"`` 17% / 8.0 mm -- a
             posture change is hard for every variant, and assuming the CT's posture is
-            worst (moving the
-            soft tissue nearest each group with it was tried: 50% / 5.0 mm, the seams
-            between rigidly moved pieces of tissue show as edges). Costs ~0.3-0.7 s.
+            worst (moving the soft tissue nearest each group with it was tried: 50% /
+            5.0 mm, the seams between rigidly moved pieces of tissue show as edges).
+            Costs ~0.3-0.7 s.
         last_pass_options: :func:`~kneereg.refine.refine_pose` options for the last
             pass (on the linearised radiograph, other bones placed), laid over
             ``refine_options``. By default that pass widens the finest level's local
@@ -428,20 +428,12 @@ class Registrar:
                 with atomic_path(path, suffix=".npz") as tmp:
                     np.savez(tmp, points=prepared.points, features=prepared.features)
         if self.refine_volume == "tissue":
-            from .data.bone import tissue_context
+            from .data.bone import other_bones, tissue_context
 
-            from .data.bone import other_bones
-
-            others = other_bones(hu, labels, spacing, origin, sample, label_values=label_values) if self.other_bones else []
-            if self.other_bones == "posture" and others:
-                # a rigid knee: the other bones move with this one, inside its context
-                raw = tissue_context(hu, labels, spacing, origin, sample, voxel_mm=None)
-                ctx = Volume(raw.data + sum(v.data for _, v in others), tuple(raw.spacing), raw.origin)
-                vm = self.context_voxel_mm
-                prepared.context = ctx if vm is None else ctx.block_mean(max(1, int(np.floor(vm / float(ctx.spacing.max()) + 1e-9))))
-            else:
-                prepared.context = tissue_context(hu, labels, spacing, origin, sample, voxel_mm=self.context_voxel_mm)
-                prepared.others = others
+            # "posture": a rigid knee, the other bones inside the context, moving with this one
+            prepared.context = tissue_context(hu, labels, spacing, origin, sample, voxel_mm=self.context_voxel_mm, keep_other_bones=self.other_bones == "posture")
+            if self.other_bones == "refine":
+                prepared.others = other_bones(hu, labels, spacing, origin, sample, label_values=label_values)
         self._memory[key] = prepared
         return prepared
 
@@ -583,8 +575,8 @@ class Registrar:
                 # each compared with (and falling back to) its own start
                 assert self.finish is not None
                 coarse_sims = [_verified_similarity(c) for c in candidates]
-                others = sorted(range(1, len(candidates)), key=lambda i: -coarse_sims[i])
-                finished = [0] + others[: self.finish - 1]
+                rest = sorted(range(1, len(candidates)), key=lambda i: -coarse_sims[i])
+                finished = [0] + rest[: self.finish - 1]
                 for i in finished:
                     c, screened = candidates[i], candidates[i].refinement
                     self._refine(c, images, projectors, vol, rel, level_range=(n_levels - 1, n_levels), baseline=starts[i])
@@ -600,9 +592,9 @@ class Registrar:
                 out = candidates[k]
             out.hypotheses = [
                 {"similarity": v if np.isfinite(v) else None, "inliers": int(sum(int(i.sum()) for i in c.inliers)), "success": c.success, "reason": c.reason,
-                 "spin_deg": a, "finished": k in finished, "screen_similarity": _verified_similarity(c, screen=True) if screen else None,
+                 "spin_deg": a, "finished": j in finished, "screen_similarity": _verified_similarity(c, screen=True) if screen else None,
                  "pose_ct": (c.pose.matrix @ ct.bone.ct_to_bone).tolist() if c.pose is not None else None}
-                for k, (c, v, a) in enumerate(zip(candidates, sims, spins))
+                for j, (c, v, a) in enumerate(zip(candidates, sims, spins))
             ]
         if use_refine:
             self._refine_linearized(out, images, projectors, vol, rel, self._placed_others(ct))
@@ -679,19 +671,19 @@ class Registrar:
         if g is None or (g == "auto" and self.refine_volume != "tissue"):
             if not others:
                 return
-            g = 1.0
+            g = None  # no display map to undo; the last pass still places the other bones
         at_posture = [(v, out.pose) for _, v in others]
         if g == "auto":
             g = estimate_display_gamma(list(images), vols[0], out.pose, list(projectors), view_poses=list(rel) if len(images) > 1 else None,
                                        context=vols[1], psf_px=self.refine_options.get("psf_px", 0.0), fixed=at_posture)
         first = out.refinement or {}
-        lin = [linearize_display(a, float(g)) for a in images]
+        lin = [linearize_display(a, 1.0 if g is None else float(g)) for a in images]  # gamma 1 only rescales
         placed, report = self._refine_others(out.pose, others, lin, projectors, vols, rel)
         self._refine(out, lin, projectors, vols, rel, fixed=placed, options=self._last_pass_options())
         second = out.refinement or {}
         # the report keeps the first pass and nests the second (on the linearised images);
         # ``hypotheses`` keep the poses they were chosen among, before this pass
-        out.refinement = {**first, "applied": bool(first.get("applied") or second.get("applied")), "display_gamma": float(g), "linearized": second}
+        out.refinement = {**first, "applied": bool(first.get("applied") or second.get("applied")), "display_gamma": None if g is None else float(g), "linearized": second}
         if report:
             out.refinement["other_bones"] = report
 

@@ -264,6 +264,7 @@ def tissue_context(
     margin_mm: float = 50.0,
     units: str = "hu",
     voxel_mm: float | None = 1.5,
+    keep_other_bones: bool = False,
 ) -> Volume:
     """The soft tissue around a prepared bone: what a radiograph shows besides it.
 
@@ -278,7 +279,8 @@ def tissue_context(
     are left out. A CT finer than ``voxel_mm`` is block-averaged towards it (soft
     tissue is smooth, and the context holds most of the rendered voxels: at 1 mm a
     femur's context is ~5 M voxels); the refinement then renders the two volumes
-    separately. ``None`` keeps the CT's voxels.
+    separately. ``None`` keeps the CT's voxels. ``keep_other_bones``: the other bones
+    keep their attenuation too -- a rigid knee, in which they move with this bone.
     """
     mu, lab, sp, org_b = _context_arrays(hu_or_mu, labels, spacing, origin, sample, margin_mm, units)
     # the bone's own voxels beyond its prepared crop (the shaft past the model's box) are
@@ -287,7 +289,10 @@ def tissue_context(
     o = np.round((sample.volume.origin - org_b) / sp).astype(int)  # >= 0: the context box holds the crop
     crop = tuple(slice(int(a), int(a + n)) for a, n in zip(o, sample.volume.shape))
     beyond[crop] &= sample.volume.data == 0
-    mu = np.where((lab > 0) & ~beyond, np.float32(MU_WATER), mu).astype(np.float32)
+    water = (lab > 0) & ~beyond
+    if keep_other_bones:
+        water &= np.isin(lab, sample.labels)
+    mu = np.where(water, np.float32(MU_WATER), mu).astype(np.float32)
     out = Volume(np.ascontiguousarray(mu), sp, org_b)
     if voxel_mm is not None:
         if not (np.isfinite(voxel_mm) and voxel_mm > 0):
