@@ -21,7 +21,7 @@ import os
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Iterator, Sequence
+from typing import Any, Iterator, Sequence
 
 import numpy as np
 import torch
@@ -114,11 +114,16 @@ def _hash_arrays(*parts: object) -> str:
     return h.hexdigest()[:32]
 
 
-def _refine_levels(options: dict) -> int:
-    """How many pyramid levels a refinement with ``options`` runs."""
+def _refine_option(options: dict, name: str) -> Any:
+    """``options[name]``, or :func:`~kneereg.refine.refine_pose`'s default for it."""
     from .refine import refine_pose
 
-    return len(options.get("levels", inspect.signature(refine_pose).parameters["levels"].default))
+    return options[name] if name in options else inspect.signature(refine_pose).parameters[name].default
+
+
+def _refine_levels(options: dict) -> int:
+    """How many pyramid levels a refinement with ``options`` runs."""
+    return len(_refine_option(options, "levels"))
 
 
 LAST_PASS_FINE_SIGMA = 3.0
@@ -690,10 +695,8 @@ class Registrar:
     def _last_pass_options(self) -> dict:
         """The last pass's refinement options: the finest level's local window widened to
         :data:`LAST_PASS_FINE_SIGMA` (see ``last_pass_options``), then the user's."""
-        from .refine import refine_pose
-
         n = _refine_levels(self.refine_options)
-        ls = self.refine_options.get("local_sigma", inspect.signature(refine_pose).parameters["local_sigma"].default)
+        ls = _refine_option(self.refine_options, "local_sigma")
         per = [float(x) for x in (ls if isinstance(ls, (list, tuple)) else [ls] * n)]
         per[-1] = max(per[-1], LAST_PASS_FINE_SIGMA)
         return {"local_sigma": tuple(per), **self.last_pass_options}

@@ -353,19 +353,21 @@ def other_bones(
     (up to marrow below water). Returns ``[(name, Volume)]``, names joined by ``"+"``;
     groups with no voxel in the box are left out.
     """
+    from ..refine import bone_contrast
+
     mu, lab, sp, org_b = _context_arrays(hu_or_mu, labels, spacing, origin, sample, margin_mm, units)
     mine = set(sample.labels)
+    table = dict(BONES if label_values is None else label_values)
     out = []
     for group in groups:
-        table = dict(BONES if label_values is None else label_values)
         values = sorted({int(table[name]) for name in group if name in table})  # a group the user's labels lack is skipped
         if not values or mine & set(values):
             continue
         inside = np.isin(lab, values)
         if not inside.any():
             continue
-        d = np.where(inside, np.clip(mu - np.float32(MU_WATER), 0, None), 0).astype(np.float32)
-        out.append(("+".join(group), Volume(np.ascontiguousarray(d), sp, org_b)))
+        masked = Volume(np.ascontiguousarray(np.where(inside, mu, 0).astype(np.float32)), sp, org_b)
+        out.append(("+".join(group), bone_contrast(masked, MU_WATER)))
     return out
 
 
