@@ -238,3 +238,60 @@ def test_last_pass_widens_only_the_finest_window(setup):
     wide = Registrar(reg.model, refine_options={"local_sigma": 5.0})
     assert wide._last_pass_options()["local_sigma"] == (5.0, 5.0, 5.0)  # never narrower
     assert Registrar(reg.model, last_pass_options={"local_sigma": 1.0})._last_pass_options()["local_sigma"] == 1.0
+
+
+def test_each_views_own_consensus_competes_when_another_view_outvotes_it(setup):
+    """View 0's matches fit the truth, view 1's (twice as many) a pose 40 deg off: the
+    joint solve follows view 1, and view 0's own solve is added as a hypothesis, in the
+    first view's frame; view 1's own solve repeats the joint one and is skipped."""
+    reg, _, ct = setup
+    proj = kneereg.Projector()
+    rng = np.random.default_rng(5)
+    truth = kneereg.sample_training_pose(rng)
+    rel = kneereg.Pose(kneereg.geometry.rotation_matrix([0, np.pi / 2, 0]), [0.0, 0.0, 0.0]).matrix  # view 0 camera -> view 1 camera
+    wrong = truth @ kneereg.Pose.from_axis_angle(np.radians([0.0, 0.0, 40.0]), [8.0, -5.0, 0.0])
+
+    def matches(pose: kneereg.Pose, view_rel: np.ndarray, n: int) -> dict:
+        x = ct.points[rng.choice(len(ct.points), n, replace=False)].astype(np.float64)
+        T = view_rel @ pose.matrix
+        xc = x @ T[:3, :3].T + T[:3, 3]
+        uv = xc[:, :2] / xc[:, 2:] * proj.K[0, 0] + proj.K[0, 2]
+        return {"uv": uv, "points": x, "weights": np.ones(n), "point_index": np.arange(n)}
+
+    ms = [matches(truth, np.eye(4), 300), matches(wrong, rel, 600)]
+    rels = [np.eye(4), rel]
+    joint = reg._solve(ms, [proj, proj], rels, [np.ones(300, bool), np.ones(600, bool)])
+    assert joint.success and pose_errors(ct.points, joint.pose, wrong).mtre < 1e-3
+    added = reg._view_hypotheses(ms, [proj, proj], rels, [joint])
+    assert [v for v, _ in added] == [0]
+    (_, h), = added
+    assert pose_errors(ct.points, h.pose, truth).mtre < 1e-3
+    assert h.inliers[0].sum() == 300 and not h.inliers[1].any() and h.covariance is None
+    # a view with too few matches adds nothing; without the joint pose both views add one
+    few = reg._view_hypotheses([ms[0], {k: v[:3] for k, v in ms[1].items()}], [proj, proj], rels, [])
+    assert [v for v, _ in few] == [0]
+    both = reg._view_hypotheses(ms, [proj, proj], rels, [])
+    assert [v for v, _ in both] == [0, 1]
+    assert pose_errors(ct.points, both[1][1].pose, wrong).mtre < 1e-3
+
+
+def test_a_views_own_hypothesis_is_registered_on_that_view_before_the_joint_refinement(setup):
+    """A one-view pose 40 mm off along its own ray (exact in that view, 40 mm sideways in
+    the lateral one): the joint refinement cannot reach it; refined on its own view
+    first, then jointly, it ends at the truth."""
+    from kneereg.register import Registration, _long_axis
+
+    reg, _, ct = setup
+    proj = kneereg.Projector()
+    truth = kneereg.sample_training_pose(np.random.default_rng(11))
+    lateral = kneereg.Pose(truth.R @ kneereg.geometry.rotation_matrix([0, 0, np.pi / 2]), truth.t)
+    rel = [np.eye(4), (lateral @ truth.inverse()).matrix]
+    images = list(kneereg.render_drr(ct.bone.volume, [truth, lateral], proj))
+    vol = reg._refine_volume(ct)
+    start = kneereg.Pose(truth.R, truth.t * (1.0 + 40.0 / np.linalg.norm(truth.t)))
+    joint, first = (Registration(True, "ok", start, None, None, None, None, [], [], {}) for _ in range(2))
+    reg._refine(joint, images, [proj, proj], vol, rel)
+    assert pose_errors(ct.points, joint.pose, truth).mtre > 20.0
+    reg._refine_in_view(first, 0, _long_axis(ct.points), images, [proj, proj], vol, rel)
+    reg._refine(first, images, [proj, proj], vol, rel)
+    assert pose_errors(ct.points, first.pose, truth).mtre < 0.5

@@ -157,7 +157,7 @@ def _register_main(a: argparse.Namespace) -> int:
     for path in a.xray:
         # given options win; else a DICOM's tags, else DESIGN.md defaults at the image's shape
         rads.append(read_radiograph(path, (lambda shape: projector_from_args(a, shape)) if projector_given(a) else None))
-    reg = Registrar(a.model or default_model_path(a.bone), n_points=a.points, matching=a.matching, threshold_px=a.threshold, cache_dir=a.cache_dir, refine=a.refine, refine_volume=a.refine_volume, min_similarity=a.min_similarity, hypotheses=a.hypotheses, **({} if a.spin_deg is None else {"spin_deg": a.spin_deg}), display_gamma=_display_gamma(a.display_gamma), other_bones=None if a.other_bones == "none" else a.other_bones, finish=a.finish or None, refine_options={**({} if a.similarity is None else {"similarity": a.similarity}), **({} if a.psf_px is None else {"psf_px": a.psf_px})} or None)
+    reg = Registrar(a.model or default_model_path(a.bone), n_points=a.points, matching=a.matching, threshold_px=a.threshold, cache_dir=a.cache_dir, refine=a.refine, refine_volume=a.refine_volume, min_similarity=a.min_similarity, hypotheses=a.hypotheses, **({} if a.spin_deg is None else {"spin_deg": a.spin_deg}), display_gamma=_display_gamma(a.display_gamma), other_bones=None if a.other_bones == "none" else a.other_bones, finish=a.finish or None, view_hypotheses=not a.no_view_hypotheses, refine_options={**({} if a.similarity is None else {"similarity": a.similarity}), **({} if a.psf_px is None else {"psf_px": a.psf_px})} or None)
     prepared = reg.prepare_arrays(ct.hu, ct.labels, ct.spacing, ct.origin, a.bone, label_values=_parse_label_values(a.label))
     view_poses = [read_pose_json(v) for v in (a.view_pose or [])]
     images, projectors = [r.image for r in rads], [r.projector for r in rads]
@@ -238,6 +238,7 @@ def _add_register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--display-gamma", default="auto", metavar="auto|none|GAMMA", help="with --refine: the radiograph's display map (image ~ attenuation ** GAMMA), undone before a second refinement pass; auto estimates it (radiographs only) (default %(default)s)")
     p.add_argument("--other-bones", default="refine", choices=["refine", "posture", "none"], help="with --refine on radiographs: the CT's other bones in the DRRs -- each placed by its own refinement from the CT's posture (default), moving with this bone at the CT's posture (a rigid knee), or left out")
     p.add_argument("--finish", type=int, default=0, metavar="N", help="with --refine: screen every hypothesis on the coarse pyramid levels and finish only the best consensus and the N-1 most similar others at full resolution (~35%% faster, a little less precise); 0 finishes all (default %(default)s)")
+    p.add_argument("--no-view-hypotheses", action="store_true", help="with --refine and two views: do not let each view's own global solve compete with the joint one")
     p.add_argument("--init", help="start pose JSON (world -> camera): skip the global solve, refine from it (implies --refine)")
     p.add_argument("--out", required=True, help="pose JSON")
     p.add_argument("--overlay", help="PNG of the projected bone silhouette over the first radiograph")

@@ -103,6 +103,12 @@ def _verified_similarity(r: Registration, screen: bool = False) -> float:
     return float(v) if np.isfinite(v) else float("-inf")
 
 
+def _same_pose(a: Pose, b: Pose, deg: float = 5.0, mm: float = 10.0) -> bool:
+    """Whether two poses differ by less than ``deg`` of rotation and ``mm`` of translation."""
+    cos = (np.trace(a.R.T @ b.R) - 1.0) / 2.0
+    return bool(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))) < deg and np.linalg.norm(a.t - b.t) < mm)
+
+
 def _hash_arrays(*parts: object) -> str:
     h = hashlib.sha256()
     for p in parts:
@@ -279,6 +285,15 @@ class Registrar:
             0.92); two views unchanged (0.08 / 0.07 mm, 9 cases). Intensity NCC instead
             (``{"similarity": "ncc"}``) had a lower median but lost a case at 19 mm
             (95%).
+        view_hypotheses: with refinement and several views, each view's own best
+            consensus (a one-view solve, mapped to the first view's frame) competes as
+            a hypothesis too, unless it repeats one already there (5 deg / 10 mm). It is
+            first registered on its own view as a one-view registration would be (with
+            its spins), since its depth is loose by tens of mm, then refined on all
+            views. The joint solve can be outvoted by one view's wrong but
+            self-consistent matches while the other view alone finds the bone.
+            Costs up to ``1 + len(spin_deg)`` one-view refinements and one joint
+            refinement per view.
 
     Example::
 
@@ -315,6 +330,7 @@ class Registrar:
         finish: int | None = None,
         other_bones: str | None = "refine",
         last_pass_options: dict | None = None,
+        view_hypotheses: bool = True,
     ) -> None:
         if not isinstance(model, CorrespondenceModel):
             model = CorrespondenceModel.load(model, map_location=device)
@@ -371,6 +387,7 @@ class Registrar:
             raise ValueError(f"other_bones: expected 'refine', 'posture' or None, got {other_bones!r}")
         self.other_bones = other_bones
         self.last_pass_options = dict(last_pass_options or {})
+        self.view_hypotheses = bool(view_hypotheses)
         if not all(np.isfinite(self.spin_deg)):
             raise ValueError(f"spin_deg: expected finite angles in degrees, got {spin_deg!r}")
         self.cache_dir = None if cache_dir is None else Path(cache_dir)
@@ -545,6 +562,11 @@ class Registrar:
             candidates.append(cand)
             # the next hypothesis: the best consensus among the matches no earlier one explains
             keep = [k & ~i for k, i in zip(keep, cand.inliers)]
+        views_of: list[int | None] = [None] * len(candidates)
+        if use_refine and candidates and self.view_hypotheses and len(images) > 1:
+            for v, cand in self._view_hypotheses(matches, projectors, rel, candidates):
+                candidates.append(cand)
+                views_of.append(v)
         spins: list[float] = [0.0] * len(candidates)
         timings["pnp_ms"] = (time.perf_counter() - t1) * 1e3
         if not candidates:
@@ -559,10 +581,13 @@ class Registrar:
             screen = self.finish is not None and n_levels > 1 and n_hyp > self.finish
             coarse = (0, n_levels - 1) if screen else None
             starts = [c.pose for c in candidates]  # what each hypothesis's refinement must beat
-            for c in candidates:
+            axis = _long_axis(ct.points)
+            for c, v in zip(candidates, views_of):
+                if v is not None:
+                    self._refine_in_view(c, v, axis, images, projectors, vol, rel, level_range=coarse)
                 self._refine(c, images, projectors, vol, rel, level_range=coarse)
             if self.spin_deg:
-                axis, base = _long_axis(ct.points), candidates[0]
+                base = candidates[0]
                 assert base.pose is not None
                 for deg in self.spin_deg:
                     # the refined best consensus turned about the long axis through the
@@ -574,6 +599,7 @@ class Registrar:
                     self._refine(spun, images, projectors, vol, rel, level_range=coarse)
                     candidates.append(spun)
                     spins.append(deg)
+                    views_of.append(None)
             finished = list(range(len(candidates)))
             if screen:
                 # finish the best consensus and the most similar others at full resolution,
@@ -597,7 +623,7 @@ class Registrar:
                 out = candidates[k]
             out.hypotheses = [
                 {"similarity": v if np.isfinite(v) else None, "inliers": int(sum(int(i.sum()) for i in c.inliers)), "success": c.success, "reason": c.reason,
-                 "spin_deg": a, "finished": j in finished, "screen_similarity": _verified_similarity(c, screen=True) if screen else None,
+                 "spin_deg": a, "view": views_of[j], "finished": j in finished, "screen_similarity": _verified_similarity(c, screen=True) if screen else None,
                  "pose_ct": (c.pose.matrix @ ct.bone.ct_to_bone).tolist() if c.pose is not None else None}
                 for j, (c, v, a) in enumerate(zip(candidates, sims, spins))
             ]
@@ -646,6 +672,52 @@ class Registrar:
             return Registration(False, reason, None, None, None, None, None, full(inliers), matches, timings, res)
         pose = Pose.from_matrix(res.pose)
         return Registration(True, "ok", pose, None, res.covariance, res.std_rotation_deg, res.std_translation_mm, full(inliers), matches, timings, res)
+
+    def _view_hypotheses(self, matches: list[dict], projectors: Sequence[Projector], rel: Sequence[np.ndarray], known: list[Registration]) -> list[tuple[int, Registration]]:
+        """Each view's own best consensus (one-view RANSAC-PnP on its matches), mapped to
+        the first view's camera frame; skipped when it fails or repeats a known pose.
+
+        A view whose matches are good can be outvoted in the joint solve by another
+        view's wrong but self-consistent ones; its own solve then still reaches the
+        refinement, which settles it on both images. (Covariance dropped: it is the
+        one-view solve's, in that view's frame.)
+        """
+        out: list[tuple[int, Registration]] = []
+        poses = [c.pose for c in known if c.pose is not None]
+        for v, (m, pr) in enumerate(zip(matches, projectors)):
+            if len(m["uv"]) < 6:
+                continue
+            one = self._solve([m], [pr], [np.eye(4)], [np.ones(len(m["uv"]), bool)])
+            if not one.success or one.pose is None:
+                continue
+            pose = Pose.from_matrix(np.linalg.inv(rel[v]) @ one.pose.matrix)
+            if any(_same_pose(pose, q) for q in poses):
+                continue
+            poses.append(pose)
+            inliers = [one.inliers[0] if k == v else np.zeros(len(mm["uv"]), bool) for k, mm in enumerate(matches)]
+            out.append((v, replace(one, pose=pose, inliers=inliers, matches=matches, covariance=None, std_rotation_deg=None, std_translation_mm=None)))
+        return out
+
+    def _refine_in_view(self, c: Registration, v: int, axis: np.ndarray, images: Sequence[np.ndarray], projectors: Sequence[Projector],
+                        vols: tuple[Volume, Volume | None], rel: Sequence[np.ndarray], level_range: tuple[int, int] | None = None) -> None:
+        """Refine view ``v``'s own hypothesis on that view alone first, with its spins
+        about the long ``axis`` competing as in a one-view registration, and start the
+        joint refinement from the winner (in place): a one-view pose's depth is loose by
+        tens of mm, which the other views see as an in-plane shift beyond the joint
+        refinement's reach."""
+        assert c.pose is not None
+        base = replace(c, pose=Pose.from_matrix(rel[v] @ c.pose.matrix), timings_ms={})
+        tries = [base] + [replace(base, pose=Pose(base.pose.R @ rotation_matrix(axis * np.deg2rad(d)), base.pose.t)) for d in self.spin_deg]
+        for t in tries:
+            self._refine(t, [images[v]], [projectors[v]], vols, [np.eye(4)], level_range=level_range)
+        sims = [_verified_similarity(t) for t in tries]
+        best = tries[0]
+        if len(tries) > 1:
+            k = 1 + int(np.argmax(sims[1:]))
+            if sims[k] > sims[0] + self.hypothesis_margin:
+                best = tries[k]
+        assert best.pose is not None
+        c.pose = Pose.from_matrix(np.linalg.inv(rel[v]) @ best.pose.matrix)
 
     def _refine_volume(self, ct: PreparedCT) -> tuple[Volume, Volume | None]:
         """What the refinement renders: the bone (its contrast over soft tissue, or its
