@@ -295,3 +295,4 @@ def test_a_views_own_hypothesis_is_registered_on_that_view_before_the_joint_refi
     reg._refine_in_view(first, 0, _long_axis(ct.points), images, [proj, proj], vol, rel)
     reg._refine(first, images, [proj, proj], vol, rel)
     assert pose_errors(ct.points, first.pose, truth).mtre < 0.5
+

@@ -292,8 +292,8 @@ class Registrar:
             its spins), since its depth is loose by tens of mm, then refined on all
             views. The joint solve can be outvoted by one view's wrong but
             self-consistent matches while the other view alone finds the bone.
-            Costs up to ``1 + len(spin_deg)`` one-view refinements and one joint
-            refinement per view.
+            Costs up to ``1 + len(spin_deg)`` one-view refinements on the coarse
+            levels and one joint refinement per view.
 
     Example::
 
@@ -675,12 +675,16 @@ class Registrar:
 
     def _view_hypotheses(self, matches: list[dict], projectors: Sequence[Projector], rel: Sequence[np.ndarray], known: list[Registration]) -> list[tuple[int, Registration]]:
         """Each view's own best consensus (one-view RANSAC-PnP on its matches), mapped to
-        the first view's camera frame; skipped when it fails or repeats a known pose.
+        the first view's camera frame; skipped when it fails or repeats a known pose
+        (5 deg and 10 mm).
 
         A view whose matches are good can be outvoted in the joint solve by another
         view's wrong but self-consistent ones; its own solve then still reaches the
-        refinement, which settles it on both images. (Covariance dropped: it is the
-        one-view solve's, in that view's frame.)
+        refinement, which settles it on both images. Neither a consensus count (the
+        wrong joint pose explains most of this view's matches too) nor a comparison up
+        to this view's depth (the joint pose is often this view's pose pushed to
+        another depth) tells when it is needed. (Covariance dropped: it is the one-view
+        solve's, in that view's frame.)
         """
         out: list[tuple[int, Registration]] = []
         poses = [c.pose for c in known if c.pose is not None]
@@ -700,12 +704,17 @@ class Registrar:
 
     def _refine_in_view(self, c: Registration, v: int, axis: np.ndarray, images: Sequence[np.ndarray], projectors: Sequence[Projector],
                         vols: tuple[Volume, Volume | None], rel: Sequence[np.ndarray], level_range: tuple[int, int] | None = None) -> None:
-        """Refine view ``v``'s own hypothesis on that view alone first, with its spins
-        about the long ``axis`` competing as in a one-view registration, and start the
+        """Refine view ``v``'s own hypothesis on that view alone first (on the coarse
+        levels: ``level_range``, default all but the finest), with its spins about the
+        long ``axis`` competing as in a one-view registration, and start the
         joint refinement from the winner (in place): a one-view pose's depth is loose by
         tens of mm, which the other views see as an in-plane shift beyond the joint
         refinement's reach."""
         assert c.pose is not None
+        if level_range is None:
+            # the coarse levels are enough to bring it within the joint refinement's reach
+            n = _refine_levels(self.refine_options)
+            level_range = (0, n - 1) if n > 1 else None
         base = replace(c, pose=Pose.from_matrix(rel[v] @ c.pose.matrix), timings_ms={})
         tries = [base] + [replace(base, pose=Pose(base.pose.R @ rotation_matrix(axis * np.deg2rad(d)), base.pose.t)) for d in self.spin_deg]
         for t in tries:
