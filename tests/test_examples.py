@@ -17,6 +17,7 @@ ROOT = Path(__file__).resolve().parents[1]
         ("examples/register_single_view.py", ["--radiograph", "--refine", "--out-dir", "{tmp}"], "refinement:"),
         ("examples/register_two_views.py", [], "two views"),
         ("examples/evaluate.py", ["--patients", "1", "--poses", "1"], "median mTRE"),
+        ("examples/diagnose_global.py", ["--patients", "1", "--poses", "1"], "2 views: median mTRE"),
         ("examples/evaluate_llp26.py", ["--subjects", "4", "--poses", "1"], "radiograph 1 view(s): median mTRE"),
     ],
 )
