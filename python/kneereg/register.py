@@ -103,6 +103,16 @@ def _verified_similarity(r: Registration, screen: bool = False) -> float:
     return float(v) if np.isfinite(v) else float("-inf")
 
 
+def _pick(sims: Sequence[float], margin: float) -> int:
+    """The hypothesis kept: the first (best consensus) unless the most similar other
+    beats it by more than ``margin`` -- on a near-symmetric bone (patella) two
+    unconverged poses score alike."""
+    if len(sims) < 2:
+        return 0
+    k = 1 + int(np.argmax(sims[1:]))
+    return k if sims[k] > sims[0] + margin else 0
+
+
 def _same_pose(a: Pose, b: Pose, deg: float = 5.0, mm: float = 10.0) -> bool:
     """Whether two poses differ by less than ``deg`` of rotation and ``mm`` of translation."""
     cos = (np.trace(a.R.T @ b.R) - 1.0) / 2.0
@@ -618,9 +628,7 @@ class Registrar:
             # another hypothesis replaces the best consensus only if it is clearly more
             # similar: on a near-symmetric bone (patella) two unconverged poses score alike
             sims = [_verified_similarity(c) if i in finished else float("-inf") for i, c in enumerate(candidates)]
-            k = 1 + int(np.argmax(sims[1:]))
-            if sims[k] > sims[0] + self.hypothesis_margin:
-                out = candidates[k]
+            out = candidates[_pick(sims, self.hypothesis_margin)]
             out.hypotheses = [
                 {"similarity": v if np.isfinite(v) else None, "inliers": int(sum(int(i.sum()) for i in c.inliers)), "success": c.success, "reason": c.reason,
                  "spin_deg": a, "view": views_of[j], "finished": j in finished, "screen_similarity": _verified_similarity(c, screen=True) if screen else None,
@@ -719,12 +727,7 @@ class Registrar:
         tries = [base] + [replace(base, pose=Pose(base.pose.R @ rotation_matrix(axis * np.deg2rad(d)), base.pose.t)) for d in self.spin_deg]
         for t in tries:
             self._refine(t, [images[v]], [projectors[v]], vols, [np.eye(4)], level_range=level_range)
-        sims = [_verified_similarity(t) for t in tries]
-        best = tries[0]
-        if len(tries) > 1:
-            k = 1 + int(np.argmax(sims[1:]))
-            if sims[k] > sims[0] + self.hypothesis_margin:
-                best = tries[k]
+        best = tries[_pick([_verified_similarity(t) for t in tries], self.hypothesis_margin)]
         assert best.pose is not None
         c.pose = Pose.from_matrix(np.linalg.inv(rel[v]) @ best.pose.matrix)
 
