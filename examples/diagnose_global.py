@@ -30,7 +30,7 @@ import numpy as np
 
 import kneereg
 from kneereg.evaluate import EvalConfig, _second_view
-from kneereg.metrics import pose_errors
+from kneereg.metrics import pose_errors, reprojection_errors
 from kneereg.phantom import make_knee
 from kneereg.register import Registrar, default_model_path
 
@@ -48,19 +48,13 @@ rng = np.random.default_rng(cfg.pose_seed)
 opts = dict(threshold=reg.threshold_px, max_iterations=reg.ransac_iterations, seed=reg.seed)
 
 
-def reprojection_px(m: dict, pose: kneereg.Pose) -> np.ndarray:
-    xc = m["points"] @ pose.R.T + pose.t
-    uv = xc[:, :2] / xc[:, 2:] @ proj.K[:2, :2].T + proj.K[:2, 2]
-    return np.linalg.norm(uv - m["uv"], axis=1)
-
-
 def solve(ms: list[dict], rel: list[np.ndarray], keep: list[np.ndarray] | None = None) -> kneereg.Pose | None:
     keep = keep or [np.ones(len(m["uv"]), bool) for m in ms]
     if len(ms) == 1:
-        r = kneereg.solve_pnp(ms[0]["uv"][keep[0]], ms[0]["points"][keep[0]], proj.K, weights=ms[0]["weights"][keep[0]] if keep[0].all() else None, **opts)
+        r = kneereg.solve_pnp(ms[0]["uv"][keep[0]], ms[0]["points"][keep[0]], proj.K, weights=ms[0]["weights"][keep[0]], **opts)
     else:
         views = [(m["uv"][k], m["points"][k], proj.K, R) for m, k, R in zip(ms, keep, rel)]
-        r = kneereg.solve_pnp_multiview(views, weights=[m["weights"][k] for m, k in zip(ms, keep)] if all(k.all() for k in keep) else None, **opts)
+        r = kneereg.solve_pnp_multiview(views, weights=[m["weights"][k] for m, k in zip(ms, keep)], **opts)
     return kneereg.Pose.from_matrix(r.pose) if r.success else None
 
 
@@ -74,13 +68,13 @@ for seed in range(cfg.unseen_first_seed, cfg.unseen_first_seed + args.patients):
         poses = [truth, second]
         rel = [np.eye(4), (second @ truth.inverse()).matrix]
         ms = [reg.match(im, proj, ct) for im in kneereg.render_drr(ct.bone.volume, poses, proj)]
-        correct = [reprojection_px(m, p) < 3.0 for m, p in zip(ms, poses)]
+        correct = [reprojection_errors(m["uv"], m["points"], p, proj) < 3.0 for m, p in zip(ms, poses)]
         line = f"patient {seed} pose {k}: acc {correct[0].mean():.2f} / {correct[1].mean():.2f}"
         for nv in (1, 2):
             found, oracle = solve(ms[:nv], rel[:nv]), solve(ms[:nv], rel[:nv], correct[:nv])
             e = pose_errors(ct.points, found, truth).mtre if found else float("inf")
             eo = pose_errors(ct.points, oracle, truth).mtre if oracle else float("inf")
-            n_found = sum(int((reprojection_px(m, kneereg.Pose.from_matrix(R @ found.matrix)) <= reg.threshold_px).sum()) for m, R in zip(ms[:nv], rel)) if found else 0
+            n_found = sum(int((reprojection_errors(m["uv"], m["points"], kneereg.Pose.from_matrix(R @ found.matrix), proj) <= reg.threshold_px).sum()) for m, R in zip(ms[:nv], rel)) if found else 0
             n_truth = sum(int(c.sum()) for c in correct[:nv])
             rows[nv].append((e, eo, n_found, n_truth))
             line += f" | {nv} view{'s' if nv > 1 else ''}: mTRE {e:6.1f} mm, inl {n_found} truth {n_truth}, oracle {eo:5.1f} mm"

@@ -61,8 +61,8 @@ def pose_errors(points: np.ndarray, estimate: Pose, truth: Pose) -> PoseErrors:
     )
 
 
-def correspondence_accuracy(pixels_uv: np.ndarray, points: np.ndarray, truth: Pose, projector: Projector, radius_px: float = 3.0) -> float:
-    """Share of matches whose 3D point projects within ``radius_px`` of its pixel.
+def reprojection_errors(pixels_uv: np.ndarray, points: np.ndarray, pose: Pose, projector: Projector) -> np.ndarray:
+    """``(M,)`` distances (px) between each matched pixel and where ``pose`` projects its point.
 
     Args:
         pixels_uv: ``(M, 2)`` matched pixel coordinates ``(u, v)``.
@@ -72,11 +72,16 @@ def correspondence_accuracy(pixels_uv: np.ndarray, points: np.ndarray, truth: Po
     pts = np.asarray(points, dtype=np.float64)
     if uv.shape[0] != pts.shape[0]:
         raise ValueError(f"pixels_uv and points: expected equal lengths, got {uv.shape[0]} and {pts.shape[0]}")
-    if len(uv) == 0:
-        return 0.0
-    xc = truth.apply(pts)
+    xc = pose.apply(pts).reshape(-1, 3)
     proj = (xc @ projector.K.T)[:, :2] / xc[:, 2:3]
-    return float((np.linalg.norm(proj - uv, axis=1) < radius_px).mean())
+    return np.linalg.norm(proj - uv, axis=1)
+
+
+def correspondence_accuracy(pixels_uv: np.ndarray, points: np.ndarray, truth: Pose, projector: Projector, radius_px: float = 3.0) -> float:
+    """Share of matches whose 3D point projects within ``radius_px`` of its pixel
+    (arguments as :func:`reprojection_errors`)."""
+    err = reprojection_errors(pixels_uv, points, truth, projector)
+    return float((err < radius_px).mean()) if len(err) else 0.0
 
 
 def summarize(rows: Iterable[dict], threshold_mm: float = SUCCESS_MM) -> dict:

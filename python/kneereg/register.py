@@ -103,6 +103,12 @@ def _verified_similarity(r: Registration, screen: bool = False) -> float:
     return float(v) if np.isfinite(v) else float("-inf")
 
 
+def _spun(pose: Pose, axis: np.ndarray, deg: float) -> Pose:
+    """``pose`` turned ``deg`` about the bone-frame ``axis`` through the bone's origin
+    (its centroid in the prepared frame), in any camera frame."""
+    return Pose(pose.R @ rotation_matrix(axis * np.deg2rad(deg)), pose.t)
+
+
 def _pick(sims: Sequence[float], margin: float) -> int:
     """The hypothesis kept: the first (best consensus) unless the most similar other
     beats it by more than ``margin`` -- on a near-symmetric bone (patella) two
@@ -608,7 +614,7 @@ class Registrar:
                     # the refined best consensus turned about the long axis through the
                     # bone centroid (the prepared frame's origin), refined again
                     # (no PnP covariance: the turned pose is not the PnP solution)
-                    spun = replace(base, pose=Pose(base.pose.R @ rotation_matrix(axis * np.deg2rad(deg)), base.pose.t), refinement=None,
+                    spun = replace(base, pose=_spun(base.pose, axis, deg), refinement=None,
                                    covariance=None, std_rotation_deg=None, std_translation_mm=None, pnp=None, timings_ms={})
                     starts.append(spun.pose)
                     self._refine(spun, images, projectors, vol, rel, level_range=coarse)
@@ -729,7 +735,7 @@ class Registrar:
             n = _refine_levels(self.refine_options)
             level_range = (0, n - 1) if n > 1 else None
         base = replace(c, pose=Pose.from_matrix(rel[v] @ c.pose.matrix), timings_ms={})
-        tries = [base] + [replace(base, pose=Pose(base.pose.R @ rotation_matrix(axis * np.deg2rad(d)), base.pose.t)) for d in self.spin_deg]
+        tries = [base] + [replace(base, pose=_spun(base.pose, axis, d)) for d in self.spin_deg]
         for t in tries:
             self._refine(t, [images[v]], [projectors[v]], vols, [np.eye(4)], level_range=level_range)
         best = tries[_pick([_verified_similarity(t) for t in tries], self.hypothesis_margin)]
