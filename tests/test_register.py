@@ -102,7 +102,12 @@ def test_register_cli_writes_world_pose(setup, tmp_path):
     np.save(tmp_path / "ap.npy", kneereg.render_drr(ct.bone.volume, truth, proj))
     rc = main(["register", "--ct", str(tmp_path / "ct.nii.gz"), "--labels", str(tmp_path / "seg.nii.gz"), "--bone", "femur", "--xray", str(tmp_path / "ap.npy"), "--out", str(tmp_path / "pose.json"), "--overlay", str(tmp_path / "ov.png")])
     doc = json.loads((tmp_path / "pose.json").read_text())
-    assert rc in (0, 1) and "success" in doc and "timings_ms" in doc
+    # a failed verification is a reported outcome, not an error exit
+    assert rc == 0 and "success" in doc and "timings_ms" in doc and "p_success" in doc and "verification" in doc
+    assert ("matrix" in doc) == doc["success"] and ("unverified_matrix" in doc) == (not doc["success"] and doc["verification"] is not None)
+    from kneereg.io.atomic import umask_mode
+
+    assert (tmp_path / "pose.json").stat().st_mode & 0o777 == umask_mode()  # the user's umask, not mkstemp's 0600
     if doc["success"]:
         # world -> camera: a femur voxel's world position maps where the truth puts it
         world_to_bone = ct.bone.ct_to_bone.copy()

@@ -145,11 +145,17 @@ def realistic_radiograph(
     Poisson noise, ``L' = -log(N / photons)``, output ``(L' / max L') ** gamma`` in
     [0, 1]. Returns ``(H, W)`` float32.
     """
-    L = render_drr(knee, pose, projector).astype(np.float64)  # (H, W)
+    return degrade(render_drr(knee, pose, projector), rng, photons, blur_px, gamma)
+
+
+def degrade(line_integrals: np.ndarray, rng: np.random.Generator, photons: float = 2e4, blur_px: float = 1.0, gamma: float = 0.6) -> np.ndarray:
+    """The detector of :func:`realistic_radiograph` applied to a rendered ``(H, W)``
+    line-integral image: blurred counts, Poisson noise, log, normalised, display gamma."""
+    L = np.asarray(line_integrals, dtype=np.float64)
     counts = ndimage.gaussian_filter(photons * np.exp(-L), blur_px) if blur_px > 0 else photons * np.exp(-L)
     counts = np.maximum(rng.poisson(counts), 1)
     Ln = -np.log(counts / photons)
-    return (np.clip(Ln / Ln.max(), 0, 1) ** gamma).astype(np.float32)
+    return (np.clip(Ln / max(float(Ln.max()), 1e-12), 0, 1) ** gamma).astype(np.float32)
 
 
 def _truth(rng: np.random.Generator, centre: np.ndarray, cfg: CaptureConfig) -> Pose:

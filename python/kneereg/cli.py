@@ -157,7 +157,7 @@ def _register_main(a: argparse.Namespace) -> int:
     for path in a.xray:
         # given options win; else a DICOM's tags, else DESIGN.md defaults at the image's shape
         rads.append(read_radiograph(path, (lambda shape: projector_from_args(a, shape)) if projector_given(a) else None))
-    reg = Registrar(a.model or default_model_path(a.bone), n_points=a.points, matching=a.matching, threshold_px=a.threshold, cache_dir=a.cache_dir, refine=a.refine, refine_volume=a.refine_volume, min_similarity=a.min_similarity, hypotheses=a.hypotheses, **({} if a.spin_deg is None else {"spin_deg": a.spin_deg}), display_gamma=_display_gamma(a.display_gamma), other_bones=None if a.other_bones == "none" else a.other_bones, finish=a.finish or None, view_hypotheses=not a.no_view_hypotheses, refine_options={**({} if a.similarity is None else {"similarity": a.similarity}), **({} if a.psf_px is None else {"psf_px": a.psf_px})} or None)
+    reg = Registrar(a.model or default_model_path(a.bone), n_points=a.points, matching=a.matching, threshold_px=a.threshold, cache_dir=a.cache_dir, refine=a.refine, refine_volume=a.refine_volume, min_similarity=a.min_similarity, hypotheses=a.hypotheses, **({} if a.spin_deg is None else {"spin_deg": a.spin_deg}), display_gamma=_display_gamma(a.display_gamma), other_bones=None if a.other_bones == "none" else a.other_bones, finish=a.finish or None, view_hypotheses=not a.no_view_hypotheses, min_p=a.min_p, refine_options={**({} if a.similarity is None else {"similarity": a.similarity}), **({} if a.psf_px is None else {"psf_px": a.psf_px})} or None)
     prepared = reg.prepare_arrays(ct.hu, ct.labels, ct.spacing, ct.origin, a.bone, label_values=_parse_label_values(a.label))
     view_poses = [read_pose_json(v) for v in (a.view_pose or [])]
     images, projectors = [r.image for r in rads], [r.projector for r in rads]
@@ -170,6 +170,9 @@ def _register_main(a: argparse.Namespace) -> int:
     doc: dict = {
         "success": out.success,
         "reason": out.reason,
+        "p_success": out.p_success,
+        "min_p": reg.calibration.threshold if a.min_p is None and reg.calibration is not None else a.min_p,
+        "verification": out.verification,
         "bone": a.bone,
         "frame": "CT world (mm, NIfTI/DICOM affine as nibabel reports it) -> camera of the first radiograph; Xc = R Xw + t",
         "ct": str(a.ct),
@@ -186,33 +189,40 @@ def _register_main(a: argparse.Namespace) -> int:
             for h in out.hypotheses
         ],
     }
-    if out.success and out.pose_ct is not None:
+    if out.pose_ct is not None:
         world = out.pose_world(ct.bone_to_world)
         wp = Pose.from_matrix(world)
-        doc.update(
-            matrix=world.tolist(),
-            euler_zxy_deg=wp.euler_zxy(degrees=True).tolist(),
-            rotation_vector_rad=wp.rotvec.tolist(),
-            covariance=None if out.covariance is None else np.asarray(out.covariance).tolist(),
-            covariance_order="rotation vector (rad, camera frame) then translation (mm, camera frame) of the bone centroid",
-            covariance_source="the global PnP solve's inlier scatter (local, not an error bound; see docs/registration.md)",
-            std_rotation_deg=None if out.std_rotation_deg is None else np.asarray(out.std_rotation_deg).tolist(),
-            std_translation_mm=None if out.std_translation_mm is None else np.asarray(out.std_translation_mm).tolist(),
-        )
+        calibrated = out.std_source.startswith("calibrated")
+        # a pose that failed verification is kept for inspection under another name, so
+        # that no pipeline reading "matrix" takes it for a registration
+        doc.update({
+            "matrix" if out.success else "unverified_matrix": world.tolist(),
+            "euler_zxy_deg": wp.euler_zxy(degrees=True).tolist(),
+            "rotation_vector_rad": wp.rotvec.tolist(),
+            "covariance": None if out.covariance is None else np.asarray(out.covariance).tolist(),
+            "covariance_order": "rotation vector (rad, camera frame) then translation (mm, camera frame) of the bone centroid",
+            "covariance_source": "the global PnP solve's inlier scatter (local, not an error bound; see docs/registration.md)",
+            "std_rotation_deg": None if out.std_rotation_deg is None else np.asarray(out.std_rotation_deg).tolist(),
+            "std_translation_mm": None if out.std_translation_mm is None else np.asarray(out.std_translation_mm).tolist(),
+            "std_source": out.std_source + ("; 95% interval = +-1.96 std, checked on held-out knees (results/reliability.md)" if calibrated else ""),
+        })
     with atomic_path(a.out) as tmp:
         tmp.write_text(json.dumps(_finite_json(doc), indent=2, allow_nan=False))
-    print(f"{'registered' if out.success else 'FAILED'}: {out.reason}; wrote {a.out}")
-    if out.success and a.overlay:
+    p_txt = "" if out.p_success is None else f" (p_success {out.p_success:.2f})"
+    print(f"{'registered' if out.success else 'FAILED'}: {out.reason}{p_txt}; wrote {a.out}")
+    if out.pose is not None and a.overlay:
         import cv2
 
         from .drr import render_drr
-        from .viz import silhouette_overlay
+        from .viz import silhouette_overlay, write_verdict
 
         mask = render_drr(prepared.bone.volume, out.pose, rads[0].projector) > 0
+        rgb = write_verdict(silhouette_overlay(rads[0].image, mask), out.success, out.p_success)
         with atomic_path(a.overlay) as tmp:
-            cv2.imwrite(str(tmp), silhouette_overlay(rads[0].image, mask)[..., ::-1])
+            cv2.imwrite(str(tmp), rgb[..., ::-1])
         print(f"wrote {a.overlay}")
-    return 0 if out.success else 1
+    # a failed verification is a normal, reported outcome; bad input exits 2 (main)
+    return 0
 
 
 def _add_register(sub: argparse._SubParsersAction) -> None:
@@ -239,6 +249,7 @@ def _add_register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--other-bones", default="refine", choices=["refine", "posture", "none"], help="with --refine on radiographs: the CT's other bones in the DRRs -- each placed by its own refinement from the CT's posture (default), moving with this bone at the CT's posture (a rigid knee), or left out")
     p.add_argument("--finish", type=int, default=0, metavar="N", help="with --refine: screen every hypothesis on the coarse pyramid levels and finish only the best consensus and the N-1 most similar others at full resolution (~35%% faster, a little less precise); 0 finishes all (default %(default)s)")
     p.add_argument("--no-view-hypotheses", action="store_true", help="with --refine and two views: do not let each view's own global solve compete with the joint one")
+    p.add_argument("--min-p", type=float, default=None, metavar="P", help="success=true only when the calibrated p_success (probability that the pose is within 5 mm) is >= P (default: the calibration's precision-first threshold)")
     p.add_argument("--init", help="start pose JSON (world -> camera): skip the global solve, refine from it (implies --refine)")
     p.add_argument("--out", required=True, help="pose JSON")
     p.add_argument("--overlay", help="PNG of the projected bone silhouette over the first radiograph")

@@ -32,6 +32,7 @@ from .geometry import Pose, Projector, rotation_matrix
 from .labels import sample_points
 from .models.model import CorrespondenceModel
 from .pnp import PnPResult, solve_pnp, solve_pnp_multiview
+from .verify import verify
 from .volume import Volume
 
 __all__ = ["PreparedCT", "Registration", "Registrar", "default_model_path"]
@@ -77,6 +78,9 @@ class Registration:
     pnp: PnPResult | None = None
     refinement: dict | None = None  # similarity before/after, improved, reason (refine=True)
     hypotheses: list[dict] | None = None  # with refinement and several global hypotheses: each one's outcome and pose_ct (4x4 list)
+    verification: dict[str, float] | None = None  # the verification score's components (kneereg.verify)
+    p_success: float | None = None  # calibrated P(mTRE < 5 mm); None without a calibration
+    std_source: str = "pnp"  # where std_* come from: the PnP inlier scatter, or 'calibrated (<setting>)'
 
     def pose_world(self, bone_to_world: np.ndarray) -> np.ndarray | None:
         """The (4, 4) CT-world -> camera pose, given the CT's bone(CT)-frame -> world map."""
@@ -352,6 +356,8 @@ class Registrar:
         other_bones: str | None = "refine",
         last_pass_options: dict | None = None,
         view_hypotheses: bool = True,
+        verification: str | os.PathLike | None = "auto",
+        min_p: float | None = None,
     ) -> None:
         if not isinstance(model, CorrespondenceModel):
             model = CorrespondenceModel.load(model, map_location=device)
@@ -417,6 +423,10 @@ class Registrar:
         self._memory: dict[str, PreparedCT] = {}
         cfg = self.model.config
         self.model_id = _hash_arrays(repr(cfg), *[v.detach().cpu().numpy() for v in self.model.state_dict().values()])[:16]
+        from .verify import VerifyOptions, calibration_for
+
+        self.verify_options = VerifyOptions(min_p=min_p)
+        self.calibration = calibration_for(verification, cfg.bone, self.model_id)
 
     @contextlib.contextmanager
     def _torch_threads(self) -> Iterator[None]:
@@ -650,9 +660,12 @@ class Registrar:
             self._refine_linearized(out, images, projectors, vol, rel, self._placed_others(ct))
             timings["refine_ms"] = (time.perf_counter() - t) * 1e3
         out.timings_ms = timings
-        timings["total_ms"] = (time.perf_counter() - t0) * 1e3
         if out.pose is not None:
             out.pose_ct = Pose.from_matrix(out.pose.matrix @ ct.bone.ct_to_bone)
+        t = time.perf_counter()
+        verify(out, projectors, ct, rel, self.threshold_px, self.calibration, self.verify_options)
+        timings["verify_ms"] = (time.perf_counter() - t) * 1e3
+        timings["total_ms"] = (time.perf_counter() - t0) * 1e3
         return out
 
     def _solve(self, matches: list[dict], projectors: Sequence[Projector], rel: Sequence[np.ndarray], keep: list[np.ndarray]) -> Registration:

@@ -62,6 +62,22 @@ def silhouette_overlay(image: np.ndarray, estimate_mask: np.ndarray, truth_mask:
     return (rgb * 255).round().astype(np.uint8)
 
 
+def write_verdict(rgb: np.ndarray, success: bool, p_success: float | None) -> np.ndarray:
+    """``rgb`` (H, W, 3) uint8 with the verification verdict written in its top-left
+    corner (green 'verified', red 'NOT verified', with p_success when known)."""
+    import cv2
+
+    out = np.ascontiguousarray(rgb).copy()
+    text = ("verified" if success else "NOT verified") + ("" if p_success is None else f" p={p_success:.2f}")
+    colour = (40, 220, 60) if success else (255, 40, 30)
+    scale = max(out.shape[1] / 400.0, 0.35)
+    thick = max(1, int(round(scale * 1.5)))
+    org = (4, int(14 * scale) + 4)
+    cv2.putText(out, text, org, cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), thick + 2, cv2.LINE_AA)
+    cv2.putText(out, text, org, cv2.FONT_HERSHEY_SIMPLEX, scale, colour, thick, cv2.LINE_AA)
+    return out
+
+
 def save_case_figure(path: str | os.PathLike, rows: Sequence[dict], title: str = "") -> None:
     """A grid with one row per case: input, embedding RGB, silhouette overlay.
 

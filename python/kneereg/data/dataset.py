@@ -61,7 +61,10 @@ class DataConfig:
     """Where patients come from and how samples are rendered (commented defaults)."""
 
     source: str = "phantom"  # phantom | cohort | synthetic (tiny analytic bones, tests)
-    cohort_dir: str | None = None  # for source=cohort: folders with ct.nii.gz, labels.nii.gz
+    # for source=cohort: a folder of patient folders (ct.nii.gz, labels.nii.gz), or a list
+    # of them -- the training mix (e.g. real subjects, shape-model samples, procedural
+    # knees); patients are taken in list order, the last val_patients held out
+    cohort_dir: str | tuple[str, ...] | None = None
     patients: int = 32  # patients used in all (phantom seeds first_seed.. / first cohort folders)
     val_patients: int = 4  # held out for evaluation: the last val_patients of the list
     first_seed: int = 1000  # phantom seed of patient 0
@@ -112,10 +115,21 @@ def patient_ids(cfg: DataConfig) -> list[str]:
         return [str(cfg.first_seed + i) for i in range(cfg.patients)]
     if cfg.cohort_dir is None:
         raise ValueError("data.cohort_dir is required for data.source='cohort'")
-    names = cohort_patients(cfg.cohort_dir)
+    if isinstance(cfg.cohort_dir, str):
+        names = cohort_patients(cfg.cohort_dir)
+    else:  # a mix: ids are the patient folders' paths
+        names = [str(Path(d).expanduser() / n) for d in cfg.cohort_dir for n in cohort_patients(d)]
     if len(names) < cfg.patients:
         raise ValueError(f"data.patients={cfg.patients} but {cfg.cohort_dir} holds only {len(names)} patients")
     return names[: cfg.patients]
+
+
+def _cohort_of(cfg: DataConfig, pid: str) -> tuple[str | None, str]:
+    """(cohort folder, patient folder name) of a patient id."""
+    if cfg.source != "cohort" or cfg.cohort_dir is None or isinstance(cfg.cohort_dir, str):
+        return (cfg.cohort_dir if isinstance(cfg.cohort_dir, str) else None), pid
+    path = Path(pid)
+    return str(path.parent), path.name
 
 
 def split_patients(cfg: DataConfig) -> dict[str, list[str]]:
@@ -126,10 +140,12 @@ def split_patients(cfg: DataConfig) -> dict[str, list[str]]:
 
 
 def specs_for(cfg: DataConfig, ids: Sequence[str], bone: str, grid_size: int, grid_spacing: float) -> list[PatientSpec]:
-    return [
-        PatientSpec(
+    specs = []
+    for pid in ids:
+        cohort_dir, name = _cohort_of(cfg, pid)
+        specs.append(PatientSpec(
             cfg.source,
-            pid,
+            name,
             bone,
             grid_size,
             float(grid_spacing),
@@ -138,10 +154,9 @@ def specs_for(cfg: DataConfig, ids: Sequence[str], bone: str, grid_size: int, gr
             cfg.soft_tissue,
             cfg.render == "full",
             cfg.pool_size,
-            cfg.cohort_dir,
-        )
-        for pid in ids
-    ]
+            cohort_dir,
+        ))
+    return specs
 
 
 class DrrDataset(IterableDataset):

@@ -7,6 +7,8 @@ Wire into the main CLI with::
 
     kneereg synth --patients 200 --out cohort/ [--seed S] [--spacing 1.0] [--no-soft-tissue]
     kneereg synth --source llp26 --out llp26/   # 26 real-anatomy knees (needs kneereg[llp26], MPL-2.0)
+    kneereg synth --source llp26-train --patients 40 --out real/   # 20 training subjects x 2 sides, warped
+    kneereg synth --source llp26-ssm --patients 40 --seed 1 --out ssm/   # new shapes, training-only shape model
 """
 
 from __future__ import annotations
@@ -15,6 +17,8 @@ import argparse
 import sys
 import time
 from typing import Any
+
+from .cohort import SOURCES
 
 
 def add_synth_parser(subparsers: Any) -> argparse.ArgumentParser:
@@ -26,9 +30,15 @@ def add_synth_parser(subparsers: Any) -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--source",
-        choices=("procedural", "llp26"),
+        choices=SOURCES,
         default="procedural",
-        help="procedural phantoms, or the 26 real LLP26 bone shapes (optional package musculoskeletal-models, MPL-2.0)",
+        help="procedural phantoms; the 26 real LLP26 bone shapes (optional package musculoskeletal-models, MPL-2.0); "
+        "llp26-train: the 20 training subjects, both sides, warped and scaled; llp26-ssm: new shapes from a shape "
+        "model of the training subjects only",
+    )
+    p.add_argument("--warp-mm", type=float, default=2.5, help="llp26-train/-ssm: SD of the smooth B-spline warp, mm (0: none; default 2.5)")
+    p.add_argument(
+        "--scale-range", type=float, nargs=2, default=(0.88, 1.12), metavar=("LO", "HI"), help="llp26-train/-ssm: overall size factor range (default 0.88 1.12)"
     )
     p.add_argument(
         "--patients", type=int, default=None, help="number of patients (> 0; required for procedural, llp26 default 26 = one per subject)"
@@ -46,9 +56,15 @@ def add_synth_parser(subparsers: Any) -> argparse.ArgumentParser:
 def synth_main(args: argparse.Namespace) -> int:
     """Run ``synth`` from parsed arguments; returns the exit code."""
     from .cohort import write_cohort
+    from .llp26_ssm import ShapeVariation
 
-    if args.source == "procedural" and args.patients is None:
-        print("kneereg synth: --patients is required for --source procedural", file=sys.stderr)
+    if args.source in ("procedural", "llp26-train", "llp26-ssm") and args.patients is None:
+        print(f"kneereg synth: --patients is required for --source {args.source}", file=sys.stderr)
+        return 2
+    try:
+        variation = ShapeVariation(warp_mm=args.warp_mm, scale_range=tuple(args.scale_range))
+    except ValueError as e:
+        print(f"kneereg synth: {e}", file=sys.stderr)
         return 2
     t0 = time.perf_counter()
     meta = write_cohort(
@@ -60,6 +76,7 @@ def synth_main(args: argparse.Namespace) -> int:
         progress=not args.quiet,
         held_out=args.held_out,
         source=args.source,
+        variation=variation,
     )
     dt = time.perf_counter() - t0
     n_train, n_held = len(meta["split"]["train"]), len(meta["split"]["held_out"])

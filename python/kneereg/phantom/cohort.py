@@ -20,17 +20,18 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
 import nibabel as nib
 import numpy as np
 
+from ..io.atomic import atomic_path
 from .knee import Knee, make_knee
 from .params import KneeParams
 
 COHORT_FORMAT = "kneereg-phantom-cohort/1"
+SOURCES = ("procedural", "llp26", "llp26-train", "llp26-ssm")
 AFFINE_TOL_MM = 1e-3
 
 
@@ -41,16 +42,8 @@ def patient_seed(cohort_seed: int, index: int) -> int:
 
 def _atomic_write(path: Path, write: Any) -> None:
     """Call ``write(tmp_path)`` then move the result onto ``path`` atomically."""
-    suffix = "".join(path.suffixes)  # keep .nii.gz so nibabel picks the format
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=f".tmp{suffix}")
-    os.close(fd)
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    with atomic_path(path, suffix=".tmp" + "".join(path.suffixes)) as tmp:  # keep .nii.gz for nibabel
+        write(str(tmp))
 
 
 def _write_json(path: Path, obj: Any) -> None:
@@ -91,6 +84,7 @@ def write_cohort(
     progress: bool = True,
     held_out: float = 0.2,
     source: str = "procedural",
+    variation: Any = None,
 ) -> dict[str, Any]:
     """Generate ``n_patients`` knees into ``out_dir`` and write ``cohort.json``.
 
@@ -103,13 +97,21 @@ def write_cohort(
         progress: tqdm progress bar.
         held_out: share of patients (the last ones) in the held-out split, 0..1
             (procedural only; LLP26 splits by subject).
-        source: 'procedural' (``make_knee``) or 'llp26' (``make_llp26_knee``).
+        source: 'procedural' (``make_knee``), 'llp26' (``make_llp26_knee``, one knee
+            per subject in turn, held-out subjects included and marked so),
+            'llp26-train' (the 20 training subjects in turn, left then mirrored
+            right, each warped and scaled by ``variation``) or 'llp26-ssm' (new
+            shapes from the training-only shape model, warped and scaled, sides
+            alternating): :mod:`kneereg.phantom.llp26_ssm`. The last two hold no
+            held-out subject and are all 'train'.
+        variation: a :class:`~kneereg.phantom.llp26_ssm.ShapeVariation` for the
+            'llp26-train' / 'llp26-ssm' sources (None: its defaults).
 
     Returns:
         The cohort.json content (dict).
     """
-    if source not in ("procedural", "llp26"):
-        raise ValueError(f"source must be 'procedural' or 'llp26', got {source!r}")
+    if source not in SOURCES:
+        raise ValueError(f"source must be one of {SOURCES}, got {source!r}")
     if source == "llp26" and n_patients is None:
         from .llp26 import N_SUBJECTS
 
@@ -138,6 +140,11 @@ def write_cohort(
         subjects = [i % llp26.N_SUBJECTS for i in range(n_patients)]
         held = [names[i] for i in range(n_patients) if subjects[i] in llp26.LLP26_HELD_OUT]
         split = {"train": [nm for nm in names if nm not in held], "held_out": held}
+    elif source in ("llp26-train", "llp26-ssm"):
+        from . import llp26, llp26_ssm
+
+        var = llp26_ssm.ShapeVariation() if variation is None else variation
+        split = {"train": list(names), "held_out": []}
     else:
         split = {"train": names[: n_patients - n_held], "held_out": names[n_patients - n_held :]}
     for i in iterator:
@@ -146,13 +153,21 @@ def write_cohort(
         if source == "llp26":
             knee = llp26.make_llp26_knee(subjects[i], spacing=float(spacing), soft_tissue=soft_tissue, seed=pseed)
             params = knee.params
+        elif source in ("llp26-train", "llp26-ssm"):
+            n_train = len(llp26.LLP26_TRAIN)
+            kind = "ssm" if source == "llp26-ssm" else f"subject:{llp26.LLP26_TRAIN[i % n_train]}"
+            side = ("left", "right")[(i % 2) if source == "llp26-ssm" else (i // n_train) % 2]
+            shape, shape_info = llp26_ssm.sample_training_shape(pseed, kind, var)
+            knee = llp26.make_llp26_knee(shape, spacing=float(spacing), soft_tissue=soft_tissue, seed=pseed, side=side)
+            knee.info["shape_draw"] = shape_info
+            params = knee.params
         else:
             params = KneeParams.sample(pseed)
             knee = make_knee(params, spacing=float(spacing), soft_tissue=soft_tissue)
         save_patient(knee, out / names[i])
         entry = {"name": names[i], "seed": pseed, "shape": list(knee.hu.shape), "params": params.to_dict()}
-        if source == "llp26":
-            entry.update(subject=subjects[i], llp26=getattr(knee, "info", {}))
+        if source.startswith("llp26"):
+            entry.update(subject=int(getattr(knee, "subject", -1)), llp26=getattr(knee, "info", {}))
         patients.append(entry)
     meta = {
         "format": COHORT_FORMAT,
@@ -165,7 +180,7 @@ def write_cohort(
         "split": split,
         "patients": patients,
     }
-    if source == "llp26":
+    if source.startswith("llp26"):
         meta["llp26"] = {
             "package": llp26.LLP26_PACKAGE,
             "license": llp26.LLP26_LICENSE,

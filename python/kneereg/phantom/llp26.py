@@ -267,6 +267,30 @@ def _check_subject(subject: int) -> int:
     return int(subject)
 
 
+@dataclass(frozen=True)
+class ShapeNodes:
+    """A bone shape that is not one of the 26 subjects (a shape-model sample, a warped
+    subject): node arrays per mesh ('femur', 'patella', 'tibiafibula'), model frame, mm.
+    ``key`` names it uniquely (the mesh cache is keyed by it); ``subject`` is the
+    subject it was derived from, or -1 for a shape-model sample."""
+
+    key: str
+    nodes: dict[str, np.ndarray] = field(compare=False, hash=False)
+    subject: int = -1
+
+
+Shape = int | ShapeNodes
+
+
+def shape_nodes(shape: Shape, bone: str) -> np.ndarray:
+    """(n, 3) nodes of one mesh of a subject id or a :class:`ShapeNodes`."""
+    if isinstance(shape, ShapeNodes):
+        if bone not in shape.nodes:
+            raise ValueError(f"shape {shape.key!r} has no {bone!r} nodes; has {sorted(shape.nodes)}")
+        return np.ascontiguousarray(shape.nodes[bone], dtype=np.float64)
+    return subject_nodes(shape, bone)
+
+
 def subject_nodes(subject: int, bone: str) -> np.ndarray:
     """(n, 3) float64 mesh nodes (mm, model CT frame) of one bone mesh of one subject.
 
@@ -687,8 +711,8 @@ def subject_split(subject: int) -> Literal["train", "held_out"]:
 
 
 @functools.lru_cache(maxsize=8)
-def _raw_meshes(subject: int, target: float) -> dict[str, tuple[Array, Array]]:
-    """Triangulated femur, patella, tibia, fibula of a subject in the model frame,
+def _raw_meshes(subject: Shape, target: float) -> dict[str, tuple[Array, Array]]:
+    """Triangulated femur, patella, tibia, fibula of a subject (or shape) in the model frame,
     sampled at about ``target`` mm (cached: callers must not modify the arrays)."""
     m = _model()
     out: dict[str, tuple[Array, Array]] = {}
@@ -698,7 +722,7 @@ def _raw_meshes(subject: int, target: float) -> dict[str, tuple[Array, Array]]:
         ("tibia", "tibiafibula", _TIBIA_ELEMENTS),
         ("fibula", "tibiafibula", _FIBULA_ELEMENTS),
     ):
-        nodes = subject_nodes(subject, mesh_name)
+        nodes = shape_nodes(subject, mesh_name)
         mesh = m.meshes[mesh_name]
         out[bone] = triangulate(mesh, nodes, _resolution(mesh, nodes, target, elems), elems)
     return out
@@ -843,7 +867,7 @@ def _articulate(fem: Array, tib: Array, pat: Array, lms: dict[str, Array], tea: 
     return pose, p_pose
 
 
-def llp26_surfaces(subject: int, params: KneeParams, voxel: float = 1.0) -> tuple[dict[str, _Surface], dict[str, Any]]:
+def llp26_surfaces(subject: Shape, params: KneeParams, voxel: float = 1.0) -> tuple[dict[str, _Surface], dict[str, Any]]:
     """The subject's femur, tibia, fibula and patella as closed surfaces in the
     femoral anatomical frame (module docstring), articulated by ``params``
     (``_articulate``), sampled at about a voxel (at least 0.6 mm, at most 2 mm).
@@ -868,7 +892,7 @@ def llp26_surfaces(subject: int, params: KneeParams, voxel: float = 1.0) -> tupl
 
 
 def make_llp26_knee(
-    subject: int,
+    subject: Shape,
     spacing: float | tuple[float, float, float] = 1.0,
     soft_tissue: bool = True,
     seed: int = 0,
@@ -877,7 +901,9 @@ def make_llp26_knee(
     """Build a CT-like knee from LLP26 subject ``subject`` (0..25).
 
     Args:
-        subject: LLP26 subject id; ``LLP26_TRAIN`` / ``LLP26_HELD_OUT`` give the split.
+        subject: LLP26 subject id (``LLP26_TRAIN`` / ``LLP26_HELD_OUT`` give the split),
+            or a :class:`ShapeNodes` (shape-model samples, warped subjects:
+            :mod:`kneereg.phantom.llp26_ssm`), whose split is 'train'.
         spacing: voxel size in mm (one number or three), 0 < spacing <= 5.
         soft_tissue: skin, fat, muscle, fat pads and tendons around the bones;
             False leaves air around them. The grid is the same either way.
@@ -897,7 +923,8 @@ def make_llp26_knee(
         knee = make_llp26_knee(LLP26_TRAIN[0], spacing=1.0)
         knee.hu.shape, knee.landmarks["medial_epicondyle"], knee.info["flexion_deg"]
     """
-    s = _check_subject(subject)
+    s = subject.subject if isinstance(subject, ShapeNodes) else _check_subject(subject)
+    split = "train" if isinstance(subject, ShapeNodes) else subject_split(s)
     sp = _as_spacing(spacing)
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
         raise ValueError(f"seed must be an int >= 0, got {seed!r}")
@@ -905,7 +932,7 @@ def make_llp26_knee(
         raise ValueError(f"side must be None, 'left' or 'right', got {side!r}")
     voxel = float(np.mean(sp))
     p = dataclasses.replace(KneeParams.sample(int(seed)), soft_tissue=bool(soft_tissue))
-    surfs, meta = llp26_surfaces(s, p, voxel)
+    surfs, meta = llp26_surfaces(subject, p, voxel)
     fem, tib, fib, pat = surfs["femur"], surfs["tibia"], surfs["fibula"], surfs["patella"]
     medial = float(meta["medial_sign"])
     native: Literal["left", "right"] = "left" if medial > 0 else "right"
@@ -1026,7 +1053,8 @@ def make_llp26_knee(
     info = {
         "source": "llp26",
         "subject": s,
-        "split": subject_split(s),
+        "shape": subject.key if isinstance(subject, ShapeNodes) else f"subject_{s}",
+        "split": split,
         "package": LLP26_PACKAGE,
         "license": LLP26_LICENSE,
         "native_side": native,

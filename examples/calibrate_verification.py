@@ -1,0 +1,216 @@
+"""Calibrate and check the registration verification (kneereg.verify).
+
+    python examples/calibrate_verification.py collect --set calibration --out results/verification/calibration.csv
+    python examples/calibrate_verification.py collect --set evaluation  --out results/verification/evaluation.csv
+    python examples/calibrate_verification.py fit     --csv results/verification/calibration.csv
+    python examples/calibrate_verification.py report  --csv results/verification/evaluation.csv
+
+Knees. *calibration*: fresh procedural seeds (700000+) and new shapes from the
+training-only LLP26 shape model (seeds 15000000+) -- neither training nor evaluation
+knees. *evaluation*: the held-out LLP26 subjects (4, 9, 14, 19, 22, 25) and other
+fresh procedural seeds (710000+). For each knee and pose: a bone-only DRR and a
+realistic radiograph (whole knee, photon noise, blur, display gamma), one view and
+two (the second turned 90 deg), each registered globally and with refinement, as
+``kneereg register`` does; plus per knee a radiograph of noise and the knee's image
+registered with another knee's CT (wrong patient), which must come out failed.
+``collect`` writes one CSV row per registration (features, errors, raw SDs); ``fit``
+writes ``python/kneereg/assets/verification/<bone>.json``; ``report`` writes
+``results/reliability.md`` and ``results/reliability.png``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+import kneereg
+import kneereg.phantom
+from kneereg.calibrate import fit_calibration, reliability, reliability_figure, reliability_markdown
+from kneereg.capture import realistic_radiograph
+from kneereg.geometry import rotation_matrix
+from kneereg.io.ct import hu_to_mu
+from kneereg.metrics import pose_errors
+from kneereg.models.model import CorrespondenceModel
+from kneereg.register import Registrar, default_model_path
+from kneereg.verify import CALIBRATION_DIR, FEATURES, Calibration, setting_of
+
+SETS = {
+    "calibration": {"procedural": [700000, 700001, 700002], "ssm": [15000000, 15000001, 15000002, 15000003], "llp26": []},
+    "evaluation": {"procedural": [710000, 710001, 710002], "ssm": [], "llp26": [4, 9, 14, 19, 22, 25]},
+}
+
+
+def knees(name: str, spacing: float):
+    """(id, knee) of a set, built on demand."""
+    spec = SETS[name]
+    for seed in spec["procedural"]:
+        yield f"procedural-{seed}", kneereg.phantom.make_knee(seed, spacing=spacing)
+    if spec["ssm"] or spec["llp26"]:
+        from kneereg.phantom.llp26 import make_llp26_knee, subject_split
+        from kneereg.phantom.llp26_ssm import sample_training_shape
+
+        for seed in spec["ssm"]:
+            shape, _ = sample_training_shape(seed)
+            yield f"ssm-{seed}", make_llp26_knee(shape, spacing=spacing, seed=seed, side=("left", "right")[seed % 2])
+        for s in spec["llp26"]:
+            assert subject_split(s) == "held_out"
+            yield f"llp26-{s}", make_llp26_knee(s, spacing=spacing, seed=s)
+
+
+def row_of(out, truth: kneereg.Pose, ct, meta: dict) -> dict:
+    r = dict(meta)
+    r.update(success_raw=bool(out.success), reason=out.reason, has_pose=out.pose is not None and out.verification is not None,
+             time_ms=out.timings_ms.get("total_ms", float("nan")))
+    if out.pose is None or out.verification is None:
+        r.update(mtre=float("inf"), **{f: float("nan") for f in FEATURES})
+        for c in ("x", "y", "z", "rot"):
+            r[f"err_{c}"] = r[f"sd_{c}"] = float("nan")
+        return r
+    e = pose_errors(ct.points, out.pose, truth)
+    dt = out.pose.t - truth.t  # the prepared frame's origin is the bone centroid
+    r.update(mtre=e.mtre, in_plane=e.in_plane, depth=e.depth, err_x=dt[0], err_y=dt[1], err_z=dt[2], err_rot=e.rotation_deg)
+    sd_t = out.std_translation_mm if out.std_translation_mm is not None else [float("nan")] * 3
+    sd_r = float(np.linalg.norm(out.std_rotation_deg)) if out.std_rotation_deg is not None else float("nan")
+    r.update(sd_x=sd_t[0], sd_y=sd_t[1], sd_z=sd_t[2], sd_rot=sd_r)
+    r.update({f: out.verification[f] for f in FEATURES})
+    return r
+
+
+def collect(args: argparse.Namespace) -> None:
+    model = CorrespondenceModel.load(args.model or default_model_path(args.bone))
+    common = dict(verification=None)
+    regs = {
+        ("drr", False): Registrar(model, refine=False, **common),
+        ("drr", True): Registrar(model, refine=True, refine_volume="attenuation", **common),
+        ("radiograph", False): Registrar(model, refine=False, **common),
+        ("radiograph", True): Registrar(model, refine=True, refine_volume="tissue", refine_options={"psf_px": 1.0}, **common),
+    }
+    proj = kneereg.Projector()
+    out_path = Path(args.out)
+    out_path.parent.mkdir(parents=True, exist_ok=True)
+    rows: list[dict] = []
+    prev = None
+    t0 = time.perf_counter()
+    for kid, knee in knees(args.set, args.spacing):
+        whole = kneereg.Volume(hu_to_mu(knee.hu), knee.spacing, knee.origin)
+        rng = np.random.default_rng([args.seed, len(rows)])
+        cts = {k: reg.prepare_arrays(knee.hu, knee.labels, knee.spacing, knee.origin, args.bone) for k, reg in regs.items()}
+        ct0 = cts[("drr", False)]
+        for k in range(args.poses):
+            truth = kneereg.sample_training_pose(rng, sod=700.0)
+            poses = [truth, kneereg.Pose(truth.R @ rotation_matrix([0.0, 0.0, np.pi / 2]), truth.t)]
+            rel = [(poses[1] @ truth.inverse()).matrix]
+            imgs = {
+                "drr": [kneereg.render_drr(ct0.bone.volume, p, proj) for p in poses],
+                "radiograph": [realistic_radiograph(whole, kneereg.Pose.from_matrix(p.matrix @ ct0.bone.ct_to_bone), proj, np.random.default_rng([args.seed, k, j])) for j, p in enumerate(poses)],
+            }
+            for (kind, refined), reg in regs.items():
+                for views in (1, 2):
+                    out = reg.register(imgs[kind][:views], [proj] * views, cts[(kind, refined)], view_poses=rel[: views - 1] or None)
+                    rows.append(row_of(out, truth, cts[(kind, refined)], dict(knee=kid, pose=k, image=kind, views=views, case="normal", setting=setting_of(refined, views))))
+                    print(f"{kid:18s} pose {k} {kind:10s} {views}v {'refined' if refined else 'global '} mTRE {rows[-1]['mtre']:8.2f}  ({out.reason[:60]}; {time.perf_counter() - t0:.0f} s)", flush=True)
+        # failures by construction: noise, and another knee's CT for this knee's image (one view)
+        noise = np.random.default_rng([args.seed, 99, len(rows)]).random(proj.shape).astype(np.float32)
+        for (kind, refined), reg in regs.items():
+            if kind != "radiograph":
+                continue
+            out = reg.register([noise], [proj], cts[(kind, refined)])
+            r = row_of(out, truth, cts[(kind, refined)], dict(knee=kid, pose=-1, image="noise", views=1, case="noise", setting=setting_of(refined, 1)))
+            r["mtre"] = float("inf")  # an image of noise holds no bone
+            rows.append(r)
+            if prev is not None:
+                other = reg.prepare_arrays(prev.hu, prev.labels, prev.spacing, prev.origin, args.bone)
+                out = reg.register(imgs[kind][:1], [proj], other)
+                r = row_of(out, truth, cts[(kind, refined)], dict(knee=kid, pose=-1, image=kind, views=1, case="wrong_patient", setting=setting_of(refined, 1)))
+                r["mtre"] = float("inf")  # no pose of another patient's bone is right
+                rows.append(r)
+        prev = knee
+        _write(out_path, rows)
+    print(f"wrote {len(rows)} rows to {out_path} in {time.perf_counter() - t0:.0f} s")
+
+
+def _write(path: Path, rows: list[dict]) -> None:
+    keys = sorted({k for r in rows for k in r})
+    tmp = path.with_suffix(".tmp")
+    with tmp.open("w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=keys)
+        w.writeheader()
+        w.writerows(rows)
+    tmp.replace(path)
+
+
+def _read(path: str) -> list[dict]:
+    rows = list(csv.DictReader(open(path)))
+    for r in rows:
+        r["has_pose"] = r["has_pose"] == "True"
+    return rows
+
+
+def fit(args: argparse.Namespace) -> None:
+    from kneereg.models.model import CorrespondenceModel
+
+    rows = _read(args.csv)
+    model_path = args.model or default_model_path(args.bone)
+    reg = Registrar(CorrespondenceModel.load(model_path), verification=None)
+    cal = fit_calibration(rows, precision=args.precision, meta={"model_id": reg.model_id, "bone": args.bone, "model": str(Path(model_path).name), "rows": args.csv})
+    out = Path(args.calibration or CALIBRATION_DIR / f"{args.bone}.json")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(cal.to_dict(), indent=1) + "\n")
+    print(f"wrote {out}: threshold {cal.threshold:.3f}, {cal.meta['n_right']}/{cal.meta['n_rows']} right")
+    rel = reliability(rows, cal)
+    print(reliability_markdown(rel, f"calibration set ({args.csv}, fitted on it)"))
+
+
+def report(args: argparse.Namespace) -> None:
+    rows = _read(args.csv)
+    cal = Calibration.load(args.calibration or CALIBRATION_DIR / f"{args.bone}.json")
+    rel = reliability(rows, cal, args.min_p)
+    parts = {}
+    for name, pick in (("bone-only DRRs", lambda r: r["image"] == "drr"), ("realistic radiographs", lambda r: r["image"] == "radiograph"),
+                       ("made to fail (noise, another patient's CT)", lambda r: r["case"] != "normal")):
+        sub = [r for r in rows if pick(r)]
+        if sub:
+            parts[name] = reliability(sub, cal, args.min_p)
+    md = [f"## Verification reliability: {args.csv}", "", f"threshold p >= {cal.threshold if args.min_p is None else args.min_p:.3f}; "
+          f"calibration {cal.meta.get('rows')} ({cal.meta.get('n_rows')} registrations); model {cal.meta.get('model')} ({cal.meta.get('model_id')})", ""]
+    md.append(reliability_markdown(rel, "all registrations"))
+    for name, r in parts.items():
+        md.append(reliability_markdown(r, name))
+    text = "\n".join(md)
+    Path(args.md).write_text(text)
+    reliability_figure(rel, rows, cal, args.png)
+    print(text)
+    print(f"wrote {args.md}, {args.png}")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    c = sub.add_parser("collect")
+    c.add_argument("--set", choices=sorted(SETS), required=True)
+    c.add_argument("--out", required=True)
+    c.add_argument("--poses", type=int, default=2)
+    c.add_argument("--spacing", type=float, default=2.0)
+    c.add_argument("--seed", type=int, default=5)
+    for p in (c, f := sub.add_parser("fit"), r := sub.add_parser("report")):
+        p.add_argument("--bone", default="femur")
+        p.add_argument("--model", default=None)
+        p.add_argument("--calibration", default=None)
+    f.add_argument("--csv", required=True)
+    f.add_argument("--precision", type=float, default=0.99)
+    r.add_argument("--csv", required=True)
+    r.add_argument("--min-p", type=float, default=None)
+    r.add_argument("--md", default="results/reliability.md")
+    r.add_argument("--png", default="results/reliability.png")
+    args = ap.parse_args()
+    {"collect": collect, "fit": fit, "report": report}[args.cmd](args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

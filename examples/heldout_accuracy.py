@@ -1,0 +1,83 @@
+"""Correspondence accuracy (< 3 px, the training metric) of models on held-out knees.
+
+    python examples/heldout_accuracy.py --models python/kneereg/assets/models/femur.pt training/femur/last.pt
+    python examples/heldout_accuracy.py --set procedural --models ...
+
+Sets: ``llp26`` -- the held-out LLP26 subjects 4, 9, 14, 19, 22, 25 (never trained on);
+``procedural`` -- phantom seeds 1028-1031 (the shipped models' held-out split).
+Conditions: ``bone`` (bone-only DRR), ``full`` (the whole knee, clean line integrals)
+and ``realistic`` (the whole knee through kneereg.capture.degrade: photon noise, 1 px
+blur, display gamma 0.6). Each model is evaluated on the same views (8 fixed poses
+per knee). Prints one line per model and condition; ``--json`` appends them to a file.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from kneereg.capture import degrade
+from kneereg.data.dataset import DataConfig, DrrDataset, collate
+from kneereg.data.patients import PatientSpec, build_patient
+from kneereg.models.model import CorrespondenceModel
+from kneereg.train import evaluate
+
+
+def knees(name: str):
+    if name == "llp26":
+        from kneereg.phantom.llp26 import LLP26_HELD_OUT, make_llp26_knee
+
+        for s in LLP26_HELD_OUT:
+            yield f"llp26-{s}", make_llp26_knee(s, spacing=1.0, seed=s)
+    else:
+        from kneereg.phantom import make_knee
+
+        for seed in (1028, 1029, 1030, 1031):
+            yield f"procedural-{seed}", make_knee(seed, spacing=1.0)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--models", nargs="+", required=True)
+    ap.add_argument("--set", choices=["llp26", "procedural"], default="llp26")
+    ap.add_argument("--conditions", nargs="+", default=["bone", "full", "realistic"])
+    ap.add_argument("--views", type=int, default=8)
+    ap.add_argument("--json", default=None)
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    models = [CorrespondenceModel.load(m) for m in args.models]
+    raw = list(knees(args.set))
+    results = []
+    for path, model in zip(args.models, models):
+        mc = model.config
+        pats = [build_patient(PatientSpec("cohort", kid, mc.bone, mc.grid_size, mc.grid_spacing, keep_full=True, pool_size=20000), knee=k, source=kid) for kid, k in raw]
+        for cond in args.conditions:
+            cfg = DataConfig(render="bone" if cond == "bone" else "full", views_per_volume=args.views, pool_size=20000)
+            ds = DrrDataset(pats, cfg, args.views, seed=4242, num_batches=len(pats), augment=False, order="cycle")
+
+            def batches():
+                for b in range(len(pats)):
+                    samples = ds.batch_samples(b)
+                    if cond == "realistic":
+                        for j, s in enumerate(samples):
+                            s["drr"] = torch.from_numpy(degrade(s["drr"][0].numpy(), np.random.default_rng([b, j])))[None]
+                    yield collate(samples)
+
+            t = time.perf_counter()
+            m = evaluate(model, batches(), torch.device("cpu"))
+            row = {"model": path, "set": args.set, "condition": cond, **m, "seconds": time.perf_counter() - t}
+            results.append(row)
+            print(f"{path:50s} {args.set:10s} {cond:10s} acc {m['val_acc']:.3f} (chance {m['val_chance']:.3f}, fg IoU {m['val_fg_iou']:.2f})", flush=True)
+    if args.json:
+        p = Path(args.json)
+        old = json.loads(p.read_text()) if p.exists() else []
+        p.write_text(json.dumps(old + results, indent=1))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,220 @@
+"""Fitting and checking the verification model (:mod:`kneereg.verify`).
+
+Rows are plain dicts, one per registration, as ``examples/calibrate_verification.py``
+collects them: the setting (``global-1``, ``refined-2``, ...), the verification
+features, the truth errors (``mtre``; centroid translation error ``err_x``, ``err_y``
+(in-plane) and ``err_z`` (depth), camera frame, mm; ``err_rot`` deg) and the raw
+standard deviations (``sd_x``, ``sd_y``, ``sd_z``, ``sd_rot`` = the norm of the three
+rotation SDs). :func:`fit_calibration` fits the logistic model and the interval
+scales on calibration rows; :func:`reliability` measures precision, recall and
+interval coverage on other rows.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Sequence
+
+import numpy as np
+from scipy.optimize import minimize
+
+from .metrics import SUCCESS_MM
+from .verify import FEATURES, Calibration, setting_of
+
+Z95 = 1.959964
+Z68 = 0.994458
+COMPONENTS = ("x", "y", "z", "rot")
+
+
+def _matrix(rows: Sequence[dict[str, Any]]) -> np.ndarray:
+    return np.array([[float(r[f]) for f in FEATURES] for r in rows], dtype=np.float64)
+
+
+def _usable(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Rows with a pose and features (a registration refused before verification has none)."""
+    return [r for r in rows if r.get("has_pose") and all(np.isfinite(float(r[f])) for f in FEATURES)]
+
+
+def fit_logistic(x: np.ndarray, y: np.ndarray, l2: float = 1.0) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    """L2-regularised logistic regression on standardised features: (mean, scale, coef, intercept)."""
+    mean = x.mean(axis=0)
+    scale = x.std(axis=0)
+    scale[scale < 1e-9] = 1.0
+    z = (x - mean) / scale
+
+    def loss(w: np.ndarray) -> tuple[float, np.ndarray]:
+        s = z @ w[:-1] + w[-1]
+        p = 1.0 / (1.0 + np.exp(-s))
+        nll = np.sum(np.logaddexp(0.0, s) - y * s) + 0.5 * l2 * np.sum(w[:-1] ** 2)
+        g = np.concatenate([z.T @ (p - y) + l2 * w[:-1], [np.sum(p - y)]])
+        return float(nll), g
+
+    res = minimize(loss, np.zeros(z.shape[1] + 1), jac=True, method="L-BFGS-B")
+    return mean, scale, res.x[:-1], float(res.x[-1])
+
+
+def _threshold_for_precision(p: np.ndarray, y: np.ndarray, precision: float, floor: float = 0.5) -> float:
+    """The lowest threshold >= ``floor`` whose accepted rows reach ``precision``."""
+    for t in np.unique(np.concatenate([[floor], p[p >= floor]])):
+        acc = p >= t
+        if acc.sum() == 0 or y[acc].mean() >= precision:
+            return float(t)
+    return 1.0
+
+
+def _std_tables(rows: Sequence[dict[str, Any]], accepted: np.ndarray) -> tuple[dict[str, list[float]], dict[str, list[float]]]:
+    """Per setting: factors on the raw SDs and SDs for poses without raw ones, such
+    that +-1.96 SD covers 95% of the accepted calibration errors."""
+    scale: dict[str, list[float]] = {}
+    default: dict[str, list[float]] = {}
+    for setting in sorted({r["setting"] for r in rows}):
+        idx = [i for i, r in enumerate(rows) if r["setting"] == setting and accepted[i]]
+        if len(idx) < 4:  # too few accepted poses: fall back to every pose of the setting within 5 mm
+            idx = [i for i, r in enumerate(rows) if r["setting"] == setting and float(r["mtre"]) < SUCCESS_MM]
+        if len(idx) < 2:
+            continue
+        err = np.array([[abs(float(rows[i][f"err_{c}"])) for c in COMPONENTS] for i in idx])
+        sd = np.array([[float(rows[i][f"sd_{c}"]) for c in COMPONENTS] for i in idx])
+        default[setting] = [max(float(np.quantile(err[:, k], 0.95)) / Z95, 0.05) for k in range(4)]
+        ok = np.all(np.isfinite(sd) & (sd > 0), axis=1)
+        if ok.sum() >= 2:
+            scale[setting] = [max(float(np.quantile(err[ok, k] / sd[ok, k], 0.95)) / Z95, 1e-3) for k in range(4)]
+    return scale, default
+
+
+def fit_calibration(rows: Sequence[dict[str, Any]], precision: float = 0.99, l2: float = 1.0, meta: dict[str, Any] | None = None) -> Calibration:
+    """Fit the verification model on calibration rows (module docstring).
+
+    ``precision``: the default threshold is the lowest p (>= 0.5) at which the
+    calibration rows it accepts are this share right.
+    """
+    use = _usable(rows)
+    if len(use) < 10:
+        raise ValueError(f"need >= 10 calibration registrations with a pose, got {len(use)}")
+    x = _matrix(use)
+    y = np.array([float(r["mtre"]) < SUCCESS_MM for r in use], dtype=np.float64)
+    if y.min() == y.max():
+        raise ValueError("calibration rows are all right or all wrong: the score cannot be fitted")
+    mean, scale, coef, b = fit_logistic(x, y, l2)
+    cal = Calibration(mean, scale, coef, b, 0.5, meta=dict(meta or {}))
+    p = cal.p_success(x)
+    cal.threshold = _threshold_for_precision(p, y, precision)
+    cal.std_scale, cal.std_default = _std_tables(use, p >= cal.threshold)
+    cal.meta.update(n_rows=len(use), n_right=int(y.sum()), precision_target=precision)
+    return cal
+
+
+def calibrated_sd(row: dict[str, Any], cal: Calibration) -> np.ndarray:
+    """(4,) the SDs :func:`kneereg.verify.verify` would report for this row."""
+    setting = row["setting"]
+    raw = np.array([float(row[f"sd_{c}"]) for c in COMPONENTS])
+    if setting in cal.std_scale and np.all(np.isfinite(raw) & (raw > 0)):
+        return raw * np.asarray(cal.std_scale[setting])
+    if setting in cal.std_default:
+        return np.asarray(cal.std_default[setting], dtype=np.float64)
+    return np.full(4, np.nan)
+
+
+def reliability(rows: Sequence[dict[str, Any]], cal: Calibration, min_p: float | None = None) -> dict[str, dict[str, Any]]:
+    """Per setting and overall: n, right (mTRE < 5 mm), reported success, precision,
+    recall, and the 68% / 95% interval coverage of each component among reported
+    successes. Rows without a pose count as reported failures."""
+    t = cal.threshold if min_p is None else float(min_p)
+    out: dict[str, dict[str, Any]] = {}
+    groups = sorted({r["setting"] for r in rows}) + ["all"]
+    for g in groups:
+        sel = [r for r in rows if g == "all" or r["setting"] == g]
+        right = np.array([float(r["mtre"]) < SUCCESS_MM for r in sel])
+        p = np.array([float(cal.p_success(_matrix([r]))[0]) if r in _usable([r]) else 0.0 for r in sel])
+        said = p >= t
+        cov: dict[str, list[float]] = {}
+        for c, k in zip(COMPONENTS, range(4)):
+            z = []
+            for r, s in zip(sel, said):
+                if s:
+                    sd = calibrated_sd(r, cal)[k]
+                    if np.isfinite(sd) and sd > 0:
+                        z.append(abs(float(r[f"err_{c}"])) / sd)
+            za = np.asarray(z)
+            cov[c] = [float(np.mean(za <= Z68)) if za.size else math.nan, float(np.mean(za <= Z95)) if za.size else math.nan, int(za.size)]
+        out[g] = {
+            "n": len(sel),
+            "right": int(right.sum()),
+            "reported": int(said.sum()),
+            "precision": float(right[said].mean()) if said.any() else math.nan,
+            "recall": float(said[right].mean()) if right.any() else math.nan,
+            "coverage": cov,
+            "p": p.tolist(),
+            "is_right": right.tolist(),
+        }
+    return out
+
+
+def reliability_markdown(rel: dict[str, dict[str, Any]], title: str) -> str:
+    """The reliability table (precision, recall, interval coverage) as markdown."""
+    lines = [
+        f"### {title}",
+        "",
+        "| setting | n | within 5 mm | success=true | precision | recall | 95% cover x / y / depth / rot | 68% cover x / y / depth / rot |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+
+    def f(v: float) -> str:
+        return "-" if not np.isfinite(v) else f"{v:.0%}"
+
+    for g, r in rel.items():
+        c95 = " / ".join(f(r["coverage"][c][1]) for c in COMPONENTS)
+        c68 = " / ".join(f(r["coverage"][c][0]) for c in COMPONENTS)
+        lines.append(f"| {g} | {r['n']} | {r['right']} | {r['reported']} | {f(r['precision'])} | {f(r['recall'])} | {c95} | {c68} |")
+    return "\n".join(lines) + "\n"
+
+
+def reliability_figure(rel: dict[str, dict[str, Any]], rows: Sequence[dict[str, Any]], cal: Calibration, path: str) -> None:
+    """Calibration plot (predicted vs observed success rate) and z-score histograms."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from .io.atomic import atomic_path
+
+    fig, ax = plt.subplots(1, 2, figsize=(10, 4))
+    p = np.asarray(rel["all"]["p"])
+    y = np.asarray(rel["all"]["is_right"], dtype=float)
+    bins = np.linspace(0, 1, 6)
+    idx = np.clip(np.digitize(p, bins) - 1, 0, len(bins) - 2)
+    xs, ys, ns = [], [], []
+    for b in range(len(bins) - 1):
+        m = idx == b
+        if m.any():
+            xs.append(p[m].mean())
+            ys.append(y[m].mean())
+            ns.append(int(m.sum()))
+    ax[0].plot([0, 1], [0, 1], "k--", lw=1)
+    ax[0].scatter(xs, ys, s=[20 + 4 * n for n in ns])
+    for a, b_, n in zip(xs, ys, ns):
+        ax[0].annotate(str(n), (a, b_), textcoords="offset points", xytext=(5, 5), fontsize=8)
+    ax[0].axvline(cal.threshold, color="r", lw=1, label=f"threshold {cal.threshold:.2f}")
+    ax[0].set(xlabel="predicted p_success", ylabel="observed share within 5 mm", title="calibration", xlim=(0, 1), ylim=(-0.02, 1.02))
+    ax[0].legend(loc="upper left")
+    zs: dict[str, list[float]] = {c: [] for c in COMPONENTS}
+    for r, pp in zip(rows, p):
+        if pp >= cal.threshold:
+            sd = calibrated_sd(r, cal)
+            for k, c in enumerate(COMPONENTS):
+                if np.isfinite(sd[k]) and sd[k] > 0:
+                    zs[c].append(float(r[f"err_{c}"]) / sd[k])
+    for c in COMPONENTS:
+        if zs[c]:
+            ax[1].hist(np.clip(zs[c], -5, 5), bins=20, range=(-5, 5), histtype="step", label=c)
+    ax[1].axvline(-Z95, color="k", lw=0.8, ls="--")
+    ax[1].axvline(Z95, color="k", lw=0.8, ls="--")
+    ax[1].set(xlabel="error / calibrated SD (rotation: |angle| / SD)", ylabel="registrations", title="z-scores of reported successes")
+    ax[1].legend()
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+
+
+__all__ = ["fit_calibration", "fit_logistic", "reliability", "reliability_markdown", "reliability_figure", "calibrated_sd", "setting_of"]

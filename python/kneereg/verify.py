@@ -1,0 +1,287 @@
+"""Verification: how likely a registration is right, and honest intervals around it.
+
+Every registration (global or refined, one or several views) is scored from what it
+already has -- no new renders beyond one bone silhouette per view:
+
+* ``inlier_share`` / ``min_view_inlier_share``: matches the *final* pose explains
+  (within the RANSAC threshold), over all views / in its worst view;
+* ``silhouette_iou``: the model's predicted bone pixels (confidence > 0.5) against
+  the bone's silhouette at the pose (a wrong bone, patient or side, or noise,
+  disagrees);
+* ``feature_agreement``: mean cosine between each CT point's feature and the pixel
+  feature where the pose projects it;
+* ``similarity``: the refinement's image similarity at the pose (0 when not refined);
+* ``hypothesis_gap`` / ``runner_up_mm``: the similarity margin to, and the distance
+  from, the best other hypothesis more than 5 mm away (refined, several hypotheses);
+* ``log_depth_sd``: the PnP covariance's depth spread (single-view depth is weak);
+* indicators ``refined`` and ``two_views``.
+
+A logistic model over these (fitted by ``examples/calibrate_verification.py`` on
+calibration knees that are neither training nor evaluation knees, stored in
+``assets/verification.json``) gives ``p_success`` = P(mTRE < 5 mm); ``success`` is
+``p_success >= min_p``. The same file rescales the reported standard deviations per
+setting so that their 95% intervals cover 95% of calibration errors.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Sequence
+
+import numpy as np
+
+from .geometry import Pose, Projector
+from .metrics import reprojection_errors
+
+if TYPE_CHECKING:
+    from .register import PreparedCT, Registration
+
+__all__ = ["FEATURES", "Calibration", "VerifyOptions", "calibration_for", "default_calibration", "verification_features", "verify", "setting_of"]
+
+FEATURES = (
+    "inlier_share",
+    "min_view_inlier_share",
+    "silhouette_iou",
+    "feature_agreement",
+    "similarity",
+    "hypothesis_gap",
+    "runner_up_mm",
+    "log_depth_sd",
+    "refined",
+    "two_views",
+)
+CALIBRATION_DIR = Path(__file__).parent / "assets" / "verification"
+CALIBRATION_FORMAT = "kneereg-verification/1"
+DISTINCT_MM = 5.0  # hypotheses farther apart than this count as different answers
+_NO_RUNNER_UP_MM = 0.0
+_NO_GAP = 0.2  # gap recorded when no distinct runner-up exists (a clear win)
+
+
+@dataclass(frozen=True)
+class VerifyOptions:
+    """Operating point: ``success`` when ``p_success >= min_p`` (default chosen for precision)."""
+
+    min_p: float | None = None  # None: the calibration's own threshold
+    silhouette_threshold: float = 1e-3  # bone line integral above which a pixel is in the silhouette
+
+    def __post_init__(self) -> None:
+        if self.min_p is not None and not 0.0 <= self.min_p <= 1.0:
+            raise ValueError(f"min_p must be in [0, 1], got {self.min_p!r}")
+
+
+def setting_of(refined: bool, views: int) -> str:
+    """The calibration group of a registration: 'global-1', 'refined-2', ..."""
+    return f"{'refined' if refined else 'global'}-{min(int(views), 2)}"
+
+
+@dataclass
+class Calibration:
+    """A fitted verification model (see the module docstring)."""
+
+    mean: np.ndarray  # (F,) feature standardisation
+    scale: np.ndarray  # (F,)
+    coef: np.ndarray  # (F,) logistic weights on standardised features
+    intercept: float
+    threshold: float  # default min_p
+    std_scale: dict[str, list[float]] = field(default_factory=dict)  # setting -> (x, y, z, rotation) factors on the raw std
+    std_default: dict[str, list[float]] = field(default_factory=dict)  # setting -> (x, y, z, rotation) when no raw std exists
+    meta: dict[str, Any] = field(default_factory=dict)
+
+    def logit(self, x: np.ndarray) -> np.ndarray:
+        z = (np.asarray(x, dtype=np.float64) - self.mean) / self.scale
+        return z @ self.coef + self.intercept
+
+    def p_success(self, x: np.ndarray) -> np.ndarray:
+        return 1.0 / (1.0 + np.exp(-np.clip(self.logit(x), -40, 40)))
+
+    def contributions(self, x: np.ndarray) -> dict[str, float]:
+        """Each feature's share of the logit relative to an average calibration case."""
+        z = (np.asarray(x, dtype=np.float64) - self.mean) / self.scale
+        return {f: float(c) for f, c in zip(FEATURES, z * self.coef)}
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "format": CALIBRATION_FORMAT,
+            "features": list(FEATURES),
+            "mean": self.mean.tolist(),
+            "scale": self.scale.tolist(),
+            "coef": self.coef.tolist(),
+            "intercept": float(self.intercept),
+            "threshold": float(self.threshold),
+            "std_scale": self.std_scale,
+            "std_default": self.std_default,
+            "meta": self.meta,
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "Calibration":
+        if d.get("format") != CALIBRATION_FORMAT:
+            raise ValueError(f"not a kneereg verification calibration (format {d.get('format')!r}, expected {CALIBRATION_FORMAT!r})")
+        if list(d["features"]) != list(FEATURES):
+            raise ValueError(f"calibration features {d['features']} differ from this kneereg's {list(FEATURES)}: recalibrate")
+        return cls(
+            np.asarray(d["mean"], float), np.asarray(d["scale"], float), np.asarray(d["coef"], float), float(d["intercept"]),
+            float(d["threshold"]), dict(d.get("std_scale", {})), dict(d.get("std_default", {})), dict(d.get("meta", {})),
+        )
+
+    @classmethod
+    def load(cls, path: str | Path) -> "Calibration":
+        return cls.from_dict(json.loads(Path(path).read_text()))
+
+
+def default_calibration(bone: str) -> Calibration | None:
+    """The shipped calibration of ``bone``'s shipped model, or None when there is none."""
+    path = CALIBRATION_DIR / f"{bone}.json"
+    return Calibration.load(path) if path.is_file() else None
+
+
+def calibration_for(spec: str | Path | None, bone: str, model_id: str) -> Calibration | None:
+    """The calibration a registrar uses: ``"auto"`` -- the shipped one when it was fitted
+    for this very model (``meta.model_id``), else none; a path -- that file (its model
+    must match too); None -- none (``p_success`` stays None, ``success`` keeps the
+    consensus rules)."""
+    if spec is None:
+        return None
+    if isinstance(spec, str) and spec == "auto":
+        cal = default_calibration(bone)
+        return cal if cal is not None and cal.meta.get("model_id") == model_id else None
+    cal = Calibration.load(spec)
+    if cal.meta.get("model_id") not in (None, model_id):
+        raise ValueError(f"verification calibration {spec} was fitted for model {cal.meta.get('model_id')}, not this registrar's {model_id}")
+    return cal
+
+
+def _pose_distance_mm(points: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
+    pa = points @ a[:3, :3].T + a[:3, 3]
+    pb = points @ b[:3, :3].T + b[:3, 3]
+    return float(np.linalg.norm(pa - pb, axis=1).mean())
+
+
+def verification_features(
+    reg: "Registration",
+    projectors: Sequence[Projector],
+    ct: "PreparedCT",
+    rel: Sequence[np.ndarray],
+    threshold_px: float,
+    options: VerifyOptions = VerifyOptions(),
+) -> dict[str, float]:
+    """The score's components for ``reg`` (module docstring); needs ``reg.pose``."""
+    from .drr import render_drr
+
+    if reg.pose is None:
+        raise ValueError("verification_features: the registration has no pose")
+    shares, ious, agree = [], [], []
+    n_in = n_all = 0
+    feats = ct.features / np.maximum(np.linalg.norm(ct.features, axis=1, keepdims=True), 1e-12)
+    for v, (m, pr) in enumerate(zip(reg.matches, projectors)):
+        pose_v = Pose.from_matrix(np.asarray(rel[v]) @ reg.pose.matrix)
+        if len(m["uv"]):
+            ok = reprojection_errors(m["uv"], m["points"], pose_v, pr) <= threshold_px
+            shares.append(float(ok.mean()))
+            n_in += int(ok.sum())
+            n_all += len(ok)
+        else:
+            shares.append(0.0)
+        sil = render_drr(ct.bone.volume, pose_v, pr) > options.silhouette_threshold
+        fg = np.asarray(m["confidence"]) > 0.5
+        union = float((sil | fg).sum())
+        ious.append(float((sil & fg).sum()) / union if union else 0.0)
+        xc = pose_v.apply(np.asarray(ct.points, dtype=np.float64))
+        uv = (xc @ pr.K.T)[:, :2] / xc[:, 2:3]
+        u, vv = np.rint(uv[:, 0]).astype(int), np.rint(uv[:, 1]).astype(int)
+        h, w = pr.shape
+        inside = (u >= 0) & (u < w) & (vv >= 0) & (vv < h) & (xc[:, 2] > 0)
+        if inside.any():
+            g = np.asarray(m["pixel_features"])[:, vv[inside], u[inside]].T  # (n, d)
+            g = g / np.maximum(np.linalg.norm(g, axis=1, keepdims=True), 1e-12)
+            agree.append(float((g * feats[inside]).sum(1).mean()))
+        else:
+            agree.append(-1.0)
+    ref = reg.refinement or {}
+    last = ref.get("linearized") or ref
+    refined = bool(ref)
+    sim = last.get("similarity_after") if last.get("applied") else last.get("similarity_before")
+    sim = float(sim) if sim is not None and np.isfinite(sim) else 0.0
+    gap, runner = _NO_GAP, _NO_RUNNER_UP_MM
+    if reg.hypotheses and reg.pose_ct is not None:
+        pts = np.asarray(ct.points, dtype=np.float64) @ ct.bone.bone_to_ct()[:3, :3].T + ct.bone.bone_to_ct()[:3, 3]
+        best_sim = max((h["similarity"] for h in reg.hypotheses if h["similarity"] is not None), default=None)
+        others = [
+            h for h in reg.hypotheses
+            if h["pose_ct"] is not None and h["similarity"] is not None
+            and _pose_distance_mm(pts, np.asarray(h["pose_ct"]), reg.pose_ct.matrix) > DISTINCT_MM
+        ]
+        if others and best_sim is not None:
+            top = max(others, key=lambda h: h["similarity"])
+            gap = float(best_sim - top["similarity"])
+            runner = _pose_distance_mm(pts, np.asarray(top["pose_ct"]), reg.pose_ct.matrix)
+    sd = reg.std_translation_mm
+    depth_sd = float(sd[2]) if sd is not None and np.isfinite(sd[2]) else 0.0
+    return {
+        "inlier_share": n_in / n_all if n_all else 0.0,
+        "min_view_inlier_share": min(shares) if shares else 0.0,
+        "silhouette_iou": float(np.mean(ious)) if ious else 0.0,
+        "feature_agreement": float(np.mean(agree)) if agree else -1.0,
+        "similarity": sim,
+        "hypothesis_gap": float(np.clip(gap, -1.0, 1.0)),
+        "runner_up_mm": float(min(runner, 200.0)),
+        "log_depth_sd": math.log1p(depth_sd),
+        "refined": float(refined),
+        "two_views": float(len(reg.matches) > 1),
+    }
+
+
+def _reason(feat: dict[str, float], contrib: dict[str, float], p: float) -> str:
+    """A reason a person can act on, from the features that pulled the score down most."""
+    if feat["silhouette_iou"] < 0.25:
+        return (f"bone not found in the image: the model's bone pixels and the bone's silhouette at the pose overlap "
+                f"{feat['silhouette_iou']:.0%} (wrong bone, patient or side, or no bone in view?)")
+    if feat["runner_up_mm"] > DISTINCT_MM and feat["hypothesis_gap"] < 0.02:
+        return (f"two hypotheses disagree by {feat['runner_up_mm']:.0f} mm with nearly equal image similarity "
+                f"(gap {feat['hypothesis_gap']:.3f}): add a second view")
+    if not feat["two_views"] and not feat["refined"]:
+        return "depth undetermined from one view: the global solve's depth is unreliable; add a second view or --refine"
+    worst = min(contrib, key=lambda k: contrib[k])
+    return f"verification failed: p_success {p:.2f} (weakest evidence: {worst} = {feat[worst]:.3f})"
+
+
+def verify(
+    reg: "Registration",
+    projectors: Sequence[Projector],
+    ct: "PreparedCT",
+    rel: Sequence[np.ndarray],
+    threshold_px: float,
+    calibration: Calibration | None,
+    options: VerifyOptions = VerifyOptions(),
+) -> None:
+    """Score ``reg`` in place: ``verification`` (the components), ``p_success``,
+    ``success``/``reason`` from the calibrated threshold, and calibrated ``std_*``.
+    Without a calibration only the components are recorded."""
+    if reg.pose is None or not reg.success:
+        return
+    feat = verification_features(reg, projectors, ct, rel, threshold_px, options)
+    reg.verification = feat
+    if calibration is None:
+        return
+    x = np.array([feat[f] for f in FEATURES])
+    p = float(calibration.p_success(x))
+    reg.p_success = p
+    setting = setting_of(bool(feat["refined"]), len(reg.matches))
+    raw_t = reg.std_translation_mm
+    raw_r = reg.std_rotation_deg
+    scale = calibration.std_scale.get(setting)
+    default = calibration.std_default.get(setting)
+    if scale is not None and raw_t is not None and raw_r is not None and np.all(np.isfinite(raw_t)):
+        reg.std_translation_mm = np.asarray(raw_t, float) * np.asarray(scale[:3])
+        reg.std_rotation_deg = np.asarray(raw_r, float) * scale[3]
+    elif default is not None:
+        reg.std_translation_mm = np.asarray(default[:3], float)
+        reg.std_rotation_deg = np.full(3, default[3] / math.sqrt(3.0))
+    reg.std_source = f"calibrated ({setting})"
+    threshold = calibration.threshold if options.min_p is None else options.min_p
+    if p < threshold:
+        reg.success = False
+        reg.reason = _reason(feat, calibration.contributions(x), p)

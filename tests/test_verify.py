@@ -1,0 +1,112 @@
+"""Verification: the logistic fit, thresholds, interval scales, and the features on a
+real registration (a pose off by a known amount, noise, an empty image)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import kneereg
+import kneereg.phantom
+from kneereg.calibrate import _std_tables, _threshold_for_precision, fit_calibration, fit_logistic, reliability
+from kneereg.verify import FEATURES, Calibration, calibration_for, verification_features
+
+
+def test_logistic_fit_is_a_stationary_point_of_the_penalised_likelihood() -> None:
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(400, 3)) * [1.0, 5.0, 0.1] + [0.0, 3.0, -1.0]
+    true_w = np.array([2.0, -0.3, 10.0])
+    y = (rng.random(400) < 1 / (1 + np.exp(-(x @ true_w + 10.0 * 0.1)))).astype(float)
+    mean, scale, coef, b = fit_logistic(x, y, l2=1.0)
+    z = (x - mean) / scale
+    p = 1 / (1 + np.exp(-(z @ coef + b)))
+    grad = np.concatenate([z.T @ (p - y) + coef, [np.sum(p - y)]])
+    assert np.abs(grad).max() < 1e-3 * len(y)
+    # the fitted direction agrees with the generating one (in raw units)
+    w_raw = coef / scale
+    assert np.dot(w_raw, true_w) / np.linalg.norm(w_raw) / np.linalg.norm(true_w) > 0.95
+
+
+def test_threshold_reaches_the_precision_asked_for() -> None:
+    p = np.array([0.1, 0.6, 0.7, 0.8, 0.9, 0.95, 0.99])
+    y = np.array([0, 1, 0, 1, 1, 1, 1], dtype=float)
+    assert _threshold_for_precision(p, y, 0.99) == pytest.approx(0.8)
+    assert _threshold_for_precision(p, y, 0.5) == pytest.approx(0.5)
+
+
+def test_interval_scale_recovers_a_known_underestimate() -> None:
+    rng = np.random.default_rng(1)
+    rows = []
+    for _ in range(4000):
+        sd = rng.uniform(0.5, 2.0, 4)
+        err = rng.normal(0.0, 3.0 * sd)  # the raw SDs are 3x too small
+        rows.append({"setting": "global-2", "mtre": 1.0, **{f"err_{c}": e for c, e in zip("xyz", err[:3])},
+                     "err_rot": abs(err[3]), **{f"sd_{c}": s for c, s in zip(("x", "y", "z", "rot"), sd)}})
+    scale, default = _std_tables(rows, np.ones(len(rows), bool))
+    np.testing.assert_allclose(scale["global-2"], 3.0, rtol=0.08)
+    assert "global-2" in default
+
+
+def _rows(n: int, rng: np.random.Generator) -> list[dict]:
+    rows = []
+    for i in range(n):
+        right = i % 2 == 0
+        f = {k: rng.normal(0.0, 0.1) for k in FEATURES}
+        f["silhouette_iou"] = rng.uniform(0.7, 0.95) if right else rng.uniform(0.1, 0.6)
+        rows.append({"setting": "refined-1", "has_pose": True, "mtre": 1.0 if right else 30.0, **f,
+                     **{f"err_{c}": rng.normal(0, 1) for c in "xyz"}, "err_rot": abs(rng.normal(0, 1)),
+                     **{f"sd_{c}": 1.0 for c in ("x", "y", "z", "rot")}})
+    return rows
+
+
+def test_fitted_calibration_round_trips_and_separates(tmp_path) -> None:
+    rows = _rows(60, np.random.default_rng(2))
+    cal = fit_calibration(rows, meta={"model_id": "abc"})
+    rel = reliability(rows, cal)["all"]
+    assert rel["precision"] == 1.0 and rel["recall"] > 0.9
+    path = tmp_path / "c.json"
+    path.write_text(__import__("json").dumps(cal.to_dict()))
+    back = Calibration.load(path)
+    x = np.array([[r[f] for f in FEATURES] for r in rows])
+    np.testing.assert_allclose(back.p_success(x), cal.p_success(x))
+    assert calibration_for(path, "femur", "abc") is not None
+    with pytest.raises(ValueError, match="fitted for model abc"):
+        calibration_for(path, "femur", "other")
+    bad = cal.to_dict()
+    bad["features"] = bad["features"][:-1]
+    with pytest.raises(ValueError, match="recalibrate"):
+        Calibration.from_dict(bad)
+
+
+@pytest.fixture(scope="module")
+def femur_case():
+    from kneereg.register import Registrar, default_model_path
+
+    knee = kneereg.phantom.make_knee(4242, spacing=2.0)
+    reg = Registrar(default_model_path("femur"), verification=None)
+    ct = reg.prepare_arrays(knee.hu, knee.labels, knee.spacing, knee.origin, "femur")
+    proj = kneereg.Projector()
+    truth = kneereg.sample_training_pose(np.random.default_rng(3), sod=700.0)
+    img = kneereg.render_drr(ct.bone.volume, truth, proj)
+    return reg, ct, proj, truth, img
+
+
+def test_features_fall_when_the_pose_is_moved_off_the_truth(femur_case) -> None:
+    from dataclasses import replace
+
+    reg, ct, proj, truth, img = femur_case
+    out = reg.register([img], [proj], ct)
+    assert out.verification is not None and out.p_success is None  # no calibration: components only
+    at_truth = replace(out, pose=truth, hypotheses=None)
+    shifted = replace(out, pose=kneereg.Pose(truth.R, truth.t + np.array([25.0, 0.0, 0.0])), hypotheses=None)
+    f_true = verification_features(at_truth, [proj], ct, [np.eye(4)], reg.threshold_px)
+    f_off = verification_features(shifted, [proj], ct, [np.eye(4)], reg.threshold_px)
+    assert f_true["silhouette_iou"] > 0.7 > f_off["silhouette_iou"] + 0.2
+    assert f_true["feature_agreement"] > f_off["feature_agreement"]
+    assert f_true["inlier_share"] > f_off["inlier_share"]
+
+
+def test_empty_image_is_a_reported_failure(femur_case) -> None:
+    reg, ct, proj, _, _ = femur_case
+    out = reg.register([np.zeros(proj.shape, np.float32)], [proj], ct)
+    assert not out.success and "flat" in out.reason
