@@ -48,12 +48,14 @@ def main() -> None:
     ap.add_argument("--conditions", nargs="+", default=["bone", "full", "realistic"])
     ap.add_argument("--views", type=int, default=8)
     ap.add_argument("--json", default=None)
+    ap.add_argument("--steps", type=int, nargs="*", default=None, help="the fine-tune step of each model, for the learning curve (default: the model's meta step)")
     args = ap.parse_args()
     torch.set_num_threads(1)
     models = [CorrespondenceModel.load(m) for m in args.models]
     raw = list(knees(args.set))
     results = []
-    for path, model in zip(args.models, models):
+    steps = args.steps if args.steps else [int(m.meta.get("step", 0)) for m in models]
+    for path, model, step in zip(args.models, models, steps):
         mc = model.config
         pats = [build_patient(PatientSpec("cohort", kid, mc.bone, mc.grid_size, mc.grid_spacing, keep_full=True, pool_size=20000), knee=k, source=kid) for kid, k in raw]
         for cond in args.conditions:
@@ -70,7 +72,7 @@ def main() -> None:
 
             t = time.perf_counter()
             m = evaluate(model, batches(), torch.device("cpu"))
-            row = {"model": path, "set": args.set, "condition": cond, **m, "seconds": time.perf_counter() - t}
+            row = {"model": path, "bone": mc.bone, "step": step, "set": args.set, "condition": cond, **m, "seconds": time.perf_counter() - t}
             results.append(row)
             print(f"{path:50s} {args.set:10s} {cond:10s} acc {m['val_acc']:.3f} (chance {m['val_chance']:.3f}, fg IoU {m['val_fg_iou']:.2f})", flush=True)
     if args.json:

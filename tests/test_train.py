@@ -180,3 +180,21 @@ def test_ddp_two_cpu_ranks_keep_identical_weights(tmp_path) -> None:
     assert (out / "last.pt").exists() and (out / "train.csv").exists()
     ck = torch.load(out / "last.pt", weights_only=False)
     assert ck["world_size"] == 2 and ck["step"] == 4
+
+
+def test_sigterm_unwinds_the_loop_and_the_run_resumes(tmp_path) -> None:
+    """A polite kill (SIGTERM, e.g. a scheduler's) exits through the loop's cleanup
+    (exit status 128 + 15, the data workers shut down) and leaves a resumable run."""
+    args = [*TINY, f"data.cache_dir={tmp_path / 'cache'}", "steps=40", "ckpt_every=2", "log_every=2", "eval_every=0", "data.num_workers=1"]
+    out = tmp_path / "run"
+    env = {**os.environ, "PYTHONPATH": PYTHON_DIR + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    cmd = [sys.executable, "-m", "kneereg.train", *args, f"out_dir={out}"]
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    first = out / "checkpoints" / f"step_{2:07d}.pt"
+    deadline = time.time() + 90
+    while not first.exists() and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.05)
+    assert first.exists(), proc.stderr.read().decode()[-2000:] if proc.poll() is not None else "no checkpoint in 90 s"
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(timeout=60) == 128 + signal.SIGTERM
+    assert torch.load(out / "last.pt", weights_only=False)["step"] < 40

@@ -128,11 +128,11 @@ def _case_rows(cfg: EvalConfig, bone: str, reg: "Registrar", group: str, seeds: 
                 elapsed = (time.perf_counter() - t0) * 1e3
                 m0 = out.matches[0]
                 acc = correspondence_accuracy(m0["uv"], m0["points"], truth, proj) if len(m0["uv"]) else 0.0
-                row: dict = {"bone": bone, "group": group, "views": nv, "refine": refined, "patient": seed, "success": out.success, "reason": out.reason, "corr_acc": acc, "time_ms": elapsed, "n_matches": int(sum(len(m["uv"]) for m in out.matches))}
+                row: dict = {"bone": bone, "group": group, "views": nv, "refine": refined, "patient": seed, "solved": out.pose is not None, "success": out.success, "reason": out.reason, "corr_acc": acc, "time_ms": elapsed, "n_matches": int(sum(len(m["uv"]) for m in out.matches))}
                 if out.refinement:
                     row.update(sim_before=out.refinement["similarity_before"], sim_after=out.refinement["similarity_after"], refine_applied=out.refinement["applied"])
-                if out.success and out.pose is not None:
-                    row.update(pose_errors(eval_pts, out.pose, truth).as_dict())
+                if out.pose is not None:  # scored whether or not verification accepted it ("success" says that)
+                    row.update(pose_errors(eval_pts, out.pose, truth).as_dict(), p_success=out.p_success)
                     row["depth_std_mm"] = float(out.std_translation_mm[2]) if out.std_translation_mm is not None else float("nan")
                 else:
                     row.update({"mtre": float("inf"), "in_plane": float("nan"), "depth": float("nan"), "rotation_deg": float("nan"), "translation_mm": float("nan")})
@@ -171,6 +171,13 @@ COLUMNS = [
     ("mean_translation_mm", "trans. (mm)", "{:.1f}"),
     ("median_time_ms", "time (ms)", "{:.0f}"),
 ]
+# Reliability of the verification's verdict (kneereg.verify): share reported
+# success=true, and the precision / recall of that verdict against mTRE < 5 mm.
+RELIABILITY_COLUMNS = [
+    ("reported", "success=true", "{:.0%}"),
+    ("precision", "precision", "{:.0%}"),
+    ("recall", "recall", "{:.0%}"),
+]
 
 
 def run_evaluation(cfg: EvalConfig) -> dict:
@@ -205,7 +212,11 @@ def run_evaluation(cfg: EvalConfig) -> dict:
                 summaries.append((f"{bone}, {group}, {nv} view{'s' if nv > 1 else ''}{' + refine' if refined else ''}", summarize(sel)))
             if cfg.figures and group == "unseen":
                 _figure(out / f"cases_{bone}.png", cases, proj, f"{bone}: held-out patients, single view")
+    for (_, summ), sel in zip(summaries, _summary_rows(rows, summaries)):
+        right = [r for r in sel if r["mtre"] < 5.0]
+        summ["recall"] = float(np.mean([bool(r["success"]) for r in right])) if right else float("nan")
     table = format_table(summaries, COLUMNS)
+    table += "\n\nVerification (kneereg.verify; precision and recall of success=true against mTRE < 5 mm):\n\n" + format_table(summaries, RELIABILITY_COLUMNS)
     with atomic_path(out / "table1.md") as tmp:
         tmp.write_text(table + "\n")
     with atomic_path(out / "table1.csv") as tmp, open(tmp, "w", newline="") as fh:
@@ -222,6 +233,17 @@ def run_evaluation(cfg: EvalConfig) -> dict:
     with atomic_path(out / "eval_config.json") as tmp:
         tmp.write_text(json.dumps(dataclasses.asdict(cfg), indent=2))
     return {"table": table, "summaries": summaries, "rows": rows}
+
+
+def _summary_rows(rows: list[dict], summaries: list) -> list[list[dict]]:
+    """The case rows behind each summary label (bone, group, views, refine)."""
+    out = []
+    for label, _ in summaries:
+        bone, group, rest = label.split(", ", 2)
+        nv = int(rest.split(" ")[0])
+        refined = rest.endswith("+ refine")
+        out.append([r for r in rows if r["bone"] == bone and r["group"] == group and r["views"] == nv and r["refine"] == refined])
+    return out
 
 
 def registrar_global_solver(

@@ -88,18 +88,26 @@ def summarize(rows: Iterable[dict], threshold_mm: float = SUCCESS_MM) -> dict:
     """Aggregate per-case rows (each with ``mtre``, ``in_plane``, ``depth``,
     ``rotation_deg``, ``translation_mm`` and optionally ``corr_acc``, ``time_ms``).
 
-    A failed solve (``success`` False) counts with ``mtre = inf``.
+    A failed solve counts with ``mtre = inf``: ``solved`` False, or (rows without
+    ``solved``) ``success`` False. Rows with ``solved`` keep ``success`` for the
+    verification's verdict: ``reported`` is the share said to succeed and
+    ``precision`` the share of those within ``threshold_mm``.
     """
     rows = list(rows)
     if not rows:
         raise ValueError("rows: expected at least one registration result")
-    mtre = np.array([r["mtre"] if r.get("success", True) else np.inf for r in rows], dtype=float)
+    solved = [bool(r.get("solved", r.get("success", True))) for r in rows]
+    mtre = np.array([r["mtre"] if s else np.inf for r, s in zip(rows, solved)], dtype=float)
     ok = mtre < threshold_mm
     out: dict = {"n": len(rows), "median_mtre": float(np.median(mtre)), "sr": float(ok.mean())}
+    if any("solved" in r for r in rows):
+        said = np.array([bool(r.get("success", True)) for r in rows])
+        out["reported"] = float(said.mean())
+        out["precision"] = float(ok[said].mean()) if said.any() else float("nan")
     for key in ("in_plane", "depth", "rotation_deg", "translation_mm"):
         vals = np.array([r[key] for r, good in zip(rows, ok) if good], dtype=float)
         out[f"mean_{key}"] = float(vals.mean()) if len(vals) else float("nan")
-        all_vals = np.array([r[key] for r in rows if r.get("success", True)], dtype=float)
+        all_vals = np.array([r[key] for r, s in zip(rows, solved) if s], dtype=float)
         out[f"median_{key}_all"] = float(np.median(all_vals)) if len(all_vals) else float("nan")
     for key in ("corr_acc", "time_ms"):
         vals = [r[key] for r in rows if key in r]

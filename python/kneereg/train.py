@@ -45,6 +45,7 @@ import json
 import math
 import os
 import random
+import signal
 import sys
 import time
 import typing
@@ -418,6 +419,20 @@ def _save_checkpoint(out: Path, step: int, state: dict[str, Any], keep: int) -> 
     return path
 
 
+def _sigterm_as_exit() -> Any:
+    """Make SIGTERM raise SystemExit in the main thread; returns the old handler (None
+    off the main thread, where handlers cannot be set)."""
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        return None
+
+    def handler(signum: int, frame: Any) -> None:
+        raise SystemExit(128 + signum)
+
+    return signal.signal(signal.SIGTERM, handler)
+
+
 def _rng_state() -> dict[str, Any]:
     st: dict[str, Any] = {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()}
     if torch.cuda.is_available():
@@ -554,6 +569,9 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     acc_sum = loss_sum = corr_sum = fg_sum = 0.0
     it = iter(loader)
     model.train()
+    # a kill (SIGTERM) unwinds like Ctrl-C, so the loader's workers are shut down
+    # below instead of living on under the forkserver (the newest checkpoint stays)
+    old_term = _sigterm_as_exit()
     try:
         for step in range(start, cfg.steps):
             t0 = time.perf_counter()
@@ -621,6 +639,8 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
             bar.close()
         logger.close()
         del it
+        if old_term is not None:
+            signal.signal(signal.SIGTERM, old_term)
     if di.world > 1:
         dist.barrier()
     run_time = time.perf_counter() - t_run
