@@ -12,7 +12,8 @@ fresh procedural seeds (710000+). For each knee and pose: a bone-only DRR and a
 realistic radiograph (whole knee, photon noise, blur, display gamma), one view and
 two (the second turned 90 deg), each registered globally and with refinement, as
 ``kneereg register`` does; plus per knee a radiograph of noise and the knee's image
-registered with another knee's CT (wrong patient), which must come out failed.
+registered with another knee's CT (wrong patient) and with its own CT mirrored (the
+other side's femur: both views, both image kinds), which must come out failed.
 ``collect`` writes one CSV row per registration (features, errors, raw SDs); ``fit``
 writes ``python/kneereg/assets/verification/<bone>.json``; ``report`` writes
 ``results/reliability.md`` and ``results/reliability.png``.
@@ -86,7 +87,7 @@ def collect(args: argparse.Namespace) -> None:
     model = CorrespondenceModel.load(args.model or default_model_path(args.bone))
     common = dict(verification=None)
     regs = {
-        ("drr", False): Registrar(model, refine=False, **common),
+        ("drr", False): Registrar(model, refine=False, refine_volume="attenuation", **common),
         ("drr", True): Registrar(model, refine=True, refine_volume="attenuation", **common),
         ("radiograph", False): Registrar(model, refine=False, **common),
         ("radiograph", True): Registrar(model, refine=True, refine_volume="tissue", refine_options={"psf_px": 1.0}, **common),
@@ -115,7 +116,15 @@ def collect(args: argparse.Namespace) -> None:
                     out = reg.register(imgs[kind][:views], [proj] * views, cts[(kind, refined)], view_poses=rel[: views - 1] or None)
                     rows.append(row_of(out, truth, cts[(kind, refined)], dict(knee=kid, pose=k, image=kind, views=views, case="normal", setting=setting_of(refined, views))))
                     print(f"{kid:18s} pose {k} {kind:10s} {views}v {'refined' if refined else 'global '} mTRE {rows[-1]['mtre']:8.2f}  ({out.reason[:60]}; {time.perf_counter() - t0:.0f} s)", flush=True)
-        # failures by construction: noise, and another knee's CT for this knee's image (one view)
+        # failures by construction: the knee's CT mirrored (the other side's femur) for its
+        # images; noise; another knee's CT for this knee's image (one view)
+        mirrored = {k: reg.prepare_arrays(knee.hu[::-1].copy(), knee.labels[::-1].copy(), knee.spacing, knee.origin, args.bone) for k, reg in regs.items()}
+        for (kind, refined), reg in regs.items():
+            for views in (1, 2):
+                out = reg.register(imgs[kind][:views], [proj] * views, mirrored[(kind, refined)], view_poses=rel[: views - 1] or None)
+                r = row_of(out, truth, mirrored[(kind, refined)], dict(knee=kid, pose=-1, image=kind, views=views, case="mirrored", setting=setting_of(refined, views)))
+                r["mtre"] = float("inf")  # the other side's bone is never the right answer
+                rows.append(r)
         noise = np.random.default_rng([args.seed, 99, len(rows)]).random(proj.shape).astype(np.float32)
         for (kind, refined), reg in regs.items():
             if kind != "radiograph":

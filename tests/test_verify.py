@@ -110,3 +110,61 @@ def test_empty_image_is_a_reported_failure(femur_case) -> None:
     reg, ct, proj, _, _ = femur_case
     out = reg.register([np.zeros(proj.shape, np.float32)], [proj], ct)
     assert not out.success and "flat" in out.reason
+
+
+# -- verdicts of the shipped calibration (kneereg.verify on the shipped femur model) --
+
+
+@pytest.fixture(scope="module")
+def calibrated_case():
+    from kneereg.geometry import rotation_matrix
+    from kneereg.register import Registrar, default_model_path
+
+    reg = Registrar(default_model_path("femur"), refine=True, refine_volume="attenuation")
+    if reg.calibration is None:
+        pytest.fail("the shipped femur model has no verification calibration (python/kneereg/assets/verification/femur.json)")
+    knee = kneereg.phantom.make_knee(4243, spacing=2.0)
+    ct = reg.prepare_arrays(knee.hu, knee.labels, knee.spacing, knee.origin, "femur")
+    proj = kneereg.Projector()
+    truth = kneereg.sample_training_pose(np.random.default_rng(3), sod=700.0)
+    second = kneereg.Pose(truth.R @ rotation_matrix([0.0, 0.0, np.pi / 2]), truth.t)
+    imgs = [kneereg.render_drr(ct.bone.volume, p, proj) for p in (truth, second)]
+    rel = [(second @ truth.inverse()).matrix]
+    good = reg.register(imgs, [proj] * 2, ct, view_poses=rel)
+    return reg, knee, ct, proj, truth, imgs, rel, good
+
+
+def test_a_right_two_view_registration_is_verified(calibrated_case) -> None:
+    from kneereg.metrics import pose_errors
+
+    reg, knee, ct, proj, truth, imgs, rel, good = calibrated_case
+    assert pose_errors(ct.points, good.pose, truth).mtre < 1.0
+    assert good.success and good.p_success >= reg.calibration.threshold
+    assert good.std_source.startswith("calibrated") and np.all(np.asarray(good.std_translation_mm) > 0)
+
+
+def test_the_same_pose_pushed_40_mm_in_depth_fails(calibrated_case) -> None:
+    from dataclasses import replace
+
+    from kneereg.verify import verify
+
+    reg, knee, ct, proj, truth, imgs, rel, good = calibrated_case
+    ray = good.pose.t / np.linalg.norm(good.pose.t)
+    pushed = replace(good, pose=kneereg.Pose(good.pose.R, good.pose.t + 40.0 * ray), success=True, reason="ok", hypotheses=None)
+    pushed.pose_ct = kneereg.Pose.from_matrix(pushed.pose.matrix @ ct.bone.ct_to_bone)
+    verify(pushed, [proj] * 2, ct, [np.eye(4), *rel], reg.threshold_px, reg.calibration, bone_only=True)
+    assert not pushed.success and pushed.p_success < reg.calibration.threshold and pushed.reason
+
+
+def test_noise_a_mirrored_femur_and_another_bone_fail_with_reasons(calibrated_case) -> None:
+    from kneereg.data.bone import prepare_bone
+
+    reg, knee, ct, proj, truth, imgs, rel, good = calibrated_case
+    noise = reg.register([np.random.default_rng(0).random(proj.shape).astype(np.float32)], [proj], ct)
+    assert not noise.success and noise.reason and (noise.p_success is None or noise.p_success < 0.5)
+    mirrored = reg.prepare_arrays(knee.hu[::-1].copy(), knee.labels[::-1].copy(), knee.spacing, knee.origin, "femur")
+    wrong_side = reg.register(imgs, [proj] * 2, mirrored, view_poses=rel)
+    assert not wrong_side.success and wrong_side.reason
+    pat = prepare_bone(knee.hu, knee.labels, knee.spacing, knee.origin, "patella", grid_size=32, grid_spacing=1.5, units="hu")
+    other_bone = reg.register([kneereg.render_drr(pat.volume, truth, proj)], [proj], ct)
+    assert not other_bone.success and other_bone.reason

@@ -663,7 +663,7 @@ class Registrar:
         if out.pose is not None:
             out.pose_ct = Pose.from_matrix(out.pose.matrix @ ct.bone.ct_to_bone)
         t = time.perf_counter()
-        verify(out, projectors, ct, rel, self.threshold_px, self.calibration, self.verify_options)
+        verify(out, projectors, ct, rel, self.threshold_px, self.calibration, self.verify_options, bone_only=self.refine_volume == "attenuation")
         timings["verify_ms"] = (time.perf_counter() - t) * 1e3
         timings["total_ms"] = (time.perf_counter() - t0) * 1e3
         return out

@@ -14,7 +14,10 @@ already has -- no new renders beyond one bone silhouette per view:
 * ``hypothesis_gap`` / ``runner_up_mm``: the similarity margin to, and the distance
   from, the best other hypothesis more than 5 mm away (refined, several hypotheses);
 * ``log_depth_sd``: the PnP covariance's depth spread (single-view depth is weak);
-* indicators ``refined`` and ``two_views``.
+* indicators ``refined``, ``two_views`` and ``bone_only`` (the images are bone-only
+  DRRs: ``refine_volume="attenuation"``), and ``similarity_bone_only`` (the
+  similarity of a bone-only DRR registration, which reaches ~1 at the truth while a
+  radiograph's stays far lower).
 
 A logistic model over these (fitted by ``examples/calibrate_verification.py`` on
 calibration knees that are neither training nor evaluation knees, stored in
@@ -27,6 +30,7 @@ from __future__ import annotations
 
 import json
 import math
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Sequence
@@ -52,6 +56,8 @@ FEATURES = (
     "log_depth_sd",
     "refined",
     "two_views",
+    "bone_only",
+    "similarity_bone_only",
 )
 CALIBRATION_DIR = Path(__file__).parent / "assets" / "verification"
 CALIBRATION_FORMAT = "kneereg-verification/1"
@@ -146,7 +152,11 @@ def calibration_for(spec: str | Path | None, bone: str, model_id: str) -> Calibr
     if spec is None:
         return None
     if isinstance(spec, str) and spec == "auto":
-        cal = default_calibration(bone)
+        try:
+            cal = default_calibration(bone)
+        except ValueError as e:  # a calibration of another kneereg version: unusable, not fatal
+            warnings.warn(f"shipped verification calibration for {bone} ignored: {e}", stacklevel=2)
+            return None
         return cal if cal is not None and cal.meta.get("model_id") == model_id else None
     cal = Calibration.load(spec)
     if cal.meta.get("model_id") not in (None, model_id):
@@ -167,8 +177,10 @@ def verification_features(
     rel: Sequence[np.ndarray],
     threshold_px: float,
     options: VerifyOptions = VerifyOptions(),
+    bone_only: bool = False,
 ) -> dict[str, float]:
-    """The score's components for ``reg`` (module docstring); needs ``reg.pose``."""
+    """The score's components for ``reg`` (module docstring); needs ``reg.pose``.
+    ``bone_only``: the images are bone-only DRRs (not radiographs)."""
     from .drr import render_drr
 
     if reg.pose is None:
@@ -231,6 +243,8 @@ def verification_features(
         "log_depth_sd": math.log1p(depth_sd),
         "refined": float(refined),
         "two_views": float(len(reg.matches) > 1),
+        "bone_only": float(bone_only),
+        "similarity_bone_only": sim * float(bone_only),
     }
 
 
@@ -242,6 +256,9 @@ def _reason(feat: dict[str, float], contrib: dict[str, float], p: float) -> str:
     if feat["runner_up_mm"] > DISTINCT_MM and feat["hypothesis_gap"] < 0.02:
         return (f"two hypotheses disagree by {feat['runner_up_mm']:.0f} mm with nearly equal image similarity "
                 f"(gap {feat['hypothesis_gap']:.3f}): add a second view")
+    if feat["two_views"] and feat["min_view_inlier_share"] < 0.1:
+        return (f"the views disagree: in one view only {feat['min_view_inlier_share']:.0%} of the matches support the joint pose "
+                "(check the views' relative pose, or the wrong bone/side in one view)")
     if not feat["two_views"] and not feat["refined"]:
         return "depth undetermined from one view: the global solve's depth is unreliable; add a second view or --refine"
     worst = min(contrib, key=lambda k: contrib[k])
@@ -256,13 +273,14 @@ def verify(
     threshold_px: float,
     calibration: Calibration | None,
     options: VerifyOptions = VerifyOptions(),
+    bone_only: bool = False,
 ) -> None:
     """Score ``reg`` in place: ``verification`` (the components), ``p_success``,
     ``success``/``reason`` from the calibrated threshold, and calibrated ``std_*``.
     Without a calibration only the components are recorded."""
     if reg.pose is None or not reg.success:
         return
-    feat = verification_features(reg, projectors, ct, rel, threshold_px, options)
+    feat = verification_features(reg, projectors, ct, rel, threshold_px, options, bone_only)
     reg.verification = feat
     if calibration is None:
         return
