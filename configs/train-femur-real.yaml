@@ -13,7 +13,7 @@
 bone: femur
 out_dir: training/femur
 init: python/kneereg/assets/models/femur.pt
-steps: 1500
+steps: 1200
 batch_size: 16
 seed: 21
 log_every: 10

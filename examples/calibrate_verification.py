@@ -176,6 +176,23 @@ def fit(args: argparse.Namespace) -> None:
     print(reliability_markdown(rel, f"calibration set ({args.csv}, fitted on it)"))
 
 
+def accuracy_table(rows: list[dict]) -> str:
+    """Table 1 columns per knee group, image kind, views and stage (normal cases only)."""
+    lines = ["| knees | image | views | stage | n | median mTRE (mm) | SR (<5 mm) | median in-plane (mm) | median depth (mm) | median time (s) |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    normal = [r for r in rows if r["case"] == "normal"]
+    keys = sorted({(r["knee"].split("-")[0], r["image"], int(r["views"]), r["setting"].split("-")[0]) for r in normal})
+    for group, image, views, stage in keys:
+        sel = [r for r in normal if r["knee"].startswith(group + "-") and r["image"] == image and int(r["views"]) == views and r["setting"].startswith(stage)]
+        m = np.array([float(r["mtre"]) for r in sel])
+        ip = [float(r["in_plane"]) for r in sel if r.get("in_plane") not in (None, "")]
+        dp = [float(r["depth"]) for r in sel if r.get("depth") not in (None, "")]
+        t = [float(r["time_ms"]) / 1e3 for r in sel]
+        lines.append(f"| {group} | {image} | {views} | {stage} | {len(sel)} | {np.median(m):.2f} | {np.mean(m < 5):.0%} | "
+                     f"{np.median(ip) if ip else float('nan'):.2f} | {np.median(dp) if dp else float('nan'):.1f} | {np.median(t):.1f} |")
+    return "\n".join(lines) + "\n"
+
+
 def report(args: argparse.Namespace) -> None:
     rows = _read(args.csv)
     cal = Calibration.load(args.calibration or CALIBRATION_DIR / f"{args.bone}.json")
@@ -191,6 +208,8 @@ def report(args: argparse.Namespace) -> None:
     md.append(reliability_markdown(rel, "all registrations"))
     for name, r in parts.items():
         md.append(reliability_markdown(r, name))
+    md.append("### Registration accuracy of the same registrations (pose scored whatever the verdict)\n")
+    md.append(accuracy_table(rows))
     text = "\n".join(md)
     Path(args.md).write_text(text)
     reliability_figure(rel, rows, cal, args.png)

@@ -91,6 +91,19 @@ def test_config_overrides_and_errors(tmp_path) -> None:
         assert shipped.bone == name
 
 
+def _run_until_checkpoint(args: list[str], out: Path, step: int, timeout: float = 90.0) -> tuple[list[str], dict, subprocess.Popen]:
+    """Start ``python -m kneereg.train`` in a subprocess and wait for its checkpoint of ``step``."""
+    env = {**os.environ, "PYTHONPATH": PYTHON_DIR + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    cmd = [sys.executable, "-m", "kneereg.train", *args, f"out_dir={out}"]
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    first = out / "checkpoints" / f"step_{step:07d}.pt"
+    deadline = time.time() + timeout
+    while not first.exists() and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.05)
+    assert first.exists(), proc.stderr.read().decode()[-2000:] if proc.poll() is not None else f"no checkpoint in {timeout:.0f} s"
+    return cmd, env, proc
+
+
 def test_kill_and_resume_continues_exactly(tmp_path) -> None:
     """Run in a subprocess, SIGKILL it after its first checkpoint, resume: the run
     ends at the final step, every periodic checkpoint exists, and the weights equal
@@ -98,14 +111,7 @@ def test_kill_and_resume_continues_exactly(tmp_path) -> None:
     steps, every = 24, 4
     args = [*TINY, f"data.cache_dir={tmp_path / 'cache'}", f"steps={steps}", f"ckpt_every={every}", "log_every=2", "eval_every=0"]
     out = tmp_path / "killed"
-    env = {**os.environ, "PYTHONPATH": PYTHON_DIR + os.pathsep + os.environ.get("PYTHONPATH", "")}
-    cmd = [sys.executable, "-m", "kneereg.train", *args, f"out_dir={out}"]
-    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    first = out / "checkpoints" / f"step_{every:07d}.pt"
-    deadline = time.time() + 60
-    while not first.exists() and proc.poll() is None and time.time() < deadline:
-        time.sleep(0.05)
-    assert first.exists(), proc.stderr.read().decode()[-2000:] if proc.poll() is not None else "no checkpoint in 60 s"
+    cmd, env, proc = _run_until_checkpoint(args, out, every)
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     done = sorted(p.name for p in (out / "checkpoints").glob("step_*.pt"))
@@ -187,14 +193,7 @@ def test_sigterm_unwinds_the_loop_and_the_run_resumes(tmp_path) -> None:
     (exit status 128 + 15, the data workers shut down) and leaves a resumable run."""
     args = [*TINY, f"data.cache_dir={tmp_path / 'cache'}", "steps=40", "ckpt_every=2", "log_every=2", "eval_every=0", "data.num_workers=1"]
     out = tmp_path / "run"
-    env = {**os.environ, "PYTHONPATH": PYTHON_DIR + os.pathsep + os.environ.get("PYTHONPATH", "")}
-    cmd = [sys.executable, "-m", "kneereg.train", *args, f"out_dir={out}"]
-    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    first = out / "checkpoints" / f"step_{2:07d}.pt"
-    deadline = time.time() + 90
-    while not first.exists() and proc.poll() is None and time.time() < deadline:
-        time.sleep(0.05)
-    assert first.exists(), proc.stderr.read().decode()[-2000:] if proc.poll() is not None else "no checkpoint in 90 s"
+    _, _, proc = _run_until_checkpoint(args, out, 2)
     proc.send_signal(signal.SIGTERM)
     assert proc.wait(timeout=60) == 128 + signal.SIGTERM
     assert torch.load(out / "last.pt", weights_only=False)["step"] < 40

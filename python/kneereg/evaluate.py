@@ -98,10 +98,15 @@ def _variants(cfg: EvalConfig) -> list[tuple[int, bool]]:
 
 
 def _seen_seeds(reg: "Registrar", n: int) -> list[int]:
+    """Procedural training seeds of the model: ``meta["seen_phantom_seeds"]`` (a model
+    fine-tuned on cohorts records its initialisation's seeds there), else the phantom
+    seeds of its split (cohort patient names are not seeds)."""
     meta = getattr(reg.model, "meta", {}) or {}
-    split = meta.get("split") or {}
-    train = split.get("train") or []
-    return [int(s) for s in train[:n]]
+    seeds = meta.get("seen_phantom_seeds")
+    if seeds is None:
+        split = meta.get("split") or {}
+        seeds = [s for s in (split.get("train") or []) if str(s).isdigit()]
+    return [int(s) for s in seeds[:n]]
 
 
 def _case_rows(cfg: EvalConfig, bone: str, reg: "Registrar", group: str, seeds: list[int], bar: Any) -> tuple[list[dict], list[dict]]:
