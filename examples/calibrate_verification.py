@@ -95,10 +95,14 @@ def collect(args: argparse.Namespace) -> None:
     proj = kneereg.Projector()
     out_path = Path(args.out)
     out_path.parent.mkdir(parents=True, exist_ok=True)
-    rows: list[dict] = []
+    rows: list[dict] = _read(str(out_path)) if args.resume and out_path.exists() else []
+    done = {r["knee"] for r in rows}
     prev = None
     t0 = time.perf_counter()
     for kid, knee in knees(args.set, args.spacing):
+        if kid in done:  # --resume: this knee's rows are in the file already
+            prev = knee
+            continue
         whole = kneereg.Volume(hu_to_mu(knee.hu), knee.spacing, knee.origin)
         rng = np.random.default_rng([args.seed, len(rows)])
         cts = {k: reg.prepare_arrays(knee.hu, knee.labels, knee.spacing, knee.origin, args.bone) for k, reg in regs.items()}
@@ -226,6 +230,7 @@ def main() -> None:
     c.add_argument("--poses", type=int, default=2)
     c.add_argument("--spacing", type=float, default=2.0)
     c.add_argument("--seed", type=int, default=5)
+    c.add_argument("--resume", action="store_true", help="keep the knees already in --out and collect the rest")
     for p in (c, f := sub.add_parser("fit"), r := sub.add_parser("report")):
         p.add_argument("--bone", default="femur")
         p.add_argument("--model", default=None)

@@ -150,7 +150,9 @@ def test_the_same_pose_pushed_40_mm_in_depth_fails(calibrated_case) -> None:
 
     reg, knee, ct, proj, truth, imgs, rel, good = calibrated_case
     ray = good.pose.t / np.linalg.norm(good.pose.t)
-    pushed = replace(good, pose=kneereg.Pose(good.pose.R, good.pose.t + 40.0 * ray), success=True, reason="ok", hypotheses=None)
+    # as a global solve would return it (no refinement record: the similarity is the
+    # refined pose's, not this one's)
+    pushed = replace(good, pose=kneereg.Pose(good.pose.R, good.pose.t + 40.0 * ray), success=True, reason="ok", hypotheses=None, refinement=None)
     pushed.pose_ct = kneereg.Pose.from_matrix(pushed.pose.matrix @ ct.bone.ct_to_bone)
     verify(pushed, [proj] * 2, ct, [np.eye(4), *rel], reg.threshold_px, reg.calibration, bone_only=True)
     assert not pushed.success and pushed.p_success < reg.calibration.threshold and pushed.reason
@@ -168,3 +170,16 @@ def test_noise_a_mirrored_femur_and_another_bone_fail_with_reasons(calibrated_ca
     pat = prepare_bone(knee.hu, knee.labels, knee.spacing, knee.origin, "patella", grid_size=32, grid_spacing=1.5, units="hu")
     other_bone = reg.register([kneereg.render_drr(pat.volume, truth, proj)], [proj], ct)
     assert not other_bone.success and other_bone.reason
+
+
+def test_a_radiograph_of_noise_refined_over_tissue_is_reported_not_raised(calibrated_case) -> None:
+    # the refined pose of noise can leave the bone outside the image, where no display
+    # map can be estimated: that is a failed registration, not an exception
+    from kneereg.register import Registrar, default_model_path
+
+    _, knee, _, proj, _, _, _, _ = calibrated_case
+    reg = Registrar(default_model_path("femur"), refine=True, hypotheses=1, spin_deg=())
+    ct = reg.prepare_arrays(knee.hu, knee.labels, knee.spacing, knee.origin, "femur")
+    for seed in range(3):
+        out = reg.register([np.random.default_rng(seed).random(proj.shape).astype(np.float32)], [proj], ct)
+        assert not out.success and out.reason

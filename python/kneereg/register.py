@@ -786,9 +786,13 @@ class Registrar:
                 return
             g = None  # no display map to undo; the last pass still places the other bones
         at_posture = [(v, out.pose) for _, v in others]
+        gamma_note = None
         if g == "auto":
-            g = estimate_display_gamma(list(images), vols[0], out.pose, list(projectors), view_poses=list(rel) if len(images) > 1 else None,
-                                       context=vols[1], psf_px=self.refine_options.get("psf_px", 0.0), fixed=at_posture)
+            try:
+                g = estimate_display_gamma(list(images), vols[0], out.pose, list(projectors), view_poses=list(rel) if len(images) > 1 else None,
+                                           context=vols[1], psf_px=self.refine_options.get("psf_px", 0.0), fixed=at_posture)
+            except ValueError as e:  # e.g. the pose puts the bone outside the image: nothing to estimate from
+                g, gamma_note = None, f"display map not estimated: {e}"
         first = out.refinement or {}
         lin = [linearize_display(a, 1.0 if g is None else float(g)) for a in images]  # gamma 1 only rescales
         placed, report = self._refine_others(out.pose, others, lin, projectors, vols, rel)
@@ -797,6 +801,8 @@ class Registrar:
         # the report keeps the first pass and nests the second (on the linearised images);
         # ``hypotheses`` keep the poses they were chosen among, before this pass
         out.refinement = {**first, "applied": bool(first.get("applied") or second.get("applied")), "display_gamma": None if g is None else float(g), "linearized": second}
+        if gamma_note:
+            out.refinement["display_gamma_note"] = gamma_note
         if report:
             out.refinement["other_bones"] = report
 
