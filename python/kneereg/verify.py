@@ -261,6 +261,8 @@ def _reason(feat: dict[str, float], contrib: dict[str, float], p: float) -> str:
                 "(check the views' relative pose, or the wrong bone/side in one view)")
     if not feat["two_views"] and not feat["refined"]:
         return "depth undetermined from one view: the global solve's depth is unreliable; add a second view or --refine"
+    if not feat["refined"]:
+        return f"global solve not verified (p_success {p:.2f}): without refinement its pose is often tens of mm off; use --refine"
     worst = min(contrib, key=lambda k: contrib[k])
     return f"verification failed: p_success {p:.2f} (weakest evidence: {worst} = {feat[worst]:.3f})"
 
@@ -295,10 +297,12 @@ def verify(
     if scale is not None and raw_t is not None and raw_r is not None and np.all(np.isfinite(raw_t)):
         reg.std_translation_mm = np.asarray(raw_t, float) * np.asarray(scale[:3])
         reg.std_rotation_deg = np.asarray(raw_r, float) * scale[3]
+        reg.std_source = f"calibrated ({setting})"
     elif default is not None:
         reg.std_translation_mm = np.asarray(default[:3], float)
         reg.std_rotation_deg = np.full(3, default[3] / math.sqrt(3.0))
-    reg.std_source = f"calibrated ({setting})"
+        reg.std_source = f"calibrated ({setting})"
+    # else: no calibration data for this setting -- the PnP spread stays, labelled "pnp"
     threshold = calibration.threshold if options.min_p is None else options.min_p
     if p < threshold:
         reg.success = False
