@@ -166,8 +166,6 @@ def _read(path: str) -> list[dict]:
 
 
 def fit(args: argparse.Namespace) -> None:
-    from kneereg.models.model import CorrespondenceModel
-
     rows = _read(args.csv)
     model_path = args.model or default_model_path(args.bone)
     reg = Registrar(CorrespondenceModel.load(model_path), verification=None)

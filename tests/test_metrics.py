@@ -52,6 +52,10 @@ def test_correspondence_accuracy_and_summary(cloud):
     rows.append({"success": False, "mtre": 0.0, "in_plane": 0, "depth": 0, "rotation_deg": 0, "translation_mm": 0})
     s = summarize(rows)
     assert s["sr"] == 0.5 and s["median_mtre"] == 5.0 and s["mean_depth"] == 1.5
+    # rows with "solved" are scored whatever the verdict; "success" is the verdict
+    judged = [{**r, "solved": True, "success": ok} for r, ok in zip(rows[:3], (True, False, True))]
+    j = summarize(judged)
+    assert j["sr"] == 2 / 3 and j["reported"] == 2 / 3 and j["precision"] == 0.5 and j["recall"] == 0.5
 
 
 def test_radiograph_formats(tmp_path):

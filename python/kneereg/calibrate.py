@@ -19,7 +19,7 @@ import numpy as np
 from scipy.optimize import minimize
 
 from .metrics import SUCCESS_MM
-from .verify import FEATURES, Calibration, setting_of
+from .verify import FEATURES, Calibration
 
 Z95 = 1.959964
 Z68 = 0.994458
@@ -217,4 +217,4 @@ def reliability_figure(rel: dict[str, dict[str, Any]], rows: Sequence[dict[str, 
     plt.close(fig)
 
 
-__all__ = ["fit_calibration", "fit_logistic", "reliability", "reliability_markdown", "reliability_figure", "calibrated_sd", "setting_of"]
+__all__ = ["fit_calibration", "fit_logistic", "reliability", "reliability_markdown", "reliability_figure", "calibrated_sd"]

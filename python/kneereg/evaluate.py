@@ -217,9 +217,6 @@ def run_evaluation(cfg: EvalConfig) -> dict:
                 summaries.append((f"{bone}, {group}, {nv} view{'s' if nv > 1 else ''}{' + refine' if refined else ''}", summarize(sel)))
             if cfg.figures and group == "unseen":
                 _figure(out / f"cases_{bone}.png", cases, proj, f"{bone}: held-out patients, single view")
-    for (_, summ), sel in zip(summaries, _summary_rows(rows, summaries)):
-        right = [r for r in sel if r["mtre"] < 5.0]
-        summ["recall"] = float(np.mean([bool(r["success"]) for r in right])) if right else float("nan")
     table = format_table(summaries, COLUMNS)
     table += "\n\nVerification (kneereg.verify; precision and recall of success=true against mTRE < 5 mm):\n\n" + format_table(summaries, RELIABILITY_COLUMNS)
     with atomic_path(out / "table1.md") as tmp:
@@ -238,17 +235,6 @@ def run_evaluation(cfg: EvalConfig) -> dict:
     with atomic_path(out / "eval_config.json") as tmp:
         tmp.write_text(json.dumps(dataclasses.asdict(cfg), indent=2))
     return {"table": table, "summaries": summaries, "rows": rows}
-
-
-def _summary_rows(rows: list[dict], summaries: list) -> list[list[dict]]:
-    """The case rows behind each summary label (bone, group, views, refine)."""
-    out = []
-    for label, _ in summaries:
-        bone, group, rest = label.split(", ", 2)
-        nv = int(rest.split(" ")[0])
-        refined = rest.endswith("+ refine")
-        out.append([r for r in rows if r["bone"] == bone and r["group"] == group and r["views"] == nv and r["refine"] == refined])
-    return out
 
 
 def registrar_global_solver(

@@ -90,8 +90,9 @@ def summarize(rows: Iterable[dict], threshold_mm: float = SUCCESS_MM) -> dict:
 
     A failed solve counts with ``mtre = inf``: ``solved`` False, or (rows without
     ``solved``) ``success`` False. Rows with ``solved`` keep ``success`` for the
-    verification's verdict: ``reported`` is the share said to succeed and
-    ``precision`` the share of those within ``threshold_mm``.
+    verification's verdict: ``reported`` is the share said to succeed, ``precision``
+    the share of those within ``threshold_mm`` and ``recall`` the share of the rows
+    within it that were said to succeed.
     """
     rows = list(rows)
     if not rows:
@@ -104,6 +105,7 @@ def summarize(rows: Iterable[dict], threshold_mm: float = SUCCESS_MM) -> dict:
         said = np.array([bool(r.get("success", True)) for r in rows])
         out["reported"] = float(said.mean())
         out["precision"] = float(ok[said].mean()) if said.any() else float("nan")
+        out["recall"] = float(said[ok].mean()) if ok.any() else float("nan")
     for key in ("in_plane", "depth", "rotation_deg", "translation_mm"):
         vals = np.array([r[key] for r, good in zip(rows, ok) if good], dtype=float)
         out[f"mean_{key}"] = float(vals.mean()) if len(vals) else float("nan")

@@ -122,6 +122,13 @@ _MESHES = (
 )
 _TIBIA_ELEMENTS = range(0, 46)
 _FIBULA_ELEMENTS = range(46, 88)
+# (bone, mesh, elements of that mesh) -- the tibia+fibula mesh holds two bones
+BONE_MESHES: tuple[tuple[str, str, range | None], ...] = (
+    ("femur", "femur", None),
+    ("patella", "patella", None),
+    ("tibia", "tibiafibula", _TIBIA_ELEMENTS),
+    ("fibula", "tibiafibula", _FIBULA_ELEMENTS),
+)
 _LABEL = {"femur": 1, "tibia": 2, "fibula": 3, "patella": 4}
 EMINENCE_HALF_MM = 12.0  # half-width of the tibial eminence band left out of the contact
 _COARSE_MM = 2.0  # surface sampling for the frame and the articulation
@@ -716,12 +723,7 @@ def _raw_meshes(subject: Shape, target: float) -> dict[str, tuple[Array, Array]]
     sampled at about ``target`` mm (cached: callers must not modify the arrays)."""
     m = _model()
     out: dict[str, tuple[Array, Array]] = {}
-    for bone, mesh_name, elems in (
-        ("femur", "femur", None),
-        ("patella", "patella", None),
-        ("tibia", "tibiafibula", _TIBIA_ELEMENTS),
-        ("fibula", "tibiafibula", _FIBULA_ELEMENTS),
-    ):
+    for bone, mesh_name, elems in BONE_MESHES:
         nodes = shape_nodes(subject, mesh_name)
         mesh = m.meshes[mesh_name]
         out[bone] = triangulate(mesh, nodes, _resolution(mesh, nodes, target, elems), elems)

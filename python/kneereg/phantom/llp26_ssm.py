@@ -173,10 +173,6 @@ def scale_shape(points: dict[str, np.ndarray], factors: np.ndarray) -> dict[str,
     return {k: (p - p.mean(axis=0)) * f + p.mean(axis=0) for k, p in points.items()}
 
 
-def _train_volumes() -> dict[str, tuple[float, float]]:
-    return _volume_range(llp26.LLP26_TRAIN)
-
-
 @functools.lru_cache(maxsize=2)
 def _volume_range(subjects: tuple[int, ...]) -> dict[str, tuple[float, float]]:
     vols: dict[str, list[float]] = {}
@@ -202,15 +198,10 @@ def check_shape(shape: llp26.ShapeNodes, volume_slack: float = 0.35, parity_tol:
     subjects' range; ``parity_tol``: the largest relative disagreement between the
     parity-voxelised and the signed mesh volume.
     """
-    rng_ = _train_volumes()
+    rng_ = _volume_range(llp26.LLP26_TRAIN)
     m = llp26._model()
     vols: dict[str, float] = {}
-    for bone, mesh_name, elems in (
-        ("femur", "femur", None),
-        ("patella", "patella", None),
-        ("tibia", "tibiafibula", llp26._TIBIA_ELEMENTS),
-        ("fibula", "tibiafibula", llp26._FIBULA_ELEMENTS),
-    ):
+    for bone, mesh_name, elems in llp26.BONE_MESHES:
         nodes = llp26.shape_nodes(shape, mesh_name)
         if not np.all(np.isfinite(nodes)):
             return ShapeCheck(False, f"{bone}: non-finite nodes", vols)
