@@ -11,7 +11,6 @@ from typing import Sequence
 import numpy as np
 
 from .geometry import DEFAULT_PIXEL_SPACING, DEFAULT_SDD, DEFAULT_SHAPE, DEFAULT_SOD, Pose, Projector
-from .refine import SIMILARITIES
 
 
 
@@ -104,7 +103,7 @@ def _render_main(a: argparse.Namespace) -> int:
 
 
 def _add_render(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("render", help="render a DRR of a CT (standalone renderer)", description="Render a DRR of a CT (NIfTI file or DICOM directory).")
+    p = sub.add_parser("render", help=_HELP["render"], description="Render a DRR of a CT (NIfTI file or DICOM directory).")
     p.add_argument("ct", help="CT: .nii/.nii.gz or a DICOM series directory (HU)")
     p.add_argument("--label-map", help="segmentation on the CT's grid")
     p.add_argument("--labels", type=lambda s: [int(x) for x in s.split(",")], help="comma-separated labels: one DRR per label (e.g. 1,2)")
@@ -226,7 +225,9 @@ def _register_main(a: argparse.Namespace) -> int:
 
 
 def _add_register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("register", help="register a CT bone to one or two radiographs (no initial pose)")
+    from .refine import SIMILARITIES
+
+    p = sub.add_parser("register", help=_HELP["register"])
     p.add_argument("--ct", required=True, help="CT: .nii/.nii.gz or DICOM series directory (HU)")
     p.add_argument("--labels", required=True, help="segmentation on the CT's grid")
     p.add_argument("--bone", default="femur", help="femur | tibia | fibula | patella (default femur)")
@@ -257,33 +258,41 @@ def _add_register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_register_main)
 
 
-def build_parser() -> argparse.ArgumentParser:
+# Every command: (name, module, function adding its full sub-parser, one-line help).
+# Only the command being run is imported and built, so ``kneereg --help`` and light
+# commands (render) do not pay for torch; the one-line help here is what the top-level
+# listing shows (tests/test_cli_start.py checks it equals each full parser's).
+COMMANDS: tuple[tuple[str, str, str, str], ...] = (
+    ("render", "kneereg.cli", "_add_render", "render a DRR of a CT (standalone renderer)"),
+    ("register", "kneereg.cli", "_add_register", "register a CT bone to one or two radiographs (no initial pose)"),
+    ("synth", "kneereg.phantom.cli", "add_synth_parser", "write a procedural knee cohort (ct.nii.gz, labels.nii.gz, landmarks.json per patient)"),
+    ("train", "kneereg.train", "add_train_parser", "train a correspondence model (one bone or the whole knee)"),
+    ("evaluate", "kneereg.evaluate", "add_evaluate_parser", "the paper's evaluation protocol on held-out procedural patients"),
+    ("demo", "kneereg.evaluate", "add_demo_parser", "the main job: register held-out procedural knees with the shipped models"),
+)
+_HELP = {name: text for name, _, _, text in COMMANDS}
+
+
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The ``kneereg`` parser with ``command``'s options in full (every command's when
+    None) and a one-line entry for each of the others."""
+    import importlib
+
     parser = argparse.ArgumentParser(prog="kneereg", description="Init-free 2D/3D registration of knee bones.")
     sub = parser.add_subparsers(dest="command", required=True)
-    _add_render(sub)
-    _add_register(sub)
-    for module, fn in _SUBCOMMANDS:
-        try:
-            mod = __import__(f"kneereg.{module}", fromlist=[fn])
-        except ImportError as e:  # a subcommand whose optional parts are absent
-            if "kneereg" in str(e):
-                raise
-            continue
-        getattr(mod, fn)(sub)
+    for name, module, fn, text in COMMANDS:
+        if command is None or name == command:
+            getattr(importlib.import_module(module), fn)(sub)
+        else:
+            sub.add_parser(name, help=text)
     return parser
 
 
-# (module, function adding the subparser): each command lives beside its code.
-_SUBCOMMANDS: list[tuple[str, str]] = [
-    ("phantom.cli", "add_synth_parser"),
-    ("train", "add_train_parser"),
-    ("evaluate", "add_evaluate_parser"),
-    ("evaluate", "add_demo_parser"),
-]
-
-
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = build_parser()
+    argv = list(sys.argv[1:] if argv is None else argv)
+    first = next((x for x in argv if not x.startswith("-")), None)
+    known = {name for name, *_ in COMMANDS}
+    parser = build_parser(first if first in known else "")
     args = parser.parse_args(argv)
     try:
         return int(args.func(args) or 0)

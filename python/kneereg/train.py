@@ -657,19 +657,20 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     }
 
 
-# Model-config fields that only change the geometry of the 3-D grid, not the shapes of the weights.
-_GRID_ONLY = ("grid_size", "grid_spacing")
+# Model-config fields that do not change the shapes of the weights: the 3-D grid's geometry,
+# and the bone (a femur model is a good start for a tibia model).
+_WEIGHT_FREE = ("grid_size", "grid_spacing", "bone")
 
 
 def _init_weights(model: CorrespondenceModel, path: str) -> None:
     """Fine-tuning start: copy the weights of the model file (or checkpoint) at ``path``.
 
-    The architecture must match; the 3-D grid's size and spacing may differ (the
-    convolutions do not depend on them), which is how a coarse-grid model seeds a
-    finer one."""
+    The architecture must match; the 3-D grid's size and spacing and the bone may
+    differ (the convolutions do not depend on them), which is how a coarse-grid model
+    seeds a finer one and one bone's model another's."""
     src = CorrespondenceModel.load(path)
     a, b = dataclasses.asdict(src.config), dataclasses.asdict(model.config)
-    diff = {k: (a.get(k), v) for k, v in b.items() if a.get(k) != v and k not in _GRID_ONLY}
+    diff = {k: (a.get(k), v) for k, v in b.items() if a.get(k) != v and k not in _WEIGHT_FREE}
     if diff:
         raise ValueError(f"init={path!r}: its architecture differs from the configured model (init, configured): {diff}")
     model.load_state_dict(src.state_dict())

@@ -26,8 +26,9 @@ MU_WATER = 0.02
 
 def hu_to_mu(hu: np.ndarray, mu_water: float = MU_WATER) -> np.ndarray:
     """Attenuation ``mu = mu_water * (1 + HU / 1000)`` (1/mm), clipped at 0; float32."""
-    hu = np.asarray(hu, dtype=np.float32)
-    return np.clip(np.float32(mu_water) * (1.0 + hu / np.float32(1000.0)), 0.0, None)
+    out = np.multiply(hu, np.float32(mu_water / 1000.0), dtype=np.float32)  # one new array, then in place
+    out += np.float32(mu_water)
+    return np.maximum(out, np.float32(0.0), out=out)
 
 
 @dataclass
@@ -132,7 +133,7 @@ class CT:
 
 
 def _canonical(data: np.ndarray, affine: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Reorient so array axes follow world +x, +y, +z as closely as possible."""
+    """Reorient so array axes follow world +x, +y, +z as closely as possible (a view)."""
     import nibabel as nib
 
     ornt = nib.orientations.io_orientation(affine)
@@ -140,7 +141,7 @@ def _canonical(data: np.ndarray, affine: np.ndarray) -> tuple[np.ndarray, np.nda
     tf = nib.orientations.ornt_transform(ornt, target)
     out = nib.orientations.apply_orientation(data, tf)
     aff = affine @ nib.orientations.inv_ornt_aff(tf, data.shape)
-    return np.ascontiguousarray(out), aff
+    return out, aff  # a view: the caller's one conversion to C order and float32 makes the copy
 
 
 def load_nifti(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
@@ -234,7 +235,7 @@ def load_ct(path: str | os.PathLike, labels: str | os.PathLike | None = None, la
             DESIGN.md's (1 femur, 2 tibia, 3 fibula, 4 patella); unmapped values -> 0.
     """
     hu, aff = _read(path)
-    hu = hu.astype(np.float32)
+    hu = np.ascontiguousarray(hu, dtype=np.float32)
     if not np.isfinite(hu).all():
         raise ValueError(f"{path}: CT contains NaN or inf voxels")
     lab = None
@@ -244,7 +245,7 @@ def load_ct(path: str | os.PathLike, labels: str | os.PathLike | None = None, la
             raise ValueError(f"{labels}: label map shape {lab.shape} differs from the CT's {hu.shape} ({path})")
         if not np.allclose(laff, aff, atol=1e-3):
             raise ValueError(f"{labels}: label map affine differs from the CT's ({path}):\n{laff}\nvs\n{aff}")
-        lab = np.rint(lab).astype(np.int64)
+        lab = lab.astype(np.int64) if lab.dtype.kind in "iu" else np.rint(lab).astype(np.int64)
         if label_map:
             out = np.zeros(lab.shape, np.uint8)
             for src, dst in label_map.items():

@@ -1,0 +1,35 @@
+"""The CLI builds only the command it runs: light commands never import torch, and
+the top-level listing's one-line help is each command's own."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+from kneereg.cli import COMMANDS, build_parser
+
+
+def _modules_after(code: str) -> set[str]:
+    out = subprocess.run([sys.executable, "-c", code + "\nimport sys; print(' '.join(sys.modules))"], check=True, capture_output=True, text=True)
+    return set(out.stdout.split())
+
+
+def test_help_and_render_parser_do_not_import_torch() -> None:
+    help_run = "from kneereg.cli import main\ntry:\n    main(['--help'])\nexcept SystemExit:\n    pass"
+    mods = _modules_after(f"import contextlib, io\nwith contextlib.redirect_stdout(io.StringIO()):\n    " + help_run.replace("\n", "\n    "))
+    assert "torch" not in mods and "scipy" not in mods, sorted(m for m in mods if m.split(".")[0] in ("torch", "scipy"))
+    mods = _modules_after("from kneereg.cli import build_parser\nbuild_parser('render').parse_args(['render', 'ct.nii.gz', '--out', 'x.png'])")
+    assert "torch" not in mods and "scipy" not in mods
+
+
+def test_listing_help_is_each_commands_own() -> None:
+    full = build_parser(None)
+    sub = next(a for a in full._actions if a.__class__.__name__ == "_SubParsersAction")
+    own = {c.dest: c.help for c in sub._choices_actions}
+    assert {name: text for name, _, _, text in COMMANDS} == own
+
+
+def test_each_command_parses_its_own_options_only_when_chosen() -> None:
+    p = build_parser("render")
+    a = p.parse_args(["render", "ct.nii.gz", "--out", "x.png", "--view", "lateral"])
+    assert a.view == "lateral" and a.command == "render"
