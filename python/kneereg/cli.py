@@ -143,6 +143,67 @@ def _display_gamma(text: str) -> float | str | None:
         raise ValueError(f"--display-gamma: expected auto, none or an exponent > 0, got {text!r}") from None
 
 
+def _registrar_options(a: argparse.Namespace) -> dict:
+    """The :class:`~kneereg.register.Registrar` options ``kneereg register``'s flags set."""
+    return dict(
+        n_points=a.points, matching=a.matching, threshold_px=a.threshold, cache_dir=a.cache_dir, refine_volume=a.refine_volume,
+        min_similarity=a.min_similarity, hypotheses=a.hypotheses, **({} if a.spin_deg is None else {"spin_deg": a.spin_deg}),
+        display_gamma=_display_gamma(a.display_gamma), other_bones=None if a.other_bones == "none" else a.other_bones,
+        finish=a.finish or None, view_hypotheses=not a.no_view_hypotheses, min_p=a.min_p,
+        refine_options={**({} if a.similarity is None else {"similarity": a.similarity}), **({} if a.psf_px is None else {"psf_px": a.psf_px})} or None,
+    )
+
+
+def _register_knee(a: argparse.Namespace, ct: object, rads: list, view_poses: list[np.ndarray]) -> int:
+    """``kneereg register --bone all``: every bone, the joint angles, one JSON (docs/knee.md)."""
+    import csv
+
+    from .anatomy import read_landmarks
+    from .io.atomic import atomic_path
+    from .knee import CSV_FIELDS, KneeOptions, KneeRegistrar, csv_row, knee_document
+
+    if a.init or a.model:
+        raise ValueError("--bone all: --init and --model apply to one bone; register that bone on its own")
+    knee = KneeRegistrar(options=KneeOptions(joint_pass=not a.no_joint_pass), refine=a.refine, **_registrar_options(a))
+    landmarks = read_landmarks(a.landmarks) if a.landmarks else None
+    out = knee.register(ct, [r.image for r in rads], [r.projector for r in rads], view_poses, label_values=_parse_label_values(a.label) or None,
+                        landmarks=landmarks, side=a.side)
+    doc = {**knee_document(out, ct, knee._registrars), "radiographs": [str(x) for x in a.xray], "projectors": [r.projector.to_dict() for r in rads]}
+    with atomic_path(a.out) as tmp:
+        tmp.write_text(json.dumps(_finite_json(doc), indent=2, allow_nan=False))
+    verdicts = ", ".join(f"{b} {'ok' if r.success else 'NOT verified'}" for b, r in out.bones.items())
+    print(f"knee registered ({out.side}): {verdicts}; wrote {a.out}")
+    if a.csv:
+        path = Path(a.csv)
+        new = not path.exists() or path.stat().st_size == 0
+        with path.open("a", newline="") as f:  # one row per registration: a sequence of frames becomes a table
+            w = csv.DictWriter(f, fieldnames=list(CSV_FIELDS))
+            if new:
+                w.writeheader()
+            w.writerow(csv_row(out, [str(x) for x in a.xray]))
+        print(f"appended a row to {a.csv}")
+    if a.overlay:
+        import cv2
+
+        from .drr import render_drr
+        from .viz import knee_overlay
+
+        masks, verified = {}, {}
+        pr = rads[0].projector
+        for b, r in out.bones.items():
+            if r.world_to_camera is None:
+                continue
+            vol = ct.volume(label=(_parse_label_values(a.label) or {"femur": 1, "tibia": 2, "fibula": 3, "patella": 4})[b])
+            masks[b] = render_drr(vol, Pose.from_matrix(r.world_to_camera @ ct.bone_to_world), pr) > 0
+            verified[b] = r.success
+        lines = [f"{j}: " + ("n/a" if v is None else f"flex {v.flexion_deg:.1f} valg {v.valgus_deg:.1f} ext {v.external_rotation_deg:.1f} deg") for j, v in out.joints.items()]
+        rgb = knee_overlay(rads[0].image, masks, verified, lines)
+        with atomic_path(a.overlay) as tmp:
+            cv2.imwrite(str(tmp), rgb[..., ::-1])
+        print(f"wrote {a.overlay}")
+    return 0
+
+
 def _register_main(a: argparse.Namespace) -> int:
     from .io.atomic import atomic_path
     from .io.ct import load_ct
@@ -156,10 +217,12 @@ def _register_main(a: argparse.Namespace) -> int:
     for path in a.xray:
         # given options win; else a DICOM's tags, else DESIGN.md defaults at the image's shape
         rads.append(read_radiograph(path, (lambda shape: projector_from_args(a, shape)) if projector_given(a) else None))
-    reg = Registrar(a.model or default_model_path(a.bone), n_points=a.points, matching=a.matching, threshold_px=a.threshold, cache_dir=a.cache_dir, refine=a.refine, refine_volume=a.refine_volume, min_similarity=a.min_similarity, hypotheses=a.hypotheses, **({} if a.spin_deg is None else {"spin_deg": a.spin_deg}), display_gamma=_display_gamma(a.display_gamma), other_bones=None if a.other_bones == "none" else a.other_bones, finish=a.finish or None, view_hypotheses=not a.no_view_hypotheses, min_p=a.min_p, refine_options={**({} if a.similarity is None else {"similarity": a.similarity}), **({} if a.psf_px is None else {"psf_px": a.psf_px})} or None)
-    prepared = reg.prepare_arrays(ct.hu, ct.labels, ct.spacing, ct.origin, a.bone, label_values=_parse_label_values(a.label))
     view_poses = [read_pose_json(v) for v in (a.view_pose or [])]
     images, projectors = [r.image for r in rads], [r.projector for r in rads]
+    if a.bone == "all":
+        return _register_knee(a, ct, rads, view_poses)
+    reg = Registrar(a.model or default_model_path(a.bone), refine=a.refine, **_registrar_options(a))
+    prepared = reg.prepare_arrays(ct.hu, ct.labels, ct.spacing, ct.origin, a.bone, label_values=_parse_label_values(a.label))
     if a.init:
         # the user's world -> camera start, in the prepared bone frame
         init = Pose.from_matrix(read_pose_json(a.init) @ ct.bone_to_world @ prepared.bone.bone_to_ct())
@@ -230,7 +293,11 @@ def _add_register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("register", help=_HELP["register"])
     p.add_argument("--ct", required=True, help="CT: .nii/.nii.gz or DICOM series directory (HU)")
     p.add_argument("--labels", required=True, help="segmentation on the CT's grid")
-    p.add_argument("--bone", default="femur", help="femur | tibia | fibula | patella (default femur)")
+    p.add_argument("--bone", default="femur", help="femur | tibia | patella, or all: every bone the label map holds, with the joint angles (docs/knee.md) (default femur)")
+    p.add_argument("--landmarks", help="with --bone all: landmarks JSON (world mm) for the anatomical frames (default: frames from the bone geometry)")
+    p.add_argument("--side", choices=["left", "right"], default=None, help="with --bone all: which knee (default: from the landmarks or the fibula's side)")
+    p.add_argument("--csv", help="with --bone all: append one row (verdicts, joint angles) to this CSV")
+    p.add_argument("--no-joint-pass", action="store_true", help="with --bone all: skip the last refinement of each bone with the others at their registered poses")
     p.add_argument("--label", action="append", metavar="NAME=VALUE", help="map a bone to your label value, e.g. --label femur=12")
     p.add_argument("--xray", action="append", required=True, help="radiograph: .png/.tif (8/16 bit), .npy (line integrals) or DICOM DX/CR; repeat for a second view")
     p.add_argument("--view-pose", action="append", help="JSON 4x4 from the first view's camera to the next view's camera")

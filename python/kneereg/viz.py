@@ -7,7 +7,7 @@ from typing import Sequence
 
 import numpy as np
 
-__all__ = ["embedding_rgb", "silhouette_overlay", "save_case_figure"]
+__all__ = ["embedding_rgb", "silhouette_overlay", "save_case_figure", "knee_overlay", "BONE_COLOURS"]
 
 
 def embedding_rgb(features: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
@@ -173,3 +173,32 @@ def save_knee_views(path: str | os.PathLike, knees: Sequence[tuple[object, str]]
     with atomic_path(path, suffix=".png") as tmp:
         fig.savefig(tmp, dpi=110)
     plt.close(fig)
+
+
+BONE_COLOURS: dict[str, tuple[float, float, float]] = {
+    "femur": (1.0, 0.25, 0.15), "tibia": (0.2, 0.6, 1.0), "fibula": (1.0, 0.85, 0.1), "patella": (0.3, 0.95, 0.35),
+}
+
+
+def knee_overlay(image: np.ndarray, masks: dict[str, np.ndarray], verified: dict[str, bool], lines: Sequence[str] = ()) -> np.ndarray:
+    """Grey ``image`` with each bone's silhouette outline in its colour
+    (:data:`BONE_COLOURS`; dashed where the bone is not verified), beside a panel listing
+    the bones' verdicts and ``lines`` (e.g. the joint angles): ``(H, W + panel, 3)`` uint8."""
+    import cv2
+
+    g = _normalise(image)
+    rgb = np.stack([g, g, g], -1)
+    h, w = g.shape
+    dash = ((np.arange(h)[:, None] // 3 + np.arange(w)[None, :] // 3) % 2) == 0
+    for name, m in masks.items():
+        e = _edges(m)
+        rgb[e & (dash | verified.get(name, False))] = BONE_COLOURS.get(name, (1.0, 1.0, 1.0))
+    img = (rgb * 255).round().astype(np.uint8)
+    scale = max(h / 500.0, 0.32)
+    step = int(18 * scale) + 4
+    panel = np.zeros((h, max(int(300 * scale), 150), 3), np.uint8)
+    rows = [(f"{n}: {'verified' if verified.get(n) else 'NOT verified'}", BONE_COLOURS.get(n, (1, 1, 1))) for n in masks]
+    rows += [(t, (0.9, 0.9, 0.9)) for t in lines]
+    for i, (text, c) in enumerate(rows):
+        cv2.putText(panel, text, (4, step * (i + 1)), cv2.FONT_HERSHEY_SIMPLEX, scale * 0.9, tuple(int(255 * x) for x in c), 1, cv2.LINE_AA)
+    return np.concatenate([img, panel], axis=1)

@@ -1,0 +1,295 @@
+"""The whole knee in one call: every bone the label map holds, and the joint angles.
+
+Each bone with a model (femur, tibia, patella) is registered on its own, init-free --
+global solve, refinement, verification -- so a radiograph whose knee is flexed away
+from the CT's posture is the normal case, not a special one. The fibula has no model:
+it moves with the tibia (the proximal tibiofibular joint barely moves), so it takes the
+tibia's pose and verdict. A joint pass then refines each bone once more with every
+other bone rendered at its registered pose (instead of each registration's own estimate
+of where the others are), kept only where it raises the image similarity, and the bone
+is verified again. Joint angles follow :mod:`kneereg.joints` on the frames of
+:mod:`kneereg.anatomy`.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import dataclass, field
+from typing import Any, Literal, Mapping, Sequence
+
+import numpy as np
+
+from .anatomy import anatomical_frames, knee_side
+from .data.bone import BONES, OTHER_BONE_GROUPS
+from .geometry import Pose, Projector
+from .io.ct import CT
+from .joints import JointAngles, joint_angles
+from .register import PreparedCT, Registrar, Registration, default_model_path
+
+__all__ = ["KneeOptions", "BoneResult", "KneeRegistration", "KneeRegistrar", "knee_joints", "knee_document", "csv_row", "FOLLOWERS", "JOINTS"]
+
+FOLLOWERS: dict[str, str] = {"fibula": "tibia"}  # bone -> the bone whose pose it takes
+JOINTS: dict[str, tuple[str, str]] = {"tibiofemoral": ("femur", "tibia"), "patellofemoral": ("femur", "patella")}
+CONVENTIONS = (
+    "Grood & Suntay (1983) joint coordinate system (kneereg.joints): e1 = the femur's medio-lateral axis, "
+    "e3 = the distal bone's long axis, e2 = e3 x e1; flexion about e1 (+ = knee bends), valgus = 90 deg - angle(e1, e3) "
+    "(+ = valgus), external rotation about e3 (+ = anterior axis turns lateral); translations of the distal origin along "
+    "e1 (lateral_mm), e2 (anterior_mm), -e3 (distraction_mm). Left knees are mirrored first, so signs mean the same on "
+    "both sides. Frames (kneereg.anatomy): {frames}."
+)
+
+
+@dataclass(frozen=True)
+class KneeOptions:
+    """What :class:`KneeRegistrar` registers and how.
+
+    bones: the bones to register (default: every bone the label map holds that has a
+        model, plus the fibula as a follower of the tibia).
+    joint_pass: refine each bone again with all the others at their registered poses.
+    """
+
+    bones: tuple[str, ...] | None = None
+    joint_pass: bool = True
+
+
+@dataclass
+class BoneResult:
+    """One bone of a knee registration. ``follows`` names the bone whose pose it took."""
+
+    registration: Registration | None
+    world_to_camera: np.ndarray | None  # (4, 4) CT world mm -> first camera
+    follows: str | None = None
+
+    @property
+    def success(self) -> bool:
+        return bool(self.registration is not None and self.registration.success)
+
+
+@dataclass
+class KneeRegistration:
+    """Every bone's pose, the joint angles between them, and how they were obtained."""
+
+    bones: dict[str, BoneResult]
+    joints: dict[str, JointAngles | None]
+    side: Literal["left", "right"]
+    frames: dict[str, np.ndarray]  # bone -> (4, 4) anatomical frame -> CT world
+    frame_source: str  # "landmarks" or "automatic"
+    timings_ms: dict[str, float] = field(default_factory=dict)
+    joint_reasons: dict[str, str] = field(default_factory=dict)
+
+
+class KneeRegistrar:
+    """Register all bones of a knee CT to one or two radiographs (module docstring).
+
+    Args:
+        models: ``{bone: model path}``; default the shipped model of each bone.
+        options: :class:`KneeOptions`.
+        registrar_options: keyword arguments for every bone's :class:`Registrar`
+            (``refine=True`` unless given: only refined poses verify, and joint angles
+            are computed only between verified bones).
+    """
+
+    def __init__(self, models: Mapping[str, str | os.PathLike] | None = None, options: KneeOptions = KneeOptions(), **registrar_options: Any) -> None:
+        self.options = options
+        self.registrar_options = {"refine": True, **registrar_options}
+        self.models = dict(models or {})
+        self._registrars: dict[str, Registrar] = {}
+
+    def registrar(self, bone: str) -> Registrar:
+        """The (cached) single-bone registrar of ``bone``."""
+        if bone not in self._registrars:
+            path = self.models.get(bone) or default_model_path(bone)
+            self._registrars[bone] = Registrar(path, **self.registrar_options)
+        return self._registrars[bone]
+
+    def _bones(self, ct: CT, values: Mapping[str, int]) -> list[str]:
+        assert ct.labels is not None
+        present = [b for b in values if b in BONES and np.any(ct.labels == values[b])]
+        if self.options.bones is not None:
+            missing = [b for b in self.options.bones if b not in present]
+            if missing:
+                raise ValueError(f"bones {missing}: not in the label map (it holds {present})")
+            return list(self.options.bones)
+        shipped = [b for b in present if b not in FOLLOWERS and (b in self.models or _has_model(b))]
+        return shipped + [b for b in present if FOLLOWERS.get(b) in shipped]
+
+    def register(
+        self,
+        ct: CT,
+        images: Sequence[np.ndarray],
+        projectors: Sequence[Projector],
+        view_poses: Sequence[np.ndarray] | None = None,
+        label_values: Mapping[str, int] | None = None,
+        landmarks: Mapping[str, np.ndarray] | None = None,
+        side: Literal["left", "right"] | None = None,
+    ) -> KneeRegistration:
+        """Register every bone of ``ct`` (with its label map) to the radiographs."""
+        if ct.labels is None:
+            raise ValueError(f"{ct.source}: the knee registration needs the CT's label map")
+        values = dict(label_values or BONES)
+        bones = self._bones(ct, values)
+        if not bones:
+            raise ValueError(f"{ct.source}: no bone with a model in the label map (values {values}); models ship for {_shipped()}")
+        t0 = time.perf_counter()
+        timings: dict[str, float] = {}
+        prepared: dict[str, PreparedCT] = {}
+        results: dict[str, BoneResult] = {}
+        rel = [np.eye(4)] + [Pose.from_matrix(v).matrix for v in (view_poses or [])]
+        for bone in (b for b in bones if b not in FOLLOWERS):
+            t = time.perf_counter()
+            reg = self.registrar(bone)
+            prepared[bone] = reg.prepare_arrays(ct.hu, ct.labels, ct.spacing, ct.origin, bone, label_values=values)
+            out = reg.register(list(images), list(projectors), prepared[bone], view_poses=view_poses)
+            results[bone] = BoneResult(out, out.pose_world(ct.bone_to_world))
+            timings[f"{bone}_ms"] = (time.perf_counter() - t) * 1e3
+        if self.options.joint_pass and len(prepared) > 1:
+            t = time.perf_counter()
+            for bone in prepared:
+                self._joint_pass(bone, results, prepared, list(images), list(projectors), rel)
+                r = results[bone].registration
+                assert r is not None
+                results[bone].world_to_camera = r.pose_world(ct.bone_to_world)
+            timings["joint_pass_ms"] = (time.perf_counter() - t) * 1e3
+        for bone in bones:
+            lead = FOLLOWERS.get(bone)
+            if lead is not None:
+                src = results.get(lead)
+                results[bone] = BoneResult(src.registration if src else None, None if src is None else src.world_to_camera, follows=lead)
+        side = side or knee_side(ct.labels, ct.affine, values, landmarks)
+        frames = anatomical_frames(ct.labels, ct.affine, values, side, landmarks)
+        joints, reasons = knee_joints(results, frames, side)
+        timings["total_ms"] = (time.perf_counter() - t0) * 1e3
+        return KneeRegistration(results, joints, side, frames, "landmarks" if landmarks else "automatic", timings, reasons)
+
+    def _joint_pass(self, bone: str, results: dict[str, BoneResult], prepared: dict[str, PreparedCT], images: list[np.ndarray],
+                    projectors: list[Projector], rel: list[np.ndarray]) -> None:
+        """Refine ``bone`` once more with every other bone group at its registered pose;
+        keep it only if the similarity rises, then verify again (in place)."""
+        from .refine import linearize_display
+        from .verify import verify
+
+        out = results[bone].registration
+        reg = self._registrars[bone]
+        ct = prepared[bone]
+        if out is None or out.pose is None or out.p_success is None or not out.refinement or reg.refine_volume != "tissue":
+            return
+        placed_by_own = (out.refinement.get("other_bones") or {})
+        fixed, from_others = [], 0
+        for name, vol in ct.others:
+            lead = next((b for b in name.split("+") if b in results), None)
+            lead_reg = None if lead is None else results[lead].registration
+            if lead_reg is not None and lead_reg.pose_ct is not None and lead_reg.success:
+                fixed.append((vol, Pose.from_matrix(lead_reg.pose_ct.matrix @ ct.bone.bone_to_ct())))
+                from_others += 1
+            elif name in placed_by_own:  # no trusted pose of its own: where this bone's registration put it
+                fixed.append((vol, Pose.from_matrix(out.pose.matrix @ np.asarray(placed_by_own[name]["pose_from_posture"]))))
+            else:
+                fixed.append((vol, out.pose))
+        if not from_others:
+            return
+        g = out.refinement.get("display_gamma")
+        lin = [linearize_display(a, 1.0 if g is None else float(g)) for a in images]
+        own, timings = dict(out.refinement), dict(out.timings_ms)
+        before = out.pose
+        reg._refine(out, lin, projectors, reg._refine_volume(ct), rel, fixed=fixed, options=reg._last_pass_options())
+        joint = out.refinement or {}
+        out.timings_ms = {**timings, "joint_pass_ms": out.timings_ms.get("refine_ms", 0.0)}
+        # the joint pass stands in for the last pass: verification reads it as such
+        out.refinement = {**own, "linearized": joint if joint.get("applied") else own.get("linearized"), "joint_pass": joint}
+        if out.pose is not before:
+            assert out.pose is not None
+            out.pose_ct = Pose.from_matrix(out.pose.matrix @ ct.bone.ct_to_bone)
+            out.success = True  # the consensus stood (p_success was computed); verify decides again
+            verify(out, projectors, ct, rel, reg.threshold_px, reg.calibration, reg.verify_options, bone_only=False)
+
+
+def knee_joints(bones: Mapping[str, BoneResult], frames: Mapping[str, np.ndarray], side: Literal["left", "right"]) -> tuple[dict[str, JointAngles | None], dict[str, str]]:
+    """The joint coordinates of :data:`JOINTS` whose two bones were registered (None,
+    with a reason, where either is not verified), from their poses and frames."""
+    joints: dict[str, JointAngles | None] = {}
+    reasons: dict[str, str] = {}
+    for name, (a, b) in JOINTS.items():
+        ra, rb = bones.get(a), bones.get(b)
+        if ra is None or rb is None or a not in frames or b not in frames:
+            continue
+        if ra.world_to_camera is None or rb.world_to_camera is None or not (ra.success and rb.success):
+            joints[name] = None
+            reasons[name] = f"not computed: the {a if not ra.success else b} is not verified"
+            continue
+        joints[name] = joint_angles(ra.world_to_camera @ frames[a], rb.world_to_camera @ frames[b], side)
+    return joints, reasons
+
+
+def _shipped() -> list[str]:
+    from .register import _ASSETS
+
+    return sorted(p.stem for p in _ASSETS.glob("*.pt"))
+
+
+def _has_model(bone: str) -> bool:
+    return bone in _shipped()
+
+
+def knee_document(knee: KneeRegistration, ct: CT, registrars: Mapping[str, Registrar]) -> dict[str, Any]:
+    """The knee registration as the JSON document ``kneereg register --bone all`` writes
+    (docs/knee.md): per-bone matrices (CT world -> first camera) and verdicts, joint
+    angles, the knee's side and the frames used."""
+    bones: dict[str, Any] = {}
+    for name, r in knee.bones.items():
+        reg = r.registration
+        entry: dict[str, Any] = {"success": r.success, "reason": None if reg is None else reg.reason,
+                                 "p_success": None if reg is None else reg.p_success}
+        if r.follows:
+            entry["follows"] = r.follows
+            entry["reason"] = f"moves with the {r.follows} (no {name} model): {entry['reason']}"
+        if r.world_to_camera is not None:
+            entry["matrix" if r.success else "unverified_matrix"] = np.asarray(r.world_to_camera).tolist()
+        if reg is not None and not r.follows:
+            entry.update({
+                "std_rotation_deg": None if reg.std_rotation_deg is None else np.asarray(reg.std_rotation_deg).tolist(),
+                "std_translation_mm": None if reg.std_translation_mm is None else np.asarray(reg.std_translation_mm).tolist(),
+                "std_source": reg.std_source,
+                "verification": reg.verification,
+                "model_id": registrars[name].model_id if name in registrars else None,
+                "timings_ms": reg.timings_ms,
+                "joint_pass": None if not reg.refinement else (reg.refinement.get("joint_pass") or {}).get("applied"),
+            })
+        bones[name] = entry
+    joints = {name: (None if j is None else j.as_dict()) for name, j in knee.joints.items()}
+    frames_txt = ("from the landmarks file (epicondyles, tibial plateau points, patella centre) and each bone's long axis"
+                  if knee.frame_source == "landmarks" else
+                  "automatic (kneereg.anatomy): long axis = principal axis of the bone's voxels, x = the patient's right made orthogonal")
+    return {
+        "frame": "CT world (mm, NIfTI/DICOM affine as nibabel reports it) -> camera of the first radiograph; Xc = R Xw + t",
+        "ct": ct.source,
+        "side": knee.side,
+        "bones": bones,
+        "joints": joints,
+        "joint_reasons": knee.joint_reasons,
+        "anatomical_frames": {k: v.tolist() for k, v in knee.frames.items()},
+        "conventions": CONVENTIONS.format(frames=frames_txt),
+        "timings_ms": knee.timings_ms,
+    }
+
+
+# the CSV row ``--csv`` appends: one per registration
+CSV_FIELDS: tuple[str, ...] = (
+    "radiographs", "side",
+    *[f"{b}_{k}" for b in ("femur", "tibia", "fibula", "patella") for k in ("success", "p_success")],
+    *[f"{j}_{k}" for j in JOINTS for k in JointAngles.__dataclass_fields__],
+    "total_ms",
+)
+
+
+def csv_row(knee: KneeRegistration, radiographs: Sequence[str]) -> dict[str, Any]:
+    """One CSV row of :data:`CSV_FIELDS` (empty where a bone or joint is absent)."""
+    row: dict[str, Any] = {"radiographs": ";".join(radiographs), "side": knee.side, "total_ms": round(knee.timings_ms.get("total_ms", 0.0), 1)}
+    for b, r in knee.bones.items():
+        row[f"{b}_success"] = int(r.success)
+        p = None if r.registration is None else r.registration.p_success
+        row[f"{b}_p_success"] = "" if p is None else round(p, 4)
+    for j, a in knee.joints.items():
+        for k, v in ({} if a is None else a.as_dict()).items():
+            row[f"{j}_{k}"] = round(v, 4)
+    return {k: row.get(k, "") for k in CSV_FIELDS}

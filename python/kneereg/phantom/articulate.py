@@ -1,0 +1,61 @@
+"""Radiographs of a CT's knee in another posture: each bone moved rigidly on its own.
+
+The CT is split into its soft tissue (every bone voxel set to water; it moves with the
+femur) and each bone's contrast over water (``max(mu - mu_water, 0)`` on its voxels);
+a radiograph is the sum of their line integrals, each at its own pose. ``flex`` turns the
+tibia and fibula about the femur's flexion axis (the anatomical frame's x through its
+origin, :mod:`kneereg.anatomy`) and the patella by ``patella_ratio`` of that angle -- the
+patella tracks the trochlea at about two thirds of the tibia's angle. The soft tissue
+does not deform, which a real knee's would: at large angles the shaft of the tibia leaves
+the CT's tissue (moving the shank's tissue with the tibia instead was tried: the two
+pieces overlap at the joint as a bright band no radiograph shows). A simplification the
+evaluation states.
+"""
+
+from __future__ import annotations
+
+from typing import Mapping
+
+import numpy as np
+
+from ..drr import render_drr
+from ..geometry import Pose, Projector, rotation_matrix
+from ..io.ct import CT, MU_WATER, hu_to_mu
+from ..volume import Volume
+
+__all__ = ["bone_volumes", "flex", "render_posture"]
+
+
+def bone_volumes(ct: CT, values: Mapping[str, int]) -> dict[str, Volume]:
+    """``{"tissue": soft tissue, bone: contrast}`` in the CT frame (``ct.bone_to_world``)."""
+    if ct.labels is None:
+        raise ValueError(f"{ct.source}: needs the label map")
+    mu = hu_to_mu(ct.hu)
+    out = {"tissue": Volume(np.where(ct.labels > 0, np.float32(MU_WATER), mu), ct.spacing, ct.origin)}
+    for name, v in values.items():
+        m = ct.labels == v
+        if m.any():
+            out[name] = Volume(np.where(m, np.maximum(mu - np.float32(MU_WATER), 0), np.float32(0)), ct.spacing, ct.origin)
+    return out
+
+
+def flex(femur_frame: np.ndarray, deg: float) -> np.ndarray:
+    """(4, 4) world -> world rigid turn by ``deg`` about the femur frame's x axis through
+    its origin that adds ``deg`` to the Grood & Suntay flexion of a bone moved by it (the
+    distal end moves posterior), on either knee: the frames' x is the patient's right on
+    both, and the mirroring of a left knee leaves a turn about x unchanged."""
+    r = rotation_matrix(femur_frame[:3, 0] * np.deg2rad(-deg))
+    m = np.eye(4)
+    m[:3, :3] = r
+    m[:3, 3] = femur_frame[:3, 3] - r @ femur_frame[:3, 3]
+    return m
+
+
+def render_posture(ct: CT, volumes: Mapping[str, Volume], world_to_camera: Mapping[str, np.ndarray], projector: Projector) -> np.ndarray:
+    """Line integrals of the tissue and every bone, each at its ``world_to_camera`` pose
+    (the tissue takes the femur's)."""
+    img = np.zeros(projector.shape, np.float64)
+    for name, vol in volumes.items():
+        pose = world_to_camera["femur" if name == "tissue" else name]
+        img += render_drr(vol, Pose.from_matrix(pose @ ct.bone_to_world), projector)
+    return img

@@ -1,0 +1,101 @@
+"""Anatomical frames, the knee's side, and posture changes that add known flexion."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from kneereg.anatomy import anatomical_frames, knee_side, read_landmarks
+from kneereg.data.bone import BONES
+from kneereg.io.ct import CT
+from kneereg.joints import joint_angles
+from kneereg.phantom import make_knee
+from kneereg.phantom.articulate import bone_volumes, flex, render_posture
+
+
+@pytest.fixture(scope="module")
+def knee_ct() -> CT:
+    k = make_knee(3, spacing=2.0, soft_tissue=False)
+    aff = np.diag([*k.spacing, 1.0])
+    aff[:3, 3] = k.origin
+    return CT(hu=k.hu, affine=aff, labels=k.labels, source="knee3"), k
+
+
+def _mirror(ct: CT) -> CT:
+    """The same knee as the other side: array axis 0 reversed, world x negated."""
+    aff = ct.affine.copy()
+    aff[0, 3] = -(ct.affine[0, 3] + (ct.hu.shape[0] - 1) * ct.affine[0, 0])
+    return CT(hu=ct.hu[::-1].copy(), affine=aff, labels=ct.labels[::-1].copy(), source="mirrored")
+
+
+def test_frames_are_rigid_and_follow_the_anatomy(knee_ct) -> None:
+    ct, k = knee_ct
+    side = knee_side(ct.labels, ct.affine, BONES)
+    assert side == k.params.side
+    frames = anatomical_frames(ct.labels, ct.affine, BONES, side)
+    assert set(frames) == {"femur", "tibia", "patella"}
+    for name, f in frames.items():
+        r = f[:3, :3]
+        assert np.allclose(r.T @ r, np.eye(3), atol=1e-9) and np.isclose(np.linalg.det(r), 1.0)
+        assert r[2, 2] > 0.8 and r[0, 0] > 0.8, name  # z superior, x the patient's right
+    # the femur's origin lies above the tibia's, and both near the joint line
+    assert frames["femur"][2, 3] > frames["tibia"][2, 3]
+    assert np.linalg.norm(frames["femur"][:3, 3] - frames["tibia"][:3, 3]) < 60
+
+
+def test_landmarks_set_the_medio_lateral_axis_and_origin(knee_ct, tmp_path) -> None:
+    ct, k = knee_ct
+    lm = {name: np.asarray(v, float) for name, v in k.landmarks.items()}  # bone frame = world here
+    path = tmp_path / "lm.json"
+    path.write_text(json.dumps({"landmarks": {n: v.tolist() for n, v in lm.items()}}))
+    got = read_landmarks(path)
+    side = knee_side(ct.labels, ct.affine, BONES, got)
+    assert side == k.params.side
+    f = anatomical_frames(ct.labels, ct.affine, BONES, side, got)["femur"]
+    assert np.allclose(f[:3, 3], (lm["medial_epicondyle"] + lm["lateral_epicondyle"]) / 2)
+    epi = lm["lateral_epicondyle"] - lm["medial_epicondyle"]
+    epi = epi - (epi @ f[:3, 2]) * f[:3, 2]
+    sign = 1.0 if side == "right" else -1.0
+    assert np.allclose(f[:3, 0], sign * epi / np.linalg.norm(epi))
+    path.write_text(json.dumps({"landmarks": {"x": [1, 2]}}))
+    with pytest.raises(ValueError, match="three finite numbers"):
+        read_landmarks(path)
+
+
+def test_side_of_a_mirrored_knee_flips(knee_ct) -> None:
+    ct, k = knee_ct
+    m = _mirror(ct)
+    assert knee_side(m.labels, m.affine, BONES) != knee_side(ct.labels, ct.affine, BONES)
+
+
+@pytest.mark.parametrize("mirrored", [False, True])
+def test_flex_adds_exactly_its_angle_on_either_side(knee_ct, mirrored: bool) -> None:
+    ct, _ = knee_ct
+    ct = _mirror(ct) if mirrored else ct
+    side = knee_side(ct.labels, ct.affine, BONES)
+    fr = anatomical_frames(ct.labels, ct.affine, BONES, side)
+    a0 = joint_angles(fr["femur"], fr["tibia"], side)
+    for deg in (10.0, 45.0):
+        a = joint_angles(fr["femur"], flex(fr["femur"], deg) @ fr["tibia"], side)
+        assert a.flexion_deg - a0.flexion_deg == pytest.approx(deg, abs=1e-9)
+        assert a.valgus_deg == pytest.approx(a0.valgus_deg, abs=1e-9)
+        assert a.external_rotation_deg == pytest.approx(a0.external_rotation_deg, abs=1e-9)
+
+
+def test_a_posture_render_at_the_ct_posture_is_the_whole_ct(knee_ct, projector) -> None:
+    from kneereg.drr import render_drr
+    from kneereg.geometry import Pose
+
+    ct, _ = knee_ct
+    vols = bone_volumes(ct, BONES)
+    cam = Pose.canonical_view(0.0, 700.0).matrix
+    shift = np.eye(4)
+    shift[:3, 3] = -ct.volume().centre
+    cam = cam @ shift
+    parts = render_posture(ct, vols, {b: cam for b in ("femur", "tibia", "fibula", "patella")}, projector)
+    whole = render_drr(ct.volume(), Pose.from_matrix(cam @ ct.bone_to_world), projector)
+    # tissue + each bone's contrast over water = the CT (bone marrow below water aside)
+    assert np.abs(parts - whole).max() < 3e-3 * whole.max()
+    assert np.abs(parts - whole).mean() < 1e-4 * whole.max()

@@ -1,0 +1,106 @@
+"""The knee-level registration: joint angles of bones at known poses, the JSON and CSV
+it writes, and one real (global-only) run over every shipped bone."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import numpy as np
+import pytest
+
+from kneereg.anatomy import anatomical_frames, knee_side
+from kneereg.cli import main
+from kneereg.data.bone import BONES
+from kneereg.geometry import Pose
+from kneereg.io.ct import CT
+from kneereg.knee import CSV_FIELDS, BoneResult, KneeOptions, KneeRegistrar, KneeRegistration, csv_row, knee_document, knee_joints
+from kneereg.phantom import make_knee
+from kneereg.phantom.articulate import flex
+from kneereg.register import Registration, _ASSETS
+
+
+def _ok(pose: np.ndarray) -> Registration:
+    return Registration(True, "ok", Pose.from_matrix(pose), Pose.from_matrix(pose), None, None, None, [], [], {}, p_success=0.99)
+
+
+@pytest.fixture(scope="module")
+def knee_ct() -> tuple[CT, object]:
+    k = make_knee(4, spacing=2.0)
+    aff = np.diag([*k.spacing, 1.0])
+    aff[:3, 3] = k.origin
+    return CT(hu=k.hu, affine=aff, labels=k.labels, source="knee4"), k
+
+
+def test_joint_angles_of_bones_placed_at_known_poses(knee_ct) -> None:
+    ct, _ = knee_ct
+    side = knee_side(ct.labels, ct.affine, BONES)
+    fr = anatomical_frames(ct.labels, ct.affine, BONES, side)
+    cam = Pose.from_axis_angle([0.2, -0.4, 0.1], [5.0, -8.0, 700.0]).matrix
+    base, _ = knee_joints({b: BoneResult(_ok(cam), cam) for b in ("femur", "tibia", "patella")}, fr, side)
+    moved = {"femur": cam, "tibia": cam @ flex(fr["femur"], 35.0), "patella": cam @ flex(fr["femur"], 20.0)}
+    bones = {b: BoneResult(_ok(m), m) for b, m in moved.items()}
+    joints, reasons = knee_joints(bones, fr, side)
+    assert not reasons
+    assert joints["tibiofemoral"].flexion_deg - base["tibiofemoral"].flexion_deg == pytest.approx(35.0, abs=1e-6)
+    assert joints["patellofemoral"].flexion_deg - base["patellofemoral"].flexion_deg == pytest.approx(20.0, abs=1e-6)
+    assert joints["tibiofemoral"].valgus_deg == pytest.approx(base["tibiofemoral"].valgus_deg, abs=1e-6)
+    # an unverified bone: no angles, and a reason naming it
+    bones["tibia"].registration.success = False
+    joints, reasons = knee_joints(bones, fr, side)
+    assert joints["tibiofemoral"] is None and "tibia" in reasons["tibiofemoral"]
+
+    knee = KneeRegistration(bones, joints, side, fr, "automatic", {"total_ms": 12.0}, reasons)
+    doc = knee_document(knee, ct, {})
+    json.dumps(doc, allow_nan=False)
+    assert "matrix" in doc["bones"]["femur"] and "unverified_matrix" in doc["bones"]["tibia"]
+    assert doc["joints"]["tibiofemoral"] is None and doc["joints"]["patellofemoral"]["flexion_deg"] == pytest.approx(joints["patellofemoral"].flexion_deg)
+    row = csv_row(knee, ["a.png"])
+    assert list(row) == list(CSV_FIELDS) and row["tibia_success"] == 0 and row["tibiofemoral_flexion_deg"] == ""
+
+
+def test_unknown_bone_and_missing_labels_are_clear_errors(knee_ct) -> None:
+    ct, _ = knee_ct
+    reg = KneeRegistrar(options=KneeOptions(bones=("femur", "hip")), refine=False)
+    with pytest.raises(ValueError, match="hip"):
+        reg.register(ct, [np.zeros((8, 8))], [None])
+    with pytest.raises(ValueError, match="label map"):
+        KneeRegistrar().register(CT(hu=ct.hu, affine=ct.affine), [np.zeros((8, 8))], [None])
+
+
+def test_register_all_bones_from_the_command_line(knee_ct, tmp_path) -> None:
+    """Every shipped bone is registered, the fibula follows the
+    tibia when a tibia model ships, the JSON and the CSV row are written."""
+    import nibabel as nib
+
+    from kneereg.capture import realistic_radiograph
+    from kneereg.geometry import Projector
+    from kneereg.io.ct import hu_to_mu
+    from kneereg.io.images import write_image
+    from kneereg.volume import Volume
+
+    ct, k = knee_ct
+    aff = ct.affine
+    nib.save(nib.Nifti1Image(np.round(ct.hu).astype(np.int16), aff), str(tmp_path / "ct.nii.gz"))
+    nib.save(nib.Nifti1Image(ct.labels, aff), str(tmp_path / "labels.nii.gz"))
+    proj = Projector()
+    cam = Pose.canonical_view(10.0, 700.0).matrix
+    shift = np.eye(4)
+    shift[:3, 3] = -np.argwhere(ct.labels == 1).mean(0) * ct.spacing - ct.origin
+    img = realistic_radiograph(Volume(hu_to_mu(ct.hu), ct.spacing, ct.origin), Pose.from_matrix(cam @ shift), proj, np.random.default_rng(0))
+    write_image(tmp_path / "xr.png", img, proj.pixel_spacing, bits=16)
+    argv = ["register", "--ct", str(tmp_path / "ct.nii.gz"), "--labels", str(tmp_path / "labels.nii.gz"), "--bone", "all",
+            "--xray", str(tmp_path / "xr.png"), "--pixel-spacing", "1.6", "--out", str(tmp_path / "knee.json"), "--csv", str(tmp_path / "knee.csv"),
+            "--overlay", str(tmp_path / "knee.png"), "--hypotheses", "1", "--spin-deg"]
+    assert main(argv) == 0  # no --refine: global solves only, which keeps the test fast
+    doc = json.loads((tmp_path / "knee.json").read_text())
+    shipped = {p.stem for p in _ASSETS.glob("*.pt")}
+    expect = {b for b in ("femur", "tibia", "patella") if b in shipped} | ({"fibula"} if "tibia" in shipped else set())
+    assert set(doc["bones"]) == expect
+    assert doc["side"] == k.params.side
+    for b, e in doc["bones"].items():
+        m = np.asarray(e.get("matrix", e.get("unverified_matrix")))
+        assert m.shape == (4, 4), b
+    rows = list(csv.DictReader((tmp_path / "knee.csv").open()))
+    assert len(rows) == 1 and rows[0]["side"] == k.params.side
+    assert (tmp_path / "knee.png").stat().st_size > 0
