@@ -1,6 +1,7 @@
-"""DRR rendering: kneereg (Siddon, trilinear) vs DiffDRR 0.6.1 (Siddon, CPU).
+"""DRR rendering: kneereg (Siddon, trilinear) vs DiffDRR 0.6.1 (Siddon) and nanodrr 0.1.7 (trilinear), CPU.
 
-    python benchmarks/drr.py [--threads 1 2] [--repeat-diffdrr 5] [--repeat-kneereg 30]
+    python benchmarks/drr.py [--threads 1 2] [--peers diffdrr nanodrr] [--repeat-diffdrr 5]
+                             [--repeat-nanodrr 10] [--repeat-kneereg 30]
 
 For each thread count a worker process (``RAYON_NUM_THREADS``, ``OMP_NUM_THREADS`` and
 ``torch.set_num_threads`` all set to it before anything is imported) renders, in that
@@ -21,6 +22,16 @@ DiffDRR gets the identical array, affine and geometry through
 blocks (:func:`_interleaved`), since a shared machine's speed drifts over tens of
 seconds. Medians are printed, with the ratio DiffDRR / kneereg, and written to
 ``benchmarks/results/drr.md``.
+
+nanodrr (``kneereg.baselines.nanodrr.to_nanodrr``) runs in the same worker on the same
+volumes, poses and thread count, at matched accuracy (issue #21): its reference is its
+own converged image (1024 samples/ray); nanodrr gets the fewest samples/ray of
+``NANODRR_SAMPLES`` within rel. L1 ``MATCH_L1`` (5e-3) of it, and kneereg's trilinear
+march the largest step of ``STEP_FACTORS`` x finest spacing within the same tolerance of
+the same reference (each scan stops at its first miss, so a lucky coarse setting past a
+failing finer one is not taken). kneereg's Siddon image is compared too and timed
+where it is within tolerance. ``--peers nanodrr`` runs only this part and rewrites only
+its section of the results file.
 
 Voxel steps: for Siddon, the number of voxels each ray crosses inside the box (1 + the
 voxel-plane crossings strictly inside the box), counted exactly in numpy on every 4th
@@ -98,8 +109,9 @@ def centred_view(volume, azimuth_deg: float, sod: float):
 
 
 # --------------------------------------------------------------------------- step counts
-def count_steps(volume, pose, projector, method: str, step: float | None, stride: int = 4) -> float:
-    """Estimated voxel steps (Siddon) or samples (trilinear) of one DRR, see module doc."""
+def count_steps(volume, pose, projector, method: str, step: float | None, stride: int = 4, margin: float = 0.0) -> float:
+    """Estimated voxel steps (Siddon) or samples (trilinear) of one DRR, see module doc;
+    ``method="rays"``: the rays that cross the box grown by ``margin`` voxels per face."""
     h, w = projector.shape
     v, u = np.mgrid[0:h:stride, 0:w:stride]
     cu, cv = projector.principal_point
@@ -112,10 +124,12 @@ def count_steps(volume, pose, projector, method: str, step: float | None, stride
     s = (src - volume.origin) / volume.spacing + 0.5  # (3,)
     d = (det - volume.origin) / volume.spacing + 0.5 - s  # (R, 3)
     with np.errstate(divide="ignore", invalid="ignore"):
-        t0, t1 = (0.0 - s) / d, (n - s) / d
+        t0, t1 = (-margin - s) / d, (n + margin - s) / d
     tmin = np.max(np.where(np.isfinite(t0), np.minimum(t0, t1), -np.inf), axis=1).clip(0, 1)
     tmax = np.min(np.where(np.isfinite(t0), np.maximum(t0, t1), np.inf), axis=1).clip(0, 1)
     hit = tmax > tmin
+    if method == "rays":
+        return float(hit.sum()) * (h * w) / u.size
     if method == "siddon":
         a = np.clip(s + tmin[:, None] * d, 0, n)[hit]
         b = np.clip(s + tmax[:, None] * d, 0, n)[hit]
@@ -156,10 +170,33 @@ def _interleaved(peer, ours: dict, peer_repeat: int, blocks: int = 3, warmup: in
     return t_peer, t_ours
 
 
-def worker(threads: int, repeat_diffdrr: int, repeat_kneereg: int, sizes: list[int]) -> list[dict]:
+def cases():
+    """``(name, volume, source, base projector)`` of the benchmark volumes (module doc)."""
+    import kneereg
+
+    bone, bone_src = bone_volume()
+    chest, chest_src = chest_volume()
+    return [
+        ("bone", bone, bone_src, kneereg.Projector(sdd=1000.0, pixel_spacing=(1.6, 1.6), shape=(128, 128))),
+        ("chest", chest, chest_src, kneereg.Projector(sdd=1000.0, pixel_spacing=(4.0, 4.0), shape=(128, 128))),
+    ]
+
+
+def worker(threads: int, repeat_diffdrr: int, repeat_nanodrr: int, repeat_kneereg: int, sizes: list[int],
+           peers: list[str]) -> list[dict]:
     import torch
 
     torch.set_num_threads(threads)
+    all_cases = cases()
+    rows = []
+    if "diffdrr" in peers:
+        rows += worker_diffdrr(threads, repeat_diffdrr, repeat_kneereg, sizes, all_cases)
+    if "nanodrr" in peers:
+        rows += worker_nanodrr(threads, repeat_nanodrr, repeat_kneereg, sizes, all_cases)
+    return rows
+
+
+def worker_diffdrr(threads: int, repeat_diffdrr: int, repeat_kneereg: int, sizes: list[int], cases: list) -> list[dict]:
     import diffdrr.data
 
     import kneereg
@@ -169,12 +206,6 @@ def worker(threads: int, repeat_diffdrr: int, repeat_kneereg: int, sizes: list[i
     subject = diffdrr.data.load_example_ct()
     assert tuple(subject.density.shape[1:]) == (512, 512, 133), subject.density.shape
 
-    bone, bone_src = bone_volume()
-    chest, chest_src = chest_volume()
-    cases = [
-        ("bone", bone, bone_src, kneereg.Projector(sdd=1000.0, pixel_spacing=(1.6, 1.6), shape=(128, 128))),
-        ("chest", chest, chest_src, kneereg.Projector(sdd=1000.0, pixel_spacing=(4.0, 4.0), shape=(128, 128))),
-    ]
     rows = []
     for name, vol, src, base in cases:
         pose = centred_view(vol, 0.0, 700.0)
@@ -195,7 +226,7 @@ def worker(threads: int, repeat_diffdrr: int, repeat_kneereg: int, sizes: list[i
                 steps = count_steps(vol, pose, proj, method, None)
                 rows.append(
                     dict(
-                        volume=name, source=src, shape=list(vol.shape), spacing=[round(float(s), 4) for s in vol.spacing],
+                        peer="diffdrr", volume=name, source=src, shape=list(vol.shape), spacing=[round(float(s), 4) for s in vol.spacing],
                         image=f"{size}x{size}", method=method, threads=threads, t_kneereg=t_k, t_diffdrr=t_diff,
                         ratio=t_diff / t_k, t_kneereg_min=t_k_min, t_diffdrr_min=t_diff_min,
                         ratio_min=t_diff_min / t_k_min, steps=steps, steps_per_s=steps / t_k, rel_l2_vs_diffdrr=rel,
@@ -206,7 +237,105 @@ def worker(threads: int, repeat_diffdrr: int, repeat_kneereg: int, sizes: list[i
     return rows
 
 
+#: matched-accuracy protocol against nanodrr (issue #21), see module doc
+MATCH_L1 = 5e-3
+NANODRR_REF_SAMPLES = 1024
+NANODRR_SAMPLES = (16, 32, 64, 128, 256, 512)
+STEP_FACTORS = (0.25, 0.5, 0.75, 1.0, 1.5, 2.0, 2.5, 3.0, 4.0, 5.0, 6.0, 8.0)  # x finest spacing, fine -> coarse
+
+
+def rel_l1(img: np.ndarray, ref: np.ndarray) -> float:
+    return float(np.abs(img - ref).sum() / np.abs(ref).sum())
+
+
+def worker_nanodrr(threads: int, repeat_nanodrr: int, repeat_kneereg: int, sizes: list[int], cases: list) -> list[dict]:
+    import kneereg
+    from kneereg.baselines.nanodrr import render, to_nanodrr
+
+    rows = []
+    for name, vol, src, base in cases:
+        pose = centred_view(vol, 0.0, 700.0)
+        h = float(np.min(vol.spacing))
+        for size in sizes:
+            proj = base.scaled(size / base.shape[0])
+            subject, drr, rt_inv = to_nanodrr(vol, pose, proj)
+            ref = render(subject, drr, rt_inv, NANODRR_REF_SAMPLES)[0]
+            # nanodrr: fewest samples/ray, scanning down from the most, stopping at the first miss
+            n_samples, err_n = NANODRR_REF_SAMPLES, 0.0
+            for n in sorted(NANODRR_SAMPLES, reverse=True):
+                e = rel_l1(render(subject, drr, rt_inv, n)[0], ref)
+                if e > MATCH_L1:
+                    break
+                n_samples, err_n = n, e
+            # kneereg trilinear: largest step, scanning up from the finest, stopping at the first miss
+            step, err_k = None, None
+            for f in STEP_FACTORS:
+                e = rel_l1(kneereg.render_drr(vol, pose, proj, method="trilinear", step=f * h), ref)
+                if e > MATCH_L1:
+                    break
+                step, err_k = f * h, e
+            assert step is not None, f"{name} {size}: no kneereg trilinear step within {MATCH_L1} of nanodrr"
+            settings = {"trilinear": (step, err_k)}
+            err_s = rel_l1(kneereg.render_drr(vol, pose, proj, method="siddon"), ref)
+            if err_s <= MATCH_L1:
+                settings["siddon"] = (None, err_s)
+            ours = {
+                m: (lambda m=m, st=st: kneereg.render_drr(vol, pose, proj, method=m, step=st), repeat_kneereg)
+                for m, (st, _) in settings.items()
+            }
+            t_peer, t_ours = _interleaved(lambda: render(subject, drr, rt_inv, n_samples), ours, repeat_nanodrr)
+            t_nano, t_nano_min = float(np.median(t_peer)), float(np.min(t_peer))
+            nano_samples = n_samples * count_steps(vol, pose, proj, "rays", None, margin=0.5)  # support [-1, n]
+            for method, (st, err) in settings.items():
+                t_k, t_k_min = float(np.median(t_ours[method])), float(np.min(t_ours[method]))
+                rows.append(
+                    dict(
+                        peer="nanodrr", volume=name, source=src, shape=list(vol.shape),
+                        spacing=[round(float(s), 4) for s in vol.spacing], image=f"{size}x{size}", method=method,
+                        step=st, threads=threads, n_samples=n_samples, rel_l1_nanodrr=err_n, rel_l1_kneereg=err,
+                        rel_l1_siddon=err_s, t_kneereg=t_k, t_nanodrr=t_nano, ratio=t_nano / t_k,
+                        t_kneereg_min=t_k_min, t_nanodrr_min=t_nano_min, ratio_min=t_nano_min / t_k_min,
+                        samples_nanodrr=nano_samples, steps=count_steps(vol, pose, proj, method, st),
+                    )
+                )
+                what = method if st is None else f"{method} step {st:.3g} mm"
+                print(f"[{threads} thr] {name} {size}^2: nanodrr {n_samples} samples/ray {t_nano * 1e3:.1f} ms "
+                      f"(L1 {err_n:.1e}), kneereg {what} {t_k * 1e3:.2f} ms (L1 {err:.1e}), "
+                      f"nanodrr / kneereg x{t_nano / t_k:.1f}", file=sys.stderr, flush=True)
+            del subject, drr
+    return rows
+
+
 # --------------------------------------------------------------------------- report
+def table_nanodrr(rows: list[dict]) -> str:
+    cols = ["volume", "image", "threads", "nanodrr samples/ray", "nanodrr rel. L1", "nanodrr median (ms)",
+            "kneereg method", "kneereg rel. L1", "kneereg median (ms)", "nanodrr / kneereg (medians)", "(minima)",
+            "samples per DRR nanodrr / kneereg", "kneereg Siddon rel. L1"]
+    lines = ["| " + " | ".join(cols) + " |", "|" + "|".join(["---"] * len(cols)) + "|"]
+    for r in rows:
+        method = r["method"] if r["step"] is None else f"{r['method']}, step {r['step']:.3g} mm"
+        steps = "-" if r["method"] == "siddon" else f"{r['samples_nanodrr'] / 1e6:.2f} M / {r['steps'] / 1e6:.2f} M"
+        cells = [
+            f"{r['volume']} {tuple(r['shape'])}", r["image"], str(r["threads"]), str(r["n_samples"]),
+            f"{r['rel_l1_nanodrr']:.1e}", f"{r['t_nanodrr'] * 1e3:.1f}", method, f"{r['rel_l1_kneereg']:.1e}",
+            f"{r['t_kneereg'] * 1e3:.2f}", f"{r['ratio']:.1f}x", f"{r['ratio_min']:.1f}x", steps,
+            f"{r['rel_l1_siddon']:.1e}",
+        ]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def merge_sections(old: str, title: str, sections: dict[str, str]) -> str:
+    """``title`` + the ``## `` sections of ``old``, those named in ``sections`` replaced
+    (new ones appended): rerunning one peer keeps the other peer's rows."""
+    parts: dict[str, str] = {}
+    for chunk in ("\n" + old).split("\n## ")[1:]:
+        head, _, body = chunk.partition("\n")
+        parts[head.strip()] = body.strip("\n")
+    parts.update(sections)
+    return "\n\n".join([title] + [f"## {h}\n\n{b}" for h, b in parts.items()]) + "\n"
+
+
 def table(rows: list[dict]) -> str:
     cols = ["volume", "image", "threads", "kneereg method", "kneereg median (ms)", "DiffDRR Siddon median (s)",
             "DiffDRR / kneereg (medians)", "(minima)", "voxel steps per DRR", "kneereg steps/s", "rel. L2 vs DiffDRR"]
@@ -224,15 +353,18 @@ def table(rows: list[dict]) -> str:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--threads", type=int, nargs="+", default=[1, 2])
+    ap.add_argument("--peers", nargs="+", choices=["diffdrr", "nanodrr"], default=["diffdrr", "nanodrr"])
     ap.add_argument("--repeat-diffdrr", type=int, default=5)
+    ap.add_argument("--repeat-nanodrr", type=int, default=10)
     ap.add_argument("--repeat-kneereg", type=int, default=30)
     ap.add_argument("--sizes", type=int, nargs="+", default=[128, 256])
     ap.add_argument("--out", type=Path, default=HERE / "results" / "drr.md")
+    ap.add_argument("--note", default="", help="a sentence on the machine's state, added to the results text")
     ap.add_argument("--worker", type=int, default=None, help=argparse.SUPPRESS)
     args = ap.parse_args()
 
     if args.worker is not None:
-        rows = worker(args.worker, args.repeat_diffdrr, args.repeat_kneereg, args.sizes)
+        rows = worker(args.worker, args.repeat_diffdrr, args.repeat_nanodrr, args.repeat_kneereg, args.sizes, args.peers)
         print(json.dumps(rows))
         return
 
@@ -243,7 +375,8 @@ def main() -> None:
         env = dict(os.environ, RAYON_NUM_THREADS=str(n), OMP_NUM_THREADS=str(n), MKL_NUM_THREADS=str(n),
                    OPENBLAS_NUM_THREADS=str(n))
         cmd = [sys.executable, __file__, "--worker", str(n), "--repeat-diffdrr", str(args.repeat_diffdrr),
-               "--repeat-kneereg", str(args.repeat_kneereg), "--sizes", *map(str, args.sizes)]
+               "--repeat-nanodrr", str(args.repeat_nanodrr), "--repeat-kneereg", str(args.repeat_kneereg),
+               "--sizes", *map(str, args.sizes), "--peers", *args.peers]
         out = subprocess.run(cmd, env=env, check=True, stdout=subprocess.PIPE, text=True).stdout
         rows += json.loads(out.strip().splitlines()[-1])
 
@@ -252,11 +385,16 @@ def main() -> None:
 
     import kneereg
 
-    md = "\n".join(
-        [
-            "# DRR benchmark: kneereg vs DiffDRR",
-            "",
-            f"`python benchmarks/drr.py` on {platform.processor() or platform.machine()}, {os.cpu_count()} logical CPUs, "
+    machine = f"{platform.processor() or platform.machine()}, {os.cpu_count()} logical CPUs"
+    load = (f"1-min load average before / after: {load_before:.1f} / {os.getloadavg()[0]:.1f} "
+            "(above the thread count, other processes shared the cores and the times are inflated).")
+    note = f" {args.note}" if args.note else ""
+    sources = lambda rs: "; ".join(sorted({f"{r['volume']}: {r['source']}" for r in rs}))  # noqa: E731
+    sections = {}
+    rows_d = [r for r in rows if r["peer"] == "diffdrr"]
+    if rows_d:
+        sections["kneereg vs DiffDRR"] = "\n".join([
+            f"`python benchmarks/drr.py` on {machine}, "
             f"kneereg {kneereg.__version__}, DiffDRR {diffdrr.__version__}, torch {torch.__version__} (CPU); "
             f"medians of {args.repeat_kneereg} kneereg Siddon (3 trilinear) / {args.repeat_diffdrr} DiffDRR renders, "
             "taken in three alternating blocks (DiffDRR renders, then a warm-up and kneereg renders) so both sides of a "
@@ -264,14 +402,34 @@ def main() -> None:
             "both libraries render the same array, affine and pose in one process at the same thread count. "
             "The DiffDRR column is its Siddon renderer (the same time is repeated on the kneereg siddon and trilinear rows). "
             "Voxel steps: voxels crossed per ray (Siddon) or samples per ray (trilinear, step = half the finest spacing), "
-            "summed over rays. Volume sources: " + "; ".join(sorted({f"{r['volume']}: {r['source']}" for r in rows})) + ". "
-            f"1-min load average before / after: {load_before:.1f} / {os.getloadavg()[0]:.1f} "
-            "(above the thread count, other processes shared the cores and the times are inflated).",
+            f"summed over rays. Volume sources: {sources(rows_d)}. {load}{note}",
             "",
-            table(rows),
+            table(rows_d),
+        ])
+    rows_n = [r for r in rows if r["peer"] == "nanodrr"]
+    if rows_n:
+        import nanodrr  # noqa: F401
+        from importlib.metadata import version
+
+        sections["kneereg vs nanodrr"] = "\n".join([
+            f"`python benchmarks/drr.py --peers nanodrr --threads {' '.join(map(str, args.threads))}` on {machine}, "
+            f"kneereg {kneereg.__version__}, nanodrr {version('nanodrr')} (its `grid_sample` path, the only one on CPU), "
+            f"torch {torch.__version__} (CPU); same volumes, poses and worker process protocol as above. Matched "
+            f"accuracy: the reference is nanodrr's converged image ({NANODRR_REF_SAMPLES} samples/ray); each side runs "
+            f"at its fastest setting within rel. L1 {MATCH_L1:g} of it (nanodrr: fewest of "
+            f"{', '.join(map(str, NANODRR_SAMPLES))} samples/ray; kneereg trilinear: largest step of "
+            f"{', '.join(f'{f:g}' for f in STEP_FACTORS)} x the finest spacing; each scan stops at its first miss). "
+            "kneereg's Siddon image is compared with the same reference and timed only where it is within tolerance. "
+            "The rel. L1 columns are against the reference; kneereg's converged trilinear image sits ~2e-4 from it (the "
+            "interpolants differ in the outer half-voxel: nanodrr zero-pads, kneereg clamps to the box face). "
+            f"Medians of {args.repeat_nanodrr} nanodrr / {args.repeat_kneereg} kneereg renders in three alternating blocks. "
+            "Samples per DRR: samples/ray x rays crossing nanodrr's support (nanodrr), chord / step summed over rays "
+            f"(kneereg). Volume sources: {sources(rows_n)}. {load}{note}",
             "",
-        ]
-    )
+            table_nanodrr(rows_n),
+        ])
+    old = args.out.read_text() if args.out.exists() else ""
+    md = merge_sections(old, "# DRR benchmark: kneereg vs DiffDRR and nanodrr", sections)
     print(md)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(md)

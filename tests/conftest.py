@@ -35,3 +35,21 @@ def pixel_rays(pose: kneereg.Pose, projector: kneereg.Projector) -> tuple[np.nda
     det_c = np.stack([(u.ravel() - cu) * du, (v.ravel() - cv) * dv, np.full(h * w, projector.sdd)], 1)
     inv = pose.inverse()
     return inv.t, inv.apply(det_c)
+
+
+def rel_l2(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.linalg.norm(a - b) / np.linalg.norm(b))
+
+
+def corr(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.corrcoef(a.ravel(), b.ravel())[0, 1])
+
+
+def assert_images_agree(ours: np.ndarray, ref: np.ndarray, max_rel_l2: float, min_corr: float) -> None:
+    """Two renders of the same scene agree: shape, coverage, relative L2, correlation, max error."""
+    assert ours.shape == ref.shape
+    assert (ref > 0).mean() > 0.3, "the volume should cover a good part of the image"
+    rel, c = rel_l2(ours, ref), corr(ours, ref)
+    assert rel < max_rel_l2, f"relative L2 {rel:.3e} >= {max_rel_l2}"
+    assert c > min_corr, f"correlation {c:.7f} <= {min_corr}"
+    np.testing.assert_allclose(ours, ref, atol=1e-3 * float(ref.max()))

@@ -17,6 +17,7 @@ pytest.importorskip("diffdrr", reason="DiffDRR comparison needs the dev extra (p
 torch = pytest.importorskip("torch")
 
 import kneereg  # noqa: E402
+from conftest import assert_images_agree, rel_l2  # noqa: E402
 from kneereg.baselines.diffdrr import pose_from_diffdrr, render, to_diffdrr  # noqa: E402
 
 REL_L2 = 1e-4  # float32 rounding of two exact Siddon implementations
@@ -30,21 +31,8 @@ def _volume() -> kneereg.Volume:
     return kneereg.Volume(data, spacing=(1.0, 1.2, 0.9), origin=(-25.0, -20.0, -30.0))
 
 
-def _rel_l2(a: np.ndarray, b: np.ndarray) -> float:
-    return float(np.linalg.norm(a - b) / np.linalg.norm(b))
-
-
-def _corr(a: np.ndarray, b: np.ndarray) -> float:
-    return float(np.corrcoef(a.ravel(), b.ravel())[0, 1])
-
-
 def _assert_agree(ours: np.ndarray, ref: np.ndarray) -> None:
-    assert ours.shape == ref.shape
-    assert (ref > 0).mean() > 0.3, "the volume should cover a good part of the image"
-    rel, corr = _rel_l2(ours, ref), _corr(ours, ref)
-    assert rel < REL_L2, f"relative L2 {rel:.3e} >= {REL_L2}"
-    assert corr > CORR, f"correlation {corr:.7f} <= {CORR}"
-    np.testing.assert_allclose(ours, ref, atol=1e-3 * float(ref.max()))
+    assert_images_agree(ours, ref, REL_L2, CORR)
 
 
 OBLIQUE = kneereg.Pose.from_axis_angle([0.4, -1.1, 0.7], [5.0, -8.0, 650.0])
@@ -68,7 +56,7 @@ def test_siddon_matches_diffdrr(projector):
 
     # the comparison can fail: the mirrored volume (axis 0) gives a clearly different image
     mirrored = kneereg.Volume(vol.data[::-1].copy(), vol.spacing, vol.origin)
-    assert _rel_l2(kneereg.render_drr(mirrored, OBLIQUE, projector), ref) > 0.05
+    assert rel_l2(kneereg.render_drr(mirrored, OBLIQUE, projector), ref) > 0.05
 
 
 def test_batch_of_canonical_and_sampled_views_matches_diffdrr():

@@ -17,77 +17,32 @@ NCC) first standardises each gradient component in a Gaussian window of
 ``local_sigma`` pixels (one value per level allowed), so it is invariant to a gain and
 offset that vary smoothly across the image -- what a display map (gamma) and the soft
 tissue do to the bone's contrast in a whole-knee radiograph, and what one global gain
-cannot follow. Measured on whole-knee validation phantoms (noise, blur, gamma 0.6;
-starts 2 mm / 2 deg from the truth, 18 per setting): median mTRE 5.3 mm with
-``"gradncc"``, 1.8 mm with ``"lgradncc"`` at 1.5 px on every level, 4.9 mm with windows
-of 6 / 3 / 1.5 px -- the wide coarse windows buy back capture range (bone-only DRRs from
-20 mm / 20 deg: 69-88% vs 6-19% at 1.5 px) and, in the registrar's pipeline with its
-spin hypotheses, more successes (single view 50% vs 33%, two views 92% vs 83%), so
-those windows are the registrar's default (:data:`kneereg.register.REFINE_DEFAULTS`).
+cannot follow. Windows of 6 / 3 / 1.5 px are the registrar's default
+(:data:`kneereg.register.REFINE_DEFAULTS`: the wide coarse windows keep capture range);
 ``"gradncc"`` stays this function's default for its widest capture range from far user
-starts on bone-only images.
+starts on bone-only images (measurements: docs/registration.md).
 
 **Context.** ``context`` is attenuation rendered with the bone and moving with it --
 the CT's soft tissue around the bone (:func:`kneereg.data.bone.tissue_context`) -- so
 the DRR shows what the radiograph shows there; the region of interest and the rotation
 centre stay the bone's. With it, what is left unmodelled is the other bones (which move
-on their own), the display map and noise (measured gains: the registrar's
-``refine_volume``); ``psf_px`` models the detector's blur. ``fixed`` adds attenuation at
+on their own), the display map and noise; ``psf_px`` models the detector's blur. ``fixed`` adds attenuation at
 poses of its own -- the other bones, placed by refining each of them with this bone
 held (the registrar's ``other_bones``) -- rendered once per level and added to every
-DRR. Measured from 2 mm / 2 deg starts on whole-knee validation radiographs with the
-display map undone and the blur modelled: median mTRE 2.20 mm with the other bones in
-the image, 0.79 without them, 0.89 without noise -- the other bones were the largest
-remaining mismatch.
+DRR: once the display map is undone and the blur modelled, the other bones are the
+largest remaining mismatch (measurements: docs/registration.md).
 
 **What limits single-view depth.** A 1 mm depth error changes the femur's projected
-size by ~0.05 px on the 128^2, 1.6 mm detector, so any model mismatch at that scale
-(the other bones, the display map, detector blur when not modelled by ``psf_px``)
-becomes mm of depth. Photon noise alone is not the limit: the Cramer-Rao bound
-of the depth at the phantoms' 2e4 photons per pixel is ~0.03 mm with the whole CT as
-the model and ~0.1 mm for the femur alone (background known). Measured on whole-knee
-validation phantoms (similarity scanned along the ray through the centroid, the true
-pose otherwise): only the full-resolution level's optimum sits at the true depth (within
-1-2 mm); the 0.25 and 0.5 levels' sit 3-10 mm off (soft tissue and the other bones
-dominate the blurred edges; on bone-only images the point-sampled coarse DRR also
-shifts it, see ``area_drr``), and the full-resolution valley is too shallow under noise
-and blur (0.02-0.04 over +-10 mm) for LM or a depth scan to cross from there. After
-the registrar's global solve + refinement, a candidate shifted only in depth (+-12 mm)
-lies within 1.3 mm median of the truth (16 of 18 cases < 5 mm) -- in-plane position and
-rotation are right, depth is what is off -- but no score tried (local gradient NCC of
-1.5-6 px windows, 0.5 / 1 levels, blur 0.5-2, denoised images, a quadratic fit of the
-profile) picked it reliably (median 2.5-4.5 mm). A second view is what removes it
-today; ``fix_depth`` helps when the start's depth is already good.
+size by ~0.05 px, so any model mismatch at that scale (the other bones, the display map,
+unmodelled detector blur) becomes mm of depth; photon noise is not the limit, and the
+coarse levels' depth optimum is biased. A second view is what removes it today;
+``fix_depth`` helps when the start's depth is already good.
 
-**What the single-view error is made of (diagnosis).** Refining the tissue model from
-2 mm / 2 deg starts on whole-knee validation radiographs (patients 3, 7, 9; 18 starts)
-with one degradation at a time: noise only 0.52 mm median mTRE, detector blur only
-0.69, display map (gamma 0.6) only 2.26, the other bones only 1.19; all together 2.32
-(the noise-free, blur-free, linear image of the tissue model: 0.02). Each is removed by
-modelling it: detector blur by ``psf_px`` (blur only: 0.69 -> 0.08 mm), the display map
-by inverting it (the true gamma: 2.26 -> 0.03 mm; :func:`linearize_display`,
-estimated by :func:`estimate_display_gamma`) -- but together they compound, and from
-these 2 mm starts removing one or two moved the combined figure little (2.1-2.3 mm;
-the coarse levels' depth bias dominates there). Inside the registrar's pipeline (global solve with
-hypotheses, then refinement; patients 3, 7, 9, 18 cases per row, success = mTRE < 5
-mm) the detector blur matters most:
-
-=================  ===============  ===============  ===============
-image blur (px)    no blur model    ``psf_px=1``     right ``psf_px``
-=================  ===============  ===============  ===============
-0.5                89%, 1.08 mm     94%, 1.62 mm     89%, 0.98 mm
-1.0                67%, 2.41 mm     83%, 1.82 mm     (same)
-1.5                44%, 5.76 mm     56%, 4.39 mm     67%, 2.72 mm
-=================  ===============  ===============  ===============
-
-(median mTRE; the LM stop rule below changed between some of these runs; at blur 1
-it alone moved 61%, 3.37 mm to 67%, 2.41 mm). On 20 cases of four other patients (blur 1): 75% either
-way, median 2.45 -> 1.90 mm with ``psf_px=1``. A wrong blur model costs less than
-none at 0.5-1.5 px, but the right one is best, so the blur is a calibrated input, not
-a default: estimating it from the image by the similarity was biased by the pose error
-(+0.25-0.5 px at the converged poses, more further away) and did not help. Undoing the
-display map on top (the registrar's ``display_gamma="auto"``) took blur 1 from 83% /
-1.82 mm to 89% / 1.19 mm.
+**What the single-view error is made of.** The display map, the other bones, detector
+blur and noise each cost precision, and each is removed by modelling it (``psf_px``,
+:func:`linearize_display` with :func:`estimate_display_gamma`, ``fixed``); the blur is
+a calibrated input, not a default, since estimating it from the image was biased by
+the pose error (diagnosis and table: docs/registration.md).
 
 **Objective as least squares.** With ``z(x) = (x - mean x) / ||x - mean x||`` over the
 masked pixels, ``NCC(a, b) = <z(a), z(b)>`` and ``||z(a) - z(b)||^2 = 2 (1 - NCC)``.
@@ -102,25 +57,14 @@ camera frame, and moves that centroid by ``d`` mm in the camera frame;
 ``rho`` is the bone's RMS radius, so a unit of either kind moves bone points by about
 1 mm. Rotation and translation then decouple and the damping is isotropic.
 
-**Jacobian: central differences of batched renders, chosen by measurement.** On 2 CPU
-cores (128x128 detector, femur at 2 mm, idle machine): one Siddon DRR takes ~4.5 ms
-and a batch of 12 poses ~55 ms (the core parallelises over all rows of the batch); at
-the 0.25 / 0.5 levels a 12-pose batch takes ~4 / 15 ms. The trilinear ray-march -- the
-renderer an analytic DRR-pose Jacobian would differentiate (the Siddon DRR of a
-piecewise-constant grid has no useful derivative: it lives on voxel faces) -- takes
-~27 ms for *one* image, and an analytic Jacobian needs the volume gradient at every
-sample, so it would cost about as much as the 12 Siddon probes while adding a second
-renderer to keep consistent. Forward differences (6 probes) were tried and rejected:
-their O(h r'') bias swamps ``J^T r`` near the optimum and LM stalled at ~2 mm mTRE on
-clean DRRs; central differences reach ~0.02 mm. The difference step (a level's pixel
-footprint at the bone) smooths the cost like the pyramid does. On the finest level the
-Jacobian is reused while the LM gain ratio stays > 0.5, so most fine iterations cost 3
-renders (the damped candidates) instead of 15. A step below ``xtol`` ends a level only
-when its gain ratio is below 2: the secant Jacobian (h = one footprint) underestimates
-the fine level's sharp valley, so near the optimum steps are tiny yet remove far more
-cost than predicted (gain 10-100), and stopping on step size alone left 0.2-0.5 mm on
-noise-free images (from 0.5 mm starts: 0.37 -> 0.005 mm, 0.44 -> 0.17 mm with noise). Similarity and features are numpy on
-``(B, h, w)`` batches (~10% of the time), so no Rust similarity kernel is needed.
+**Jacobian: central differences of batched renders.** The 12 probes render in one
+batch; an analytic Jacobian would need a second (trilinear) renderer at about the same
+cost, and forward differences' bias stalled LM near the optimum. The difference step (a
+level's pixel footprint at the bone) smooths the cost like the pyramid does. On the
+finest level the Jacobian is reused while the LM gain ratio stays > 0.5, so most fine
+iterations cost 3 renders (the damped candidates) instead of 15. A step below ``xtol``
+ends a level only when its gain ratio is below 2: the secant Jacobian underestimates
+the fine level's sharp valley (timings and measurements: docs/registration.md).
 
 **Result.** :class:`RefineResult` reports the similarity before and after (on the same
 finest-level pixels), whether it improved, iterations and time per level, and falls
@@ -548,10 +492,9 @@ def bone_contrast(volume: Volume, tissue_mu: float = 0.02) -> Volume:
     In a radiograph the bone sits in soft tissue, so what shows is its contrast
     *against tissue*: marrow (~water) is nearly invisible and the cortex dominates. A
     DRR of the plain bone-masked attenuation (bone against air) has the marrow filled
-    in, a pattern no affine intensity map turns into the radiograph's; measured on the
-    procedural knee this biased single-view gradient-NCC refinement by ~10 mm in
-    depth, and the excess-attenuation volume removed the bias. ``tissue_mu`` defaults
-    to ``kneereg.io.ct.MU_WATER``.
+    in, a pattern no affine intensity map turns into the radiograph's, which biases
+    single-view refinement in depth (measurements: docs/registration.md).
+    ``tissue_mu`` defaults to ``kneereg.io.ct.MU_WATER``.
     """
     if not isinstance(volume, Volume):
         raise ValueError(f"volume: expected a kneereg.Volume, got {type(volume).__name__}")
@@ -633,11 +576,10 @@ def estimate_display_gamma(
     region of interest, all views pooled) with the DRR of ``volume`` (+ ``context``,
     blurred by ``psf_px``, plus the ``fixed`` volumes at their poses as in
     :func:`refine_pose`) at ``pose`` -- the DRR is attenuation, so the right gamma
-    makes the relation linear. The pose matters: 0.5 mm / 0.5 deg off the estimate stays
-    within ~12%, 3 mm off it was up to 1.6x on a test phantom, and at global poses 0.5-4
-    for a true 0.6 -- so estimate it at a refined pose (the registrar does). Why: a display map bends
-    the bone's edge profiles, and local gradient NCC cannot follow a gain that jumps
-    with the attenuation at an edge (measured in the :mod:`kneereg.refine` doc).
+    makes the relation linear. The pose matters, so estimate it at a refined pose (the
+    registrar does). Why: a display map bends the bone's edge profiles, and local
+    gradient NCC cannot follow a gain that jumps with the attenuation at an edge
+    (measurements: docs/registration.md).
     """
     ims, projs, views = _as_views(images, projectors, view_poses)
     T = (pose if isinstance(pose, Pose) else Pose.from_matrix(pose)).matrix
@@ -719,18 +661,13 @@ def refine_pose(
             fixed on that level and refine the other five parameters -- for starts
             whose depth is already good (a previous frame, a second modality): the
             coarse levels' depth optimum is biased by what the bone volume does not
-            model (see the module doc). Measured from 2 mm / 2 deg starts on whole-knee
-            validation radiographs with ``(True, True, False)`` and the registrar's
-            options: median mTRE 8.8 -> 1.9 mm, SR 28 -> 100% (18 trials); from the
-            global solve, whose depth is poor, it loses (SR 39 -> 33%).
+            model (see the module doc); from a poor depth (the global solve) it loses
+            (measurements: docs/registration.md).
         area_drr: render the coarse levels' DRRs at the images' full resolution and
             area-average them exactly like the images, instead of one ray per coarse
-            pixel. The point-sampled coarse DRR is a slightly different image (sharper,
-            aliased), and its depth optimum sits 1-10 mm off even on a bone-only DRR;
-            this removes that (bone-only, 2 mm starts: median 0.10 -> 0.00 mm;
-            whole-knee: 8.8 -> 6.5 mm) at ~0.25 s more per refinement. Off by
-            default: it did not change the registrar's results (global + refinement,
-            18 validation cases: SR 39% either way) and doubles the coarse levels' time.
+            pixel: the point-sampled coarse DRR's depth optimum sits off even on a
+            bone-only DRR. Off by default: it did not change the registrar's results
+            and doubles the coarse levels' time (measurements: docs/registration.md).
         context: attenuation rendered with the bone and moving with it, in the bone's
             frame -- the soft tissue around the bone, so that the DRR holds what the
             radiograph holds there (see :func:`kneereg.data.bone.tissue_context`). On
@@ -742,7 +679,7 @@ def refine_pose(
             -- the photon counts ``exp(-L)``, not the line integrals (``psf_counts``)
             -- so at the true pose the DRR is the image's blurred edge profile, not
             a sharp one. A detector property like the pixel size: measure it once (an
-            edge phantom) and pass it. Measured: see the module doc.
+            edge phantom) and pass it (measurements: docs/registration.md).
         psf_counts: blur ``exp(-DRR)`` (the detector's physics; needs the DRR in
             attenuation units, i.e. with the ``context``) rather than the DRR itself.
         diff_step: finite-difference step as a share of the level's pixel footprint

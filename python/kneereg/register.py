@@ -35,7 +35,7 @@ from .pnp import PnPResult, solve_pnp, solve_pnp_multiview
 from .verify import verify
 from .volume import Volume
 
-__all__ = ["PreparedCT", "Registration", "Registrar", "default_model_path"]
+__all__ = ["PreparedCT", "Registration", "Registrar", "default_model_path", "model_id"]
 
 _ASSETS = Path(__file__).parent / "assets" / "models"
 
@@ -129,6 +129,11 @@ def _same_pose(a: Pose, b: Pose, deg: float = 5.0, mm: float = 10.0) -> bool:
     return bool(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))) < deg and np.linalg.norm(a.t - b.t) < mm)
 
 
+def model_id(model: CorrespondenceModel) -> str:
+    """A model's fingerprint (its config and weights): what calibrations and atlases are tied to."""
+    return _hash_arrays(repr(model.config), *[v.detach().cpu().numpy() for v in model.state_dict().values()])[:16]
+
+
 def _hash_arrays(*parts: object) -> str:
     h = hashlib.sha256()
     for p in parts:
@@ -154,24 +159,19 @@ def _refine_levels(options: dict) -> int:
 
 LAST_PASS_FINE_SIGMA = 3.0
 """The local window (pixels) of the last pass's finest level (see ``Registrar``'s
-``last_pass_options``)."""
+``last_pass_options``; measurements: docs/registration.md)."""
 
 SPIN_DEFAULTS: tuple[float, ...] = (-40.0, -20.0, 20.0, 40.0)
-"""The registrar's default ``spin_deg`` (see :class:`Registrar`)."""
+"""The registrar's default ``spin_deg`` (see :class:`Registrar`; measurements:
+docs/registration.md)."""
 
 REFINE_DEFAULTS: dict = {"similarity": "lgradncc", "local_sigma": (6.0, 3.0, 1.5), "max_iters": (20, 12, 12)}
 """The registrar's refinement options. Local gradient NCC (a window of 6, 3, 1.5 pixels
 of the 0.25, 0.5, 1 levels) instead of :func:`~kneereg.refine.refine_pose`'s global
 ``"gradncc"``: in a whole-knee radiograph the display map and the soft tissue scale the
-bone's contrast differently across the image, and one global gain cannot follow that.
-Measured on validation phantoms (patients 3 and 7, 16 global solves each, realistic
-radiographs): global + refinement median mTRE 12.0 -> 6.8 mm, SR 25 -> 38%; on bone-only
-DRRs 1.4 -> 0.7 mm, SR 75 -> 88%. The wide first window keeps most of the global NCC's
-capture range (refinement alone from 20 mm / 20 deg, bone-only DRRs: 69-88% vs 75-88%;
-1.5 px on every level: 6-19%) at a cost in precision from near starts (see the
-:mod:`kneereg.refine` doc); with the spin hypotheses it beat 1.5 px everywhere (single
-view SR 50% vs 33%, two views 92% vs 83%, patients 3 and 7). The fine level needs more
-iterations (12, not 6) to converge."""
+bone's contrast differently across the image, and one global gain cannot follow that;
+the wide coarse windows keep capture range, and the fine level needs 12 iterations
+(measurements: docs/registration.md)."""
 
 
 class Registrar:
@@ -186,7 +186,9 @@ class Registrar:
             only if its point's best pixel lies within ``mutual_radius_px`` of it: the
             transmission-aware mutual check; a ray has many points, so exact mutual
             nearest neighbours would discard true matches).
+        mutual_radius_px: the radius (pixels) of the ``"mutual"`` check.
         threshold_px: RANSAC inlier threshold.
+        ransac_iterations: RANSAC iterations per PnP solve.
         min_inlier_ratio, min_distinct_points: a solve counts as a success only if at
             least this share of matches are inliers and the inliers hold this many
             distinct CT points. Matches that collapse onto a few points (an untrained
@@ -205,72 +207,53 @@ class Registrar:
             (a mirrored or rotated femur often wins the first vote) -- and the one with
             the best consensus is returned unless another reaches a similarity higher by
             more than ``hypothesis_margin`` (``Registration.hypotheses`` lists all).
+        hypothesis_margin: how much more similar another hypothesis must be to replace
+            the best consensus (near-symmetric bones score unconverged poses alike).
         spin_deg: with refinement, the best consensus is also refined from copies of
             itself turned by these angles about the bone's long axis (the principal
-            axis of its points, through its centroid), which compete like the other
-            hypotheses. The femur's weakest direction in the embedding is its rotation
-            about the shaft: measured on validation phantoms (patients 3 and 7,
-            whole-knee radiographs, 6 poses each) the global poses' rotation errors
-            (7-130 deg) lay about the long axis (|cos| 0.92-0.99), and these four spins
-            took two-view global + refinement from SR 42% to 92% (median 7.7 -> 0.34
-            mm), single view from 25% to 50% (median 9.0 -> 5.5 mm). ``()`` or None turns it
-            off; each spin costs one refinement. ``refine_from`` (a user's start) does
-            not spin.
+            axis of its points, through its centroid), competing like the other
+            hypotheses: the global poses err mostly by a turn about the shaft
+            (measurements: docs/registration.md). ``()`` or None turns it off; each
+            spin costs one refinement. ``refine_from`` (a user's start) does not spin.
         display_gamma: the radiograph's display map, ``image ~ attenuation **
-            gamma``. After the refinement the map is undone
-            (:func:`kneereg.refine.linearize_display`) and the chosen pose refined once
-            more: a display map bends the bone's edge profiles, which local gradient
-            NCC cannot follow (refinement from 2 mm starts, display map the only
-            degradation: 1.6-2.3 mm median mTRE, 0.03 mm with it undone). ``"auto"``
-            (default) estimates it at the refined pose for radiographs
-            (``refine_volume="tissue"``; :func:`kneereg.refine.estimate_display_gamma`)
-            and leaves bone-only DRRs alone; a number is used as given; None skips it.
-            Measured on validation radiographs (gamma 0.6, blur 1 px, ``psf_px=1``):
-            single view SR 83 -> 89%, median 1.82 -> 1.19 mm (patients 3, 7, 9; 18
-            cases), the true gamma giving 89% / 1.23 mm; costs one refinement.
+            gamma``, undone (:func:`kneereg.refine.linearize_display`) before the chosen
+            pose is refined once more: it bends the bone's edge profiles, which local
+            gradient NCC cannot follow. ``"auto"`` (default) estimates it at the refined
+            pose for radiographs (``refine_volume="tissue"``;
+            :func:`kneereg.refine.estimate_display_gamma`) and leaves bone-only DRRs
+            alone; a number is used as given; None skips it. Costs one refinement
+            (measurements: docs/registration.md).
         refine_volume: what the refinement renders. ``"tissue"`` (default, for
             radiographs): the bone's contrast over soft tissue plus the CT's soft tissue
             around it (:func:`kneereg.data.bone.tissue_context`; the other bones left
-            out, since they move on their own). ``"contrast"``: the bone's contrast
-            alone. ``"attenuation"``: the bone's attenuation (bone-only DRRs). The soft
-            tissue is most of what a femur-only DRR does not explain in a radiograph:
-            measured on whole-knee validation radiographs, global + refinement with
-            ``"tissue"``: SR 39 -> 61%, median 5.3 -> 3.4 mm (patients 3, 7, 9; 18
-            solves) and SR 35 -> 70%, median 6.4 -> 2.4 mm (patients 11-17; 20);
-            refinement alone from 2 mm starts 6.4 -> 2.3 mm; 4.9 -> 2.4 mm when the
-            radiograph's knee is flexed 15 deg more than the CT's, 5.5 / 4.3 -> 2.3 mm
-            when its soft tissue attenuates 10% more / less than the CT's.
+            out, since they move on their own) -- the soft tissue is most of what a
+            bone-only DRR does not explain in a radiograph. ``"contrast"``: the bone's
+            contrast alone. ``"attenuation"``: the bone's attenuation (bone-only DRRs).
+            (Measurements: docs/registration.md.)
         refine_options: keyword arguments for :func:`kneereg.refine.refine_pose`
             (``similarity``, ``local_sigma``, ``levels``, ``max_iters``, ...), laid over
             :data:`REFINE_DEFAULTS` (local gradient NCC: see there why). For
             radiographs pass the detector's blur, ``{"psf_px": sigma}`` (a calibrated
-            Gaussian sigma in pixels; ``kneereg register --psf-px``): on validation
-            radiographs blurred 1 px it took global + refinement from 67% to 83%
-            success (median 2.4 -> 1.8 mm; see the :mod:`kneereg.refine` doc).
+            Gaussian sigma in pixels; ``kneereg register --psf-px``): an unmodelled
+            blur costs success (measurements: docs/registration.md).
         cache_dir: where CT features are cached (``None``: memory only).
         seed: point sampling and RANSAC seed.
+        device: torch device of the model (``"cpu"``, ``"cuda"``, ...).
         threads: torch CPU threads for the encoders during registration (restored
             afterwards; None leaves torch's setting). Default 1: the networks are small,
-            and on a 2-core machine with any other load torch's intra-op threads spin
-            against it (measured: 35 ms with 1 thread vs 840 ms with 2 for a patella
-            registration while another process ran).
+            and under other load torch's intra-op threads spin against it
+            (measurements: docs/registration.md).
         context_voxel_mm: the soft-tissue context's voxels are block-averaged towards
             this size when the CT is finer (:func:`kneereg.data.bone.tissue_context`);
             None keeps the CT's. Coarser renders faster (the context holds most of the
-            rendered voxels) but loses what the radiograph shows: 4 mm on the 2 mm
-            validation phantoms took single-view SR from 89% to 78% (median 1.19 ->
-            3.09 mm), for no time saved there.
+            rendered voxels) but loses what the radiograph shows (measurements:
+            docs/registration.md).
         finish: with refinement, screen every hypothesis on the coarse pyramid levels
             (all but the last) and refine only the best consensus and the ``finish - 1``
             most similar others at full resolution (each still compared with, and
             falling back to, its own start); the rest do not compete. None (default)
-            refines every hypothesis on all levels. Measured (global + refinement, single
-            view, validation patients; ``finish=2`` vs None): realistic radiographs 94% /
-            1.31 mm vs 100% / 0.90 mm (patients 3, 7, 9; 18 cases) and 100% / 1.12 vs 100%
-            / 1.23 mm (patients 11-17; 20), 3.4-4.1 s vs 5.4-6.4 s per registration;
-            bone-only DRRs 100% / 0.29 vs 100% / 0.12 mm, 1.5 vs 2.7 s: ~35% faster, a
-            little less precise (the coarse similarities of good hypotheses lie within
-            ~0.01 of each other, so the screen's ranking is partly chance).
+            refines every hypothesis on all levels. ``finish=2`` is ~35% faster and a
+            little less precise (measurements: docs/registration.md).
         other_bones: radiographs (``refine_volume="tissue"``) show the CT's other bones
             too (:func:`kneereg.data.bone.other_bones`: tibia + fibula as one rigid
             group, the patella, the femur), which the tissue context replaces by water.
@@ -281,30 +264,15 @@ class Registrar:
             renders them there (``refine_pose(fixed=...)``); the report lists each
             group's move (``refinement["other_bones"]``). ``"posture"``: they move with
             this bone at the CT's posture -- right only for a knee held exactly as in
-            the CT. None: left out. Measured (global + refinement, single view,
-            realistic validation radiographs, SR and median mTRE): patients 11-17 (20
-            cases) None 85% / 2.22 mm, ``"refine"`` 100% / 0.76 mm; patients 3, 7, 9
-            (18) 89% / 1.19 -> 94% / 0.95 mm (with the bone's shaft past the model's
-            box kept in the context, :func:`~kneereg.data.bone.tissue_context`). With
-            the radiograph's knee flexed 15 deg more than the CT's (patients 3, 7, 9;
-            ``kneereg.capture.CaptureConfig.flexion_deg``): None 67% / 4.1 mm,
-            ``"refine"`` 56% / 3.9 mm (before the last pass's wider window 56% / 4.7 and
-            67% / 3.7: no clear difference in 18 cases), ``"posture"`` 17% / 8.0 mm -- a
-            posture change is hard for every variant, and assuming the CT's posture is
-            worst (moving the soft tissue nearest each group with it was tried: 50% /
-            5.0 mm, the seams between rigidly moved pieces of tissue show as edges).
-            Costs ~0.3-0.7 s.
+            the CT. None: left out. The other bones were the largest remaining
+            mismatch; costs ~0.3-0.7 s (measurements: docs/registration.md).
         last_pass_options: :func:`~kneereg.refine.refine_pose` options for the last
             pass (on the linearised radiograph, other bones placed), laid over
             ``refine_options``. By default that pass widens the finest level's local
             window to :data:`LAST_PASS_FINE_SIGMA` (3 px, from 1.5): with the display
             map undone and the other bones in the DRR little unmodelled structure is
-            left, and a wider window averages more noise. Measured (single view,
-            realistic validation radiographs): patients 11-17 100% / 0.76 -> 100% /
-            0.46 mm, patients 3, 7, 9 94% / 0.95 -> 100% / 0.79 mm (2.25 px: 100% /
-            0.92); two views unchanged (0.08 / 0.07 mm, 9 cases). Intensity NCC instead
-            (``{"similarity": "ncc"}``) had a lower median but lost a case at 19 mm
-            (95%).
+            left, and a wider window averages more noise (measurements:
+            docs/registration.md).
         view_hypotheses: with refinement and several views, each view's own best
             consensus (a one-view solve, mapped to the first view's frame) competes as
             a hypothesis too, unless it repeats one already there (5 deg / 10 mm). It is
@@ -313,12 +281,12 @@ class Registrar:
             views. The joint solve can be outvoted by one view's wrong but
             self-consistent matches while the other view alone finds the bone.
             Costs up to ``1 + len(spin_deg)`` one-view refinements on the coarse
-            levels and one joint refinement per view. Measured (global + refinement,
-            two views): LLP26 real shapes, bone-only DRRs 83 -> 100%, realistic
-            radiographs 75 -> 92% (12 cases each); Table 1 femur 95 -> 98%, patella
-            85 -> 92% (unseen); validation radiographs, patients 11-17 (21 cases) 95 ->
-            100% (a 37.9 mm case rescued), 12.3 -> 15.8 s per registration, patients 3,
-            7, 9 (9) 100% either way, 7.9 -> 10.9 s.
+            levels and one joint refinement per view (measurements:
+            docs/registration.md).
+        verification: the calibration of ``p_success`` (:func:`kneereg.verify.calibration_for`):
+            ``"auto"`` the shipped one when fitted for this model, a path, or None.
+        min_p: with a calibration, ``success`` needs ``p_success >= min_p`` (None: the
+            calibration's own threshold).
 
     Example::
 
@@ -422,7 +390,7 @@ class Registrar:
         self.threads = threads
         self._memory: dict[str, PreparedCT] = {}
         cfg = self.model.config
-        self.model_id = _hash_arrays(repr(cfg), *[v.detach().cpu().numpy() for v in self.model.state_dict().values()])[:16]
+        self.model_id = model_id(self.model)
         from .verify import VerifyOptions, calibration_for
 
         self.verify_options = VerifyOptions(min_p=min_p)
@@ -771,9 +739,9 @@ class Registrar:
         """Undo the radiographs' display map and refine ``out`` again (in place).
 
         ``display_gamma="auto"`` estimates the map for radiographs (``refine_volume=
-        "tissue"``: the DRR is attenuation there) at ``out``'s refined pose -- at the
-        global poses the estimate was unreliable (0.5-4 for a true 0.6), near the truth
-        it is within ~20% -- a number uses it as given, None (or bone-only DRRs) skips it.
+        "tissue"``: the DRR is attenuation there) at ``out``'s refined pose, since at the
+        global poses the estimate was unreliable (measurements: docs/registration.md); a
+        number uses it as given, None (or bone-only DRRs) skips it.
         """
         from .refine import estimate_display_gamma, linearize_display
 

@@ -1,0 +1,93 @@
+"""kneereg's trilinear DRR and geometry against nanodrr 0.1.7 (DiffDRR's faster reimplementation).
+
+Both sides integrate the same trilinear interpolant by the midpoint rule (nanodrr:
+``n_samples`` equal parts of each clipped ray; kneereg: parts of at most ``step`` mm), so
+as both refine they converge to the same line integral. Measured on the volume below:
+nanodrr at 4096 samples/ray vs kneereg at step 0.05 mm agree to 1.2e-5 relative L2 (the
+float32 floor); at the settings used here (nanodrr 1024 samples/ray, ~0.06 mm apart on
+these ~60 mm chords; kneereg step 0.1 mm) 3.4e-5. The tolerance is ``relative L2 < 2e-4``
+(~6x margin) and ``correlation > 0.99999``; a mirrored axis, a transposed array or a
+pose flipped about the optical axis gives > 5e-2. No scale factor is applied: both
+integrate attenuation x mm.
+
+The two interpolants differ only outside the outermost voxel centres (nanodrr: zero
+padding, a ramp to 0 over one voxel; kneereg: edge-clamped to the box face), so the
+random volume has a one-voxel zero border, where they coincide. It is anisotropic,
+non-cubic, with an off-centre origin and an off-centre dense block; poses are oblique.
+"""
+
+import numpy as np
+import pytest
+
+pytest.importorskip("nanodrr", reason="nanodrr comparison needs the dev extra (pip install 'kneereg[dev]')")
+torch = pytest.importorskip("torch")
+
+import kneereg  # noqa: E402
+from conftest import assert_images_agree, rel_l2  # noqa: E402
+from kneereg.baselines.nanodrr import pose_from_nanodrr, pose_to_nanodrr, render, to_nanodrr  # noqa: E402
+
+REL_L2 = 2e-4  # measured 3.4e-5 at (1024 samples/ray, step 0.1 mm); converged floor 1.2e-5
+CORR = 0.99999
+N_SAMPLES = 1024
+STEP = 0.1  # mm
+
+
+def _volume() -> kneereg.Volume:
+    rng = np.random.default_rng(7)
+    data = np.zeros((40, 48, 56), np.float32)  # (I, J, K), 1/mm
+    data[1:-1, 1:-1, 1:-1] = rng.uniform(0.0, 0.03, size=(38, 46, 54))  # zero border: see module doc
+    data[4:12, 30:40, 38:50] += 0.1  # dense block near the (-i, +j, +k) corner
+    return kneereg.Volume(data, spacing=(1.0, 1.2, 0.9), origin=(-25.0, -20.0, -30.0))
+
+
+def _assert_agree(ours: np.ndarray, ref: np.ndarray) -> None:
+    assert_images_agree(ours, ref, REL_L2, CORR)
+
+
+OBLIQUE = kneereg.Pose.from_axis_angle([0.4, -1.1, 0.7], [5.0, -8.0, 650.0])
+
+
+@pytest.mark.parametrize(
+    "projector",
+    [
+        kneereg.Projector(sdd=1000.0, pixel_spacing=(1.6, 1.6), shape=(64, 64)),
+        # off-centre principal point, du != dv, H != W: catches u/v and x0/y0 swaps
+        kneereg.Projector(sdd=1100.0, pixel_spacing=(1.6, 1.3), shape=(48, 72), principal_point=(22.0, 31.5)),
+    ],
+    ids=["centred", "off-centre"],
+)
+def test_trilinear_matches_nanodrr(projector):
+    vol = _volume()
+    ours = kneereg.render_drr(vol, OBLIQUE, projector, method="trilinear", step=STEP)
+    subject, drr, rt_inv = to_nanodrr(vol, OBLIQUE, projector)
+    ref = render(subject, drr, rt_inv, n_samples=N_SAMPLES)[0]  # (H, W)
+    _assert_agree(ours, ref)
+
+    # the comparison can fail: a mirrored axis or a half-turn about the optical axis
+    mirrored = kneereg.Volume(vol.data[::-1].copy(), vol.spacing, vol.origin)
+    assert rel_l2(kneereg.render_drr(mirrored, OBLIQUE, projector, method="trilinear", step=STEP), ref) > 0.05
+    flipped = kneereg.Pose(np.diag([-1.0, -1.0, 1.0]) @ OBLIQUE.R, np.diag([-1.0, -1.0, 1.0]) @ OBLIQUE.t)
+    assert rel_l2(kneereg.render_drr(vol, flipped, projector, method="trilinear", step=STEP), ref) > 0.05
+
+
+def test_batch_of_canonical_and_sampled_views_matches_nanodrr():
+    vol = _volume()
+    projector = kneereg.Projector(shape=(40, 56), principal_point=(30.0, 17.0))
+    rng = np.random.default_rng(3)
+    poses = [
+        kneereg.Pose.canonical_view(0.0, 700.0),  # AP
+        kneereg.Pose.canonical_view(90.0, 700.0),  # lateral
+        kneereg.sample_training_pose(rng, sod=700.0),
+    ]
+    ours = kneereg.render_drr(vol, poses, projector, method="trilinear", step=STEP)  # (B, H, W)
+    subject, drr, rt_inv = to_nanodrr(vol, poses, projector)
+    ref = render(subject, drr, rt_inv, n_samples=N_SAMPLES)  # (B, H, W)
+    for b in range(len(poses)):
+        _assert_agree(ours[b], ref[b])
+
+
+def test_pose_round_trip():
+    poses = [OBLIQUE, kneereg.Pose.canonical_view(37.0, 720.0)]
+    back = pose_from_nanodrr(pose_to_nanodrr(poses, dtype=torch.float64))
+    for p, q in zip(poses, back):
+        np.testing.assert_allclose(q.matrix, p.matrix, atol=1e-9)
