@@ -336,6 +336,8 @@ COMMANDS: tuple[tuple[str, str, str, str], ...] = (
     ("train", "kneereg.train", "add_train_parser", "train a correspondence model (one bone or the whole knee)"),
     ("evaluate", "kneereg.evaluate", "add_evaluate_parser", "the paper's evaluation protocol on held-out procedural patients"),
     ("demo", "kneereg.evaluate", "add_demo_parser", "the main job: register held-out procedural knees with the shipped models"),
+    ("segment", "kneereg.segment", "add_segment_parser", "label a radiograph's bone pixels with the CT's label values, through the models (no 2-D labels)"),
+    ("landmarks", "kneereg.landmarks", "add_landmarks_parser", "locate anatomical landmarks on a CT from the models' 3-D embedding (no clicking)"),
 )
 _HELP = {name: text for name, _, _, text in COMMANDS}
 

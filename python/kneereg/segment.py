@@ -1,0 +1,132 @@
+"""The CT's segmentation carried onto a radiograph through the models (no 2-D labels).
+
+kneereg ships one correspondence model per bone, each trained to find its bone's pixels
+(the foreground head) and match them to that bone's CT points. A pixel gets the CT label
+value of the bone whose model claims it most confidently (foreground probability above
+``min_confidence``), 0 where none does. A whole-knee model would route each pixel
+through the label of its matched 3-D point instead (paper 4.4); none ships yet.
+Single-bone pixels -- where exactly one bone's projected labels lie -- are what
+:func:`single_bone_accuracy` scores (pixels where bones overlap have no one answer).
+"""
+
+from __future__ import annotations
+
+from typing import Mapping, Sequence
+
+import numpy as np
+
+from .geometry import Pose, Projector
+
+__all__ = ["segment_radiograph", "projected_labels", "single_bone_accuracy", "MIN_CONFIDENCE"]
+
+MIN_CONFIDENCE = 0.5
+
+
+def segment_radiograph(image: np.ndarray, projector: Projector, registrars: Mapping[str, object], prepared: Mapping[str, object],
+                       label_values: Mapping[str, int], min_confidence: float = MIN_CONFIDENCE) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """``(H, W)`` uint8 label image (the CT's label values) and each bone's foreground
+    probability map, from ``registrars[bone].match`` on the bone's prepared CT."""
+    probs: dict[str, np.ndarray] = {}
+    for bone, reg in registrars.items():
+        probs[bone] = np.asarray(reg.match(image, projector, prepared[bone])["confidence"], np.float32)  # type: ignore[attr-defined]
+    if not probs:
+        raise ValueError("segment_radiograph: no bone models given")
+    names = list(probs)
+    stack = np.stack([probs[b] for b in names])
+    best = stack.argmax(0)
+    values = np.array([label_values[b] for b in names], np.uint8)
+    out = np.where(stack.max(0) > min_confidence, values[best], 0).astype(np.uint8)
+    return out, probs
+
+
+def projected_labels(ct, world_to_camera: Mapping[str, np.ndarray], projector: Projector, label_values: Mapping[str, int]) -> tuple[np.ndarray, np.ndarray]:
+    """The truth (or a registered pose's) label image: each bone's labels projected at
+    its pose; returns ``(labels uint8, count)`` with ``count`` the number of bones on each
+    pixel's ray (0 where none; > 1 where bones overlap, labelled 0)."""
+    from .drr import render_drr
+
+    h, w = projector.shape
+    count = np.zeros((h, w), np.int32)
+    lab = np.zeros((h, w), np.uint8)
+    for bone, pose in world_to_camera.items():
+        v = label_values[bone]
+        m = render_drr(ct.volume(label=v), Pose.from_matrix(np.asarray(pose) @ ct.bone_to_world), projector) > 0
+        count += m
+        lab[m] = v
+    lab[count != 1] = 0
+    return lab, count
+
+
+def single_bone_accuracy(predicted: np.ndarray, truth: np.ndarray, count: np.ndarray) -> float:
+    """Share of single-bone pixels (``count == 1``) whose predicted label is the truth's."""
+    single = count == 1
+    if not single.any():
+        raise ValueError("no single-bone pixel in the image")
+    return float((predicted[single] == truth[single]).mean())
+
+
+def add_segment_parser(sub) -> None:
+    """``kneereg segment``: the CT's labels transferred onto a radiograph."""
+    from .cli import add_projector_args
+
+    p = sub.add_parser("segment", help="label a radiograph's bone pixels with the CT's label values, through the models (no 2-D labels)")
+    p.add_argument("--ct", required=True, help="CT: .nii/.nii.gz or DICOM series directory (HU)")
+    p.add_argument("--labels", required=True, help="segmentation on the CT's grid")
+    p.add_argument("--label", action="append", metavar="NAME=VALUE", help="map a bone to your label value, e.g. --label femur=12")
+    p.add_argument("--xray", required=True, help="radiograph: .png/.tif, .npy or DICOM")
+    p.add_argument("--out", required=True, help="uint8 PNG of the CT's label values (0 background)")
+    p.add_argument("--overlay", help="colour PNG of the labels over the radiograph")
+    p.add_argument("--pose", help="a registration JSON (kneereg register; --bone all for every bone): also write <out>_projected.png and report the agreement")
+    add_projector_args(p)
+    p.set_defaults(func=_segment_main)
+
+
+def _segment_main(a) -> int:
+    import json
+    from pathlib import Path
+
+    import cv2
+
+    from .cli import _parse_label_values, projector_from_args, projector_given
+    from .data.bone import BONES
+    from .io.atomic import atomic_path
+    from .io.ct import load_ct
+    from .io.xray import read_radiograph
+    from .register import Registrar, _ASSETS, default_model_path
+    from .viz import BONE_COLOURS, _normalise
+
+    ct = load_ct(a.ct, a.labels)
+    values = _parse_label_values(a.label) or dict(BONES)
+    rad = read_radiograph(a.xray, (lambda shape: projector_from_args(a, shape)) if projector_given(a) else None)
+    present = [b for b in values if b in BONES and np.any(ct.labels == values[b]) and (_ASSETS / f"{b}.pt").is_file()]
+    if not present:
+        raise ValueError(f"{a.labels}: no bone with a shipped model in the label map (values {values})")
+    regs = {b: Registrar(default_model_path(b), verification=None, refine_volume="attenuation") for b in present}
+    prep = {b: r.prepare_arrays(ct.hu, ct.labels, ct.spacing, ct.origin, b, label_values=values) for b, r in regs.items()}
+    seg, _ = segment_radiograph(rad.image, rad.projector, regs, prep, values)
+
+    def write(path: str, img: np.ndarray) -> None:
+        with atomic_path(path, suffix=Path(path).suffix or ".png") as tmp:
+            if not cv2.imwrite(str(tmp), img):
+                raise ValueError(f"{path}: could not write the image (expected a .png path)")
+
+    write(a.out, seg)
+    print(f"wrote {a.out} ({', '.join(f'{b} {int((seg == values[b]).sum())} px' for b in present)})")
+    if a.overlay:
+        g = _normalise(rad.image)
+        rgb = np.stack([g, g, g], -1)
+        for b in present:
+            m = seg == values[b]
+            rgb[m] = 0.55 * rgb[m] + 0.45 * np.asarray(BONE_COLOURS.get(b, (1, 1, 1)))
+        write(a.overlay, (rgb[..., ::-1] * 255).round().astype(np.uint8))
+        print(f"wrote {a.overlay}")
+    if a.pose:
+        doc = json.loads(Path(a.pose).read_text())
+        bones = doc.get("bones") or {doc.get("bone", "femur"): doc}
+        poses = {b: np.asarray(e.get("matrix", e.get("unverified_matrix"))) for b, e in bones.items() if (e.get("matrix") or e.get("unverified_matrix")) is not None and b in values}
+        truth, count = projected_labels(ct, poses, rad.projector, values)
+        stem = Path(a.out)
+        write(str(stem.with_name(stem.stem + "_projected" + stem.suffix)), truth)
+        if (count == 1).any():
+            print(f"agreement with the projected labels on single-bone pixels: {single_bone_accuracy(seg, truth, count):.1%}")
+    return 0
