@@ -7,9 +7,9 @@ For each thread count a worker process (``RAYON_NUM_THREADS``, ``OMP_NUM_THREADS
 ``torch.set_num_threads`` all set to it before anything is imported) renders, in that
 one process, the same volumes and poses with both libraries:
 
-* ``bone``: a ~128^3, 1 mm bone-like volume (``kneereg.phantom.make_knee`` when it
-  exists, otherwise a procedural femur-like shaft + condyles with a cortical shell),
-  AP view at 700 mm, paper detector (sdd 1000 mm, 204.8 mm field: 128 px x 1.6 mm,
+* ``bone``: a 128^3, 1 mm block of knee CT content (a procedural knee with all its
+  tissue, ``kneereg.phantom.make_knee(0)``; the DiffDRR rows below were measured on an
+  earlier smooth femur-like blob, which is the fallback), AP view at 700 mm, paper detector (sdd 1000 mm, 204.8 mm field: 128 px x 1.6 mm,
   256 px x 0.8 mm);
 * ``chest``: DiffDRR's bundled chest CT (512x512x133, 0.70x0.70x2.5 mm, the file
   ``diffdrr/data/cxr.nii.gz`` that ``diffdrr.data.load_example_ct`` reads), loaded with
@@ -57,13 +57,20 @@ HERE = Path(__file__).resolve().parent
 
 # --------------------------------------------------------------------------- volumes
 def bone_volume():
-    """A ~128^3 1 mm attenuation grid shaped like a distal femur (or the phantom knee)."""
+    """A 128^3 1 mm block of real-looking knee CT content: a procedural knee with all its
+    tissue (``kneereg.phantom.make_knee(0)``: cortical shell, trabecular texture, marrow,
+    muscle, fat, skin) centred on the joint; a smooth femur-like blob if that fails."""
     import kneereg
 
-    try:  # the procedural cohort, once it exists
-        from kneereg.phantom import make_knee  # type: ignore[attr-defined]
+    try:
+        from kneereg.io.ct import hu_to_mu
+        from kneereg.phantom import make_knee
 
-        return make_knee(seed=0, shape=(128, 128, 128), spacing=1.0), "kneereg.phantom.make_knee"
+        k = make_knee(0, spacing=1.0)
+        c = np.round(np.argwhere(k.labels > 0).mean(0)).astype(int)  # the bones' centroid
+        lo = np.clip(c - 64, 0, np.maximum(np.asarray(k.hu.shape) - 128, 0))
+        block = hu_to_mu(k.hu[lo[0] : lo[0] + 128, lo[1] : lo[1] + 128, lo[2] : lo[2] + 128])
+        return kneereg.Volume(np.ascontiguousarray(block), spacing=1.0), "kneereg.phantom.make_knee(0): all tissue, 128^3 block at the bones' centroid"
     except Exception:
         pass
     n = 128
