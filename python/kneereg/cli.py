@@ -238,6 +238,7 @@ def _register_main(a: argparse.Namespace) -> int:
         "bone": a.bone,
         "frame": "CT world (mm, NIfTI/DICOM affine as nibabel reports it) -> camera of the first radiograph; Xc = R Xw + t",
         "ct": str(a.ct),
+        "labels": str(a.labels),
         "radiographs": [str(x) for x in a.xray],
         "projectors": [r.projector.to_dict() for r in rads],
         "model_id": reg.model_id,
@@ -337,6 +338,7 @@ COMMANDS: tuple[tuple[str, str, str, str], ...] = (
     ("evaluate", "kneereg.evaluate", "add_evaluate_parser", "the paper's evaluation protocol on held-out procedural patients"),
     ("demo", "kneereg.evaluate", "add_demo_parser", "the main job: register held-out procedural knees with the shipped models"),
     ("segment", "kneereg.segment", "add_segment_parser", "label a radiograph's bone pixels with the CT's label values, through the models (no 2-D labels)"),
+    ("finetune", "kneereg.finetune", "add_finetune_parser", "adapt a model to your X-ray system: train its 2-D encoder on your registered films"),
     ("landmarks", "kneereg.landmarks", "add_landmarks_parser", "locate anatomical landmarks on a CT from the models' 3-D embedding (no clicking)"),
 )
 _HELP = {name: text for name, _, _, text in COMMANDS}

@@ -1,0 +1,247 @@
+"""Adapt a model to a user's X-ray system: train only its 2-D encoder on their films.
+
+Each film is a radiograph with its pose (CT world -> camera) and the CT it shows -- a
+``pose.json`` from ``kneereg register --refine`` (it names the radiograph, the CT and
+its labels) or the user's own JSON with the same keys. The 3-D encoder and with it the
+correspondence space stay frozen (paper 4.3): each film's CT is embedded once, and the
+2-D encoder learns to map this detector's pixels into that space with the training
+losses (multi-positive InfoNCE on the pixels' projected points, foreground BCE on the
+bone's projection). A film pose that is off trains the encoder towards wrong matches,
+so use verified registrations only (``success: true``).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+import numpy as np
+
+from .geometry import Pose, Projector
+
+__all__ = ["Film", "FinetuneConfig", "read_films", "film_batch", "finetune", "film_accuracy"]
+
+
+@dataclass
+class Film:
+    """One radiograph of a CT at a known pose."""
+
+    image: np.ndarray  # (H, W) float
+    projector: Projector
+    world_to_camera: np.ndarray  # (4, 4)
+    ct: Any  # kneereg.io.ct.CT with labels
+    source: str = "<film>"
+
+
+@dataclass(frozen=True)
+class FinetuneConfig:
+    """Fine-tuning options (the loss settings default to the training recipe's)."""
+
+    steps: int = 150
+    batch_size: int = 4  # films per step
+    lr: float = 3.0e-4
+    n_points: int = 2048
+    pixels_per_image: int = 512
+    tau: float = 0.07
+    fg_weight: float = 0.5
+    seed: int = 0
+    threads: int = 1
+
+
+def read_films(directory: str | Path, bone: str) -> list[Film]:
+    """Every ``*.json`` in ``directory`` that holds a pose (``matrix``), a radiograph
+    (``radiographs[0]`` or ``radiograph``), a ``ct`` and its ``labels``; relative paths are
+    taken from the JSON's folder. Registrations of another bone, and unverified ones
+    (``unverified_matrix`` only), are skipped with a note."""
+    from .io.ct import load_ct
+    from .io.xray import read_radiograph
+
+    d = Path(directory)
+    if not d.is_dir():
+        raise FileNotFoundError(f"{d}: no such directory")
+    films, cts = [], {}
+    for path in sorted(d.glob("*.json")):
+        try:
+            doc = json.loads(path.read_text())
+        except ValueError as e:
+            raise ValueError(f"{path}: not JSON ({e})") from None
+        if not isinstance(doc, dict) or "matrix" not in doc:
+            print(f"kneereg finetune: skipping {path.name} (no verified \"matrix\")")
+            continue
+        if doc.get("bone", bone) != bone:
+            print(f"kneereg finetune: skipping {path.name} (a {doc['bone']} registration)")
+            continue
+        missing = [k for k in ("ct", "labels") if not doc.get(k)]
+        rad = (doc.get("radiographs") or [doc.get("radiograph")])[0]
+        if missing or not rad:
+            raise ValueError(f"{path}: expected keys radiograph(s), ct, labels and matrix; missing {missing or ['radiograph']}")
+
+        def here(p: str) -> Path:
+            q = Path(p)
+            return q if q.is_absolute() else (path.parent / q)
+
+        key = (str(here(doc["ct"])), str(here(doc["labels"])))
+        if key not in cts:
+            cts[key] = load_ct(*key)
+        proj = Projector.from_dict(doc["projectors"][0]) if doc.get("projectors") else None
+        r = read_radiograph(here(rad), proj)
+        m = np.asarray(doc["matrix"], dtype=np.float64)
+        Pose.from_matrix(m)  # validates
+        films.append(Film(r.image, r.projector, m, cts[key], str(path)))
+    if not films:
+        raise ValueError(f"{d}: no film JSON with a verified pose of the {bone}")
+    return films
+
+
+class _Prepared:
+    """A film's frozen CT side: the prepared bone, its point pool and 3-D feature grid."""
+
+    def __init__(self, model: Any, film: Film, bone: str, pool: int = 20000) -> None:
+        import torch
+
+        from .data.bone import prepare_bone
+        from .labels import sample_points
+
+        cfg = model.config
+        ct = film.ct
+        self.sample = prepare_bone(ct.hu, ct.labels, ct.spacing, ct.origin, bone, grid_size=cfg.grid_size, grid_spacing=cfg.grid_spacing, units="hu")
+        self.pool = sample_points(self.sample.volume, pool, seed=0).astype(np.float32)
+        with torch.no_grad():
+            self.grid_feat = model.encode_volume(torch.from_numpy(self.sample.grid)[None, None])
+        # prepared bone frame -> camera
+        self.pose = film.world_to_camera @ ct.bone_to_world @ self.sample.bone_to_ct()
+
+
+def film_batch(model: Any, prepared: Sequence[_Prepared], films: Sequence[Film], cfg: FinetuneConfig, rng: np.random.Generator) -> dict:
+    """One batch in the training layout (``kneereg.data.dataset.collate``) plus the
+    frozen point features ``f`` (B, N, d)."""
+    import torch
+
+    from .drr import render_drr
+    from .labels import positive_sets, project_points
+
+    feats, samples = [], []
+    for b, (p, film) in enumerate(zip(prepared, films)):
+        pick = np.sort(rng.choice(len(p.pool), size=min(cfg.n_points, len(p.pool)), replace=False))
+        points = np.ascontiguousarray(p.pool[pick])
+        uv, _, pixel = project_points(points, p.pose, film.projector)
+        indptr, indices = positive_sets(points, p.pose, film.projector)
+        mask = render_drr(p.sample.volume, p.pose, film.projector) > 0.05
+        with torch.no_grad():
+            feats.append(model.point_features(p.grid_feat, torch.from_numpy(points)[None])[0])
+        samples.append({"drr": torch.from_numpy(np.ascontiguousarray(film.image, dtype=np.float32))[None, None],
+                        "mask": torch.from_numpy(mask.astype(np.float32))[None, None],
+                        "indptr": torch.from_numpy(np.asarray(indptr, np.int64)), "indices": torch.from_numpy(np.asarray(indices, np.int64)),
+                        "uv": torch.from_numpy(np.asarray(uv, np.float32))[None], "n": len(points)})
+    n = samples[0]["n"]
+    indptrs, idx, nnz = [], [], 0
+    for b, s in enumerate(samples):
+        indptrs.append(s["indptr"][:-1] + nnz)
+        idx.append(s["indices"] + b * n)
+        nnz += int(s["indptr"][-1])
+    indptrs.append(torch.tensor([nnz], dtype=torch.int64))
+    return {"drr": torch.cat([s["drr"] for s in samples]), "mask": torch.cat([s["mask"] for s in samples]),
+            "indptr": torch.cat(indptrs), "indices": torch.cat(idx), "uv": torch.cat([s["uv"] for s in samples]),
+            "f": torch.stack(feats), "n": n}
+
+
+def film_accuracy(model: Any, films: Sequence[Film], bone: str, threshold_px: float = 3.0, seed: int = 1) -> float:
+    """Correspondence accuracy (< ``threshold_px``, the training metric) on ``films``:
+    the share of the bone's projected pixels whose best-matching point projects near them."""
+    import torch
+
+    model.eval()
+    cfg = FinetuneConfig(seed=seed)
+    rng = np.random.default_rng(seed)
+    correct = total = 0
+    with torch.no_grad():
+        for film in films:
+            p = _Prepared(model, film, bone)
+            batch = film_batch(model, [p], [film], cfg, rng)
+            g, _ = model.encode_image(batch["drr"])
+            w = g.shape[-1]
+            pix = (batch["mask"][0, 0] > 0.5).flatten().nonzero().flatten()
+            if pix.numel() == 0:
+                continue
+            best = (g[0].flatten(1)[:, pix].T @ batch["f"][0].T).argmax(-1)
+            puv = torch.stack([pix % w, pix // w], -1).float()
+            correct += int(((batch["uv"][0, best] - puv).norm(dim=-1) <= threshold_px).sum())
+            total += pix.numel()
+    return correct / max(total, 1)
+
+
+def finetune(model: Any, films: Sequence[Film], cfg: FinetuneConfig = FinetuneConfig(), progress: Callable[[int, float], None] | None = None) -> Any:
+    """Train ``model``'s 2-D encoder (in place) on ``films``; the 3-D encoder is frozen.
+    Returns the model; ``progress(step, loss)`` is called every 10 steps."""
+    import torch
+
+    from .losses import correspondence_loss, foreground_bce, select_pixels
+
+    if not films:
+        raise ValueError("finetune: no films")
+    if cfg.steps < 1 or cfg.batch_size < 1:
+        raise ValueError(f"finetune: steps and batch_size must be >= 1, got {cfg.steps}, {cfg.batch_size}")
+    old_threads = torch.get_num_threads()
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    try:
+        bone = str(model.config.bone)
+        model.eval()
+        prepared = [_Prepared(model, f, bone) for f in films]
+        for p in model.encoder3d.parameters():
+            p.requires_grad_(False)
+        model.encoder2d.train()
+        opt = torch.optim.AdamW(model.encoder2d.parameters(), lr=cfg.lr)
+        rng = np.random.default_rng(cfg.seed)
+        gen = torch.Generator().manual_seed(cfg.seed)
+        for step in range(cfg.steps):
+            pick = rng.choice(len(films), size=min(cfg.batch_size, len(films)), replace=False)
+            batch = film_batch(model, [prepared[i] for i in pick], [films[i] for i in pick], cfg, rng)
+            b, _, h, w = batch["drr"].shape
+            sel = select_pixels(batch["indptr"], batch["indices"], b, h * w, batch["n"], cfg.pixels_per_image, gen)
+            g, logit = model.encode_image(batch["drr"])
+            loss = correspondence_loss(g, batch["f"], sel, cfg.tau, "logsumexp") + cfg.fg_weight * foreground_bce(logit, batch["mask"])
+            if not torch.isfinite(loss):
+                raise FloatingPointError(f"finetune: non-finite loss at step {step}")
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            if progress is not None and ((step + 1) % 10 == 0 or step + 1 == cfg.steps):
+                progress(step + 1, float(loss))
+        for p in model.encoder3d.parameters():
+            p.requires_grad_(True)
+        model.eval()
+        return model
+    finally:
+        torch.set_num_threads(old_threads)
+
+
+def add_finetune_parser(sub) -> None:
+    """``kneereg finetune``: adapt a model's 2-D encoder to a user's films."""
+    p = sub.add_parser("finetune", help="adapt a model to your X-ray system: train its 2-D encoder on your registered films")
+    p.add_argument("--model", required=True, help="model file (e.g. python/kneereg/assets/models/femur.pt)")
+    p.add_argument("--films", required=True, help="directory of film JSONs (pose.json of kneereg register --refine: matrix, radiographs, ct, labels)")
+    p.add_argument("--out", required=True, help="the adapted model file")
+    p.add_argument("--steps", type=int, default=FinetuneConfig.steps)
+    p.add_argument("--lr", type=float, default=FinetuneConfig.lr)
+    p.add_argument("--batch-size", type=int, default=FinetuneConfig.batch_size)
+    p.set_defaults(func=_finetune_main)
+
+
+def _finetune_main(a) -> int:
+    from .io.atomic import atomic_path
+    from .models.model import CorrespondenceModel
+
+    model = CorrespondenceModel.load(a.model)
+    films = read_films(a.films, str(model.config.bone))
+    t0 = time.perf_counter()
+    cfg = FinetuneConfig(steps=a.steps, lr=a.lr, batch_size=a.batch_size)
+    finetune(model, films, cfg, progress=lambda s, loss: print(f"step {s}/{cfg.steps}: loss {loss:.3f} ({time.perf_counter() - t0:.0f} s)", flush=True))
+    meta = dict(model.meta) if getattr(model, "meta", None) else {}
+    with atomic_path(a.out, suffix=".pt") as tmp:
+        model.save(tmp, **{**meta, "finetuned_on": [f.source for f in films], "finetune": vars(cfg)})
+    print(f"fine-tuned the 2-D encoder on {len(films)} films in {time.perf_counter() - t0:.0f} s; wrote {a.out}")
+    return 0
