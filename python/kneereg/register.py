@@ -6,6 +6,12 @@ matched to points in feature space, and the pose follows from kneereg's RANSAC-P
 one global solve, with no initial pose and no renderer in the loop. Two calibrated
 views are solved jointly with their known relative pose.
 
+The stages, one module each, are mixins of :class:`Registrar`, which holds the options,
+prepares the CT and runs them in order: :mod:`kneereg.matching` (embed + match),
+:mod:`kneereg.hypotheses` (the global solve and its hypotheses), :mod:`kneereg.schedule`
+(refinement of the hypotheses) and :mod:`kneereg.verify`; :mod:`kneereg.knee` runs one
+registrar per bone for the whole knee.
+
 Frames: a pose from :meth:`Registrar.register` maps the *prepared* bone frame (the CT
 frame translated to the bone centroid, :mod:`kneereg.data.bone`) to the reference
 camera; :attr:`Registration.pose_ct` maps the CT frame and
@@ -19,23 +25,30 @@ import hashlib
 import inspect
 import os
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import replace
 from pathlib import Path
-from typing import Any, Iterator, Sequence
+from typing import Iterator, Sequence
 
 import numpy as np
 import torch
 
-from . import _core
-from .data.bone import BoneSample, prepare_bone
-from .geometry import Pose, Projector, rotation_matrix
+from .data.bone import prepare_bone
+from .geometry import Pose, Projector
+from .hypotheses import GlobalSolve, _long_axis, _pick, _spun, _verified_similarity
 from .labels import sample_points
+from .matching import Matching
 from .models.model import CorrespondenceModel
-from .pnp import PnPResult, solve_pnp, solve_pnp_multiview
+from .outcome import PreparedCT, Registration
+from .schedule import (
+    LAST_PASS_FINE_SIGMA,
+    REFINE_DEFAULTS,
+    SPIN_DEFAULTS,
+    RefinementSchedule,
+    _refine_levels,
+)
 from .verify import verify
-from .volume import Volume
 
-__all__ = ["PreparedCT", "Registration", "Registrar", "default_model_path", "model_id"]
+__all__ = ["PreparedCT", "Registration", "Registrar", "default_model_path", "model_id", "REFINE_DEFAULTS", "SPIN_DEFAULTS", "LAST_PASS_FINE_SIGMA"]
 
 _ASSETS = Path(__file__).parent / "assets" / "models"
 
@@ -47,86 +60,6 @@ def default_model_path(bone: str) -> Path:
         shipped = sorted(x.stem for x in _ASSETS.glob("*.pt"))
         raise FileNotFoundError(f"no shipped model for bone {bone!r}; shipped: {shipped}")
     return p
-
-
-@dataclass
-class PreparedCT:
-    """The CT side of registration: a prepared bone, its points and their features."""
-
-    bone: BoneSample
-    points: np.ndarray  # (N, 3) float32, prepared bone frame (mm)
-    features: np.ndarray  # (N, d) float32
-    key: str  # content hash (CT, labels, bone, model, sampling)
-    context: Volume | None = None  # soft tissue around the bone (refine_volume="tissue")
-    others: list[tuple[str, Volume]] = field(default_factory=list)  # the other bones' contrast at the CT posture (other_bones)
-
-
-@dataclass
-class Registration:
-    """The outcome of one registration (one or several views)."""
-
-    success: bool
-    reason: str
-    pose: Pose | None  # prepared bone frame -> reference camera
-    pose_ct: Pose | None  # CT frame -> reference camera
-    covariance: np.ndarray | None  # (6, 6): rotation vector (rad), translation (mm)
-    std_rotation_deg: np.ndarray | None  # (3,) camera x, y, z
-    std_translation_mm: np.ndarray | None  # (3,) camera x, y (in-plane), z (depth)
-    inliers: list[np.ndarray]  # per view, bool over that view's matches
-    matches: list[dict]  # per view: uv (M, 2), points (M, 3), weights (M,), point_index (M,)
-    timings_ms: dict[str, float] = field(default_factory=dict)
-    pnp: PnPResult | None = None
-    refinement: dict | None = None  # similarity before/after, improved, reason (refine=True)
-    hypotheses: list[dict] | None = None  # with refinement and several global hypotheses: each one's outcome and pose_ct (4x4 list)
-    verification: dict[str, float] | None = None  # the verification score's components (kneereg.verify)
-    p_success: float | None = None  # calibrated P(mTRE < 5 mm); None without a calibration
-    std_source: str = "pnp"  # where std_* come from: the PnP inlier scatter, or 'calibrated (<setting>)'
-
-    def pose_world(self, bone_to_world: np.ndarray) -> np.ndarray | None:
-        """The (4, 4) CT-world -> camera pose, given the CT's bone(CT)-frame -> world map."""
-        if self.pose_ct is None:
-            return None
-        return self.pose_ct.matrix @ np.linalg.inv(bone_to_world)
-
-
-def _long_axis(points: np.ndarray) -> np.ndarray:
-    """Unit principal axis (largest spread) of ``(N, 3)`` points about their mean."""
-    p = np.asarray(points, dtype=np.float64)
-    p = p - p.mean(axis=0)
-    return np.linalg.eigh(p.T @ p)[1][:, -1]
-
-
-def _verified_similarity(r: Registration, screen: bool = False) -> float:
-    """The similarity a refined candidate reached (the global pose's if refinement was
-    not kept; ``screen``: on the screening levels); -inf for failed candidates, so a
-    success always outranks them."""
-    rep = (r.refinement or {}).get("screen", r.refinement) if screen else r.refinement
-    if not r.success or not rep:
-        return float("-inf")
-    v = rep["similarity_after"] if rep["applied"] else rep["similarity_before"]
-    return float(v) if np.isfinite(v) else float("-inf")
-
-
-def _spun(pose: Pose, axis: np.ndarray, deg: float) -> Pose:
-    """``pose`` turned ``deg`` about the bone-frame ``axis`` through the bone's origin
-    (its centroid in the prepared frame), in any camera frame."""
-    return Pose(pose.R @ rotation_matrix(axis * np.deg2rad(deg)), pose.t)
-
-
-def _pick(sims: Sequence[float], margin: float) -> int:
-    """The hypothesis kept: the first (best consensus) unless the most similar other
-    beats it by more than ``margin`` -- on a near-symmetric bone (patella) two
-    unconverged poses score alike."""
-    if len(sims) < 2:
-        return 0
-    k = 1 + int(np.argmax(sims[1:]))
-    return k if sims[k] > sims[0] + margin else 0
-
-
-def _same_pose(a: Pose, b: Pose, deg: float = 5.0, mm: float = 10.0) -> bool:
-    """Whether two poses differ by less than ``deg`` of rotation and ``mm`` of translation."""
-    cos = (np.trace(a.R.T @ b.R) - 1.0) / 2.0
-    return bool(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))) < deg and np.linalg.norm(a.t - b.t) < mm)
 
 
 def model_id(model: CorrespondenceModel) -> str:
@@ -145,36 +78,7 @@ def _hash_arrays(*parts: object) -> str:
     return h.hexdigest()[:32]
 
 
-def _refine_option(options: dict, name: str) -> Any:
-    """``options[name]``, or :func:`~kneereg.refine.refine_pose`'s default for it."""
-    from .refine import refine_pose
-
-    return options[name] if name in options else inspect.signature(refine_pose).parameters[name].default
-
-
-def _refine_levels(options: dict) -> int:
-    """How many pyramid levels a refinement with ``options`` runs."""
-    return len(_refine_option(options, "levels"))
-
-
-LAST_PASS_FINE_SIGMA = 3.0
-"""The local window (pixels) of the last pass's finest level (see ``Registrar``'s
-``last_pass_options``; measurements: docs/registration.md)."""
-
-SPIN_DEFAULTS: tuple[float, ...] = (-40.0, -20.0, 20.0, 40.0)
-"""The registrar's default ``spin_deg`` (see :class:`Registrar`; measurements:
-docs/registration.md)."""
-
-REFINE_DEFAULTS: dict = {"similarity": "lgradncc", "local_sigma": (6.0, 3.0, 1.5), "max_iters": (20, 12, 12)}
-"""The registrar's refinement options. Local gradient NCC (a window of 6, 3, 1.5 pixels
-of the 0.25, 0.5, 1 levels) instead of :func:`~kneereg.refine.refine_pose`'s global
-``"gradncc"``: in a whole-knee radiograph the display map and the soft tissue scale the
-bone's contrast differently across the image, and one global gain cannot follow that;
-the wide coarse windows keep capture range, and the fine level needs 12 iterations
-(measurements: docs/registration.md)."""
-
-
-class Registrar:
+class Registrar(Matching, GlobalSolve, RefinementSchedule):
     """Register CTs to radiographs with a trained :class:`CorrespondenceModel`.
 
     Args:
@@ -459,59 +363,6 @@ class Registrar:
         return prepared
 
     # -- image side --------------------------------------------------------------
-    def match(self, image: np.ndarray, projector: Projector, ct: PreparedCT) -> dict:
-        """Embed one radiograph and match its confident pixels to the CT's points.
-
-        Returns a dict with ``uv`` ``(M, 2)``, ``points`` ``(M, 3)``, ``weights`` ``(M,)``
-        (foreground probability x match softness), ``point_index`` ``(M,)`` and
-        ``pixel_features`` ``(d, H, W)``, ``confidence`` ``(H, W)``.
-        """
-        img = np.asarray(image, dtype=np.float32)
-        if img.shape != projector.shape:
-            raise ValueError(f"image: shape {img.shape} differs from the projector's {projector.shape}")
-        if not np.isfinite(img).all():
-            raise ValueError("image: contains NaN or inf")
-        with torch.no_grad(), self._torch_threads():
-            return self._match(img, projector, ct)
-
-    def _match(self, img: np.ndarray, projector: Projector, ct: PreparedCT) -> dict:
-        g, logit = self.model.encode_image(torch.from_numpy(img)[None, None].to(self.device))  # (1, d, H, W), (1, 1, H, W)
-        conf = torch.sigmoid(logit[0, 0])  # (H, W)
-        flat = conf.flatten()
-        cand = torch.nonzero(flat > self.min_confidence).flatten()
-        if cand.numel() > self.max_pixels:
-            cand = cand[torch.topk(flat[cand], self.max_pixels).indices]
-        feats = g[0].flatten(1)[:, cand].T  # (P, d)
-        mutual = self.matching == "mutual" and cand.numel() > 0
-        if feats.device.type == "cpu":
-            # fused matmul + argmax in the Rust core: no (P, N) similarity matrix
-            b, _, bk = _core.match_features(np.ascontiguousarray(feats.numpy(), dtype=np.float32), np.ascontiguousarray(ct.features, dtype=np.float32), mutual)
-            best = torch.from_numpy(b)
-            back = None if bk is None else torch.from_numpy(bk)
-        else:
-            sim = feats @ torch.from_numpy(ct.features).to(feats).T  # (P, N)
-            best = sim.argmax(1)  # (P,)
-            back = sim.argmax(0) if mutual else None  # (N,) each point's best candidate pixel
-        keep = torch.ones_like(best, dtype=torch.bool)
-        w = projector.width
-        if mutual and back is not None:
-            q = cand[back[best]]  # the pixel the chosen point prefers
-            du = (q % w - cand % w).float()
-            dv = (q // w - cand // w).float()
-            keep = du * du + dv * dv <= self.mutual_radius_px**2
-        cand, best = cand[keep], best[keep]
-        uv = torch.stack([cand % w, cand // w], 1).cpu().numpy().astype(np.float64)
-        idx = best.cpu().numpy()
-        return {
-            "uv": uv,
-            "points": ct.points[idx].astype(np.float64),
-            "weights": flat[cand].cpu().numpy().astype(np.float64),
-            "point_index": idx,
-            "pixel_features": g[0].cpu().numpy(),
-            "confidence": conf.cpu().numpy(),
-        }
-
-    # -- solve -------------------------------------------------------------------
     def register(
         self,
         images: Sequence[np.ndarray],
@@ -634,211 +485,4 @@ class Registrar:
         verify(out, projectors, ct, rel, self.threshold_px, self.calibration, self.verify_options, bone_only=self.refine_volume == "attenuation")
         timings["verify_ms"] = (time.perf_counter() - t) * 1e3
         timings["total_ms"] = (time.perf_counter() - t0) * 1e3
-        return out
-
-    def _solve(self, matches: list[dict], projectors: Sequence[Projector], rel: Sequence[np.ndarray], keep: list[np.ndarray]) -> Registration:
-        """RANSAC-PnP on the matches selected by ``keep`` (per view), consensus checks;
-        inlier masks are over all of each view's matches (timings are the caller's)."""
-        timings: dict[str, float] = {}
-        opts = dict(threshold=self.threshold_px, max_iterations=self.ransac_iterations, seed=self.seed)
-        n_all = [len(m["uv"]) for m in matches]
-        idx = [np.flatnonzero(k) for k in keep]
-        n = [len(i) for i in idx]
-        sub = [{key: m[key][i] for key in ("uv", "points", "weights", "point_index")} for m, i in zip(matches, idx)]
-
-        def full(masks: list[np.ndarray]) -> list[np.ndarray]:
-            out = [np.zeros(k, bool) for k in n_all]
-            for o, i, msk in zip(out, idx, masks):
-                o[i[msk]] = True
-            return out
-
-        if sum(n) < 6:
-            return Registration(False, f"too few matches left ({sum(n)}; need >= 6)", None, None, None, None, None, [np.zeros(k, bool) for k in n_all], matches, timings)
-        if len(matches) == 1:
-            res = solve_pnp(sub[0]["uv"], sub[0]["points"], projectors[0].K, weights=sub[0]["weights"], **opts)
-            inliers = [np.asarray(res.inliers, bool)]
-        else:
-            views = [(m["uv"], m["points"], pr.K, r) for m, pr, r in zip(sub, projectors, rel) if len(m["uv"])]
-            res = solve_pnp_multiview(views, weights=[m["weights"] for m in sub if len(m["uv"])], **opts)
-            inl = res.inliers if isinstance(res.inliers, list) else np.split(np.asarray(res.inliers, bool), np.cumsum([k for k in n if k])[:-1])
-            it = iter(inl)
-            inliers = [np.asarray(next(it), bool) if k else np.zeros(0, bool) for k in n]
-        if not res.success:
-            return Registration(False, res.reason, None, None, None, None, None, full(inliers), matches, timings, res)
-        n_in = int(sum(int(i.sum()) for i in inliers))
-        distinct = len(np.unique(np.concatenate([m["point_index"][i] for m, i in zip(sub, inliers)])))
-        if n_in < self.min_inlier_ratio * sum(n_all) or distinct < self.min_distinct_points:
-            reason = f"weak consensus: {n_in}/{sum(n_all)} inliers on {distinct} distinct CT points (need >= {self.min_inlier_ratio:.0%} and >= {self.min_distinct_points})"
-            return Registration(False, reason, None, None, None, None, None, full(inliers), matches, timings, res)
-        pose = Pose.from_matrix(res.pose)
-        return Registration(True, "ok", pose, None, res.covariance, res.std_rotation_deg, res.std_translation_mm, full(inliers), matches, timings, res)
-
-    def _view_hypotheses(self, matches: list[dict], projectors: Sequence[Projector], rel: Sequence[np.ndarray], known: list[Registration]) -> list[tuple[int, Registration]]:
-        """Each view's own best consensus (one-view RANSAC-PnP on its matches), mapped to
-        the first view's camera frame; skipped when it fails or repeats a known pose
-        (5 deg and 10 mm).
-
-        A view whose matches are good can be outvoted in the joint solve by another
-        view's wrong but self-consistent ones; its own solve then still reaches the
-        refinement, which settles it on both images. Neither a consensus count (the
-        wrong joint pose explains most of this view's matches too) nor a comparison up
-        to this view's depth (the joint pose is often this view's pose pushed to
-        another depth) tells when it is needed. (Covariance dropped: it is the one-view
-        solve's, in that view's frame.)
-        """
-        out: list[tuple[int, Registration]] = []
-        poses = [c.pose for c in known if c.pose is not None]
-        for v, (m, pr) in enumerate(zip(matches, projectors)):
-            if len(m["uv"]) < 6:
-                continue
-            one = self._solve([m], [pr], [np.eye(4)], [np.ones(len(m["uv"]), bool)])
-            if not one.success or one.pose is None:
-                continue
-            pose = Pose.from_matrix(np.linalg.inv(rel[v]) @ one.pose.matrix)
-            if any(_same_pose(pose, q) for q in poses):
-                continue
-            poses.append(pose)
-            inliers = [one.inliers[0] if k == v else np.zeros(len(mm["uv"]), bool) for k, mm in enumerate(matches)]
-            out.append((v, replace(one, pose=pose, inliers=inliers, matches=matches, covariance=None, std_rotation_deg=None, std_translation_mm=None)))
-        return out
-
-    def _refine_in_view(self, c: Registration, v: int, axis: np.ndarray, images: Sequence[np.ndarray], projectors: Sequence[Projector],
-                        vols: tuple[Volume, Volume | None], rel: Sequence[np.ndarray], level_range: tuple[int, int] | None = None) -> None:
-        """Refine view ``v``'s own hypothesis on that view alone first (on the coarse
-        levels: ``level_range``, default all but the finest), with its spins about the
-        long ``axis`` competing as in a one-view registration, and start the
-        joint refinement from the winner (in place): a one-view pose's depth is loose by
-        tens of mm, which the other views see as an in-plane shift beyond the joint
-        refinement's reach."""
-        assert c.pose is not None
-        if level_range is None:
-            # the coarse levels are enough to bring it within the joint refinement's reach
-            n = _refine_levels(self.refine_options)
-            level_range = (0, n - 1) if n > 1 else None
-        base = replace(c, pose=Pose.from_matrix(rel[v] @ c.pose.matrix), timings_ms={})
-        tries = [base] + [replace(base, pose=_spun(base.pose, axis, d)) for d in self.spin_deg]
-        for t in tries:
-            self._refine(t, [images[v]], [projectors[v]], vols, [np.eye(4)], level_range=level_range)
-        best = tries[_pick([_verified_similarity(t) for t in tries], self.hypothesis_margin)]
-        assert best.pose is not None
-        c.pose = Pose.from_matrix(np.linalg.inv(rel[v]) @ best.pose.matrix)
-
-    def _refine_volume(self, ct: PreparedCT) -> tuple[Volume, Volume | None]:
-        """What the refinement renders: the bone (its contrast over soft tissue, or its
-        attenuation) and the context rendered with it (the soft tissue, or None)."""
-        from .refine import bone_contrast
-
-        if self.refine_volume == "attenuation":
-            return ct.bone.volume, None
-        if self.refine_volume == "tissue" and ct.context is None:
-            raise ValueError("refine_volume='tissue' needs the CT's soft tissue: prepare the CT with this registrar")
-        return bone_contrast(ct.bone.volume), ct.context if self.refine_volume == "tissue" else None
-
-    def _refine_linearized(self, out: Registration, images: Sequence[np.ndarray], projectors: Sequence[Projector], vols: tuple[Volume, Volume | None], rel: Sequence[np.ndarray],
-                           others: list[tuple[str, Volume]] | None = None) -> None:
-        """Undo the radiographs' display map and refine ``out`` again (in place).
-
-        ``display_gamma="auto"`` estimates the map for radiographs (``refine_volume=
-        "tissue"``: the DRR is attenuation there) at ``out``'s refined pose, since at the
-        global poses the estimate was unreliable (measurements: docs/registration.md); a
-        number uses it as given, None (or bone-only DRRs) skips it.
-        """
-        from .refine import estimate_display_gamma, linearize_display
-
-        g = self.display_gamma
-        if out.pose is None:
-            return
-        others = others or []
-        if g is None or (g == "auto" and self.refine_volume != "tissue"):
-            if not others:
-                return
-            g = None  # no display map to undo; the last pass still places the other bones
-        at_posture = [(v, out.pose) for _, v in others]
-        gamma_note = None
-        if g == "auto":
-            try:
-                g = estimate_display_gamma(list(images), vols[0], out.pose, list(projectors), view_poses=list(rel) if len(images) > 1 else None,
-                                           context=vols[1], psf_px=self.refine_options.get("psf_px", 0.0), fixed=at_posture)
-            except ValueError as e:  # e.g. the pose puts the bone outside the image: nothing to estimate from
-                g, gamma_note = None, f"display map not estimated: {e}"
-        first = out.refinement or {}
-        lin = [linearize_display(a, 1.0 if g is None else float(g)) for a in images]  # gamma 1 only rescales
-        placed, report = self._refine_others(out.pose, others, lin, projectors, vols, rel)
-        self._refine(out, lin, projectors, vols, rel, fixed=placed, options=self._last_pass_options())
-        second = out.refinement or {}
-        # the report keeps the first pass and nests the second (on the linearised images);
-        # ``hypotheses`` keep the poses they were chosen among, before this pass
-        out.refinement = {**first, "applied": bool(first.get("applied") or second.get("applied")), "display_gamma": None if g is None else float(g), "linearized": second}
-        if gamma_note:
-            out.refinement["display_gamma_note"] = gamma_note
-        if report:
-            out.refinement["other_bones"] = report
-
-    def _last_pass_options(self) -> dict:
-        """The last pass's refinement options: the finest level's local window widened to
-        :data:`LAST_PASS_FINE_SIGMA` (see ``last_pass_options``), then the user's."""
-        n = _refine_levels(self.refine_options)
-        ls = _refine_option(self.refine_options, "local_sigma")
-        per = [float(x) for x in (ls if isinstance(ls, (list, tuple)) else [ls] * n)]
-        per[-1] = max(per[-1], LAST_PASS_FINE_SIGMA)
-        return {"local_sigma": tuple(per), **self.last_pass_options}
-
-    def _placed_others(self, ct: PreparedCT) -> list[tuple[str, Volume]]:
-        """The other bones to place by refinement: radiographs (``refine_volume="tissue"``)
-        with ``other_bones="refine"``; bone-only DRRs hold none."""
-        return ct.others if self.other_bones == "refine" and self.refine_volume == "tissue" else []
-
-    def _refine_others(self, pose: Pose, others: list[tuple[str, Volume]], images: Sequence[np.ndarray], projectors: Sequence[Projector],
-                       vols: tuple[Volume, Volume | None], rel: Sequence[np.ndarray]) -> tuple[list[tuple[Volume, Pose]], dict]:
-        """Place the other bones: each group refined in turn from the CT posture (relative
-        to ``pose``), with this bone, its context and the other groups held where they
-        are; a group keeps the CT posture when its refinement does not improve."""
-        from .refine import refine_pose
-
-        placed = [(v, pose) for _, v in others]
-        report: dict[str, dict] = {}
-        me = [(vols[0], pose)] + ([(vols[1], pose)] if vols[1] is not None else [])
-        for i, (name, v) in enumerate(others):
-            rr = refine_pose(list(images), v, pose, list(projectors), view_poses=list(rel) if len(images) > 1 else None,
-                             fixed=me + placed[:i] + placed[i + 1 :], **self.refine_options)
-            kept = bool(rr.success and rr.improved)
-            if kept:
-                placed[i] = (v, rr.pose)
-            report[name] = {"applied": kept, "reason": rr.reason, "pose_from_posture": (np.linalg.inv(pose.matrix) @ placed[i][1].matrix).tolist()}
-        return placed, report
-
-    def _refine(self, out: Registration, images: Sequence[np.ndarray], projectors: Sequence[Projector], vols: tuple[Volume, Volume | None], rel: Sequence[np.ndarray],
-                level_range: tuple[int, int] | None = None, baseline: Pose | None = None, fixed: list | None = None, options: dict | None = None) -> None:
-        """Intensity refinement of ``out.pose`` against ``vols`` (bone, context) in place,
-        kept only if it improved on ``baseline`` (default: ``out.pose``); ``level_range``
-        runs part of the pyramid (:func:`~kneereg.refine.refine_pose`)."""
-        from .refine import refine_pose
-
-        t = time.perf_counter()
-        opts = {"level_range": level_range, **self.refine_options, **(options or {})}
-        rr = refine_pose(list(images), vols[0], out.pose, list(projectors), view_poses=list(rel) if len(images) > 1 else None, context=vols[1],
-                         baseline_pose=baseline, fixed=fixed, **opts)
-        out.timings_ms["refine_ms"] = (time.perf_counter() - t) * 1e3
-        kept = bool(rr.success and rr.improved)
-        out.refinement = {"applied": kept, "reason": rr.reason, "similarity_before": rr.similarity_before, "similarity_after": rr.similarity_after}
-        if kept:
-            out.pose = rr.pose
-            out.reason = "ok (refined)"
-        best = rr.similarity_after if kept else rr.similarity_before
-        if self.min_similarity is not None and not best >= self.min_similarity:
-            out.success = False
-            out.reason = f"verification failed: similarity {best:.3f} < min_similarity {self.min_similarity:.3f} (the pose does not explain the image)"
-
-    def refine_from(self, images: Sequence[np.ndarray], projectors: Sequence[Projector], ct: PreparedCT, init_pose: Pose, view_poses: Sequence[np.ndarray] | None = None) -> Registration:
-        """Stand-alone intensity registration from a user's ``init_pose`` (prepared
-        bone frame -> camera): no correspondences, just :mod:`kneereg.refine`."""
-        rel = [np.eye(4)] + [Pose.from_matrix(v).matrix for v in (view_poses or [])]
-        out = Registration(True, "init", init_pose, None, None, None, None, [], [], {})
-        vols = self._refine_volume(ct)
-        self._refine(out, images, projectors, vols, rel)
-        self._refine_linearized(out, images, projectors, vols, rel, self._placed_others(ct))
-        if not out.refinement or not out.refinement["applied"]:
-            out.success = False
-            out.reason = f"refinement did not improve the initial pose: {out.refinement['reason'] if out.refinement else ''}"
-        out.pose_ct = Pose.from_matrix(out.pose.matrix @ ct.bone.ct_to_bone)  # type: ignore[union-attr]
         return out

@@ -1,0 +1,54 @@
+"""What registration works on and returns: the prepared CT side and the outcome."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .data.bone import BoneSample
+from .geometry import Pose
+from .pnp import PnPResult
+from .volume import Volume
+
+__all__ = ["PreparedCT", "Registration"]
+
+
+@dataclass
+class PreparedCT:
+    """The CT side of registration: a prepared bone, its points and their features."""
+
+    bone: BoneSample
+    points: np.ndarray  # (N, 3) float32, prepared bone frame (mm)
+    features: np.ndarray  # (N, d) float32
+    key: str  # content hash (CT, labels, bone, model, sampling)
+    context: Volume | None = None  # soft tissue around the bone (refine_volume="tissue")
+    others: list[tuple[str, Volume]] = field(default_factory=list)  # the other bones' contrast at the CT posture (other_bones)
+
+
+@dataclass
+class Registration:
+    """The outcome of one registration (one or several views)."""
+
+    success: bool
+    reason: str
+    pose: Pose | None  # prepared bone frame -> reference camera
+    pose_ct: Pose | None  # CT frame -> reference camera
+    covariance: np.ndarray | None  # (6, 6): rotation vector (rad), translation (mm)
+    std_rotation_deg: np.ndarray | None  # (3,) camera x, y, z
+    std_translation_mm: np.ndarray | None  # (3,) camera x, y (in-plane), z (depth)
+    inliers: list[np.ndarray]  # per view, bool over that view's matches
+    matches: list[dict]  # per view: uv (M, 2), points (M, 3), weights (M,), point_index (M,)
+    timings_ms: dict[str, float] = field(default_factory=dict)
+    pnp: PnPResult | None = None
+    refinement: dict | None = None  # similarity before/after, improved, reason (refine=True)
+    hypotheses: list[dict] | None = None  # with refinement and several global hypotheses: each one's outcome and pose_ct (4x4 list)
+    verification: dict[str, float] | None = None  # the verification score's components (kneereg.verify)
+    p_success: float | None = None  # calibrated P(mTRE < 5 mm); None without a calibration
+    std_source: str = "pnp"  # where std_* come from: the PnP inlier scatter, or 'calibrated (<setting>)'
+
+    def pose_world(self, bone_to_world: np.ndarray) -> np.ndarray | None:
+        """The (4, 4) CT-world -> camera pose, given the CT's bone(CT)-frame -> world map."""
+        if self.pose_ct is None:
+            return None
+        return self.pose_ct.matrix @ np.linalg.inv(bone_to_world)

@@ -1,0 +1,194 @@
+"""Registration, stage 3: scheduling the intensity refinement of the hypotheses --
+what is rendered, the coarse screen, the display map undone, the other bones placed,
+the last pass (a mixin of :class:`kneereg.register.Registrar`; the refinement itself is
+:mod:`kneereg.refine`)."""
+
+from __future__ import annotations
+
+import inspect
+import time
+from dataclasses import replace
+from typing import Any, Sequence
+
+import numpy as np
+
+from .geometry import Pose, Projector
+from .hypotheses import _pick, _spun, _verified_similarity
+from .outcome import PreparedCT, Registration
+from .volume import Volume
+
+__all__ = ["RefinementSchedule", "REFINE_DEFAULTS", "SPIN_DEFAULTS", "LAST_PASS_FINE_SIGMA"]
+
+
+def _refine_option(options: dict, name: str) -> Any:
+    """``options[name]``, or :func:`~kneereg.refine.refine_pose`'s default for it."""
+    from .refine import refine_pose
+
+    return options[name] if name in options else inspect.signature(refine_pose).parameters[name].default
+
+
+def _refine_levels(options: dict) -> int:
+    """How many pyramid levels a refinement with ``options`` runs."""
+    return len(_refine_option(options, "levels"))
+
+
+LAST_PASS_FINE_SIGMA = 3.0
+"""The local window (pixels) of the last pass's finest level (see ``Registrar``'s
+``last_pass_options``; measurements: docs/registration.md)."""
+
+SPIN_DEFAULTS: tuple[float, ...] = (-40.0, -20.0, 20.0, 40.0)
+"""The registrar's default ``spin_deg`` (see :class:`Registrar`; measurements:
+docs/registration.md)."""
+
+REFINE_DEFAULTS: dict = {"similarity": "lgradncc", "local_sigma": (6.0, 3.0, 1.5), "max_iters": (20, 12, 12)}
+"""The registrar's refinement options. Local gradient NCC (a window of 6, 3, 1.5 pixels
+of the 0.25, 0.5, 1 levels) instead of :func:`~kneereg.refine.refine_pose`'s global
+``"gradncc"``: in a whole-knee radiograph the display map and the soft tissue scale the
+bone's contrast differently across the image, and one global gain cannot follow that;
+the wide coarse windows keep capture range, and the fine level needs 12 iterations
+(measurements: docs/registration.md)."""
+
+
+class RefinementSchedule:
+    """Refinement of a registration's hypotheses with the registrar's options."""
+
+    def _refine_in_view(self, c: Registration, v: int, axis: np.ndarray, images: Sequence[np.ndarray], projectors: Sequence[Projector],
+                        vols: tuple[Volume, Volume | None], rel: Sequence[np.ndarray], level_range: tuple[int, int] | None = None) -> None:
+        """Refine view ``v``'s own hypothesis on that view alone first (on the coarse
+        levels: ``level_range``, default all but the finest), with its spins about the
+        long ``axis`` competing as in a one-view registration, and start the
+        joint refinement from the winner (in place): a one-view pose's depth is loose by
+        tens of mm, which the other views see as an in-plane shift beyond the joint
+        refinement's reach."""
+        assert c.pose is not None
+        if level_range is None:
+            # the coarse levels are enough to bring it within the joint refinement's reach
+            n = _refine_levels(self.refine_options)
+            level_range = (0, n - 1) if n > 1 else None
+        base = replace(c, pose=Pose.from_matrix(rel[v] @ c.pose.matrix), timings_ms={})
+        tries = [base] + [replace(base, pose=_spun(base.pose, axis, d)) for d in self.spin_deg]
+        for t in tries:
+            self._refine(t, [images[v]], [projectors[v]], vols, [np.eye(4)], level_range=level_range)
+        best = tries[_pick([_verified_similarity(t) for t in tries], self.hypothesis_margin)]
+        assert best.pose is not None
+        c.pose = Pose.from_matrix(np.linalg.inv(rel[v]) @ best.pose.matrix)
+
+    def _refine_volume(self, ct: PreparedCT) -> tuple[Volume, Volume | None]:
+        """What the refinement renders: the bone (its contrast over soft tissue, or its
+        attenuation) and the context rendered with it (the soft tissue, or None)."""
+        from .refine import bone_contrast
+
+        if self.refine_volume == "attenuation":
+            return ct.bone.volume, None
+        if self.refine_volume == "tissue" and ct.context is None:
+            raise ValueError("refine_volume='tissue' needs the CT's soft tissue: prepare the CT with this registrar")
+        return bone_contrast(ct.bone.volume), ct.context if self.refine_volume == "tissue" else None
+
+    def _refine_linearized(self, out: Registration, images: Sequence[np.ndarray], projectors: Sequence[Projector], vols: tuple[Volume, Volume | None], rel: Sequence[np.ndarray],
+                           others: list[tuple[str, Volume]] | None = None) -> None:
+        """Undo the radiographs' display map and refine ``out`` again (in place).
+
+        ``display_gamma="auto"`` estimates the map for radiographs (``refine_volume=
+        "tissue"``: the DRR is attenuation there) at ``out``'s refined pose, since at the
+        global poses the estimate was unreliable (measurements: docs/registration.md); a
+        number uses it as given, None (or bone-only DRRs) skips it.
+        """
+        from .refine import estimate_display_gamma, linearize_display
+
+        g = self.display_gamma
+        if out.pose is None:
+            return
+        others = others or []
+        if g is None or (g == "auto" and self.refine_volume != "tissue"):
+            if not others:
+                return
+            g = None  # no display map to undo; the last pass still places the other bones
+        at_posture = [(v, out.pose) for _, v in others]
+        gamma_note = None
+        if g == "auto":
+            try:
+                g = estimate_display_gamma(list(images), vols[0], out.pose, list(projectors), view_poses=list(rel) if len(images) > 1 else None,
+                                           context=vols[1], psf_px=self.refine_options.get("psf_px", 0.0), fixed=at_posture)
+            except ValueError as e:  # e.g. the pose puts the bone outside the image: nothing to estimate from
+                g, gamma_note = None, f"display map not estimated: {e}"
+        first = out.refinement or {}
+        lin = [linearize_display(a, 1.0 if g is None else float(g)) for a in images]  # gamma 1 only rescales
+        placed, report = self._refine_others(out.pose, others, lin, projectors, vols, rel)
+        self._refine(out, lin, projectors, vols, rel, fixed=placed, options=self._last_pass_options())
+        second = out.refinement or {}
+        # the report keeps the first pass and nests the second (on the linearised images);
+        # ``hypotheses`` keep the poses they were chosen among, before this pass
+        out.refinement = {**first, "applied": bool(first.get("applied") or second.get("applied")), "display_gamma": None if g is None else float(g), "linearized": second}
+        if gamma_note:
+            out.refinement["display_gamma_note"] = gamma_note
+        if report:
+            out.refinement["other_bones"] = report
+
+    def _last_pass_options(self) -> dict:
+        """The last pass's refinement options: the finest level's local window widened to
+        :data:`LAST_PASS_FINE_SIGMA` (see ``last_pass_options``), then the user's."""
+        n = _refine_levels(self.refine_options)
+        ls = _refine_option(self.refine_options, "local_sigma")
+        per = [float(x) for x in (ls if isinstance(ls, (list, tuple)) else [ls] * n)]
+        per[-1] = max(per[-1], LAST_PASS_FINE_SIGMA)
+        return {"local_sigma": tuple(per), **self.last_pass_options}
+
+    def _placed_others(self, ct: PreparedCT) -> list[tuple[str, Volume]]:
+        """The other bones to place by refinement: radiographs (``refine_volume="tissue"``)
+        with ``other_bones="refine"``; bone-only DRRs hold none."""
+        return ct.others if self.other_bones == "refine" and self.refine_volume == "tissue" else []
+
+    def _refine_others(self, pose: Pose, others: list[tuple[str, Volume]], images: Sequence[np.ndarray], projectors: Sequence[Projector],
+                       vols: tuple[Volume, Volume | None], rel: Sequence[np.ndarray]) -> tuple[list[tuple[Volume, Pose]], dict]:
+        """Place the other bones: each group refined in turn from the CT posture (relative
+        to ``pose``), with this bone, its context and the other groups held where they
+        are; a group keeps the CT posture when its refinement does not improve."""
+        from .refine import refine_pose
+
+        placed = [(v, pose) for _, v in others]
+        report: dict[str, dict] = {}
+        me = [(vols[0], pose)] + ([(vols[1], pose)] if vols[1] is not None else [])
+        for i, (name, v) in enumerate(others):
+            rr = refine_pose(list(images), v, pose, list(projectors), view_poses=list(rel) if len(images) > 1 else None,
+                             fixed=me + placed[:i] + placed[i + 1 :], **self.refine_options)
+            kept = bool(rr.success and rr.improved)
+            if kept:
+                placed[i] = (v, rr.pose)
+            report[name] = {"applied": kept, "reason": rr.reason, "pose_from_posture": (np.linalg.inv(pose.matrix) @ placed[i][1].matrix).tolist()}
+        return placed, report
+
+    def _refine(self, out: Registration, images: Sequence[np.ndarray], projectors: Sequence[Projector], vols: tuple[Volume, Volume | None], rel: Sequence[np.ndarray],
+                level_range: tuple[int, int] | None = None, baseline: Pose | None = None, fixed: list | None = None, options: dict | None = None) -> None:
+        """Intensity refinement of ``out.pose`` against ``vols`` (bone, context) in place,
+        kept only if it improved on ``baseline`` (default: ``out.pose``); ``level_range``
+        runs part of the pyramid (:func:`~kneereg.refine.refine_pose`)."""
+        from .refine import refine_pose
+
+        t = time.perf_counter()
+        opts = {"level_range": level_range, **self.refine_options, **(options or {})}
+        rr = refine_pose(list(images), vols[0], out.pose, list(projectors), view_poses=list(rel) if len(images) > 1 else None, context=vols[1],
+                         baseline_pose=baseline, fixed=fixed, **opts)
+        out.timings_ms["refine_ms"] = (time.perf_counter() - t) * 1e3
+        kept = bool(rr.success and rr.improved)
+        out.refinement = {"applied": kept, "reason": rr.reason, "similarity_before": rr.similarity_before, "similarity_after": rr.similarity_after}
+        if kept:
+            out.pose = rr.pose
+            out.reason = "ok (refined)"
+        best = rr.similarity_after if kept else rr.similarity_before
+        if self.min_similarity is not None and not best >= self.min_similarity:
+            out.success = False
+            out.reason = f"verification failed: similarity {best:.3f} < min_similarity {self.min_similarity:.3f} (the pose does not explain the image)"
+
+    def refine_from(self, images: Sequence[np.ndarray], projectors: Sequence[Projector], ct: PreparedCT, init_pose: Pose, view_poses: Sequence[np.ndarray] | None = None) -> Registration:
+        """Stand-alone intensity registration from a user's ``init_pose`` (prepared
+        bone frame -> camera): no correspondences, just :mod:`kneereg.refine`."""
+        rel = [np.eye(4)] + [Pose.from_matrix(v).matrix for v in (view_poses or [])]
+        out = Registration(True, "init", init_pose, None, None, None, None, [], [], {})
+        vols = self._refine_volume(ct)
+        self._refine(out, images, projectors, vols, rel)
+        self._refine_linearized(out, images, projectors, vols, rel, self._placed_others(ct))
+        if not out.refinement or not out.refinement["applied"]:
+            out.success = False
+            out.reason = f"refinement did not improve the initial pose: {out.refinement['reason'] if out.refinement else ''}"
+        out.pose_ct = Pose.from_matrix(out.pose.matrix @ ct.bone.ct_to_bone)  # type: ignore[union-attr]
+        return out
