@@ -2,9 +2,10 @@
 
     python examples/finetune_new_detector.py [--films 20] [--steps 150] [--md results/finetune.md]
 
-A simulated "new detector" unlike anything in training: 2.2 px blur (training <= 1.2),
-an unsharp mask (x + 0.8 (x - G_4px * x), the edge enhancement of CR/DR processing) and
-display gamma 0.35 (training 0.6-1.6), photon noise. Films for fine-tuning: LLP26
+A simulated "new detector" unlike anything in training: the raw "for processing"
+export of a flat panel -- detected counts, linear, not log-transformed, so bone is dark
+(training images are log attenuation, bone bright) -- with 2.2 px blur (training <= 1.2)
+and photon noise. Films for fine-tuning: LLP26
 *training* subjects (the CTs a user would have), ``--films`` of them at training-range
 poses with their true poses (as ``kneereg register --refine`` would give). Evaluation
 films: the six *held-out* subjects, 2 poses each, never used for fine-tuning. Reports
@@ -34,10 +35,8 @@ from kneereg.register import default_model_path
 
 
 def new_detector(line: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    x = degrade(line, rng, photons=1e4, blur_px=2.2, gamma=1.0).astype(np.float64)
-    x = x + 0.8 * (x - ndimage.gaussian_filter(x, 4.0))
-    x = np.clip((x - x.min()) / max(np.ptp(x), 1e-12), 0, 1) ** 0.35
-    return x.astype(np.float32)
+    counts = np.maximum(rng.poisson(ndimage.gaussian_filter(2e4 * np.exp(-line), 2.2)), 1).astype(np.float64)
+    return (counts / counts.max()).astype(np.float32)
 
 
 def films_of(subjects, poses: int, seed: int, make) -> dict[str, list[Film]]:
@@ -68,7 +67,7 @@ def main() -> None:
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--films", type=int, default=20)
-    ap.add_argument("--steps", type=int, default=150)
+    ap.add_argument("--steps", type=int, default=600)
     ap.add_argument("--seed", type=int, default=31)
     ap.add_argument("--md", default="results/finetune.md")
     a = ap.parse_args()
@@ -86,7 +85,7 @@ def main() -> None:
     minutes = (time.perf_counter() - t0) / 60
     after = {k: film_accuracy(model, v, "femur") for k, v in evals.items()}
     md = ["# Fine-tuning the 2-D encoder on a new detector (`examples/finetune_new_detector.py`)", "",
-          f"Femur model; {len(train)} films of LLP26 training subjects (new detector: 2.2 px blur, unsharp mask, gamma 0.35), "
+          f"Femur model; {len(train)} films of LLP26 training subjects (new detector: raw linear counts, bone dark, 2.2 px blur), "
           f"{a.steps} steps of 4 films, {minutes:.1f} CPU minutes (one thread, a shared machine); evaluated on 12 films of the six "
           "held-out subjects, never used for fine-tuning.", "",
           "| evaluation films | accuracy before | after | change |", "|---|---|---|---|"]
