@@ -16,7 +16,7 @@ def _modules_after(code: str) -> set[str]:
 
 def test_help_and_render_parser_do_not_import_torch() -> None:
     help_run = "from kneereg.cli import main\ntry:\n    main(['--help'])\nexcept SystemExit:\n    pass"
-    mods = _modules_after(f"import contextlib, io\nwith contextlib.redirect_stdout(io.StringIO()):\n    " + help_run.replace("\n", "\n    "))
+    mods = _modules_after("import contextlib, io\nwith contextlib.redirect_stdout(io.StringIO()):\n    " + help_run.replace("\n", "\n    "))
     assert "torch" not in mods and "scipy" not in mods, sorted(m for m in mods if m.split(".")[0] in ("torch", "scipy"))
     mods = _modules_after("from kneereg.cli import build_parser\nbuild_parser('render').parse_args(['render', 'ct.nii.gz', '--out', 'x.png'])")
     assert "torch" not in mods and "scipy" not in mods

@@ -4,11 +4,11 @@ Each bone with a model (femur, tibia, patella) is registered on its own, init-fr
 global solve, refinement, verification -- so a radiograph whose knee is flexed away
 from the CT's posture is the normal case, not a special one. The fibula has no model:
 it moves with the tibia (the proximal tibiofibular joint barely moves), so it takes the
-tibia's pose and verdict. A joint pass then refines each bone once more with every
-other bone rendered at its registered pose (instead of each registration's own estimate
-of where the others are), kept only where it raises the image similarity, and the bone
-is verified again. Joint angles follow :mod:`kneereg.joints` on the frames of
-:mod:`kneereg.anatomy`.
+tibia's pose and verdict. A joint pass then refines each bone once more (the finest
+pyramid level) with every other bone rendered at its registered pose (instead of each
+registration's own estimate of where the others are), kept only where it raises the
+image similarity, and the bone is verified again. Joint angles follow
+:mod:`kneereg.joints` on the frames of :mod:`kneereg.anatomy`.
 """
 
 from __future__ import annotations
@@ -21,11 +21,12 @@ from typing import Any, Literal, Mapping, Sequence
 import numpy as np
 
 from .anatomy import anatomical_frames, knee_side
-from .data.bone import BONES, OTHER_BONE_GROUPS
+from .data.bone import BONES
 from .geometry import Pose, Projector
 from .io.ct import CT
 from .joints import JointAngles, joint_angles
 from .register import PreparedCT, Registrar, Registration, default_model_path
+from .schedule import _refine_levels
 
 __all__ = ["KneeOptions", "BoneResult", "KneeRegistration", "KneeRegistrar", "knee_joints", "knee_document", "csv_row", "FOLLOWERS", "JOINTS"]
 
@@ -192,7 +193,9 @@ class KneeRegistrar:
         lin = [linearize_display(a, 1.0 if g is None else float(g)) for a in images]
         own, timings = dict(out.refinement), dict(out.timings_ms)
         before = out.pose
-        reg._refine(out, lin, projectors, reg._refine_volume(ct), rel, fixed=fixed, options=reg._last_pass_options())
+        n = _refine_levels(reg.refine_options)
+        # a polish of a refined pose: the finest level only
+        reg._refine(out, lin, projectors, reg._refine_volume(ct), rel, level_range=(n - 1, n), fixed=fixed, options=reg._last_pass_options())
         joint = out.refinement or {}
         out.timings_ms = {**timings, "joint_pass_ms": out.timings_ms.get("refine_ms", 0.0)}
         # the joint pass stands in for the last pass: verification reads it as such

@@ -11,7 +11,7 @@ Single-bone pixels -- where exactly one bone's projected labels lie -- are what
 
 from __future__ import annotations
 
-from typing import Mapping, Sequence
+from typing import Mapping
 
 import numpy as np
 
