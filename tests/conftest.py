@@ -37,6 +37,15 @@ def pixel_rays(pose: kneereg.Pose, projector: kneereg.Projector) -> tuple[np.nda
     return inv.t, inv.apply(det_c)
 
 
+#: detectors for image-agreement tests against peers: centred, and an off-centre principal
+#: point with du != dv and H != W (catches u/v and x0/y0 swaps)
+AGREEMENT_PROJECTORS = {
+    "centred": kneereg.Projector(sdd=1000.0, pixel_spacing=(1.6, 1.6), shape=(64, 64)),
+    "off-centre": kneereg.Projector(sdd=1100.0, pixel_spacing=(1.6, 1.3), shape=(48, 72), principal_point=(22.0, 31.5)),
+}
+OBLIQUE = kneereg.Pose.from_axis_angle([0.4, -1.1, 0.7], [5.0, -8.0, 650.0])
+
+
 def rel_l2(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.linalg.norm(a - b) / np.linalg.norm(b))
 

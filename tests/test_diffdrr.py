@@ -17,7 +17,7 @@ pytest.importorskip("diffdrr", reason="DiffDRR comparison needs the dev extra (p
 torch = pytest.importorskip("torch")
 
 import kneereg  # noqa: E402
-from conftest import assert_images_agree, rel_l2  # noqa: E402
+from conftest import AGREEMENT_PROJECTORS, OBLIQUE, assert_images_agree, rel_l2  # noqa: E402
 from kneereg.baselines.diffdrr import pose_from_diffdrr, render, to_diffdrr  # noqa: E402
 
 REL_L2 = 1e-4  # float32 rounding of two exact Siddon implementations
@@ -35,18 +35,7 @@ def _assert_agree(ours: np.ndarray, ref: np.ndarray) -> None:
     assert_images_agree(ours, ref, REL_L2, CORR)
 
 
-OBLIQUE = kneereg.Pose.from_axis_angle([0.4, -1.1, 0.7], [5.0, -8.0, 650.0])
-
-
-@pytest.mark.parametrize(
-    "projector",
-    [
-        kneereg.Projector(sdd=1000.0, pixel_spacing=(1.6, 1.6), shape=(64, 64)),
-        # off-centre principal point, du != dv, H != W: catches u/v and x0/y0 swaps
-        kneereg.Projector(sdd=1100.0, pixel_spacing=(1.6, 1.3), shape=(48, 72), principal_point=(22.0, 31.5)),
-    ],
-    ids=["centred", "off-centre"],
-)
+@pytest.mark.parametrize("projector", list(AGREEMENT_PROJECTORS.values()), ids=list(AGREEMENT_PROJECTORS))
 def test_siddon_matches_diffdrr(projector):
     vol = _volume()
     ours = kneereg.render_drr(vol, OBLIQUE, projector, method="siddon")

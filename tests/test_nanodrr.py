@@ -23,7 +23,7 @@ pytest.importorskip("nanodrr", reason="nanodrr comparison needs the dev extra (p
 torch = pytest.importorskip("torch")
 
 import kneereg  # noqa: E402
-from conftest import assert_images_agree, rel_l2  # noqa: E402
+from conftest import AGREEMENT_PROJECTORS, OBLIQUE, assert_images_agree, rel_l2  # noqa: E402
 from kneereg.baselines.nanodrr import pose_from_nanodrr, pose_to_nanodrr, render, to_nanodrr  # noqa: E402
 
 REL_L2 = 2e-4  # measured 3.4e-5 at (1024 samples/ray, step 0.1 mm); converged floor 1.2e-5
@@ -44,18 +44,7 @@ def _assert_agree(ours: np.ndarray, ref: np.ndarray) -> None:
     assert_images_agree(ours, ref, REL_L2, CORR)
 
 
-OBLIQUE = kneereg.Pose.from_axis_angle([0.4, -1.1, 0.7], [5.0, -8.0, 650.0])
-
-
-@pytest.mark.parametrize(
-    "projector",
-    [
-        kneereg.Projector(sdd=1000.0, pixel_spacing=(1.6, 1.6), shape=(64, 64)),
-        # off-centre principal point, du != dv, H != W: catches u/v and x0/y0 swaps
-        kneereg.Projector(sdd=1100.0, pixel_spacing=(1.6, 1.3), shape=(48, 72), principal_point=(22.0, 31.5)),
-    ],
-    ids=["centred", "off-centre"],
-)
+@pytest.mark.parametrize("projector", list(AGREEMENT_PROJECTORS.values()), ids=list(AGREEMENT_PROJECTORS))
 def test_trilinear_matches_nanodrr(projector):
     vol = _volume()
     ours = kneereg.render_drr(vol, OBLIQUE, projector, method="trilinear", step=STEP)

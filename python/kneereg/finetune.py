@@ -120,6 +120,7 @@ def film_batch(model: Any, prepared: Sequence[_Prepared], films: Sequence[Film],
     frozen point features ``f`` (B, N, d)."""
     import torch
 
+    from .data.dataset import concat_csr
     from .drr import render_drr
     from .labels import positive_sets, project_points
 
@@ -137,14 +138,9 @@ def film_batch(model: Any, prepared: Sequence[_Prepared], films: Sequence[Film],
                         "indptr": torch.from_numpy(np.asarray(indptr, np.int64)), "indices": torch.from_numpy(np.asarray(indices, np.int64)),
                         "uv": torch.from_numpy(np.asarray(uv, np.float32))[None], "n": len(points)})
     n = samples[0]["n"]
-    indptrs, idx, nnz = [], [], 0
-    for b, s in enumerate(samples):
-        indptrs.append(s["indptr"][:-1] + nnz)
-        idx.append(s["indices"] + b * n)
-        nnz += int(s["indptr"][-1])
-    indptrs.append(torch.tensor([nnz], dtype=torch.int64))
+    indptr, indices = concat_csr([s["indptr"] for s in samples], [s["indices"] for s in samples], n)
     return {"drr": torch.cat([s["drr"] for s in samples]), "mask": torch.cat([s["mask"] for s in samples]),
-            "indptr": torch.cat(indptrs), "indices": torch.cat(idx), "uv": torch.cat([s["uv"] for s in samples]),
+            "indptr": indptr, "indices": indices, "uv": torch.cat([s["uv"] for s in samples]),
             "f": torch.stack(feats), "n": n}
 
 

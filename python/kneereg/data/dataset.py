@@ -314,6 +314,18 @@ class DrrDataset(IterableDataset):
         return out
 
 
+def concat_csr(indptrs: Sequence[torch.Tensor], indices: Sequence[torch.Tensor], n: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-image positive sets (CSR over pixels, columns over that image's ``n`` points)
+    stacked into one: row ``b*H*W + p``, column ``b*n + i``."""
+    rows, cols, nnz = [], [], 0
+    for b, (ptr, idx) in enumerate(zip(indptrs, indices)):
+        rows.append(ptr[:-1] + nnz)
+        cols.append(idx + b * n)
+        nnz += int(ptr[-1])
+    rows.append(torch.tensor([nnz], dtype=torch.int64))
+    return torch.cat(rows), torch.cat(cols)
+
+
 def collate(samples: Sequence[dict[str, torch.Tensor]]) -> dict[str, torch.Tensor]:
     """Batch samples: stack dense fields, concatenate CSRs with offsets, dedupe volumes.
 
@@ -337,20 +349,15 @@ def collate(samples: Sequence[dict[str, torch.Tensor]]) -> dict[str, torch.Tenso
     for b, p in enumerate(patient.tolist()):
         first.setdefault(p, b)
     uniq = list(first)
-    indptrs, indices, nnz = [], [], 0
-    for b, s in enumerate(samples):
-        indptrs.append(s["indptr"][:-1] + nnz)
-        indices.append(s["indices"] + b * n)
-        nnz += int(s["indptr"][-1])
-    indptrs.append(torch.tensor([nnz], dtype=torch.int64))
+    indptr, indices = concat_csr([s["indptr"] for s in samples], [s["indices"] for s in samples], n)
     return {
         "volume": torch.stack([samples[first[p]]["volume"] for p in uniq]),  # (U, 1, G, G, G)
         "volume_index": torch.tensor([uniq.index(p) for p in patient.tolist()], dtype=torch.int64),  # (B,)
         "points": torch.stack([s["points"] for s in samples]),  # (B, N, 3)
         "drr": torch.stack([s["drr"] for s in samples]),  # (B, 1, H, W)
         "mask": torch.stack([s["mask"] for s in samples]),  # (B, 1, H, W)
-        "indptr": torch.cat(indptrs),  # (B*H*W + 1,)
-        "indices": torch.cat(indices),  # (nnz,)
+        "indptr": indptr,  # (B*H*W + 1,)
+        "indices": indices,  # (nnz,)
         "pixel": torch.stack([s["pixel"] for s in samples]),  # (B, N)
         "uv": torch.stack([s["uv"] for s in samples]),  # (B, N, 2)
         "pose": torch.stack([s["pose"] for s in samples]),  # (B, 4, 4)
