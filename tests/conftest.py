@@ -46,6 +46,19 @@ AGREEMENT_PROJECTORS = {
 OBLIQUE = kneereg.Pose.from_axis_angle([0.4, -1.1, 0.7], [5.0, -8.0, 650.0])
 
 
+def agreement_volume(zero_border: bool = False) -> kneereg.Volume:
+    """Random per voxel (a half-voxel shift or a transposed axis changes every pixel),
+    an off-centre dense block (a flip moves it), anisotropic, off-centre origin;
+    ``zero_border``: a one-voxel empty rim (for interpolants that differ at the faces)."""
+    rng = np.random.default_rng(7)
+    data = rng.uniform(0.0, 0.03, size=(40, 48, 56)).astype(np.float32)  # (I, J, K), 1/mm
+    if zero_border:
+        data = np.zeros((40, 48, 56), np.float32)
+        data[1:-1, 1:-1, 1:-1] = rng.uniform(0.0, 0.03, size=(38, 46, 54))
+    data[4:12, 30:40, 38:50] += 0.1  # dense block near the (-i, +j, +k) corner
+    return kneereg.Volume(data, spacing=(1.0, 1.2, 0.9), origin=(-25.0, -20.0, -30.0))
+
+
 def rel_l2(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.linalg.norm(a - b) / np.linalg.norm(b))
 

@@ -17,7 +17,7 @@ pytest.importorskip("diffdrr", reason="DiffDRR comparison needs the dev extra (p
 torch = pytest.importorskip("torch")
 
 import kneereg  # noqa: E402
-from conftest import AGREEMENT_PROJECTORS, OBLIQUE, assert_images_agree, rel_l2  # noqa: E402
+from conftest import AGREEMENT_PROJECTORS, OBLIQUE, agreement_volume, assert_images_agree, rel_l2  # noqa: E402
 from kneereg.baselines.diffdrr import pose_from_diffdrr, render, to_diffdrr  # noqa: E402
 
 REL_L2 = 1e-4  # float32 rounding of two exact Siddon implementations
@@ -25,10 +25,7 @@ CORR = 0.99999
 
 
 def _volume() -> kneereg.Volume:
-    rng = np.random.default_rng(7)
-    data = rng.uniform(0.0, 0.03, size=(40, 48, 56)).astype(np.float32)  # (I, J, K), 1/mm
-    data[4:12, 30:40, 38:50] += 0.1  # dense block near the (-i, +j, +k) corner
-    return kneereg.Volume(data, spacing=(1.0, 1.2, 0.9), origin=(-25.0, -20.0, -30.0))
+    return agreement_volume(zero_border=False)
 
 
 def _assert_agree(ours: np.ndarray, ref: np.ndarray) -> None:

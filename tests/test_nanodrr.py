@@ -23,7 +23,7 @@ pytest.importorskip("nanodrr", reason="nanodrr comparison needs the dev extra (p
 torch = pytest.importorskip("torch")
 
 import kneereg  # noqa: E402
-from conftest import AGREEMENT_PROJECTORS, OBLIQUE, assert_images_agree, rel_l2  # noqa: E402
+from conftest import AGREEMENT_PROJECTORS, OBLIQUE, agreement_volume, assert_images_agree, rel_l2  # noqa: E402
 from kneereg.baselines.nanodrr import pose_from_nanodrr, pose_to_nanodrr, render, to_nanodrr  # noqa: E402
 
 REL_L2 = 2e-4  # measured 3.4e-5 at (1024 samples/ray, step 0.1 mm); converged floor 1.2e-5
@@ -33,11 +33,7 @@ STEP = 0.1  # mm
 
 
 def _volume() -> kneereg.Volume:
-    rng = np.random.default_rng(7)
-    data = np.zeros((40, 48, 56), np.float32)  # (I, J, K), 1/mm
-    data[1:-1, 1:-1, 1:-1] = rng.uniform(0.0, 0.03, size=(38, 46, 54))  # zero border: see module doc
-    data[4:12, 30:40, 38:50] += 0.1  # dense block near the (-i, +j, +k) corner
-    return kneereg.Volume(data, spacing=(1.0, 1.2, 0.9), origin=(-25.0, -20.0, -30.0))
+    return agreement_volume(zero_border=True)
 
 
 def _assert_agree(ours: np.ndarray, ref: np.ndarray) -> None:
