@@ -302,3 +302,19 @@ def test_a_views_own_hypothesis_is_registered_on_that_view_before_the_joint_refi
     reg._refine(first, images, [proj, proj], vol, rel)
     assert pose_errors(ct.points, first.pose, truth).mtre < 0.5
 
+
+
+def test_a_given_start_competes_as_a_hypothesis(setup):
+    """``starts`` (the knee registration's flexion starts) are refined beside the global
+    hypotheses: one more hypothesis, exactly one marked chosen, and from near the truth
+    the registration ends within a millimetre of it."""
+    reg, _, ct = setup
+    proj = kneereg.Projector()
+    truth = kneereg.sample_training_pose(np.random.default_rng(23))
+    image = kneereg.render_drr(ct.bone.volume, truth, proj)
+    start = kneereg.Pose(truth.R, truth.t + np.array([1.5, -1.0, 3.0]))
+    plain = reg.register([image], [proj], ct, refine=True)
+    out = reg.register([image], [proj], ct, refine=True, starts=[start])
+    assert len(out.hypotheses) == len(plain.hypotheses) + 1
+    assert sum(h["chosen"] for h in out.hypotheses) == 1
+    assert pose_errors(ct.points, out.pose, truth).mtre < 1.0

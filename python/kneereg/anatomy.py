@@ -26,7 +26,9 @@ from typing import Literal, Mapping
 
 import numpy as np
 
-__all__ = ["anatomical_frames", "knee_side", "read_landmarks", "END_MM"]
+from .geometry import rotation_matrix
+
+__all__ = ["anatomical_frames", "flex", "knee_side", "read_landmarks", "END_MM"]
 
 END_MM = 20.0  # depth of the distal femur / proximal tibia slab whose centroid is the origin
 
@@ -132,3 +134,15 @@ def anatomical_frames(
             origin = lm["patella_center"]
         frames[bone] = _frame(z, x_hint, origin)
     return frames
+
+
+def flex(femur_frame: np.ndarray, deg: float) -> np.ndarray:
+    """(4, 4) world -> world rigid turn by ``deg`` about the femur frame's x axis through
+    its origin that adds ``deg`` to the Grood & Suntay flexion of a bone moved by it (the
+    distal end moves posterior), on either knee: the frames' x is the patient's right on
+    both, and the mirroring of a left knee leaves a turn about x unchanged."""
+    r = rotation_matrix(femur_frame[:3, 0] * np.deg2rad(-deg))
+    m = np.eye(4)
+    m[:3, :3] = r
+    m[:3, 3] = femur_frame[:3, 3] - r @ femur_frame[:3, 3]
+    return m

@@ -20,7 +20,7 @@ from typing import Any, Literal, Mapping, Sequence
 
 import numpy as np
 
-from .anatomy import anatomical_frames, knee_side
+from .anatomy import anatomical_frames, flex, knee_side
 from .data.bone import BONES
 from .geometry import Pose, Projector
 from .io.ct import CT
@@ -48,10 +48,20 @@ class KneeOptions:
     bones: the bones to register (default: every bone the label map holds that has a
         model, plus the fibula as a follower of the tibia).
     joint_pass: refine each bone again with all the others at their registered poses.
+    flexion_starts_deg: once the femur is verified, the tibia (and, by
+        ``PATELLA_SHARE`` of each angle, the patella) is also refined from the CT's
+        posture flexed by these angles about the femur's flexion axis -- hypotheses
+        beside its own global solve's, competing by image similarity (a knee flexes
+        mostly about that axis; one refinement's capture range is ~20-40 deg). ``()``
+        keeps every bone init-free on its own.
     """
 
     bones: tuple[str, ...] | None = None
     joint_pass: bool = True
+    flexion_starts_deg: tuple[float, ...] = (-25.0, 0.0, 25.0, 50.0, 75.0)
+
+
+PATELLA_SHARE = 2.0 / 3.0  # the patella turns about this share of the knee's flexion (about 0.6-0.7 in vivo)
 
 
 @dataclass
@@ -137,11 +147,14 @@ class KneeRegistrar:
         prepared: dict[str, PreparedCT] = {}
         results: dict[str, BoneResult] = {}
         rel = [np.eye(4)] + [Pose.from_matrix(v).matrix for v in (view_poses or [])]
+        side = side or knee_side(ct.labels, ct.affine, values, landmarks)
+        frames = anatomical_frames(ct.labels, ct.affine, values, side, landmarks)
         for bone in (b for b in bones if b not in FOLLOWERS):
             t = time.perf_counter()
             reg = self.registrar(bone)
             prepared[bone] = reg.prepare_arrays(ct.hu, ct.labels, ct.spacing, ct.origin, bone, label_values=values)
-            out = reg.register(list(images), list(projectors), prepared[bone], view_poses=view_poses)
+            starts = self._flexion_starts(bone, results.get("femur"), frames, ct, prepared[bone])
+            out = reg.register(list(images), list(projectors), prepared[bone], view_poses=view_poses, starts=starts)
             results[bone] = BoneResult(out, out.pose_world(ct.bone_to_world))
             timings[f"{bone}_ms"] = (time.perf_counter() - t) * 1e3
         if self.options.joint_pass and len(prepared) > 1:
@@ -157,11 +170,18 @@ class KneeRegistrar:
             if lead is not None:
                 src = results.get(lead)
                 results[bone] = BoneResult(src.registration if src else None, None if src is None else src.world_to_camera, follows=lead)
-        side = side or knee_side(ct.labels, ct.affine, values, landmarks)
-        frames = anatomical_frames(ct.labels, ct.affine, values, side, landmarks)
         joints, reasons = knee_joints(results, frames, side)
         timings["total_ms"] = (time.perf_counter() - t0) * 1e3
         return KneeRegistration(results, joints, side, frames, "landmarks" if landmarks else "automatic", timings, reasons)
+
+    def _flexion_starts(self, bone: str, femur: BoneResult | None, frames: Mapping[str, np.ndarray], ct: CT, prepared: PreparedCT) -> list[Pose]:
+        """``bone``'s starts from a verified femur (``KneeOptions.flexion_starts_deg``), in
+        its prepared frame: the CT's posture relative to the femur, flexed."""
+        if bone not in ("tibia", "patella") or femur is None or not femur.success or femur.world_to_camera is None or "femur" not in frames:
+            return []
+        share = PATELLA_SHARE if bone == "patella" else 1.0
+        to_ct = ct.bone_to_world @ prepared.bone.bone_to_ct()
+        return [Pose.from_matrix(femur.world_to_camera @ flex(frames["femur"], share * d) @ to_ct) for d in self.options.flexion_starts_deg]
 
     def _joint_pass(self, bone: str, results: dict[str, BoneResult], prepared: dict[str, PreparedCT], images: list[np.ndarray],
                     projectors: list[Projector], rel: list[np.ndarray]) -> None:
@@ -192,7 +212,6 @@ class KneeRegistrar:
         g = out.refinement.get("display_gamma")
         lin = [linearize_display(a, 1.0 if g is None else float(g)) for a in images]
         own, timings = dict(out.refinement), dict(out.timings_ms)
-        before = out.pose
         n = _refine_levels(reg.refine_options)
         # a polish of a refined pose: the finest level only
         reg._refine(out, lin, projectors, reg._refine_volume(ct), rel, level_range=(n - 1, n), fixed=fixed, options=reg._last_pass_options())
@@ -200,11 +219,16 @@ class KneeRegistrar:
         out.timings_ms = {**timings, "joint_pass_ms": out.timings_ms.get("refine_ms", 0.0)}
         # the joint pass stands in for the last pass: verification reads it as such
         out.refinement = {**own, "linearized": joint if joint.get("applied") else own.get("linearized"), "joint_pass": joint}
-        if out.pose is not before:
-            assert out.pose is not None
-            out.pose_ct = Pose.from_matrix(out.pose.matrix @ ct.bone.ct_to_bone)
-            out.success = True  # the consensus stood (p_success was computed); verify decides again
-            verify(out, projectors, ct, rel, reg.threshold_px, reg.calibration, reg.verify_options, bone_only=False)
+        assert out.pose is not None
+        out.pose_ct = Pose.from_matrix(out.pose.matrix @ ct.bone.ct_to_bone)
+        # the chosen hypothesis is where it ended, not where its refinement left it before
+        # the last passes (which move it far when the other bones were misplaced): it must
+        # not count as its own runner-up in the verification's hypothesis margin
+        for h in out.hypotheses or []:
+            if h.get("chosen"):
+                h["pose_ct"] = out.pose_ct.matrix.tolist()
+        out.success = True  # the consensus stood (p_success was computed); verify decides again
+        verify(out, projectors, ct, rel, reg.threshold_px, reg.calibration, reg.verify_options, bone_only=False)
 
 
 def knee_joints(bones: Mapping[str, BoneResult], frames: Mapping[str, np.ndarray], side: Literal["left", "right"]) -> tuple[dict[str, JointAngles | None], dict[str, str]]:

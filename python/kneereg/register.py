@@ -370,6 +370,7 @@ class Registrar(Matching, GlobalSolve, RefinementSchedule):
         ct: PreparedCT,
         view_poses: Sequence[np.ndarray] | None = None,
         refine: bool | None = None,
+        starts: Sequence[Pose] | None = None,
     ) -> Registration:
         """Register ``ct`` to one or more radiographs.
 
@@ -379,6 +380,10 @@ class Registrar(Matching, GlobalSolve, RefinementSchedule):
             view_poses: for ``k`` views, ``k - 1`` (4, 4) maps from the first view's
                 camera frame to each further view's camera frame.
             refine: override the registrar's ``refine`` setting for this call.
+            starts: with refinement, more poses (prepared bone frame -> first camera)
+                refined as hypotheses beside the global solve's, competing the same
+                way -- e.g. the knee registration's flexion starts from a verified
+                femur (:mod:`kneereg.knee`).
         """
         if isinstance(images, np.ndarray) and images.ndim == 2:
             images = [images]
@@ -417,6 +422,10 @@ class Registrar(Matching, GlobalSolve, RefinementSchedule):
             for v, cand in self._view_hypotheses(matches, projectors, rel, candidates):
                 candidates.append(cand)
                 views_of.append(v)
+        if use_refine:
+            for st in starts or ():
+                candidates.append(Registration(True, "ok (start)", st, None, None, None, None, [np.zeros(k, bool) for k in n], matches, {}))
+                views_of.append(None)
         spins: list[float] = [0.0] * len(candidates)
         timings["pnp_ms"] = (time.perf_counter() - t1) * 1e3
         if not candidates:
@@ -430,7 +439,7 @@ class Registrar(Matching, GlobalSolve, RefinementSchedule):
             n_hyp = len(candidates) + (len(self.spin_deg) if self.spin_deg else 0)
             screen = self.finish is not None and n_levels > 1 and n_hyp > self.finish
             coarse = (0, n_levels - 1) if screen else None
-            starts = [c.pose for c in candidates]  # what each hypothesis's refinement must beat
+            baselines = [c.pose for c in candidates]  # what each hypothesis's refinement must beat
             axis = _long_axis(ct.points)
             for c, v in zip(candidates, views_of):
                 if v is not None:
@@ -445,7 +454,7 @@ class Registrar(Matching, GlobalSolve, RefinementSchedule):
                     # (no PnP covariance: the turned pose is not the PnP solution)
                     spun = replace(base, pose=_spun(base.pose, axis, deg), refinement=None,
                                    covariance=None, std_rotation_deg=None, std_translation_mm=None, pnp=None, timings_ms={})
-                    starts.append(spun.pose)
+                    baselines.append(spun.pose)
                     self._refine(spun, images, projectors, vol, rel, level_range=coarse)
                     candidates.append(spun)
                     spins.append(deg)
@@ -460,7 +469,7 @@ class Registrar(Matching, GlobalSolve, RefinementSchedule):
                 finished = [0] + rest[: self.finish - 1]
                 for i in finished:
                     c, screened = candidates[i], candidates[i].refinement
-                    self._refine(c, images, projectors, vol, rel, level_range=(n_levels - 1, n_levels), baseline=starts[i])
+                    self._refine(c, images, projectors, vol, rel, level_range=(n_levels - 1, n_levels), baseline=baselines[i])
                     assert c.refinement is not None
                     c.refinement["screen"] = screened
         out = candidates[0]
@@ -468,9 +477,10 @@ class Registrar(Matching, GlobalSolve, RefinementSchedule):
             # another hypothesis replaces the best consensus only if it is clearly more
             # similar: on a near-symmetric bone (patella) two unconverged poses score alike
             sims = [_verified_similarity(c) if i in finished else float("-inf") for i, c in enumerate(candidates)]
-            out = candidates[_pick(sims, self.hypothesis_margin)]
+            chosen = _pick(sims, self.hypothesis_margin)
+            out = candidates[chosen]
             out.hypotheses = [
-                {"similarity": v if np.isfinite(v) else None, "inliers": int(sum(int(i.sum()) for i in c.inliers)), "success": c.success, "reason": c.reason,
+                {"chosen": j == chosen, "similarity": v if np.isfinite(v) else None, "inliers": int(sum(int(i.sum()) for i in c.inliers)), "success": c.success, "reason": c.reason,
                  "spin_deg": a, "view": views_of[j], "finished": j in finished, "screen_similarity": _verified_similarity(c, screen=True) if screen else None,
                  "pose_ct": (c.pose.matrix @ ct.bone.ct_to_bone).tolist() if c.pose is not None else None}
                 for j, (c, v, a) in enumerate(zip(candidates, sims, spins))

@@ -2,7 +2,7 @@
 
 The CT is split into its soft tissue (every bone voxel set to water; it moves with the
 femur) and each bone's contrast over water (``max(mu - mu_water, 0)`` on its voxels);
-a radiograph is the sum of their line integrals, each at its own pose. ``flex`` turns the
+a radiograph is the sum of their line integrals, each at its own pose. ``flex`` (:func:`kneereg.anatomy.flex`) turns the
 tibia and fibula about the femur's flexion axis (the anatomical frame's x through its
 origin, :mod:`kneereg.anatomy`) and the patella by ``patella_ratio`` of that angle -- the
 patella tracks the trochlea at about two thirds of the tibia's angle. The soft tissue
@@ -18,12 +18,13 @@ from typing import Mapping
 
 import numpy as np
 
+from ..anatomy import flex  # noqa: F401  (re-exported: the posture change the studies use)
 from ..drr import render_drr
-from ..geometry import Pose, Projector, rotation_matrix
+from ..geometry import Pose, Projector
 from ..io.ct import CT, MU_WATER, hu_to_mu
 from ..volume import Volume
 
-__all__ = ["bone_volumes", "flex", "render_posture"]
+__all__ = ["bone_volumes", "flex", "render_posture"]  # flex: kneereg.anatomy.flex
 
 
 def bone_volumes(ct: CT, values: Mapping[str, int]) -> dict[str, Volume]:
@@ -37,18 +38,6 @@ def bone_volumes(ct: CT, values: Mapping[str, int]) -> dict[str, Volume]:
         if m.any():
             out[name] = Volume(np.where(m, np.maximum(mu - np.float32(MU_WATER), 0), np.float32(0)), ct.spacing, ct.origin)
     return out
-
-
-def flex(femur_frame: np.ndarray, deg: float) -> np.ndarray:
-    """(4, 4) world -> world rigid turn by ``deg`` about the femur frame's x axis through
-    its origin that adds ``deg`` to the Grood & Suntay flexion of a bone moved by it (the
-    distal end moves posterior), on either knee: the frames' x is the patient's right on
-    both, and the mirroring of a left knee leaves a turn about x unchanged."""
-    r = rotation_matrix(femur_frame[:3, 0] * np.deg2rad(-deg))
-    m = np.eye(4)
-    m[:3, :3] = r
-    m[:3, 3] = femur_frame[:3, 3] - r @ femur_frame[:3, 3]
-    return m
 
 
 def render_posture(ct: CT, volumes: Mapping[str, Volume], world_to_camera: Mapping[str, np.ndarray], projector: Projector) -> np.ndarray:
