@@ -48,7 +48,7 @@ class KneeOptions:
     bones: the bones to register (default: every bone the label map holds that has a
         model, plus the fibula as a follower of the tibia).
     joint_pass: refine each bone again with all the others at their registered poses.
-    flexion_starts_deg: once the femur is verified, the tibia (and, by
+    flexion_starts_deg: once the femur is registered, the tibia (and, by
         ``PATELLA_SHARE`` of each angle, the patella) is also refined from the CT's
         posture flexed by these angles about the femur's flexion axis -- hypotheses
         beside its own global solve's, competing by image similarity (a knee flexes
@@ -175,9 +175,11 @@ class KneeRegistrar:
         return KneeRegistration(results, joints, side, frames, "landmarks" if landmarks else "automatic", timings, reasons)
 
     def _flexion_starts(self, bone: str, femur: BoneResult | None, frames: Mapping[str, np.ndarray], ct: CT, prepared: PreparedCT) -> list[Pose]:
-        """``bone``'s starts from a verified femur (``KneeOptions.flexion_starts_deg``), in
-        its prepared frame: the CT's posture relative to the femur, flexed."""
-        if bone not in ("tibia", "patella") or femur is None or not femur.success or femur.world_to_camera is None or "femur" not in frames:
+        """``bone``'s starts from the femur's registered pose (``KneeOptions.flexion_starts_deg``),
+        in its prepared frame: the CT's posture relative to the femur, flexed. The femur
+        need not be verified (its verification is strict on flexed knees): the starts only
+        compete with the bone's own hypotheses by image similarity."""
+        if bone not in ("tibia", "patella") or femur is None or femur.world_to_camera is None or "femur" not in frames:
             return []
         share = PATELLA_SHARE if bone == "patella" else 1.0
         to_ct = ct.bone_to_world @ prepared.bone.bone_to_ct()
