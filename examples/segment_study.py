@@ -24,7 +24,7 @@ from kneereg.data.bone import BONES
 from kneereg.geometry import Projector, sample_training_pose
 from kneereg.io.ct import CT
 from kneereg.phantom.articulate import bone_volumes, render_posture
-from kneereg.register import Registrar, _ASSETS, default_model_path
+from kneereg.register import Registrar, default_model_path, shipped_models
 from kneereg.segment import projected_labels, segment_radiograph, single_bone_accuracy
 
 
@@ -39,7 +39,7 @@ def main() -> None:
     import torch
 
     torch.set_num_threads(1)
-    bones = [b for b in BONES if (_ASSETS / f"{b}.pt").is_file()]
+    bones = [b for b in BONES if b in shipped_models()]
     regs = {b: Registrar(default_model_path(b), verification=None, refine_volume="attenuation") for b in bones}
     proj = Projector()
     acc: dict[str, list[float]] = {"bone": [], "realistic": []}

@@ -129,8 +129,9 @@ def _parse_label_values(items: list[str] | None) -> dict[str, int] | None:
         if not val.strip().lstrip("-").isdigit():
             raise ValueError(f"--label {it!r}: expected name=value, e.g. femur=12")
         out[name.strip().lower()] = int(val)
-    base = {"femur": 1, "tibia": 2, "fibula": 3, "patella": 4}
-    return {**base, **out}
+    from .data.bone import BONES
+
+    return {**BONES, **out}
 
 
 def _display_gamma(text: str) -> float | str | None:
@@ -160,6 +161,7 @@ def _register_knee(a: argparse.Namespace, ct: object, rads: list, view_poses: li
 
     from .anatomy import read_landmarks
     from .io.atomic import atomic_path
+    from .data.bone import BONES
     from .knee import CSV_FIELDS, KneeOptions, KneeRegistrar, csv_row, knee_document
 
     if a.init or a.model:
@@ -193,7 +195,7 @@ def _register_knee(a: argparse.Namespace, ct: object, rads: list, view_poses: li
         for b, r in out.bones.items():
             if r.world_to_camera is None:
                 continue
-            vol = ct.volume(label=(_parse_label_values(a.label) or {"femur": 1, "tibia": 2, "fibula": 3, "patella": 4})[b])
+            vol = ct.volume(label=(_parse_label_values(a.label) or BONES)[b])
             masks[b] = render_drr(vol, Pose.from_matrix(r.world_to_camera @ ct.bone_to_world), pr) > 0
             verified[b] = r.success
         lines = [f"{j}: " + ("n/a" if v is None else f"flex {v.flexion_deg:.1f} valg {v.valgus_deg:.1f} ext {v.external_rotation_deg:.1f} deg") for j, v in out.joints.items()]

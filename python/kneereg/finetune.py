@@ -149,6 +149,8 @@ def film_accuracy(model: Any, films: Sequence[Film], bone: str, threshold_px: fl
     the share of the bone's projected pixels whose best-matching point projects near them."""
     import torch
 
+    from .train import view_accuracy
+
     model.eval()
     cfg = FinetuneConfig(seed=seed)
     rng = np.random.default_rng(seed)
@@ -158,14 +160,9 @@ def film_accuracy(model: Any, films: Sequence[Film], bone: str, threshold_px: fl
             p = _Prepared(model, film, bone)
             batch = film_batch(model, [p], [film], cfg, rng)
             g, _ = model.encode_image(batch["drr"])
-            w = g.shape[-1]
-            pix = (batch["mask"][0, 0] > 0.5).flatten().nonzero().flatten()
-            if pix.numel() == 0:
-                continue
-            best = (g[0].flatten(1)[:, pix].T @ batch["f"][0].T).argmax(-1)
-            puv = torch.stack([pix % w, pix // w], -1).float()
-            correct += int(((batch["uv"][0, best] - puv).norm(dim=-1) <= threshold_px).sum())
-            total += pix.numel()
+            c, m = view_accuracy(g[0], batch["f"][0], batch["uv"][0], batch["mask"][0, 0] > 0.5, threshold_px)
+            correct += c
+            total += m
     return correct / max(total, 1)
 
 

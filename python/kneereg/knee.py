@@ -25,7 +25,7 @@ from .data.bone import BONES
 from .geometry import Pose, Projector
 from .io.ct import CT
 from .joints import JointAngles, joint_angles
-from .register import PreparedCT, Registrar, Registration, default_model_path
+from .register import PreparedCT, Registrar, Registration, default_model_path, shipped_models
 from .schedule import _refine_levels
 
 __all__ = ["KneeOptions", "BoneResult", "KneeRegistration", "KneeRegistrar", "knee_joints", "knee_document", "csv_row", "FOLLOWERS", "JOINTS"]
@@ -122,7 +122,7 @@ class KneeRegistrar:
             if missing:
                 raise ValueError(f"bones {missing}: not in the label map (it holds {present})")
             return list(self.options.bones)
-        shipped = [b for b in present if b not in FOLLOWERS and (b in self.models or _has_model(b))]
+        shipped = [b for b in present if b not in FOLLOWERS and (b in self.models or b in shipped_models())]
         return shipped + [b for b in present if FOLLOWERS.get(b) in shipped]
 
     def register(
@@ -141,7 +141,7 @@ class KneeRegistrar:
         values = dict(label_values or BONES)
         bones = self._bones(ct, values)
         if not bones:
-            raise ValueError(f"{ct.source}: no bone with a model in the label map (values {values}); models ship for {_shipped()}")
+            raise ValueError(f"{ct.source}: no bone with a model in the label map (values {values}); models ship for {shipped_models()}")
         t0 = time.perf_counter()
         timings: dict[str, float] = {}
         prepared: dict[str, PreparedCT] = {}
@@ -248,16 +248,6 @@ def knee_joints(bones: Mapping[str, BoneResult], frames: Mapping[str, np.ndarray
             continue
         joints[name] = joint_angles(ra.world_to_camera @ frames[a], rb.world_to_camera @ frames[b], side)
     return joints, reasons
-
-
-def _shipped() -> list[str]:
-    from .register import _ASSETS
-
-    return sorted(p.stem for p in _ASSETS.glob("*.pt"))
-
-
-def _has_model(bone: str) -> bool:
-    return bone in _shipped()
 
 
 def knee_document(knee: KneeRegistration, ct: CT, registrars: Mapping[str, Registrar]) -> dict[str, Any]:

@@ -48,17 +48,21 @@ from .schedule import (
 )
 from .verify import verify
 
-__all__ = ["PreparedCT", "Registration", "Registrar", "default_model_path", "model_id", "REFINE_DEFAULTS", "SPIN_DEFAULTS", "LAST_PASS_FINE_SIGMA"]
+__all__ = ["PreparedCT", "Registration", "Registrar", "default_model_path", "shipped_models", "model_id", "REFINE_DEFAULTS", "SPIN_DEFAULTS", "LAST_PASS_FINE_SIGMA"]
 
 _ASSETS = Path(__file__).parent / "assets" / "models"
+
+
+def shipped_models() -> list[str]:
+    """The bones a model ships for (``python/kneereg/assets/models/<bone>.pt``)."""
+    return sorted(p.stem for p in _ASSETS.glob("*.pt"))
 
 
 def default_model_path(bone: str) -> Path:
     """The shipped checkpoint for ``bone`` (``python/kneereg/assets/models/<bone>.pt``)."""
     p = _ASSETS / f"{bone}.pt"
     if not p.is_file():
-        shipped = sorted(x.stem for x in _ASSETS.glob("*.pt"))
-        raise FileNotFoundError(f"no shipped model for bone {bone!r}; shipped: {shipped}")
+        raise FileNotFoundError(f"no shipped model for bone {bone!r}; shipped: {shipped_models()}")
     return p
 
 

@@ -92,13 +92,13 @@ def _segment_main(a) -> int:
     from .io.atomic import atomic_path
     from .io.ct import load_ct
     from .io.xray import read_radiograph
-    from .register import Registrar, _ASSETS, default_model_path
+    from .register import Registrar, default_model_path, shipped_models
     from .viz import BONE_COLOURS, _normalise
 
     ct = load_ct(a.ct, a.labels)
     values = _parse_label_values(a.label) or dict(BONES)
     rad = read_radiograph(a.xray, (lambda shape: projector_from_args(a, shape)) if projector_given(a) else None)
-    present = [b for b in values if b in BONES and np.any(ct.labels == values[b]) and (_ASSETS / f"{b}.pt").is_file()]
+    present = [b for b in values if b in BONES and np.any(ct.labels == values[b]) and b in shipped_models()]
     if not present:
         raise ValueError(f"{a.labels}: no bone with a shipped model in the label map (values {values})")
     regs = {b: Registrar(default_model_path(b), verification=None, refine_volume="attenuation") for b in present}

@@ -311,6 +311,19 @@ def batch_accuracy(pixel_map: Tensor, point_feats: Tensor, pixels: Tensor, valid
 
 
 @torch.no_grad()
+def view_accuracy(g: torch.Tensor, f: torch.Tensor, uv: torch.Tensor, mask: torch.Tensor, threshold: float = 3.0) -> tuple[int, int]:
+    """Correct and total bone pixels of one view: a ``mask`` pixel of the ``(d, H, W)``
+    pixel features ``g`` is correct when its best-matching point of ``f`` ``(N, d)``
+    projects (``uv`` ``(N, 2)``) within ``threshold`` pixels of it."""
+    w = g.shape[-1]
+    pix = mask.flatten().nonzero().flatten()  # (M,)
+    if pix.numel() == 0:
+        return 0, 0
+    best = (g.flatten(1)[:, pix].T @ f.T).argmax(-1)  # (M,)
+    puv = torch.stack([pix % w, pix // w], -1).to(uv.dtype)  # (M, 2)
+    return int(((uv[best] - puv).norm(dim=-1) <= threshold).sum()), int(pix.numel())
+
+
 def evaluate(model: CorrespondenceModel, loader: Any, device: torch.device, threshold: float = 3.0) -> dict[str, float]:
     """Held-out correspondence accuracy (see the module docstring), its chance
     level, and the confidence head's foreground IoU."""
@@ -326,14 +339,13 @@ def evaluate(model: CorrespondenceModel, loader: Any, device: torch.device, thre
         uv = batch["uv"]  # (B, N, 2)
         mask = batch["mask"][:, 0] > 0.5  # (B, H, W)
         for i in range(b):  # per view: (M, N) similarities for its M mask pixels
-            pix = mask[i].flatten().nonzero().flatten()  # (M,)
-            if pix.numel() == 0:
+            c, m = view_accuracy(g[i], f[i], uv[i], mask[i], threshold)
+            if m == 0:
                 continue
-            gi = g[i].flatten(1)[:, pix].T  # (M, d)
-            best = (gi @ f[i].T).argmax(-1)  # (M,)
+            correct += c
+            total += m
+            pix = mask[i].flatten().nonzero().flatten()  # (M,)
             puv = torch.stack([pix % w, pix // w], -1).to(uv.dtype)  # (M, 2)
-            correct += int(((uv[i, best] - puv).norm(dim=-1) <= threshold).sum())
-            total += pix.numel()
             near = (torch.cdist(puv, uv[i]) <= threshold).float().mean(-1)  # (M,) share of points near p
             chance_sum += float(near.sum())
         fg = logit[:, 0] > 0  # (B, H, W)
@@ -503,7 +515,7 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
         if all((p / "meta.json").exists() for v in old.values() for p in v):
             train_dirs, val_dirs = old["train"], old["val"]
         elif di.main:
-            print(f"resume: prepared patients of the checkpoint are gone; using freshly prepared ones", file=sys.stderr)
+            print("resume: prepared patients of the checkpoint are gone; using freshly prepared ones", file=sys.stderr)
     patient_dirs = {"train": [str(p) for p in train_dirs], "val": [str(p) for p in val_dirs]}
     start = int(ckpt["step"]) if ckpt else 0
     train_set = DrrDataset(train_dirs[di.rank :: di.world], cfg.data, cfg.batch_size, seed=cfg.seed, rank=di.rank, start_batch=start)
