@@ -209,17 +209,20 @@ def _register_knee(a: argparse.Namespace, ct: object, rads: list, view_poses: li
 def _register_main(a: argparse.Namespace) -> int:
     from .io.atomic import atomic_path
     from .io.ct import load_ct
-    from .io.xray import read_radiograph
     from .register import Registrar, default_model_path
+    from .track import is_sequence
 
-    if len(a.view_pose or []) != len(a.xray) - 1:
+    sequence = is_sequence(a.xray)
+    frame_list = sequence and len(a.xray) == 1 and Path(a.xray[0]).suffix.lower() in (".txt", ".csv")
+    if not frame_list and len(a.view_pose or []) != len(a.xray) - 1:
         raise ValueError(f"--view-pose: expected {len(a.xray) - 1} file(s) for {len(a.xray)} radiographs, got {len(a.view_pose or [])}")
+    if sequence and (a.bone == "all" or a.overlay):
+        raise ValueError("a sequence of frames (a glob pattern or a frame list in --xray) registers one bone, without --overlay")
     ct = load_ct(a.ct, a.labels)
-    rads = []
-    for path in a.xray:
-        # given options win; else a DICOM's tags, else DESIGN.md defaults at the image's shape
-        rads.append(read_radiograph(path, (lambda shape: projector_from_args(a, shape)) if projector_given(a) else None))
     view_poses = [read_pose_json(v) for v in (a.view_pose or [])]
+    if sequence:
+        return _register_sequence(a, ct, view_poses)
+    rads = _read_radiographs(a, a.xray)
     images, projectors = [r.image for r in rads], [r.projector for r in rads]
     if a.bone == "all":
         return _register_knee(a, ct, rads, view_poses)
@@ -231,6 +234,36 @@ def _register_main(a: argparse.Namespace) -> int:
         out = reg.refine_from(images, projectors, prepared, init, view_poses)
     else:
         out = reg.register(images, projectors, prepared, view_poses=view_poses)
+    doc = _pose_document(a, reg, ct, out, a.xray, rads)
+    with atomic_path(a.out) as tmp:
+        tmp.write_text(json.dumps(_finite_json(doc), indent=2, allow_nan=False))
+    p_txt = "" if out.p_success is None else f" (p_success {out.p_success:.2f})"
+    print(f"{'registered' if out.success else 'FAILED'}: {out.reason}{p_txt}; wrote {a.out}")
+    if out.pose is not None and a.overlay:
+        import cv2
+
+        from .drr import render_drr
+        from .viz import silhouette_overlay, write_verdict
+
+        mask = render_drr(prepared.bone.volume, out.pose, rads[0].projector) > 0
+        rgb = write_verdict(silhouette_overlay(rads[0].image, mask), out.success, out.p_success)
+        with atomic_path(a.overlay) as tmp:
+            cv2.imwrite(str(tmp), rgb[..., ::-1])
+        print(f"wrote {a.overlay}")
+    # a failed verification is a normal, reported outcome; bad input exits 2 (main)
+    return 0
+
+
+def _read_radiographs(a: argparse.Namespace, paths: list[str]) -> list:
+    """The radiographs at ``paths`` with their projectors (given options win; else a
+    DICOM's tags, else DESIGN.md defaults at the image's shape)."""
+    from .io.xray import read_radiograph
+
+    return [read_radiograph(p, (lambda shape: projector_from_args(a, shape)) if projector_given(a) else None) for p in paths]
+
+
+def _pose_document(a: argparse.Namespace, reg, ct, out, xray: list[str], rads: list) -> dict:
+    """The pose.json of one single-bone registration (docs/conventions.md)."""
     doc: dict = {
         "success": out.success,
         "reason": out.reason,
@@ -241,7 +274,7 @@ def _register_main(a: argparse.Namespace) -> int:
         "frame": "CT world (mm, NIfTI/DICOM affine as nibabel reports it) -> camera of the first radiograph; Xc = R Xw + t",
         "ct": str(a.ct),
         "labels": str(a.labels),
-        "radiographs": [str(x) for x in a.xray],
+        "radiographs": [str(x) for x in xray],
         "projectors": [r.projector.to_dict() for r in rads],
         "model_id": reg.model_id,
         "timings_ms": out.timings_ms,
@@ -271,22 +304,42 @@ def _register_main(a: argparse.Namespace) -> int:
             "std_translation_mm": None if out.std_translation_mm is None else np.asarray(out.std_translation_mm).tolist(),
             "std_source": out.std_source + ("; 95% interval = +-1.96 std, checked on held-out knees (results/reliability.md)" if calibrated else ""),
         })
-    with atomic_path(a.out) as tmp:
-        tmp.write_text(json.dumps(_finite_json(doc), indent=2, allow_nan=False))
-    p_txt = "" if out.p_success is None else f" (p_success {out.p_success:.2f})"
-    print(f"{'registered' if out.success else 'FAILED'}: {out.reason}{p_txt}; wrote {a.out}")
-    if out.pose is not None and a.overlay:
-        import cv2
+    return doc
 
-        from .drr import render_drr
-        from .viz import silhouette_overlay, write_verdict
 
-        mask = render_drr(prepared.bone.volume, out.pose, rads[0].projector) > 0
-        rgb = write_verdict(silhouette_overlay(rads[0].image, mask), out.success, out.p_success)
-        with atomic_path(a.overlay) as tmp:
-            cv2.imwrite(str(tmp), rgb[..., ::-1])
-        print(f"wrote {a.overlay}")
-    # a failed verification is a normal, reported outcome; bad input exits 2 (main)
+def _register_sequence(a: argparse.Namespace, ct: object, view_poses: list[np.ndarray]) -> int:
+    """A sequence of frames of one CT (kneereg.track): the CT prepared once, each frame
+    tracked from the last verified pose, init-free when that fails; ``--out`` is a
+    directory: one pose JSON per frame and ``poses.csv`` (rewritten after every frame)."""
+    from .io.atomic import atomic_path
+    from .register import Registrar, default_model_path
+    from .track import TrackOptions, csv_row, read_sequence, track, write_csv
+
+    if a.init:
+        raise ValueError("--init: not with a sequence (the first frame is registered init-free)")
+    views = len(view_poses) + 1  # a frame list gives every view per line; patterns one per view
+    frames = read_sequence(a.xray if len(a.xray) > 1 else a.xray[0], views=views)
+    out_dir = Path(a.out)
+    if out_dir.suffix.lower() == ".json":
+        raise ValueError(f"--out {a.out}: with a sequence, --out is a directory (a pose JSON per frame and poses.csv)")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    reg = Registrar(a.model or default_model_path(a.bone), refine=True, **_registrar_options(a))
+    prepared = reg.prepare_arrays(ct.hu, ct.labels, ct.spacing, ct.origin, a.bone, label_values=_parse_label_values(a.label))  # type: ignore[attr-defined]
+    loaded = [_read_radiographs(a, f) for f in frames]
+    stream = (([r.image for r in rads], [r.projector for r in rads]) for rads in loaded)
+    rows = []
+    opts = TrackOptions(retry_every=a.retry_every)
+    for i, (mode, out, ms) in enumerate(track(reg, prepared, stream, view_poses, opts)):
+        doc = {**_pose_document(a, reg, ct, out, frames[i], loaded[i]), "frame": i, "mode": mode}
+        name = out_dir / f"frame_{i:05d}.json"
+        with atomic_path(name) as tmp:
+            tmp.write_text(json.dumps(_finite_json(doc), indent=2, allow_nan=False))
+        world = out.pose_world(ct.bone_to_world) if out.success else None  # type: ignore[attr-defined]
+        rows.append(csv_row(i, frames[i], mode, out, world, ms))
+        write_csv(out_dir / "poses.csv", rows)
+        print(f"frame {i + 1}/{len(frames)} {mode}: {'registered' if out.success else 'FAILED'} ({out.reason}) {ms / 1e3:.1f} s", flush=True)
+    ok = sum(r["success"] is True for r in rows)
+    print(f"{ok} of {len(rows)} frames verified; wrote {out_dir / 'poses.csv'} and a pose JSON per frame")
     return 0
 
 
@@ -302,7 +355,7 @@ def _add_register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--csv", help="with --bone all: append one row (verdicts, joint angles) to this CSV")
     p.add_argument("--no-joint-pass", action="store_true", help="with --bone all: skip the last refinement of each bone with the others at their registered poses")
     p.add_argument("--label", action="append", metavar="NAME=VALUE", help="map a bone to your label value, e.g. --label femur=12")
-    p.add_argument("--xray", action="append", required=True, help="radiograph: .png/.tif (8/16 bit), .npy (line integrals) or DICOM DX/CR; repeat for a second view")
+    p.add_argument("--xray", action="append", required=True, help="radiograph: .png/.tif (8/16 bit), .npy (line integrals) or DICOM DX/CR; repeat for a second view. A glob pattern ('frames/*.png', quoted) or a frame list (.txt/.csv, one frame per line) registers a sequence (kneereg.track): --out is then a directory")
     p.add_argument("--view-pose", action="append", help="JSON 4x4 from the first view's camera to the next view's camera")
     p.add_argument("--model", help="checkpoint (default: the shipped model for --bone)")
     p.add_argument("--points", type=int, default=4096, help="CT points matched against (default %(default)s)")
@@ -322,7 +375,8 @@ def _add_register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-view-hypotheses", action="store_true", help="with --refine and two views: do not let each view's own global solve compete with the joint one")
     p.add_argument("--min-p", type=float, default=None, metavar="P", help="success=true only when the calibrated p_success (probability that the pose is within 5 mm) is >= P (default: the calibration's precision-first threshold)")
     p.add_argument("--init", help="start pose JSON (world -> camera): skip the global solve, refine from it (implies --refine)")
-    p.add_argument("--out", required=True, help="pose JSON")
+    p.add_argument("--retry-every", type=int, default=1, metavar="N", help="a sequence: while no pose is verified, search init-free on every N-th frame only (default %(default)s)")
+    p.add_argument("--out", required=True, help="pose JSON (a sequence: a directory)")
     p.add_argument("--overlay", help="PNG of the projected bone silhouette over the first radiograph")
     add_projector_args(p)
     p.set_defaults(func=_register_main)

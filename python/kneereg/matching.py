@@ -16,8 +16,12 @@ __all__ = ["Matching"]
 class Matching:
     """The image side: 2-D encoder, confident pixels, nearest CT point per pixel."""
 
-    def match(self, image: np.ndarray, projector: Projector, ct: PreparedCT) -> dict:
+    def match(self, image: np.ndarray, projector: Projector, ct: PreparedCT,
+              min_confidence: float | None = None, max_pixels: int | None = None) -> dict:
         """Embed one radiograph and match its confident pixels to the CT's points.
+
+        ``min_confidence`` / ``max_pixels`` override the registrar's for this call
+        (e.g. every pixel of the image for a label transfer: 0 and ``H * W``).
 
         Returns a dict with ``uv`` ``(M, 2)``, ``points`` ``(M, 3)``, ``weights`` ``(M,)``
         (foreground probability x match softness), ``point_index`` ``(M,)`` and
@@ -29,15 +33,17 @@ class Matching:
         if not np.isfinite(img).all():
             raise ValueError("image: contains NaN or inf")
         with torch.no_grad(), self._torch_threads():
-            return self._match(img, projector, ct)
+            return self._match(img, projector, ct,
+                               self.min_confidence if min_confidence is None else float(min_confidence),
+                               self.max_pixels if max_pixels is None else int(max_pixels))
 
-    def _match(self, img: np.ndarray, projector: Projector, ct: PreparedCT) -> dict:
+    def _match(self, img: np.ndarray, projector: Projector, ct: PreparedCT, min_confidence: float, max_pixels: int) -> dict:
         g, logit = self.model.encode_image(torch.from_numpy(img)[None, None].to(self.device))  # (1, d, H, W), (1, 1, H, W)
         conf = torch.sigmoid(logit[0, 0])  # (H, W)
         flat = conf.flatten()
-        cand = torch.nonzero(flat > self.min_confidence).flatten()
-        if cand.numel() > self.max_pixels:
-            cand = cand[torch.topk(flat[cand], self.max_pixels).indices]
+        cand = torch.nonzero(flat > min_confidence).flatten() if min_confidence > 0 else torch.arange(flat.numel())
+        if cand.numel() > max_pixels:
+            cand = cand[torch.topk(flat[cand], max_pixels).indices]
         feats = g[0].flatten(1)[:, cand].T  # (P, d)
         mutual = self.matching == "mutual" and cand.numel() > 0
         if feats.device.type == "cpu":

@@ -375,6 +375,7 @@ class Registrar(Matching, GlobalSolve, RefinementSchedule):
         view_poses: Sequence[np.ndarray] | None = None,
         refine: bool | None = None,
         starts: Sequence[Pose] | None = None,
+        search: bool = True,
     ) -> Registration:
         """Register ``ct`` to one or more radiographs.
 
@@ -388,6 +389,10 @@ class Registrar(Matching, GlobalSolve, RefinementSchedule):
                 refined as hypotheses beside the global solve's, competing the same
                 way -- e.g. the knee registration's flexion starts from a verified
                 femur (:mod:`kneereg.knee`).
+            search: ``False`` skips the init-free search (global solve, view
+                hypotheses, spins) and refines only ``starts`` -- tracking from the
+                previous frame's pose (:mod:`kneereg.track`); the matches are still
+                computed, for the verification.
         """
         if isinstance(images, np.ndarray) and images.ndim == 2:
             images = [images]
@@ -395,6 +400,9 @@ class Registrar(Matching, GlobalSolve, RefinementSchedule):
             projectors = [projectors]
         if len(images) != len(projectors) or not images:
             raise ValueError(f"images and projectors: expected one projector per image, got {len(images)} and {len(projectors)}")
+        use_refine = self.refine if refine is None else refine
+        if not search and not (use_refine and starts):
+            raise ValueError("search=False: expected refinement (refine=True) and at least one start pose")
         rel = [np.eye(4)] + [Pose.from_matrix(v).matrix for v in (view_poses or [])]
         if len(rel) != len(images):
             raise ValueError(f"view_poses: expected {len(images) - 1} relative poses for {len(images)} views, got {len(rel) - 1}")
@@ -409,11 +417,10 @@ class Registrar(Matching, GlobalSolve, RefinementSchedule):
         n = [len(m["uv"]) for m in matches]
         if sum(n) < 6:
             return Registration(False, f"too few confident matches ({sum(n)}; need >= 6)", None, None, None, None, None, [np.zeros(k, bool) for k in n], matches, timings)
-        use_refine = self.refine if refine is None else refine
         keep = [np.ones(k, bool) for k in n]
         candidates: list[Registration] = []
         first_failure: Registration | None = None
-        for _ in range(self.hypotheses if use_refine else 1):
+        for _ in range((self.hypotheses if use_refine else 1) if search else 0):
             cand = self._solve(matches, projectors, rel, keep)
             if not cand.success:
                 first_failure = first_failure or cand
@@ -422,7 +429,7 @@ class Registrar(Matching, GlobalSolve, RefinementSchedule):
             # the next hypothesis: the best consensus among the matches no earlier one explains
             keep = [k & ~i for k, i in zip(keep, cand.inliers)]
         views_of: list[int | None] = [None] * len(candidates)
-        if use_refine and candidates and self.view_hypotheses and len(images) > 1:
+        if search and use_refine and candidates and self.view_hypotheses and len(images) > 1:
             for v, cand in self._view_hypotheses(matches, projectors, rel, candidates):
                 candidates.append(cand)
                 views_of.append(v)
@@ -440,7 +447,7 @@ class Registrar(Matching, GlobalSolve, RefinementSchedule):
             t = time.perf_counter()
             vol = self._refine_volume(ct)
             n_levels = _refine_levels(self.refine_options)
-            n_hyp = len(candidates) + (len(self.spin_deg) if self.spin_deg else 0)
+            n_hyp = len(candidates) + (len(self.spin_deg) if self.spin_deg and search else 0)
             screen = self.finish is not None and n_levels > 1 and n_hyp > self.finish
             coarse = (0, n_levels - 1) if screen else None
             baselines = [c.pose for c in candidates]  # what each hypothesis's refinement must beat
@@ -449,7 +456,7 @@ class Registrar(Matching, GlobalSolve, RefinementSchedule):
                 if v is not None:
                     self._refine_in_view(c, v, axis, images, projectors, vol, rel, level_range=coarse)
                 self._refine(c, images, projectors, vol, rel, level_range=coarse)
-            if self.spin_deg:
+            if self.spin_deg and search:
                 base = candidates[0]
                 assert base.pose is not None
                 for deg in self.spin_deg:

@@ -3,8 +3,9 @@
 kneereg ships one correspondence model per bone, each trained to find its bone's pixels
 (the foreground head) and match them to that bone's CT points. A pixel gets the CT label
 value of the bone whose model claims it most confidently (foreground probability above
-``min_confidence``), 0 where none does. A whole-knee model would route each pixel
-through the label of its matched 3-D point instead (paper 4.4); none ships yet.
+``min_confidence``), 0 where none does. A whole-knee model (``--model``) routes each
+foreground pixel through the label of its matched 3-D point instead (paper 4.4,
+:mod:`kneereg.identity`).
 Single-bone pixels -- where exactly one bone's projected labels lie -- are what
 :func:`single_bone_accuracy` scores (pixels where bones overlap have no one answer).
 """
@@ -17,7 +18,7 @@ import numpy as np
 
 from .geometry import Pose, Projector
 
-__all__ = ["segment_radiograph", "projected_labels", "single_bone_accuracy", "MIN_CONFIDENCE"]
+__all__ = ["segment_radiograph", "segment_through_knee", "projected_labels", "single_bone_accuracy", "MIN_CONFIDENCE"]
 
 MIN_CONFIDENCE = 0.5
 
@@ -37,6 +38,17 @@ def segment_radiograph(image: np.ndarray, projector: Projector, registrars: Mapp
     values = np.array([label_values[b] for b in names], np.uint8)
     out = np.where(stack.max(0) > min_confidence, values[best], 0).astype(np.uint8)
     return out, probs
+
+
+def segment_through_knee(image: np.ndarray, projector: Projector, registrar: object, prepared: object,
+                         min_confidence: float = MIN_CONFIDENCE) -> tuple[np.ndarray, np.ndarray]:
+    """``(H, W)`` uint8 label image and the foreground probability map from ONE
+    whole-knee model: each foreground pixel gets the label of its nearest CT point."""
+    from .identity import match_every_pixel, point_labels, transfer_labels
+
+    m = match_every_pixel(registrar, image, projector, prepared)  # type: ignore[arg-type]
+    seg = transfer_labels(m, point_labels(prepared), projector.shape, min_confidence=min_confidence)  # type: ignore[arg-type]
+    return seg, np.asarray(m["confidence"], np.float32)
 
 
 def projected_labels(ct, world_to_camera: Mapping[str, np.ndarray], projector: Projector, label_values: Mapping[str, int]) -> tuple[np.ndarray, np.ndarray]:
@@ -76,6 +88,7 @@ def add_segment_parser(sub) -> None:
     p.add_argument("--xray", required=True, help="radiograph: .png/.tif, .npy or DICOM")
     p.add_argument("--out", required=True, help="uint8 PNG of the CT's label values (0 background)")
     p.add_argument("--overlay", help="colour PNG of the labels over the radiograph")
+    p.add_argument("--model", help="a whole-knee model (bone: knee, e.g. python/kneereg/assets/models/knee.pt): every pixel through its matched point's label (default: one shipped model per bone)")
     p.add_argument("--pose", help="a registration JSON (kneereg register; --bone all for every bone): also write <out>_projected.png and report the agreement")
     add_projector_args(p)
     p.set_defaults(func=_segment_main)
@@ -98,12 +111,22 @@ def _segment_main(a) -> int:
     ct = load_ct(a.ct, a.labels)
     values = _parse_label_values(a.label) or dict(BONES)
     rad = read_radiograph(a.xray, (lambda shape: projector_from_args(a, shape)) if projector_given(a) else None)
-    present = [b for b in values if b in BONES and np.any(ct.labels == values[b]) and b in shipped_models()]
-    if not present:
-        raise ValueError(f"{a.labels}: no bone with a shipped model in the label map (values {values})")
-    regs = {b: Registrar(default_model_path(b), verification=None, refine_volume="attenuation") for b in present}
-    prep = {b: r.prepare_arrays(ct.hu, ct.labels, ct.spacing, ct.origin, b, label_values=values) for b, r in regs.items()}
-    seg, _ = segment_radiograph(rad.image, rad.projector, regs, prep, values)
+    if a.model:
+        knee = Registrar(a.model, verification=None, refine_volume="attenuation")
+        if knee.bone_name != "knee":
+            raise ValueError(f"--model {a.model}: a whole-knee model (bone 'knee') is expected, this one was trained for {knee.bone_name!r}")
+        present = [b for b in values if b in BONES and np.any(ct.labels == values[b])]
+        if not present:
+            raise ValueError(f"{a.labels}: none of the bone labels {values} is in the label map")
+        prepared = knee.prepare_arrays(ct.hu, ct.labels, ct.spacing, ct.origin, "knee", label_values={b: values[b] for b in present})
+        seg, _ = segment_through_knee(rad.image, rad.projector, knee, prepared)
+    else:
+        present = [b for b in values if b in BONES and np.any(ct.labels == values[b]) and b in shipped_models()]
+        if not present:
+            raise ValueError(f"{a.labels}: no bone with a shipped model in the label map (values {values})")
+        regs = {b: Registrar(default_model_path(b), verification=None, refine_volume="attenuation") for b in present}
+        prep = {b: r.prepare_arrays(ct.hu, ct.labels, ct.spacing, ct.origin, b, label_values=values) for b, r in regs.items()}
+        seg, _ = segment_radiograph(rad.image, rad.projector, regs, prep, values)
 
     def write(path: str, img: np.ndarray) -> None:
         with atomic_path(path, suffix=Path(path).suffix or ".png") as tmp:

@@ -1,0 +1,140 @@
+"""Sequences: many frames of one CT, each started from the previous frame's pose.
+
+The CT is prepared once. A frame is first *tracked*: refined from the last verified
+pose (``Registrar.register(starts=[pose], search=False)``: no global solve, no spins),
+and verified like any registration. When that pose is not verified -- the bone moved
+too far between frames, or tracking was never established -- the frame is registered
+init-free (global solve + refinement), and tracking resumes from it once it verifies.
+While lost, the init-free search runs on every ``retry_every``-th frame only (the
+others are tracked from the last verified pose anyway), so a sequence of bad frames
+does not cost a full search each.
+"""
+
+from __future__ import annotations
+
+import csv
+import glob
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterator, Sequence
+
+import numpy as np
+
+from .geometry import Pose, Projector
+from .outcome import PreparedCT, Registration
+
+__all__ = ["TrackOptions", "read_sequence", "is_sequence", "track", "csv_row", "write_csv", "CSV_FIELDS"]
+
+CSV_FIELDS = ("frame", "radiographs", "mode", "success", "p_success", "reason",
+              "rx_deg", "ry_deg", "rz_deg", "tx_mm", "ty_mm", "tz_mm", "time_ms")
+
+
+@dataclass(frozen=True)
+class TrackOptions:
+    """How a sequence is followed.
+
+    retry_every: while no verified pose is known, run the init-free search on every
+        n-th frame (1: every frame).
+    fallback: run the init-free search when a tracked pose is not verified.
+    """
+
+    retry_every: int = 1
+    fallback: bool = True
+
+    def __post_init__(self) -> None:
+        if isinstance(self.retry_every, bool) or not (isinstance(self.retry_every, int) and self.retry_every >= 1):
+            raise ValueError(f"retry_every: expected an integer >= 1, got {self.retry_every!r}")
+
+
+def read_sequence(spec: Sequence[str] | str, views: int = 1) -> list[list[str]]:
+    """Frames of a sequence, each a list of ``views`` radiograph paths.
+
+    ``spec``: a glob pattern (``'frames/*.png'``, sorted by name; with ``views = 2`` a
+    second pattern gives the second view's frames, paired in order), or a text file
+    (``.txt`` / ``.csv``) with one frame per line: its radiograph path(s), comma
+    separated, relative to the file. Blank lines and ``#`` comments are skipped.
+    """
+    items = [spec] if isinstance(spec, str) else list(spec)
+    if not items:
+        raise ValueError("sequence: no frames given")
+    if len(items) == 1 and Path(items[0]).suffix.lower() in (".txt", ".csv") and Path(items[0]).is_file():
+        base = Path(items[0]).parent
+        frames = []
+        for n, line in enumerate(Path(items[0]).read_text().splitlines(), 1):
+            line = line.split("#", 1)[0].strip()
+            if not line:
+                continue
+            paths = [str(base / p.strip()) for p in line.split(",") if p.strip()]
+            if len(paths) != views:
+                raise ValueError(f"{items[0]}:{n}: expected {views} radiograph path(s) per line, got {len(paths)}")
+            frames.append(paths)
+        if not frames:
+            raise ValueError(f"{items[0]}: no frames listed")
+        return frames
+    if len(items) != views:
+        raise ValueError(f"sequence: expected {views} glob pattern(s) (one per view), got {len(items)}")
+    columns = []
+    for pat in items:
+        found = sorted(glob.glob(os.path.expanduser(pat)))
+        if not found:
+            raise FileNotFoundError(f"{pat}: no radiograph matches this pattern")
+        columns.append(found)
+    if len({len(c) for c in columns}) != 1:
+        raise ValueError(f"sequence: the views have different frame counts {[len(c) for c in columns]}")
+    return [list(f) for f in zip(*columns)]
+
+
+def is_sequence(paths: Sequence[str]) -> bool:
+    """Whether radiograph arguments name a sequence (a glob pattern or a frame list)."""
+    return any(glob.has_magic(p) for p in paths) or (len(paths) == 1 and Path(paths[0]).suffix.lower() in (".txt", ".csv"))
+
+
+def track(registrar, ct: PreparedCT, frames: Sequence[tuple[Sequence[np.ndarray], Sequence[Projector]]],
+          view_poses: Sequence[np.ndarray] | None = None, options: TrackOptions = TrackOptions(),
+          start: Pose | None = None) -> Iterator[tuple[str, Registration, float]]:
+    """Register each frame ``(images, projectors)`` in turn; yields ``(mode, outcome,
+    milliseconds)``. ``start``: a known pose (prepared frame -> camera) for frame 0."""
+    import time
+
+    last: Pose | None = start
+    lost = 0  # frames since the last verified pose (or since the start)
+    for images, projectors in frames:
+        t0 = time.perf_counter()
+        out: Registration | None = None
+        mode = "skipped"
+        if last is not None:
+            out = registrar.register(images, projectors, ct, view_poses=view_poses, refine=True, starts=[last], search=False)
+            mode = "tracked"
+        if (out is None or (options.fallback and not out.success)) and lost % options.retry_every == 0:
+            found = registrar.register(images, projectors, ct, view_poses=view_poses, refine=True)
+            if out is None or found.success:  # else keep the tracked (unverified) pose
+                out, mode = found, "search"
+        if out is None:  # lost, and this frame is not a retry
+            out = Registration(False, f"tracking lost: no verified pose yet, the init-free search runs every {options.retry_every} frames", None, None, None, None, None, [], [], {})
+        if out.success and out.pose is not None:
+            last, lost = out.pose, 0
+        else:
+            lost += 1
+        yield mode, out, (time.perf_counter() - t0) * 1e3
+
+
+def csv_row(index: int, radiographs: Sequence[str], mode: str, out: Registration, world: np.ndarray | None, ms: float) -> dict:
+    """One ``poses.csv`` row (world -> camera pose as ZXY Euler degrees and mm)."""
+    row: dict = {"frame": index, "radiographs": ";".join(radiographs), "mode": mode, "success": out.success,
+                 "p_success": "" if out.p_success is None else f"{out.p_success:.4f}", "reason": out.reason, "time_ms": f"{ms:.0f}"}
+    if world is not None:
+        p = Pose.from_matrix(world)
+        row.update(zip(("rx_deg", "ry_deg", "rz_deg"), (f"{x:.4f}" for x in p.euler_zxy(degrees=True))))
+        row.update(zip(("tx_mm", "ty_mm", "tz_mm"), (f"{x:.4f}" for x in world[:3, 3])))
+    return row
+
+
+def write_csv(path: str | os.PathLike, rows: Sequence[dict]) -> None:
+    """Write every row so far to ``path`` atomically (a killed run leaves a whole file)."""
+    from .io.atomic import atomic_path
+
+    with atomic_path(path, suffix=".csv") as tmp, open(tmp, "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(CSV_FIELDS))
+        w.writeheader()
+        w.writerows(rows)

@@ -1,0 +1,117 @@
+"""Sequences (kneereg.track): frame lists, tracking from the previous pose, the lost policy."""
+
+import csv
+import json
+
+import numpy as np
+import pytest
+
+import kneereg
+from kneereg.metrics import pose_errors
+from kneereg.register import Registrar, default_model_path
+from kneereg.track import TrackOptions, is_sequence, read_sequence, track
+
+
+def test_read_sequence_globs_pairs_and_frame_lists(tmp_path):
+    for i in (2, 0, 1):
+        (tmp_path / f"ap_{i}.png").write_bytes(b"")
+        (tmp_path / f"lat_{i}.png").write_bytes(b"")
+    ap = str(tmp_path / "ap_*.png")
+    assert read_sequence(ap) == [[str(tmp_path / f"ap_{i}.png")] for i in range(3)]  # sorted by name
+    pairs = read_sequence([ap, str(tmp_path / "lat_*.png")], views=2)
+    assert pairs[1] == [str(tmp_path / "ap_1.png"), str(tmp_path / "lat_1.png")]
+    lst = tmp_path / "frames.txt"
+    lst.write_text("# two views per frame\nap_0.png, lat_0.png\n\nap_1.png,lat_1.png  # second\n")
+    assert read_sequence(str(lst), views=2) == [[str(tmp_path / "ap_0.png"), str(tmp_path / "lat_0.png")], [str(tmp_path / "ap_1.png"), str(tmp_path / "lat_1.png")]]
+    assert is_sequence([ap]) and is_sequence([str(lst)]) and not is_sequence([str(tmp_path / "ap_0.png")])
+    with pytest.raises(ValueError, match="frames.txt:2: expected 1"):
+        read_sequence(str(lst), views=1)
+    with pytest.raises(FileNotFoundError, match="no radiograph matches"):
+        read_sequence(str(tmp_path / "none_*.png"))
+    (tmp_path / "lat_3.png").write_bytes(b"")
+    with pytest.raises(ValueError, match=r"different frame counts \[3, 4\]"):
+        read_sequence([ap, str(tmp_path / "lat_*.png")], views=2)
+    with pytest.raises(ValueError, match="retry_every"):
+        TrackOptions(retry_every=0)
+
+
+@pytest.fixture(scope="module")
+def setup():
+    from kneereg.phantom import make_knee
+
+    reg = Registrar(default_model_path("femur"), refine_volume="attenuation", hypotheses=1)
+    knee = make_knee(900_103)  # outside every training seed range
+    ct = reg.prepare_arrays(knee.hu, knee.labels, knee.spacing, knee.origin, "femur")
+    return reg, knee, ct
+
+
+def _moving(truth: kneereg.Pose, n: int, deg: float = 2.0, mm: float = 1.5) -> list[kneereg.Pose]:
+    """``truth`` turned ``deg`` more about the camera's x axis and moved ``mm`` per frame."""
+    out = []
+    for i in range(n):
+        step = kneereg.Pose.from_axis_angle([np.deg2rad(deg) * i, 0.0, 0.0], [0.0, 0.0, 0.0])
+        R = step.R @ truth.R
+        out.append(kneereg.Pose(R, truth.t + np.array([mm * i, 0.0, 0.0])))
+    return out
+
+
+def test_search_false_refines_only_the_start(setup):
+    reg, _, ct = setup
+    proj = kneereg.Projector()
+    truth = kneereg.sample_training_pose(np.random.default_rng(31))
+    image = kneereg.render_drr(ct.bone.volume, truth, proj)
+    with pytest.raises(ValueError, match="search=False"):
+        reg.register([image], [proj], ct, refine=True, search=False)
+    start = kneereg.Pose.from_axis_angle(truth.rotvec + np.array([0.03, -0.02, 0.02]), truth.t + np.array([2.0, -1.5, 4.0]))
+    out = reg.register([image], [proj], ct, refine=True, starts=[start], search=False)
+    assert out.hypotheses is None  # one start, no global hypotheses, no spins
+    assert out.timings_ms["embed_match_ms"] > 0 and out.verification is not None  # matched for the verification
+    assert pose_errors(ct.points, out.pose, truth).mtre < 1.0
+
+
+def test_a_sequence_is_tracked_and_written_by_the_cli(setup, tmp_path):
+    """Three frames of a femur moving 2 deg and 1.5 mm per frame: found init-free until
+    a pose verifies, tracked from then on; every verified pose within a millimetre of
+    the truth; one pose JSON per frame and a poses.csv row each."""
+    import nibabel as nib
+
+    from kneereg.cli import main
+
+    reg, knee, ct = setup
+    aff = np.diag([*knee.spacing, 1.0])
+    aff[:3, 3] = knee.origin
+    nib.save(nib.Nifti1Image(knee.hu.astype(np.int16), aff), tmp_path / "ct.nii.gz")
+    nib.save(nib.Nifti1Image(knee.labels, aff), tmp_path / "seg.nii.gz")
+    proj = kneereg.Projector()
+    truths = _moving(kneereg.sample_training_pose(np.random.default_rng(5)), 3)
+    for i, t in enumerate(truths):
+        np.save(tmp_path / f"f{i:02d}.npy", kneereg.render_drr(ct.bone.volume, t, proj))
+    rc = main(["register", "--ct", str(tmp_path / "ct.nii.gz"), "--labels", str(tmp_path / "seg.nii.gz"), "--bone", "femur",
+               "--xray", str(tmp_path / "f*.npy"), "--refine-volume", "attenuation", "--hypotheses", "1", "--out", str(tmp_path / "seq")])
+    assert rc == 0
+    rows = list(csv.DictReader(open(tmp_path / "seq" / "poses.csv")))
+    assert [int(r["frame"]) for r in rows] == [0, 1, 2]
+    docs = [json.loads((tmp_path / "seq" / f"frame_{i:05d}.json").read_text()) for i in range(3)]
+    assert docs[0]["mode"] == "search"
+    for i, d in enumerate(docs):
+        assert d["radiographs"] == [str(tmp_path / f"f{i:02d}.npy")]
+        assert (rows[i]["success"] == "True") == d["success"]
+        if d["success"]:  # a verified pose is right; world = CT frame, prepared = CT frame at the bone centroid
+            T = np.asarray(d["matrix"]) @ ct.bone.bone_to_ct()
+            assert pose_errors(ct.points, kneereg.Pose.from_matrix(T), truths[i]).mtre < 1.0, (i, d["mode"], d["reason"])
+        if i and docs[i - 1]["success"]:
+            assert d["mode"] == "tracked"
+    assert sum(d["success"] for d in docs) >= 2 and any(d["mode"] == "tracked" and d["success"] for d in docs)
+
+
+def test_lost_tracking_searches_only_every_nth_frame(setup):
+    """Frames of noise never verify: with retry_every=2 the init-free search runs on
+    frames 0 and 2 only; the others are reported as skipped, none as a success."""
+    reg, _, ct = setup
+    proj = kneereg.Projector()
+    rng = np.random.default_rng(0)
+    frames = [([rng.uniform(0, 1, proj.shape).astype(np.float32)], [proj]) for _ in range(4)]
+    got = list(track(reg, ct, frames, options=TrackOptions(retry_every=2)))
+    assert [m for m, _, _ in got] == ["search", "skipped", "search", "skipped"]
+    assert not any(o.success for _, o, _ in got)
+    assert "tracking lost" in got[1][1].reason
