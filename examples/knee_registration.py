@@ -47,9 +47,7 @@ def knees():
 
 
 def as_ct(knee, kid: str) -> CT:
-    aff = np.diag([*knee.spacing, 1.0])
-    aff[:3, 3] = knee.origin
-    return CT(hu=np.ascontiguousarray(knee.hu, np.float32), affine=aff, labels=knee.labels, source=kid)
+    return CT.from_grid(knee.hu, knee.spacing, knee.origin, knee.labels, source=kid)
 
 
 def rel_error(est_f: np.ndarray, est_b: np.ndarray, true_f: np.ndarray, true_b: np.ndarray, origin: np.ndarray) -> tuple[float, float]:

@@ -18,9 +18,7 @@ from kneereg.segment import projected_labels, segment_radiograph, single_bone_ac
 @pytest.fixture(scope="module")
 def scene():
     k = make_knee(900_202, spacing=2.0, soft_tissue=False)
-    aff = np.diag([*k.spacing, 1.0])
-    aff[:3, 3] = k.origin
-    ct = CT(hu=k.hu, affine=aff, labels=k.labels, source="knee")
+    ct = CT.from_grid(k.hu, k.spacing, k.origin, k.labels, source="knee")
     centre = np.argwhere(k.labels == 1).mean(0) * np.asarray(k.spacing) + k.origin
     shift = np.eye(4)
     shift[:3, 3] = -centre

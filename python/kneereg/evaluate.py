@@ -59,6 +59,7 @@ class EvalConfig:
     pixel_spacing: float = 1.6
     image_size: int = 128
     sod: float = 700.0
+    identity_model: str = "auto"  # whole-knee model for the bone-identity row ("auto": the shipped one, if any; "": none)
     out_dir: str = "results"
     figures: bool = True
     progress: bool = True
@@ -148,6 +149,33 @@ def _case_rows(cfg: EvalConfig, bone: str, reg: "Registrar", group: str, seeds: 
     return rows, cases
 
 
+def _identity_rows(cfg: EvalConfig, path: str, seeds: list[int]) -> list[dict]:
+    """The paper's 2D-3D bone-identity consistency of a whole-knee model (kneereg.identity)
+    on bone-only DRRs of the whole knee (every bone) at held-out poses, one row each."""
+    from .identity import identity_consistency, match_every_pixel, point_labels, single_bone_truth
+    from .phantom import make_knee
+    from .register import Registrar
+
+    reg = Registrar(path, n_points=cfg.n_points, verification=None, refine_volume="attenuation")
+    if reg.bone_name != "knee":
+        raise ValueError(f"identity_model {path!r}: a whole-knee model (bone 'knee') is expected, got one for {reg.bone_name!r}")
+    proj = _projector(cfg)
+    rng = np.random.default_rng(cfg.pose_seed)
+    rows = []
+    for seed in seeds:
+        knee = make_knee(int(seed), spacing=cfg.phantom_spacing)
+        ct = reg.prepare_arrays(knee.hu, knee.labels, knee.spacing, knee.origin, "knee")
+        labels = point_labels(ct)
+        for _ in range(cfg.poses_per_patient):
+            truth = sample_training_pose(rng, sod=cfg.sod)
+            t0 = time.perf_counter()
+            m = match_every_pixel(reg, render_drr(ct.bone.volume, truth, proj), proj, ct)
+            lab, count = single_bone_truth(ct, truth, proj)
+            rows.append({"bone": "knee", "group": "unseen", "patient": seed, "identity": identity_consistency(m, labels, lab, count),
+                         "single_bone_pixels": int((count == 1).sum()), "time_ms": (time.perf_counter() - t0) * 1e3})
+    return rows
+
+
 def _figure(path: Path, cases: list[dict], proj: Projector, title: str) -> None:
     from .viz import embedding_rgb, save_case_figure, silhouette_overlay
 
@@ -219,6 +247,14 @@ def run_evaluation(cfg: EvalConfig) -> dict:
                 _figure(out / f"cases_{bone}.png", cases, proj, f"{bone}: held-out patients, single view")
     table = format_table(summaries, COLUMNS)
     table += "\n\nVerification (kneereg.verify; precision and recall of success=true against mTRE < 5 mm):\n\n" + format_table(summaries, RELIABILITY_COLUMNS)
+    identity = _identity_model(cfg.identity_model)
+    if identity is not None:
+        unseen = list(range(cfg.unseen_first_seed, cfg.unseen_first_seed + cfg.unseen_patients))
+        ident = _identity_rows(cfg, identity, unseen)
+        rows += ident
+        table += (f"\n\nBone identity of the whole-knee model ({Path(identity).name}; paper 4.4: the share of single-bone pixels whose nearest CT point "
+                  f"lies on the pixel's bone, bone-only DRRs of every bone, {len(unseen)} held-out knees x {cfg.poses_per_patient} poses): "
+                  f"**{np.mean([r['identity'] for r in ident]):.1%}** (median {np.median([r['identity'] for r in ident]):.1%})")
     with atomic_path(out / "table1.md") as tmp:
         tmp.write_text(table + "\n")
     with atomic_path(out / "table1.csv") as tmp, open(tmp, "w", newline="") as fh:
@@ -235,6 +271,15 @@ def run_evaluation(cfg: EvalConfig) -> dict:
     with atomic_path(out / "eval_config.json") as tmp:
         tmp.write_text(json.dumps(dataclasses.asdict(cfg), indent=2))
     return {"table": table, "summaries": summaries, "rows": rows}
+
+
+def _identity_model(setting: str) -> str | None:
+    """The whole-knee model file of ``identity_model`` (None: no identity row)."""
+    if setting == "auto":
+        from .register import default_model_path, shipped_models
+
+        return str(default_model_path("knee")) if "knee" in shipped_models() else None
+    return setting or None
 
 
 def registrar_global_solver(

@@ -55,6 +55,14 @@ class CT:
         if self.labels is not None and self.labels.shape != self.hu.shape:
             raise ValueError(f"{self.source}: label map shape {self.labels.shape} differs from the CT's {self.hu.shape}")
 
+    @classmethod
+    def from_grid(cls, hu: np.ndarray, spacing, origin, labels: np.ndarray | None = None, source: str = "<array>") -> "CT":
+        """An axis-aligned CT from its grid: ``spacing`` (mm, per axis) and the world
+        position of voxel (0, 0, 0) (e.g. a phantom knee's ``hu, spacing, origin``)."""
+        aff = np.diag([*np.broadcast_to(np.asarray(spacing, np.float64), (3,)), 1.0])
+        aff[:3, 3] = np.asarray(origin, np.float64)
+        return cls(hu=np.ascontiguousarray(hu, np.float32), affine=aff, labels=labels, source=source)
+
     @property
     def spacing(self) -> np.ndarray:
         """Voxel size (mm) along each array axis."""

@@ -1,0 +1,132 @@
+"""Sequences: tracking from the previous frame vs init-free registration of every frame.
+
+    python benchmarks/track.py [--frames 60] [--views 2] [--every 10] [--subject 4] [--threads 1]
+
+A held-out LLP26 knee (never trained on) flexes 0 -> 90 deg in ``--frames`` frames (the
+tibia and fibula turned about the femur's flexion axis, the patella by 2/3;
+:mod:`kneereg.phantom.articulate`), imaged through the realistic detector (photon noise,
+1 px blur, gamma 0.6) in one or two views (the second turned 90 deg about the femur's
+long axis). The tibia is registered in one process, same registrar (shipped tibia model,
+``psf_px=1``), same frames:
+
+* kneereg tracking (:func:`kneereg.track.track`): frame 0 init-free, then each frame
+  refined from the last verified pose, init-free again when it does not verify;
+* init-free on every ``--every``-th frame (global solve + refinement, the peer here:
+  what a user without tracking runs per frame).
+
+Prints seconds per frame of each, their ratio, mTRE per frame against the truth and the
+verified share; writes ``benchmarks/results/track.md`` with the load average measured at
+the start and the end of the run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--frames", type=int, default=60)
+    p.add_argument("--views", type=int, default=2, choices=[1, 2])
+    p.add_argument("--every", type=int, default=10, help="init-free registration of every n-th frame (the comparison)")
+    p.add_argument("--subject", type=int, default=4, help="held-out LLP26 subject")
+    p.add_argument("--max-flexion", type=float, default=90.0)
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--md", default=str(HERE / "results" / "track.md"))
+    a = p.parse_args(argv)
+    for k in ("RAYON_NUM_THREADS", "OMP_NUM_THREADS"):
+        os.environ[k] = str(a.threads)
+    import numpy as np
+
+    from kneereg.anatomy import anatomical_frames, flex, knee_side
+    from kneereg.capture import degrade
+    from kneereg.data.bone import BONES
+    from kneereg.geometry import Pose, Projector, rotation_matrix, sample_training_pose
+    from kneereg.io.ct import CT
+    from kneereg.metrics import pose_errors
+    from kneereg.phantom.articulate import bone_volumes, render_posture
+    from kneereg.phantom.llp26 import LLP26_HELD_OUT, make_llp26_knee
+    from kneereg.register import Registrar, default_model_path
+    from kneereg.track import track
+
+    if a.subject not in LLP26_HELD_OUT:
+        raise SystemExit(f"--subject {a.subject}: expected a held-out LLP26 subject {LLP26_HELD_OUT}")
+    load0 = os.getloadavg()
+    knee = make_llp26_knee(a.subject, spacing=1.0, seed=a.subject)
+    ct = CT.from_grid(knee.hu, knee.spacing, knee.origin, knee.labels, source=f"llp26-{a.subject}")
+    side = knee_side(ct.labels, ct.affine, BONES)
+    frames = anatomical_frames(ct.labels, ct.affine, BONES, side)
+    rng = np.random.default_rng(7)
+    T = sample_training_pose(rng, sod=700.0)
+    shift = np.eye(4)
+    shift[:3, 3] = -frames["femur"][:3, 3]
+    cams = [T.matrix @ shift, Pose(T.R @ rotation_matrix([0.0, 0.0, np.pi / 2]), T.t).matrix @ shift][: a.views]
+    rel = [cams[1] @ np.linalg.inv(cams[0])] if a.views == 2 else None
+    vols = bone_volumes(ct, BONES)
+    proj = Projector()
+    degs = np.linspace(0.0, a.max_flexion, a.frames)
+    seq, truths = [], []
+    for i, d in enumerate(degs):
+        moves = {"femur": np.eye(4), "tibia": flex(frames["femur"], d), "fibula": flex(frames["femur"], d), "patella": flex(frames["femur"], 2 / 3 * d)}
+        imgs = [degrade(render_posture(ct, vols, {b: c @ m for b, m in moves.items()}, proj), np.random.default_rng([i, j])) for j, c in enumerate(cams)]
+        seq.append((imgs, [proj] * a.views))
+        truths.append(cams[0] @ moves["tibia"])  # world -> first camera
+    reg = Registrar(default_model_path("tibia"), refine=True, threads=a.threads, refine_options={"psf_px": 1.0})
+    t = time.perf_counter()
+    prepared = reg.prepare_arrays(ct.hu, ct.labels, ct.spacing, ct.origin, "tibia")
+    prep_s = time.perf_counter() - t
+    to_prepared = ct.bone_to_world @ prepared.bone.bone_to_ct()  # prepared frame -> world
+
+    def mtre(out, i: int) -> float:
+        if out.pose is None:
+            return float("inf")
+        return pose_errors(prepared.points, out.pose, Pose.from_matrix(truths[i] @ to_prepared)).mtre
+
+    tracked = []
+    t = time.perf_counter()
+    for i, (mode, out, ms) in enumerate(track(reg, prepared, seq, rel)):
+        tracked.append((mode, out.success, mtre(out, i), ms))
+        print(f"frame {i:3d} flex {degs[i]:5.1f} deg: {mode:8s} {'verified' if out.success else 'NOT verified':12s} mTRE {tracked[-1][2]:7.2f} mm  {ms / 1e3:6.1f} s", flush=True)
+    track_s = (time.perf_counter() - t) / a.frames
+    free = []
+    for i in range(0, a.frames, a.every):
+        t = time.perf_counter()
+        out = reg.register(*seq[i], prepared, view_poses=rel)
+        free.append((i, out.success, mtre(out, i), time.perf_counter() - t))
+        print(f"init-free frame {i:3d}: {'verified' if out.success else 'NOT verified':12s} mTRE {free[-1][2]:7.2f} mm  {free[-1][3]:6.1f} s", flush=True)
+    free_s = float(np.median([f[3] for f in free]))
+    err = np.array([x[2] for x in tracked])
+    ok = np.array([x[1] for x in tracked])
+    load1 = os.getloadavg()
+    lines = [
+        "# Sequences: tracking vs init-free registration per frame (`benchmarks/track.py`)", "",
+        f"Held-out LLP26 subject {a.subject} ({side} knee), the tibia, {a.frames} frames flexing 0-{a.max_flexion:.0f} deg "
+        f"({a.max_flexion / max(a.frames - 1, 1):.1f} deg per frame), {a.views} view(s), realistic radiographs; shipped tibia model; "
+        f"{a.threads} thread(s); {platform.processor() or platform.machine()}, Python {sys.version.split()[0]}; "
+        f"load average {load0[0]:.1f} at the start, {load1[0]:.1f} at the end (2 cores).", "",
+        f"CT prepared once: {prep_s:.1f} s.", "",
+        "| method | s / frame | frames / s | frames within 1 mm | verified | median mTRE (mm) |", "|---|---|---|---|---|---|",
+        f"| kneereg tracking (every frame) | {track_s:.2f} | {1 / track_s:.2f} | {np.mean(err < 1):.0%} | {ok.mean():.0%} | {np.median(err):.2f} |",
+        f"| init-free per frame (every {a.every}th, {len(free)} frames) | {free_s:.2f} | {1 / free_s:.2f} | {np.mean([f[2] < 1 for f in free]):.0%} | "
+        f"{np.mean([f[1] for f in free]):.0%} | {np.median([f[2] for f in free]):.2f} |", "",
+        f"Tracking is **{free_s / track_s:.1f}x** the init-free frame rate. Modes: "
+        + ", ".join(f"{m} {sum(x[0] == m for x in tracked)}" for m in ("search", "tracked", "skipped")) + ".", "",
+        "| frame | flexion (deg) | mode | verified | mTRE (mm) | s |", "|---|---|---|---|---|---|",
+    ]
+    lines += [f"| {i} | {degs[i]:.1f} | {m} | {'yes' if s else 'no'} | {e:.2f} | {ms / 1e3:.1f} |" for i, (m, s, e, ms) in enumerate(tracked)]
+    text = "\n".join(lines) + "\n"
+    Path(a.md).parent.mkdir(parents=True, exist_ok=True)
+    Path(a.md).write_text(text)
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
