@@ -45,7 +45,7 @@ cfg = EvalConfig()
 reg = Registrar(default_model_path(args.bone))
 proj = kneereg.Projector(cfg.sdd, (cfg.pixel_spacing, cfg.pixel_spacing), (cfg.image_size, cfg.image_size))
 rng = np.random.default_rng(cfg.pose_seed)
-opts = dict(threshold=reg.threshold_px, max_iterations=reg.ransac_iterations, seed=reg.seed)
+opts = dict(threshold=reg.solve_options.threshold_px, max_iterations=reg.solve_options.ransac_iterations, seed=reg.seed)
 
 
 def solve(ms: list[dict], rel: list[np.ndarray], keep: list[np.ndarray] | None = None) -> kneereg.Pose | None:
@@ -74,7 +74,7 @@ for seed in range(cfg.unseen_first_seed, cfg.unseen_first_seed + args.patients):
             found, oracle = solve(ms[:nv], rel[:nv]), solve(ms[:nv], rel[:nv], correct[:nv])
             e = pose_errors(ct.points, found, truth).mtre if found else float("inf")
             eo = pose_errors(ct.points, oracle, truth).mtre if oracle else float("inf")
-            n_found = sum(int((reprojection_errors(m["uv"], m["points"], kneereg.Pose.from_matrix(R @ found.matrix), proj) <= reg.threshold_px).sum()) for m, R in zip(ms[:nv], rel)) if found else 0
+            n_found = sum(int((reprojection_errors(m["uv"], m["points"], kneereg.Pose.from_matrix(R @ found.matrix), proj) <= reg.solve_options.threshold_px).sum()) for m, R in zip(ms[:nv], rel)) if found else 0
             n_truth = sum(int(c.sum()) for c in correct[:nv])
             rows[nv].append((e, eo, n_found, n_truth))
             line += f" | {nv} view{'s' if nv > 1 else ''}: mTRE {e:6.1f} mm, inl {n_found} truth {n_truth}, oracle {eo:5.1f} mm"

@@ -42,10 +42,10 @@ def test_global_solve_then_refinement(setup):
             sims = [h["similarity"] if h["similarity"] is not None else -np.inf for h in ref.hypotheses]
             spins = [h["spin_deg"] for h in ref.hypotheses]
             # the consensus hypotheses (spin 0), then the best one turned by each spin
-            assert spins[-len(reg.spin_deg):] == list(reg.spin_deg)
-            assert 1 + len(reg.spin_deg) <= len(sims) <= reg.hypotheses + len(reg.spin_deg)
+            assert spins[-len(reg.schedule_options.spin_deg):] == list(reg.schedule_options.spin_deg)
+            assert 1 + len(reg.schedule_options.spin_deg) <= len(sims) <= reg.schedule_options.hypotheses + len(reg.schedule_options.spin_deg)
             k = [np.allclose(h["pose_ct"], ref.pose_ct.matrix) for h in ref.hypotheses].index(True)
-            assert k == 0 or (sims[k] == max(sims[1:]) and sims[k] > sims[0] + reg.hypothesis_margin)
+            assert k == 0 or (sims[k] == max(sims[1:]) and sims[k] > sims[0] + reg.schedule_options.hypothesis_margin)
     # chance for a match within 3 px is the 3-px disc over the bone's silhouette
     # (~28 px^2 / ~2000 px^2, about 1.5%); a pose from random matches is >50 mm off
     assert np.mean(accs) > 0.2, accs
@@ -156,7 +156,7 @@ def test_similarity_verification_rejects_a_pose_that_does_not_explain_the_image(
         Registrar(reg.model, refine_options={"psf_px": -0.5})
     with pytest.raises(ValueError, match="spin_deg"):
         Registrar(reg.model, spin_deg=[20.0, float("nan")])
-    assert Registrar(reg.model, spin_deg=None).spin_deg == ()
+    assert Registrar(reg.model, spin_deg=None).schedule_options.spin_deg == ()
 
 
 def test_long_axis_is_the_principal_direction():

@@ -16,7 +16,7 @@ def test_logistic_fit_is_a_stationary_point_of_the_penalised_likelihood() -> Non
     rng = np.random.default_rng(0)
     x = rng.normal(size=(400, 3)) * [1.0, 5.0, 0.1] + [0.0, 3.0, -1.0]
     true_w = np.array([2.0, -0.3, 10.0])
-    y = (rng.random(400) < 1 / (1 + np.exp(-(x @ true_w + 10.0 * 0.1)))).astype(float)
+    y = (rng.random(400) < 1 / (1 + np.exp(-(x @ true_w + 10.0)))).astype(float)  # +10 centres the logit (x[:, 2] ~ -1): both classes present
     mean, scale, coef, b = fit_logistic(x, y, l2=1.0)
     z = (x - mean) / scale
     p = 1 / (1 + np.exp(-(z @ coef + b)))
@@ -99,8 +99,8 @@ def test_features_fall_when_the_pose_is_moved_off_the_truth(femur_case) -> None:
     assert out.verification is not None and out.p_success is None  # no calibration: components only
     at_truth = replace(out, pose=truth, hypotheses=None)
     shifted = replace(out, pose=kneereg.Pose(truth.R, truth.t + np.array([25.0, 0.0, 0.0])), hypotheses=None)
-    f_true = verification_features(at_truth, [proj], ct, [np.eye(4)], reg.threshold_px)
-    f_off = verification_features(shifted, [proj], ct, [np.eye(4)], reg.threshold_px)
+    f_true = verification_features(at_truth, [proj], ct, [np.eye(4)], reg.solve_options.threshold_px)
+    f_off = verification_features(shifted, [proj], ct, [np.eye(4)], reg.solve_options.threshold_px)
     assert f_true["silhouette_iou"] > 0.7 > f_off["silhouette_iou"] + 0.2
     assert f_true["feature_agreement"] > f_off["feature_agreement"]
     assert f_true["inlier_share"] > f_off["inlier_share"]
@@ -154,7 +154,7 @@ def test_the_same_pose_pushed_40_mm_in_depth_fails(calibrated_case) -> None:
     # refined pose's, not this one's)
     pushed = replace(good, pose=kneereg.Pose(good.pose.R, good.pose.t + 40.0 * ray), success=True, reason="ok", hypotheses=None, refinement=None)
     pushed.pose_ct = kneereg.Pose.from_matrix(pushed.pose.matrix @ ct.bone.ct_to_bone)
-    verify(pushed, [proj] * 2, ct, [np.eye(4), *rel], reg.threshold_px, reg.calibration, bone_only=True)
+    verify(pushed, [proj] * 2, ct, [np.eye(4), *rel], reg.solve_options.threshold_px, reg.calibration, bone_only=True)
     assert not pushed.success and pushed.p_success < reg.calibration.threshold and pushed.reason
 
 

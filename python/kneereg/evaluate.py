@@ -325,7 +325,7 @@ def registrar_global_solver(
     knee = make_knee(patient_seed, spacing=spacing)
     # one embedding of the CT serves every registrar (same model and sampling); prepared
     # by a "tissue" one when there is one, so it carries the soft tissue
-    preparer = next((r for r in regs.values() if r.refine_volume == "tissue"), next(iter(regs.values())))
+    preparer = next((r for r in regs.values() if r.schedule_options.refine_volume == "tissue"), next(iter(regs.values())))
     ct = preparer.prepare_arrays(knee.hu, knee.labels, knee.spacing, knee.origin, bone)
 
     def solve(image: np.ndarray | list[np.ndarray], projector: Projector | list[Projector], view_poses: list[np.ndarray] | None = None, condition: str = "realistic") -> Pose:

@@ -63,7 +63,7 @@ class GlobalSolve:
         """RANSAC-PnP on the matches selected by ``keep`` (per view), consensus checks;
         inlier masks are over all of each view's matches (timings are the caller's)."""
         timings: dict[str, float] = {}
-        opts = dict(threshold=self.threshold_px, max_iterations=self.ransac_iterations, seed=self.seed)
+        opts = dict(threshold=self.solve_options.threshold_px, max_iterations=self.solve_options.ransac_iterations, seed=self.seed)
         n_all = [len(m["uv"]) for m in matches]
         idx = [np.flatnonzero(k) for k in keep]
         n = [len(i) for i in idx]
@@ -90,8 +90,8 @@ class GlobalSolve:
             return Registration(False, res.reason, None, None, None, None, None, full(inliers), matches, timings, res)
         n_in = int(sum(int(i.sum()) for i in inliers))
         distinct = len(np.unique(np.concatenate([m["point_index"][i] for m, i in zip(sub, inliers)])))
-        if n_in < self.min_inlier_ratio * sum(n_all) or distinct < self.min_distinct_points:
-            reason = f"weak consensus: {n_in}/{sum(n_all)} inliers on {distinct} distinct CT points (need >= {self.min_inlier_ratio:.0%} and >= {self.min_distinct_points})"
+        if n_in < self.solve_options.min_inlier_ratio * sum(n_all) or distinct < self.solve_options.min_distinct_points:
+            reason = f"weak consensus: {n_in}/{sum(n_all)} inliers on {distinct} distinct CT points (need >= {self.solve_options.min_inlier_ratio:.0%} and >= {self.solve_options.min_distinct_points})"
             return Registration(False, reason, None, None, None, None, None, full(inliers), matches, timings, res)
         pose = Pose.from_matrix(res.pose)
         return Registration(True, "ok", pose, None, res.covariance, res.std_rotation_deg, res.std_translation_mm, full(inliers), matches, timings, res)

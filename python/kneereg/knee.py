@@ -195,7 +195,7 @@ class KneeRegistrar:
         out = results[bone].registration
         reg = self._registrars[bone]
         ct = prepared[bone]
-        if out is None or out.pose is None or out.p_success is None or not out.refinement or reg.refine_volume != "tissue":
+        if out is None or out.pose is None or out.p_success is None or not out.refinement or reg.schedule_options.refine_volume != "tissue":
             return
         placed_by_own = (out.refinement.get("other_bones") or {})
         fixed, from_others = [], 0
@@ -214,7 +214,7 @@ class KneeRegistrar:
         g = out.refinement.get("display_gamma")
         lin = [linearize_display(a, 1.0 if g is None else float(g)) for a in images]
         own, timings = dict(out.refinement), dict(out.timings_ms)
-        n = _refine_levels(reg.refine_options)
+        n = _refine_levels(reg.schedule_options.refine_options)
         # a polish of a refined pose: the finest level only
         reg._refine(out, lin, projectors, reg._refine_volume(ct), rel, level_range=(n - 1, n), fixed=fixed, options=reg._last_pass_options())
         joint = out.refinement or {}
@@ -230,7 +230,7 @@ class KneeRegistrar:
             if h.get("chosen"):
                 h["pose_ct"] = out.pose_ct.matrix.tolist()
         out.success = True  # the consensus stood (p_success was computed); verify decides again
-        verify(out, projectors, ct, rel, reg.threshold_px, reg.calibration, reg.verify_options, bone_only=False)
+        verify(out, projectors, ct, rel, reg.solve_options.threshold_px, reg.calibration, reg.verify_options, bone_only=False)
 
 
 def knee_joints(bones: Mapping[str, BoneResult], frames: Mapping[str, np.ndarray], side: Literal["left", "right"]) -> tuple[dict[str, JointAngles | None], dict[str, str]]:

@@ -34,8 +34,8 @@ class Matching:
             raise ValueError("image: contains NaN or inf")
         with torch.no_grad(), self._torch_threads():
             return self._match(img, projector, ct,
-                               self.min_confidence if min_confidence is None else float(min_confidence),
-                               self.max_pixels if max_pixels is None else int(max_pixels))
+                               self.match_options.min_confidence if min_confidence is None else float(min_confidence),
+                               self.match_options.max_pixels if max_pixels is None else int(max_pixels))
 
     def _match(self, img: np.ndarray, projector: Projector, ct: PreparedCT, min_confidence: float, max_pixels: int) -> dict:
         g, logit = self.model.encode_image(torch.from_numpy(img)[None, None].to(self.device))  # (1, d, H, W), (1, 1, H, W)
@@ -45,7 +45,7 @@ class Matching:
         if cand.numel() > max_pixels:
             cand = cand[torch.topk(flat[cand], max_pixels).indices]
         feats = g[0].flatten(1)[:, cand].T  # (P, d)
-        mutual = self.matching == "mutual" and cand.numel() > 0
+        mutual = self.match_options.matching == "mutual" and cand.numel() > 0
         if feats.device.type == "cpu":
             # fused matmul + argmax in the Rust core: no (P, N) similarity matrix
             b, _, bk = _core.match_features(np.ascontiguousarray(feats.numpy(), dtype=np.float32), np.ascontiguousarray(ct.features, dtype=np.float32), mutual)
@@ -61,7 +61,7 @@ class Matching:
             q = cand[back[best]]  # the pixel the chosen point prefers
             du = (q % w - cand % w).float()
             dv = (q // w - cand // w).float()
-            keep = du * du + dv * dv <= self.mutual_radius_px**2
+            keep = du * du + dv * dv <= self.match_options.mutual_radius_px**2
         cand, best = cand[keep], best[keep]
         uv = torch.stack([cand % w, cand // w], 1).cpu().numpy().astype(np.float64)
         idx = best.cpu().numpy()

@@ -14,6 +14,7 @@ import numpy as np
 
 from .geometry import Pose, Projector
 from .hypotheses import _pick, _spun, _verified_similarity
+from .options import LAST_PASS_FINE_SIGMA, REFINE_DEFAULTS, SPIN_DEFAULTS
 from .outcome import PreparedCT, Registration
 from .volume import Volume
 
@@ -32,23 +33,6 @@ def _refine_levels(options: dict) -> int:
     return len(_refine_option(options, "levels"))
 
 
-LAST_PASS_FINE_SIGMA = 3.0
-"""The local window (pixels) of the last pass's finest level (see ``Registrar``'s
-``last_pass_options``; measurements: docs/registration.md)."""
-
-SPIN_DEFAULTS: tuple[float, ...] = (-40.0, -20.0, 20.0, 40.0)
-"""The registrar's default ``spin_deg`` (see :class:`Registrar`; measurements:
-docs/registration.md)."""
-
-REFINE_DEFAULTS: dict = {"similarity": "lgradncc", "local_sigma": (6.0, 3.0, 1.5), "max_iters": (20, 12, 12)}
-"""The registrar's refinement options. Local gradient NCC (a window of 6, 3, 1.5 pixels
-of the 0.25, 0.5, 1 levels) instead of :func:`~kneereg.refine.refine_pose`'s global
-``"gradncc"``: in a whole-knee radiograph the display map and the soft tissue scale the
-bone's contrast differently across the image, and one global gain cannot follow that;
-the wide coarse windows keep capture range, and the fine level needs 12 iterations
-(measurements: docs/registration.md)."""
-
-
 class RefinementSchedule:
     """Refinement of a registration's hypotheses with the registrar's options."""
 
@@ -63,13 +47,13 @@ class RefinementSchedule:
         assert c.pose is not None
         if level_range is None:
             # the coarse levels are enough to bring it within the joint refinement's reach
-            n = _refine_levels(self.refine_options)
+            n = _refine_levels(self.schedule_options.refine_options)
             level_range = (0, n - 1) if n > 1 else None
         base = replace(c, pose=Pose.from_matrix(rel[v] @ c.pose.matrix), timings_ms={})
-        tries = [base] + [replace(base, pose=_spun(base.pose, axis, d)) for d in self.spin_deg]
+        tries = [base] + [replace(base, pose=_spun(base.pose, axis, d)) for d in self.schedule_options.spin_deg]
         for t in tries:
             self._refine(t, [images[v]], [projectors[v]], vols, [np.eye(4)], level_range=level_range)
-        best = tries[_pick([_verified_similarity(t) for t in tries], self.hypothesis_margin)]
+        best = tries[_pick([_verified_similarity(t) for t in tries], self.schedule_options.hypothesis_margin)]
         assert best.pose is not None
         c.pose = Pose.from_matrix(np.linalg.inv(rel[v]) @ best.pose.matrix)
 
@@ -78,11 +62,11 @@ class RefinementSchedule:
         attenuation) and the context rendered with it (the soft tissue, or None)."""
         from .refine import bone_contrast
 
-        if self.refine_volume == "attenuation":
+        if self.schedule_options.refine_volume == "attenuation":
             return ct.bone.volume, None
-        if self.refine_volume == "tissue" and ct.context is None:
+        if self.schedule_options.refine_volume == "tissue" and ct.context is None:
             raise ValueError("refine_volume='tissue' needs the CT's soft tissue: prepare the CT with this registrar")
-        return bone_contrast(ct.bone.volume), ct.context if self.refine_volume == "tissue" else None
+        return bone_contrast(ct.bone.volume), ct.context if self.schedule_options.refine_volume == "tissue" else None
 
     def _refine_linearized(self, out: Registration, images: Sequence[np.ndarray], projectors: Sequence[Projector], vols: tuple[Volume, Volume | None], rel: Sequence[np.ndarray],
                            others: list[tuple[str, Volume]] | None = None) -> None:
@@ -95,11 +79,11 @@ class RefinementSchedule:
         """
         from .refine import estimate_display_gamma, linearize_display
 
-        g = self.display_gamma
+        g = self.schedule_options.display_gamma
         if out.pose is None:
             return
         others = others or []
-        if g is None or (g == "auto" and self.refine_volume != "tissue"):
+        if g is None or (g == "auto" and self.schedule_options.refine_volume != "tissue"):
             if not others:
                 return
             g = None  # no display map to undo; the last pass still places the other bones
@@ -108,7 +92,7 @@ class RefinementSchedule:
         if g == "auto":
             try:
                 g = estimate_display_gamma(list(images), vols[0], out.pose, list(projectors), view_poses=list(rel) if len(images) > 1 else None,
-                                           context=vols[1], psf_px=self.refine_options.get("psf_px", 0.0), fixed=at_posture)
+                                           context=vols[1], psf_px=self.schedule_options.refine_options.get("psf_px", 0.0), fixed=at_posture)
             except ValueError as e:  # e.g. the pose puts the bone outside the image: nothing to estimate from
                 g, gamma_note = None, f"display map not estimated: {e}"
         first = out.refinement or {}
@@ -127,16 +111,16 @@ class RefinementSchedule:
     def _last_pass_options(self) -> dict:
         """The last pass's refinement options: the finest level's local window widened to
         :data:`LAST_PASS_FINE_SIGMA` (see ``last_pass_options``), then the user's."""
-        n = _refine_levels(self.refine_options)
-        ls = _refine_option(self.refine_options, "local_sigma")
+        n = _refine_levels(self.schedule_options.refine_options)
+        ls = _refine_option(self.schedule_options.refine_options, "local_sigma")
         per = [float(x) for x in (ls if isinstance(ls, (list, tuple)) else [ls] * n)]
         per[-1] = max(per[-1], LAST_PASS_FINE_SIGMA)
-        return {"local_sigma": tuple(per), **self.last_pass_options}
+        return {"local_sigma": tuple(per), **self.schedule_options.last_pass_options}
 
     def _placed_others(self, ct: PreparedCT) -> list[tuple[str, Volume]]:
         """The other bones to place by refinement: radiographs (``refine_volume="tissue"``)
         with ``other_bones="refine"``; bone-only DRRs hold none."""
-        return ct.others if self.other_bones == "refine" and self.refine_volume == "tissue" else []
+        return ct.others if self.schedule_options.other_bones == "refine" and self.schedule_options.refine_volume == "tissue" else []
 
     def _refine_others(self, pose: Pose, others: list[tuple[str, Volume]], images: Sequence[np.ndarray], projectors: Sequence[Projector],
                        vols: tuple[Volume, Volume | None], rel: Sequence[np.ndarray]) -> tuple[list[tuple[Volume, Pose]], dict]:
@@ -150,7 +134,7 @@ class RefinementSchedule:
         me = [(vols[0], pose)] + ([(vols[1], pose)] if vols[1] is not None else [])
         for i, (name, v) in enumerate(others):
             rr = refine_pose(list(images), v, pose, list(projectors), view_poses=list(rel) if len(images) > 1 else None,
-                             fixed=me + placed[:i] + placed[i + 1 :], **self.refine_options)
+                             fixed=me + placed[:i] + placed[i + 1 :], **self.schedule_options.refine_options)
             kept = bool(rr.success and rr.improved)
             if kept:
                 placed[i] = (v, rr.pose)
@@ -165,7 +149,7 @@ class RefinementSchedule:
         from .refine import refine_pose
 
         t = time.perf_counter()
-        opts = {"level_range": level_range, **self.refine_options, **(options or {})}
+        opts = {"level_range": level_range, **self.schedule_options.refine_options, **(options or {})}
         rr = refine_pose(list(images), vols[0], out.pose, list(projectors), view_poses=list(rel) if len(images) > 1 else None, context=vols[1],
                          baseline_pose=baseline, fixed=fixed, **opts)
         out.timings_ms["refine_ms"] = (time.perf_counter() - t) * 1e3
@@ -175,9 +159,9 @@ class RefinementSchedule:
             out.pose = rr.pose
             out.reason = "ok (refined)"
         best = rr.similarity_after if kept else rr.similarity_before
-        if self.min_similarity is not None and not best >= self.min_similarity:
+        if self.schedule_options.min_similarity is not None and not best >= self.schedule_options.min_similarity:
             out.success = False
-            out.reason = f"verification failed: similarity {best:.3f} < min_similarity {self.min_similarity:.3f} (the pose does not explain the image)"
+            out.reason = f"verification failed: similarity {best:.3f} < min_similarity {self.schedule_options.min_similarity:.3f} (the pose does not explain the image)"
 
     def refine_from(self, images: Sequence[np.ndarray], projectors: Sequence[Projector], ct: PreparedCT, init_pose: Pose, view_poses: Sequence[np.ndarray] | None = None) -> Registration:
         """Stand-alone intensity registration from a user's ``init_pose`` (prepared
