@@ -70,9 +70,9 @@ def test_search_false_refines_only_the_start(setup):
 
 
 def test_a_sequence_is_tracked_and_written_by_the_cli(setup, tmp_path):
-    """Three frames of a femur moving 2 deg and 1.5 mm per frame: found init-free until
-    a pose verifies, tracked from then on; every verified pose within a millimetre of
-    the truth; one pose JSON per frame and a poses.csv row each."""
+    """Three frames of a femur moving 2 deg and 1.5 mm per frame: frame 0 found
+    init-free, the others tracked; every verified pose within a millimetre of the
+    truth; one pose JSON per frame and a poses.csv row each."""
     import nibabel as nib
 
     from kneereg.cli import main
@@ -99,19 +99,33 @@ def test_a_sequence_is_tracked_and_written_by_the_cli(setup, tmp_path):
         if d["success"]:  # a verified pose is right; world = CT frame, prepared = CT frame at the bone centroid
             T = np.asarray(d["matrix"]) @ ct.bone.bone_to_ct()
             assert pose_errors(ct.points, kneereg.Pose.from_matrix(T), truths[i]).mtre < 1.0, (i, d["mode"], d["reason"])
-        if i and docs[i - 1]["success"]:
+        if i and d["mode"] != "search":
             assert d["mode"] == "tracked"
     assert sum(d["success"] for d in docs) >= 2 and any(d["mode"] == "tracked" and d["success"] for d in docs)
 
 
-def test_lost_tracking_searches_only_every_nth_frame(setup):
+class _Counting:
+    """The real registrar, counting its init-free searches (register without search=False)."""
+
+    def __init__(self, reg):
+        self.reg, self.searches = reg, 0
+
+    def register(self, *args, **kw):
+        self.searches += kw.get("search", True)
+        return self.reg.register(*args, **kw)
+
+
+def test_unverified_frames_search_only_every_nth_time(setup):
     """Frames of noise never verify: with retry_every=2 the init-free search runs on
-    frames 0 and 2 only; the others are reported as skipped, none as a success."""
+    the 1st and 3rd of four frames only; frames with a pose to start from are tracked
+    from it, the others skipped; none is a success."""
     reg, _, ct = setup
     proj = kneereg.Projector()
     rng = np.random.default_rng(0)
     frames = [([rng.uniform(0, 1, proj.shape).astype(np.float32)], [proj]) for _ in range(4)]
-    got = list(track(reg, ct, frames, options=TrackOptions(retry_every=2)))
-    assert [m for m, _, _ in got] == ["search", "skipped", "search", "skipped"]
+    counting = _Counting(reg)
+    got = list(track(counting, ct, frames, options=TrackOptions(retry_every=2)))
+    assert counting.searches == 2
     assert not any(o.success for _, o, _ in got)
-    assert "tracking lost" in got[1][1].reason
+    assert got[0][0] == "search" and all(m in ("tracked", "skipped", "search") for m, _, _ in got)
+    assert all(m == ("tracked" if got[0][1].pose is not None else "skipped") for m, _, _ in got[1:] if m != "search")

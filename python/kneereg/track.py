@@ -1,13 +1,14 @@
 """Sequences: many frames of one CT, each started from the previous frame's pose.
 
-The CT is prepared once. A frame is first *tracked*: refined from the last verified
-pose (``Registrar.register(starts=[pose], search=False)``: no global solve, no spins),
-and verified like any registration. When that pose is not verified -- the bone moved
-too far between frames, or tracking was never established -- the frame is registered
-init-free (global solve + refinement), and tracking resumes from it once it verifies.
-While lost, the init-free search runs on every ``retry_every``-th frame only (the
-others are tracked from the last verified pose anyway), so a sequence of bad frames
-does not cost a full search each.
+The CT is prepared once. Frame 0 is registered init-free (global solve + refinement)
+unless a start pose is given. Every later frame is *tracked*: refined from the seed
+pose (``Registrar.register(starts=[seed], search=False)``: no global solve, no spins)
+and verified like any registration. The seed is the last verified pose or, when a later
+frame's pose did not verify, that frame's pose (tracking goes on through frames the
+verification refuses; their verdicts say so). A frame whose tracked pose does not verify
+also gets the init-free search on every ``retry_every``-th such frame in a row (1: each),
+and the search's pose replaces the tracked one only if it verifies -- so a track that
+drifted is re-found as soon as a search verifies.
 """
 
 from __future__ import annotations
@@ -34,13 +35,12 @@ CSV_FIELDS = ("frame", "radiographs", "mode", "success", "p_success", "reason",
 class TrackOptions:
     """How a sequence is followed.
 
-    retry_every: while no verified pose is known, run the init-free search on every
-        n-th frame (1: every frame).
-    fallback: run the init-free search when a tracked pose is not verified.
+    retry_every: while frames do not verify, run the init-free search on every n-th of
+        them in a row (1: every one; larger is faster through a stretch the
+        verification refuses).
     """
 
     retry_every: int = 1
-    fallback: bool = True
 
     def __post_init__(self) -> None:
         if isinstance(self.retry_every, bool) or not (isinstance(self.retry_every, int) and self.retry_every >= 1):
@@ -97,25 +97,25 @@ def track(registrar, ct: PreparedCT, frames: Sequence[tuple[Sequence[np.ndarray]
     milliseconds)``. ``start``: a known pose (prepared frame -> camera) for frame 0."""
     import time
 
-    last: Pose | None = start
-    lost = 0  # frames since the last verified pose (or since the start)
+    seed: Pose | None = start
+    failed = 0  # frames in a row whose pose did not verify
     for images, projectors in frames:
         t0 = time.perf_counter()
         out: Registration | None = None
-        mode = "skipped"
-        if last is not None:
-            out = registrar.register(images, projectors, ct, view_poses=view_poses, refine=True, starts=[last], search=False)
+        mode = "search"
+        if seed is not None:
+            out = registrar.register(images, projectors, ct, view_poses=view_poses, refine=True, starts=[seed], search=False)
             mode = "tracked"
-        if (out is None or (options.fallback and not out.success)) and lost % options.retry_every == 0:
+        if (out is None or not out.success) and failed % options.retry_every == 0:
             found = registrar.register(images, projectors, ct, view_poses=view_poses, refine=True)
             if out is None or found.success:  # else keep the tracked (unverified) pose
                 out, mode = found, "search"
-        if out is None:  # lost, and this frame is not a retry
-            out = Registration(False, f"tracking lost: no verified pose yet, the init-free search runs every {options.retry_every} frames", None, None, None, None, None, [], [], {})
-        if out.success and out.pose is not None:
-            last, lost = out.pose, 0
-        else:
-            lost += 1
+        if out is None:  # nothing to track from yet, and this frame is not a retry
+            out = Registration(False, f"no pose to track from yet; the init-free search runs on every {options.retry_every}th frame", None, None, None, None, None, [], [], {})
+            mode = "skipped"
+        failed = 0 if out.success else failed + 1
+        if out.pose is not None:
+            seed = out.pose
         yield mode, out, (time.perf_counter() - t0) * 1e3
 
 
