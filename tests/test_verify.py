@@ -143,6 +143,30 @@ def test_a_right_two_view_registration_is_verified(calibrated_case) -> None:
     assert good.std_source.startswith("calibrated") and np.all(np.asarray(good.std_translation_mm) > 0)
 
 
+def test_a_model_without_a_calibration_never_claims_success(calibrated_case) -> None:
+    """The same right registration by a model the calibration was not fitted for (the
+    femur model's weights nudged: a fine-tuned model): unverified under "auto", with
+    the reason; verification=None keeps the consensus verdict."""
+    import copy
+
+    import torch
+
+    from kneereg.register import Registrar
+
+    reg, knee, ct, proj, truth, imgs, rel, good = calibrated_case
+    tuned = copy.deepcopy(reg.model)
+    with torch.no_grad():
+        next(tuned.parameters()).add_(1e-6)
+    auto = Registrar(tuned, refine=True, refine_volume="attenuation")
+    assert auto.calibration is None and auto.model_id != reg.model_id
+    ct2 = auto.prepare_arrays(knee.hu, knee.labels, knee.spacing, knee.origin, "femur")
+    out = auto.register(imgs, [proj] * 2, ct2, view_poses=rel)
+    assert not out.success and "no verification calibration" in out.reason and out.p_success is None
+    assert out.pose is not None and out.verification is not None  # the pose and its evidence are still reported
+    plain = Registrar(tuned, refine=True, refine_volume="attenuation", verification=None)
+    assert plain.register(imgs, [proj] * 2, plain.prepare_arrays(knee.hu, knee.labels, knee.spacing, knee.origin, "femur"), view_poses=rel).success
+
+
 def test_the_same_pose_pushed_40_mm_in_depth_fails(calibrated_case) -> None:
     from dataclasses import replace
 

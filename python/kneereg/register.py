@@ -91,7 +91,9 @@ class Registrar(Matching, GlobalSolve, RefinementSchedule):
             afterwards; None leaves torch's setting). Default 1: the networks are small,
             and under other load torch's intra-op threads spin against it.
         verification: the calibration of ``p_success`` (:func:`kneereg.verify.calibration_for`):
-            ``"auto"`` the shipped one when fitted for this model, a path, or None.
+            ``"auto"`` the shipped one when fitted for this model (a model without one --
+            a new or fine-tuned model -- never reports ``success``), a path, or None (no
+            verification: ``success`` keeps the global solve's consensus rules).
         min_p: with a calibration, ``success`` needs ``p_success >= min_p`` (None: the
             calibration's own threshold).
         **options: any field of the three option classes, laid over them
@@ -131,7 +133,8 @@ class Registrar(Matching, GlobalSolve, RefinementSchedule):
         self.model_id = model_id(self.model)
         from .verify import VerifyOptions, calibration_for
 
-        self.verify_options = VerifyOptions(min_p=min_p)
+        # "auto" or a file: a model without a calibration never claims success
+        self.verify_options = VerifyOptions(min_p=min_p, require_calibration=verification is not None)
         self.calibration = calibration_for(verification, cfg.bone, self.model_id)
 
     @contextlib.contextmanager

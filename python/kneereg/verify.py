@@ -72,6 +72,7 @@ class VerifyOptions:
 
     min_p: float | None = None  # None: the calibration's own threshold
     silhouette_threshold: float = 1e-3  # bone line integral above which a pixel is in the silhouette
+    require_calibration: bool = False  # no calibration for the model: success=false (nothing vouches for the pose)
 
     def __post_init__(self) -> None:
         if self.min_p is not None and not 0.0 <= self.min_p <= 1.0:
@@ -279,12 +280,17 @@ def verify(
 ) -> None:
     """Score ``reg`` in place: ``verification`` (the components), ``p_success``,
     ``success``/``reason`` from the calibrated threshold, and calibrated ``std_*``.
-    Without a calibration only the components are recorded."""
+    Without a calibration the components are recorded and, with
+    ``options.require_calibration``, the pose is reported unverified."""
     if reg.pose is None or not reg.success:
         return
     feat = verification_features(reg, projectors, ct, rel, threshold_px, options, bone_only)
     reg.verification = feat
     if calibration is None:
+        if options.require_calibration:
+            reg.success = False
+            reg.reason = ("unverified: no verification calibration ships for this model, so nothing vouches for the pose "
+                          "(fit one: examples/calibrate_verification.py; or verification=None to keep the consensus verdict)")
         return
     x = np.array([feat[f] for f in FEATURES])
     p = float(calibration.p_success(x))
