@@ -1,6 +1,6 @@
 """Sequences: tracking from the previous frame vs init-free registration of every frame.
 
-    python benchmarks/track.py [--frames 60] [--views 2] [--every 10] [--subject 4] [--threads 1]
+    python benchmarks/track.py [--frames 60] [--views 2] [--every 20] [--retry-every 30] [--subject 4] [--threads 1]
 
 A held-out LLP26 knee (never trained on) flexes 0 -> 90 deg in ``--frames`` frames (the
 tibia and fibula turned about the femur's flexion axis, the patella by 2/3;
@@ -10,7 +10,8 @@ long axis). The tibia is registered in one process, same registrar (shipped tibi
 ``psf_px=1``), same frames:
 
 * kneereg tracking (:func:`kneereg.track.track`): frame 0 init-free, then each frame
-  refined from the last verified pose, init-free again when it does not verify;
+  refined from the previous one's pose; of the frames in a row that do not verify,
+  every ``--retry-every``-th also gets the init-free search;
 * init-free on every ``--every``-th frame (global solve + refinement, the peer here:
   what a user without tracking runs per frame).
 
@@ -35,7 +36,8 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--frames", type=int, default=60)
     p.add_argument("--views", type=int, default=2, choices=[1, 2])
-    p.add_argument("--every", type=int, default=10, help="init-free registration of every n-th frame (the comparison)")
+    p.add_argument("--every", type=int, default=20, help="init-free registration of every n-th frame (the comparison)")
+    p.add_argument("--retry-every", type=int, default=30, help="tracking: the init-free search on every n-th unverified frame in a row")
     p.add_argument("--subject", type=int, default=4, help="held-out LLP26 subject")
     p.add_argument("--max-flexion", type=float, default=90.0)
     p.add_argument("--threads", type=int, default=1)
@@ -54,7 +56,7 @@ def main(argv: list[str] | None = None) -> int:
     from kneereg.phantom.articulate import bone_volumes, render_posture
     from kneereg.phantom.llp26 import LLP26_HELD_OUT, make_llp26_knee
     from kneereg.register import Registrar, default_model_path
-    from kneereg.track import track
+    from kneereg.track import TrackOptions, track
 
     if a.subject not in LLP26_HELD_OUT:
         raise SystemExit(f"--subject {a.subject}: expected a held-out LLP26 subject {LLP26_HELD_OUT}")
@@ -91,7 +93,7 @@ def main(argv: list[str] | None = None) -> int:
 
     tracked = []
     t = time.perf_counter()
-    for i, (mode, out, ms) in enumerate(track(reg, prepared, seq, rel)):
+    for i, (mode, out, ms) in enumerate(track(reg, prepared, seq, rel, TrackOptions(retry_every=a.retry_every))):
         tracked.append((mode, out.success, mtre(out, i), ms))
         print(f"frame {i:3d} flex {degs[i]:5.1f} deg: {mode:8s} {'verified' if out.success else 'NOT verified':12s} mTRE {tracked[-1][2]:7.2f} mm  {ms / 1e3:6.1f} s", flush=True)
     track_s = (time.perf_counter() - t) / a.frames
@@ -109,7 +111,7 @@ def main(argv: list[str] | None = None) -> int:
         "# Sequences: tracking vs init-free registration per frame (`benchmarks/track.py`)", "",
         f"Held-out LLP26 subject {a.subject} ({side} knee), the tibia, {a.frames} frames flexing 0-{a.max_flexion:.0f} deg "
         f"({a.max_flexion / max(a.frames - 1, 1):.1f} deg per frame), {a.views} view(s), realistic radiographs; shipped tibia model; "
-        f"{a.threads} thread(s); {platform.processor() or platform.machine()}, Python {sys.version.split()[0]}; "
+        f"tracking searches on every {a.retry_every}th unverified frame in a row; {a.threads} thread(s); {platform.processor() or platform.machine()}, Python {sys.version.split()[0]}; "
         f"load average {load0[0]:.1f} at the start, {load1[0]:.1f} at the end (2 cores).", "",
         f"CT prepared once: {prep_s:.1f} s.", "",
         "| method | s / frame | frames / s | frames within 1 mm | verified | median mTRE (mm) |", "|---|---|---|---|---|---|",
