@@ -1,6 +1,6 @@
 """Learning curves of the real-anatomy trainings: ``docs/learning_curves.png``.
 
-    python examples/learning_curve.py [--runs training/femur training/patella] [--heldout results/models/heldout_accuracy.json]
+    python examples/learning_curve.py [--runs training/femur training/patella training/tibia training/fibula training/knee] [--heldout results/models/heldout_accuracy.json]
 
 x: training hours of the run (wall clock of the model steps, from train.csv's
 samples/s, on this project's shared 2-core CPU; the hours before a fine-tune started
@@ -34,14 +34,18 @@ def hours_at_steps(run: Path) -> tuple[np.ndarray, np.ndarray]:
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--runs", nargs="+", default=["training/femur", "training/patella"])
+    ap.add_argument("--runs", nargs="+", default=["training/femur", "training/patella", "training/tibia", "training/fibula", "training/knee"])
     ap.add_argument("--heldout", default="results/models/heldout_accuracy.json")
     ap.add_argument("--out", default="docs/learning_curves.png")
     args = ap.parse_args()
     held = json.loads(Path(args.heldout).read_text()) if Path(args.heldout).exists() else []
     runs = [Path(r) for r in args.runs if (Path(r) / "train.csv").exists()]
-    fig, axes = plt.subplots(1, len(runs), figsize=(5.5 * len(runs), 4), squeeze=False)
-    for ax, run in zip(axes[0], runs):
+    cols = min(3, len(runs))
+    rows_ = -(-len(runs) // cols)
+    fig, axes = plt.subplots(rows_, cols, figsize=(5.5 * cols, 4 * rows_), squeeze=False)
+    for ax in axes.flat[len(runs):]:
+        ax.axis("off")
+    for ax, run in zip(axes.flat, runs):
         steps, hours = hours_at_steps(run)
         bone = json.loads((run / "config.json").read_text())["config"]["bone"]
         if (run / "eval.csv").exists():
@@ -53,7 +57,7 @@ def main() -> None:
             if pts:
                 s = np.array([p[0] for p in pts])
                 ax.plot(np.interp(s, steps, hours, left=0.0), [p[1] for p in pts], style, label=f"held-out LLP26, {'bone-only' if cond == 'bone' else 'realistic'}")
-        ax.set(title=f"{bone}: fine-tune on real shapes", xlabel="training hours (shared 2-core CPU)", ylabel="corr. accuracy (< 3 px)", ylim=(0, 1))
+        ax.set(title=f"{bone}: fine-tune on real shapes" + (" (no bone label)" if bone == "knee" else ""), xlabel="training hours (shared 2-core CPU)", ylabel="corr. accuracy (< 3 px)", ylim=(0, 1))
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
     fig.tight_layout()

@@ -70,7 +70,7 @@ def test_single_bone_truth_matches_the_ct_projection(scene) -> None:
 
 
 @pytest.mark.skipif("knee" not in shipped_models(), reason="no whole-knee model shipped")
-def test_the_shipped_whole_knee_model_separates_the_bones(scene, tmp_path) -> None:
+def test_the_shipped_whole_knee_model_separates_the_bones(scene, tmp_path, capsys) -> None:
     """On an unseen procedural knee, most single-bone pixels' nearest CT point lies on
     the pixel's bone, and ``kneereg segment --model`` writes those labels."""
     import cv2
@@ -101,6 +101,13 @@ def test_the_shipped_whole_knee_model_separates_the_bones(scene, tmp_path) -> No
     assert rc == 0 and seg.dtype == np.uint8 and set(np.unique(seg)) <= {0, *BONES.values()}
     single = count == 1
     assert (seg[single] == truth[single]).mean() > 0.6
-    with pytest.raises(ValueError, match="whole-knee model"):
-        main(["segment", "--ct", str(tmp_path / "ct.nii.gz"), "--labels", str(tmp_path / "seg.nii.gz"), "--xray", str(tmp_path / "ap.npy"),
-              "--model", str(default_model_path("femur")), "--out", str(tmp_path / "x.png")])
+    # the default is the shipped whole-knee model; --per-bone the one-model-per-bone transfer
+    base = ["segment", "--ct", str(tmp_path / "ct.nii.gz"), "--labels", str(tmp_path / "seg.nii.gz"), "--xray", str(tmp_path / "ap.npy")]
+    assert main(base + ["--out", str(tmp_path / "default.png")]) == 0
+    np.testing.assert_array_equal(cv2.imread(str(tmp_path / "default.png"), cv2.IMREAD_UNCHANGED), seg)
+    assert main(base + ["--per-bone", "--out", str(tmp_path / "per_bone.png")]) == 0
+    per_bone = cv2.imread(str(tmp_path / "per_bone.png"), cv2.IMREAD_UNCHANGED)
+    assert (per_bone[single] == truth[single]).mean() > 0.6
+    # a single-bone model is bad input: exit 2, naming what was expected, no file written
+    assert main(base + ["--model", str(default_model_path("femur")), "--out", str(tmp_path / "x.png")]) == 2
+    assert "a whole-knee model (bone 'knee') is expected" in capsys.readouterr().err and not (tmp_path / "x.png").exists()

@@ -3,9 +3,10 @@
 kneereg ships one correspondence model per bone, each trained to find its bone's pixels
 (the foreground head) and match them to that bone's CT points. A pixel gets the CT label
 value of the bone whose model claims it most confidently (foreground probability above
-``min_confidence``), 0 where none does. A whole-knee model (``--model``) routes each
-foreground pixel through the label of its matched 3-D point instead (paper 4.4,
-:mod:`kneereg.identity`).
+``min_confidence``), 0 where none does (``--per-bone``). By default ONE whole-knee
+model routes each foreground pixel through the label of its matched 3-D point instead
+(paper 4.4, :mod:`kneereg.identity`): more accurate on held-out knees
+(results/segment.md) and one network instead of four.
 Single-bone pixels -- where exactly one bone's projected labels lie -- are what
 :func:`single_bone_accuracy` scores (pixels where bones overlap have no one answer).
 """
@@ -88,7 +89,9 @@ def add_segment_parser(sub) -> None:
     p.add_argument("--xray", required=True, help="radiograph: .png/.tif, .npy or DICOM")
     p.add_argument("--out", required=True, help="uint8 PNG of the CT's label values (0 background)")
     p.add_argument("--overlay", help="colour PNG of the labels over the radiograph")
-    p.add_argument("--model", help="a whole-knee model (bone: knee, e.g. python/kneereg/assets/models/knee.pt): every pixel through its matched point's label (default: one shipped model per bone)")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--model", help="a whole-knee model (bone: knee): every foreground pixel through its matched point's label (default: the shipped knee.pt)")
+    g.add_argument("--per-bone", action="store_true", help="use one shipped model per bone instead (each pixel to the bone whose model claims it most confidently)")
     p.add_argument("--pose", help="a registration JSON (kneereg register; --bone all for every bone): also write <out>_projected.png and report the agreement")
     add_projector_args(p)
     p.set_defaults(func=_segment_main)
@@ -111,10 +114,11 @@ def _segment_main(a) -> int:
     ct = load_ct(a.ct, a.labels)
     values = _parse_label_values(a.label) or dict(BONES)
     rad = read_radiograph(a.xray, (lambda shape: projector_from_args(a, shape)) if projector_given(a) else None)
-    if a.model:
-        knee = Registrar(a.model, verification=None, refine_volume="attenuation")
+    model = a.model or (None if a.per_bone or "knee" not in shipped_models() else str(default_model_path("knee")))
+    if model:
+        knee = Registrar(model, verification=None, refine_volume="attenuation")
         if knee.bone_name != "knee":
-            raise ValueError(f"--model {a.model}: a whole-knee model (bone 'knee') is expected, this one was trained for {knee.bone_name!r}")
+            raise ValueError(f"--model {model}: a whole-knee model (bone 'knee') is expected, this one was trained for {knee.bone_name!r}")
         present = [b for b in values if b in BONES and np.any(ct.labels == values[b])]
         if not present:
             raise ValueError(f"{a.labels}: none of the bone labels {values} is in the label map")
