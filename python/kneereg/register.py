@@ -209,6 +209,7 @@ class Registrar(Matching, GlobalSolve, RefinementSchedule):
         refine: bool | None = None,
         starts: Sequence[Pose] | None = None,
         search: bool = True,
+        others_from: dict[str, np.ndarray] | None = None,
     ) -> Registration:
         """Register ``ct`` to one or more radiographs.
 
@@ -226,6 +227,10 @@ class Registrar(Matching, GlobalSolve, RefinementSchedule):
                 hypotheses, spins) and refines only ``starts`` -- tracking from the
                 previous frame's pose (:mod:`kneereg.track`); the matches are still
                 computed, for the verification.
+            others_from: the other bones' placements relative to this bone to start
+                their refinement from (``refinement["other_bones"][name]
+                ["pose_from_posture"]`` of an earlier registration, e.g. the previous
+                frame); default the CT's posture.
         """
         if isinstance(images, np.ndarray) and images.ndim == 2:
             images = [images]
@@ -330,7 +335,7 @@ class Registrar(Matching, GlobalSolve, RefinementSchedule):
                 for j, (c, v, a) in enumerate(zip(candidates, sims, spins))
             ]
         if use_refine:
-            self._refine_linearized(out, images, projectors, vol, rel, self._placed_others(ct))
+            self._refine_linearized(out, images, projectors, vol, rel, self._placed_others(ct), others_from)
             timings["refine_ms"] = (time.perf_counter() - t) * 1e3
         out.timings_ms = timings
         if out.pose is not None:

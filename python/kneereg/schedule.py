@@ -69,7 +69,7 @@ class RefinementSchedule:
         return bone_contrast(ct.bone.volume), ct.context if self.schedule_options.refine_volume == "tissue" else None
 
     def _refine_linearized(self, out: Registration, images: Sequence[np.ndarray], projectors: Sequence[Projector], vols: tuple[Volume, Volume | None], rel: Sequence[np.ndarray],
-                           others: list[tuple[str, Volume]] | None = None) -> None:
+                           others: list[tuple[str, Volume]] | None = None, others_from: dict[str, np.ndarray] | None = None) -> None:
         """Undo the radiographs' display map and refine ``out`` again (in place).
 
         ``display_gamma="auto"`` estimates the map for radiographs (``refine_volume=
@@ -97,7 +97,7 @@ class RefinementSchedule:
                 g, gamma_note = None, f"display map not estimated: {e}"
         first = out.refinement or {}
         lin = [linearize_display(a, 1.0 if g is None else float(g)) for a in images]  # gamma 1 only rescales
-        placed, report = self._refine_others(out.pose, others, lin, projectors, vols, rel)
+        placed, report = self._refine_others(out.pose, others, lin, projectors, vols, rel, others_from)
         self._refine(out, lin, projectors, vols, rel, fixed=placed, options=self._last_pass_options())
         second = out.refinement or {}
         # the report keeps the first pass and nests the second (on the linearised images);
@@ -123,17 +123,21 @@ class RefinementSchedule:
         return ct.others if self.schedule_options.other_bones == "refine" and self.schedule_options.refine_volume == "tissue" else []
 
     def _refine_others(self, pose: Pose, others: list[tuple[str, Volume]], images: Sequence[np.ndarray], projectors: Sequence[Projector],
-                       vols: tuple[Volume, Volume | None], rel: Sequence[np.ndarray]) -> tuple[list[tuple[Volume, Pose]], dict]:
+                       vols: tuple[Volume, Volume | None], rel: Sequence[np.ndarray],
+                       others_from: dict[str, np.ndarray] | None = None) -> tuple[list[tuple[Volume, Pose]], dict]:
         """Place the other bones: each group refined in turn from the CT posture (relative
-        to ``pose``), with this bone, its context and the other groups held where they
-        are; a group keeps the CT posture when its refinement does not improve."""
+        to ``pose``) -- or from ``others_from[name]``, its placement relative to this
+        bone found before (the previous frame of a sequence) -- with this bone, its
+        context and the other groups held where they are; a group stays at its start
+        when its refinement does not improve."""
         from .refine import refine_pose
 
-        placed = [(v, pose) for _, v in others]
+        starts = others_from or {}
+        placed = [(v, Pose.from_matrix(pose.matrix @ np.asarray(starts[name])) if name in starts else pose) for name, v in others]
         report: dict[str, dict] = {}
         me = [(vols[0], pose)] + ([(vols[1], pose)] if vols[1] is not None else [])
         for i, (name, v) in enumerate(others):
-            rr = refine_pose(list(images), v, pose, list(projectors), view_poses=list(rel) if len(images) > 1 else None,
+            rr = refine_pose(list(images), v, placed[i][1], list(projectors), view_poses=list(rel) if len(images) > 1 else None,
                              fixed=me + placed[:i] + placed[i + 1 :], **self.schedule_options.refine_options)
             kept = bool(rr.success and rr.improved)
             if kept:

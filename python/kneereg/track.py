@@ -3,9 +3,10 @@
 The CT is prepared once. Frame 0 is registered init-free (global solve + refinement)
 unless a start pose is given. Every later frame is *tracked*: refined from the seed
 pose (``Registrar.register(starts=[seed], search=False)``: no global solve, no spins)
-and verified like any registration. The seed is the last verified pose or, when a later
-frame's pose did not verify, that frame's pose (tracking goes on through frames the
-verification refuses; their verdicts say so). A frame whose tracked pose does not verify
+and verified like any registration; the other bones in its DRRs start where the
+previous frame placed them (relative to this bone). The seed is the previous frame's
+pose, verified or not (tracking goes on through frames the verification refuses;
+their verdicts say so). A frame whose tracked pose does not verify
 also gets the init-free search on every ``retry_every``-th such frame in a row (1: each),
 and the search's pose replaces the tracked one only if it verifies -- so a track that
 drifted is re-found as soon as a search verifies.
@@ -98,13 +99,14 @@ def track(registrar, ct: PreparedCT, frames: Sequence[tuple[Sequence[np.ndarray]
     import time
 
     seed: Pose | None = start
+    others: dict[str, np.ndarray] = {}  # the other bones' placement relative to this one, carried frame to frame
     failed = 0  # frames in a row whose pose did not verify
     for images, projectors in frames:
         t0 = time.perf_counter()
         out: Registration | None = None
         mode = "search"
         if seed is not None:
-            out = registrar.register(images, projectors, ct, view_poses=view_poses, refine=True, starts=[seed], search=False)
+            out = registrar.register(images, projectors, ct, view_poses=view_poses, refine=True, starts=[seed], search=False, others_from=others)
             mode = "tracked"
         if (out is None or not out.success) and failed % options.retry_every == 0:
             found = registrar.register(images, projectors, ct, view_poses=view_poses, refine=True)
@@ -116,6 +118,8 @@ def track(registrar, ct: PreparedCT, frames: Sequence[tuple[Sequence[np.ndarray]
         failed = 0 if out.success else failed + 1
         if out.pose is not None:
             seed = out.pose
+            placed = ((out.refinement or {}).get("other_bones") or {})
+            others = {name: np.asarray(r["pose_from_posture"]) for name, r in placed.items()}
         yield mode, out, (time.perf_counter() - t0) * 1e3
 
 
