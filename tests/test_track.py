@@ -129,3 +129,36 @@ def test_unverified_frames_search_only_every_nth_time(setup):
     assert not any(o.success for _, o, _ in got)
     assert got[0][0] == "search" and all(m in ("tracked", "skipped", "search") for m, _, _ in got)
     assert all(m == ("tracked" if got[0][1].pose is not None else "skipped") for m, _, _ in got[1:] if m != "search")
+
+
+def test_the_other_bones_start_where_the_previous_frame_placed_them():
+    """A radiograph whose patella sits 30 mm and 25 deg away from the CT's posture (far
+    outside one refinement's reach from there): the femur registration places it only
+    when told where it was relative to the femur (``others_from``, as the previous
+    frame of a sequence tells it) and reports that placement for the next frame."""
+    from kneereg.capture import degrade
+    from kneereg.geometry import rotation_matrix
+    from kneereg.io.ct import CT
+    from kneereg.phantom import make_knee
+    from kneereg.phantom.articulate import bone_volumes, render_posture
+
+    knee = make_knee(900_105, spacing=2.0)
+    ct = CT.from_grid(knee.hu, knee.spacing, knee.origin, knee.labels, source="knee")
+    reg = Registrar(default_model_path("femur"), refine=True, hypotheses=1, refine_options={"psf_px": 1.0}, verification=None)
+    prep = reg.prepare_arrays(ct.hu, ct.labels, ct.spacing, ct.origin, "femur")
+    B = ct.bone_to_world @ prep.bone.bone_to_ct()  # prepared frame -> world
+    truth = kneereg.sample_training_pose(np.random.default_rng(9))  # prepared frame -> camera
+    cam = truth.matrix @ np.linalg.inv(B)  # world -> camera
+    centre = B[:3, 3]
+    move = np.eye(4)  # world -> world: the patella turned 25 deg about the femur's centroid and moved 30 mm
+    move[:3, :3] = rotation_matrix([0.0, 0.0, np.deg2rad(25.0)])
+    move[:3, 3] = centre - move[:3, :3] @ centre + np.array([30.0, 0.0, 0.0])
+    poses = {b: cam for b in ("femur", "tibia", "fibula")} | {"patella": cam @ move}
+    image = degrade(render_posture(ct, bone_volumes(ct, {"femur": 1, "tibia": 2, "fibula": 3, "patella": 4}), poses, kneereg.Projector()), np.random.default_rng(1))
+    rel = np.linalg.inv(B) @ move @ B  # the patella's placement relative to the femur, in the prepared frame
+    name = next(n for n, _ in prep.others if "patella" in n)
+    out = reg.register([image], [kneereg.Projector()], prep, refine=True, starts=[truth], search=False, others_from={name: rel})
+    placed = np.asarray(out.refinement["other_bones"][name]["pose_from_posture"])
+    off = np.linalg.norm(placed[:3, 3] - rel[:3, 3])
+    assert off < 3.0  # started at, and kept near, where it was
+    assert pose_errors(prep.points, out.pose, truth).mtre < 2.0
