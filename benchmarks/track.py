@@ -1,13 +1,17 @@
 """Sequences: tracking from the previous frame vs init-free registration of every frame.
 
-    python benchmarks/track.py [--frames 60] [--views 2] [--every 20] [--retry-every 30] [--subject 4] [--threads 1]
+    python benchmarks/track.py [--bone tibia|femur] [--frames 60] [--views 2] [--every 20] [--retry-every 30] [--orbit-deg 0] [--subject 4] [--threads 1]
 
 A held-out LLP26 knee (never trained on) flexes 0 -> 90 deg in ``--frames`` frames (the
 tibia and fibula turned about the femur's flexion axis, the patella by 2/3;
 :mod:`kneereg.phantom.articulate`), imaged through the realistic detector (photon noise,
 1 px blur, gamma 0.6) in one or two views (the second turned 90 deg about the femur's
-long axis). The tibia is registered in one process, same registrar (shipped tibia model,
-``psf_px=1``), same frames:
+long axis; ``--orbit-deg`` also turns the whole leg that far about the femur's long axis
+over the sequence). The soft tissue stays with the femur in these images
+(:func:`kneereg.phantom.articulate.render_posture`), while the registrar's tissue context
+moves with the registered bone: for the tibia at large flexion the simulation, not only
+the registration, is off. ``--bone`` is registered in one process, same registrar
+(its shipped model, ``psf_px=1``), same frames:
 
 * kneereg tracking (:func:`kneereg.track.track`): frame 0 init-free, then each frame
   refined from the previous one's pose; of the frames in a row that do not verify,
@@ -16,7 +20,7 @@ long axis). The tibia is registered in one process, same registrar (shipped tibi
   what a user without tracking runs per frame).
 
 Prints seconds per frame of each, their ratio, mTRE per frame against the truth and the
-verified share; writes ``benchmarks/results/track.md`` with the load average measured at
+verified share; writes ``benchmarks/results/track_<bone>.md`` with the load average measured at
 the start and the end of the run.
 """
 
@@ -34,14 +38,16 @@ HERE = Path(__file__).resolve().parent
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--bone", default="tibia", choices=["tibia", "femur", "patella"])
     p.add_argument("--frames", type=int, default=60)
+    p.add_argument("--orbit-deg", type=float, default=0.0, help="the whole leg turned this far about the femur's long axis over the sequence")
     p.add_argument("--views", type=int, default=2, choices=[1, 2])
     p.add_argument("--every", type=int, default=20, help="init-free registration of every n-th frame (the comparison)")
     p.add_argument("--retry-every", type=int, default=30, help="tracking: the init-free search on every n-th unverified frame in a row")
     p.add_argument("--subject", type=int, default=4, help="held-out LLP26 subject")
     p.add_argument("--max-flexion", type=float, default=90.0)
     p.add_argument("--threads", type=int, default=1)
-    p.add_argument("--md", default=str(HERE / "results" / "track.md"))
+    p.add_argument("--md", default=None, help="default benchmarks/results/track_<bone>.md")
     a = p.parse_args(argv)
     for k in ("RAYON_NUM_THREADS", "OMP_NUM_THREADS"):
         os.environ[k] = str(a.threads)
@@ -75,14 +81,16 @@ def main(argv: list[str] | None = None) -> int:
     proj = Projector()
     degs = np.linspace(0.0, a.max_flexion, a.frames)
     seq, truths = [], []
+    orbit = np.linspace(0.0, a.orbit_deg, a.frames)
     for i, d in enumerate(degs):
-        moves = {"femur": np.eye(4), "tibia": flex(frames["femur"], d), "fibula": flex(frames["femur"], d), "patella": flex(frames["femur"], 2 / 3 * d)}
+        turn = flex(frames["femur"] @ np.array([[0, 0, 1, 0], [0, 1, 0, 0], [-1, 0, 0, 0], [0, 0, 0, 1.0]]), orbit[i])  # about the femur's long axis (its frame's z)
+        moves = {"femur": turn, "tibia": turn @ flex(frames["femur"], d), "fibula": turn @ flex(frames["femur"], d), "patella": turn @ flex(frames["femur"], 2 / 3 * d)}
         imgs = [degrade(render_posture(ct, vols, {b: c @ m for b, m in moves.items()}, proj), np.random.default_rng([i, j])) for j, c in enumerate(cams)]
         seq.append((imgs, [proj] * a.views))
-        truths.append(cams[0] @ moves["tibia"])  # world -> first camera
-    reg = Registrar(default_model_path("tibia"), refine=True, threads=a.threads, refine_options={"psf_px": 1.0})
+        truths.append(cams[0] @ moves[a.bone])  # world -> first camera
+    reg = Registrar(default_model_path(a.bone), refine=True, threads=a.threads, refine_options={"psf_px": 1.0})
     t = time.perf_counter()
-    prepared = reg.prepare_arrays(ct.hu, ct.labels, ct.spacing, ct.origin, "tibia")
+    prepared = reg.prepare_arrays(ct.hu, ct.labels, ct.spacing, ct.origin, a.bone)
     prep_s = time.perf_counter() - t
     to_prepared = ct.bone_to_world @ prepared.bone.bone_to_ct()  # prepared frame -> world
 
@@ -109,8 +117,9 @@ def main(argv: list[str] | None = None) -> int:
     load1 = os.getloadavg()
     lines = [
         "# Sequences: tracking vs init-free registration per frame (`benchmarks/track.py`)", "",
-        f"Held-out LLP26 subject {a.subject} ({side} knee), the tibia, {a.frames} frames flexing 0-{a.max_flexion:.0f} deg "
-        f"({a.max_flexion / max(a.frames - 1, 1):.1f} deg per frame), {a.views} view(s), realistic radiographs; shipped tibia model; "
+        f"Held-out LLP26 subject {a.subject} ({side} knee), the {a.bone}, {a.frames} frames flexing 0-{a.max_flexion:.0f} deg "
+        f"({a.max_flexion / max(a.frames - 1, 1):.1f} deg per frame), the leg turned 0-{a.orbit_deg:.0f} deg about the femur's long axis, "
+        f"{a.views} view(s), realistic radiographs (soft tissue with the femur); shipped {a.bone} model; "
         f"tracking searches on every {a.retry_every}th unverified frame in a row; {a.threads} thread(s); {platform.processor() or platform.machine()}, Python {sys.version.split()[0]}; "
         f"load average {load0[0]:.1f} at the start, {load1[0]:.1f} at the end (2 cores).", "",
         f"CT prepared once: {prep_s:.1f} s.", "",
@@ -124,8 +133,9 @@ def main(argv: list[str] | None = None) -> int:
     ]
     lines += [f"| {i} | {degs[i]:.1f} | {m} | {'yes' if s else 'no'} | {e:.2f} | {ms / 1e3:.1f} |" for i, (m, s, e, ms) in enumerate(tracked)]
     text = "\n".join(lines) + "\n"
-    Path(a.md).parent.mkdir(parents=True, exist_ok=True)
-    Path(a.md).write_text(text)
+    md = Path(a.md or HERE / "results" / f"track_{a.bone}.md")
+    md.parent.mkdir(parents=True, exist_ok=True)
+    md.write_text(text)
     print(text)
     return 0
 
