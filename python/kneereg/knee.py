@@ -2,7 +2,7 @@
 
 Each bone with a model (femur, tibia, patella) is registered on its own, init-free --
 global solve, refinement, verification -- so a radiograph whose knee is flexed away
-from the CT's posture is the normal case, not a special one. The fibula has no model:
+from the CT's posture is the normal case, not a special one. The fibula is not registered:
 it moves with the tibia (the proximal tibiofibular joint barely moves), so it takes the
 tibia's pose and verdict. A joint pass then refines each bone once more (the finest
 pyramid level) with every other bone rendered at its registered pose (instead of each
