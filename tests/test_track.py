@@ -26,6 +26,9 @@ def test_read_sequence_globs_pairs_and_frame_lists(tmp_path):
     assert is_sequence([ap]) and is_sequence([str(lst)]) and not is_sequence([str(tmp_path / "ap_0.png")])
     with pytest.raises(ValueError, match="frames.txt:2: expected 1"):
         read_sequence(str(lst), views=1)
+    (tmp_path / "gone.txt").write_text("ap_0.png\nap_9.png\n")
+    with pytest.raises(FileNotFoundError, match="gone.txt:2: no such radiograph .*ap_9.png"):
+        read_sequence(str(tmp_path / "gone.txt"))
     with pytest.raises(FileNotFoundError, match="no radiograph matches"):
         read_sequence(str(tmp_path / "none_*.png"))
     (tmp_path / "lat_3.png").write_bytes(b"")

@@ -325,12 +325,17 @@ def _register_sequence(a: argparse.Namespace, ct: object, view_poses: list[np.nd
     out_dir.mkdir(parents=True, exist_ok=True)
     reg = Registrar(a.model or default_model_path(a.bone), refine=True, **_registrar_options(a))
     prepared = reg.prepare_arrays(ct.hu, ct.labels, ct.spacing, ct.origin, a.bone, label_values=_parse_label_values(a.label))  # type: ignore[attr-defined]
-    loaded = [_read_radiographs(a, f) for f in frames]
-    stream = (([r.image for r in rads], [r.projector for r in rads]) for rads in loaded)
+    current: list = []  # the frame being registered (read one at a time: a long sequence stays off the memory)
+
+    def stream():
+        for f in frames:
+            current[:] = _read_radiographs(a, f)
+            yield [r.image for r in current], [r.projector for r in current]
+
     rows = []
     opts = TrackOptions(retry_every=a.retry_every)
-    for i, (mode, out, ms) in enumerate(track(reg, prepared, stream, view_poses, opts)):
-        doc = {**_pose_document(a, reg, ct, out, frames[i], loaded[i]), "frame": i, "mode": mode}
+    for i, (mode, out, ms) in enumerate(track(reg, prepared, stream(), view_poses, opts)):
+        doc = {**_pose_document(a, reg, ct, out, frames[i], current), "frame": i, "mode": mode}
         name = out_dir / f"frame_{i:05d}.json"
         with atomic_path(name) as tmp:
             tmp.write_text(json.dumps(_finite_json(doc), indent=2, allow_nan=False))

@@ -69,6 +69,9 @@ def read_sequence(spec: Sequence[str] | str, views: int = 1) -> list[list[str]]:
             paths = [str(base / p.strip()) for p in line.split(",") if p.strip()]
             if len(paths) != views:
                 raise ValueError(f"{items[0]}:{n}: expected {views} radiograph path(s) per line, got {len(paths)}")
+            missing = [q for q in paths if not Path(q).exists()]
+            if missing:  # fail before any frame is registered, not half-way through
+                raise FileNotFoundError(f"{items[0]}:{n}: no such radiograph {missing[0]}")
             frames.append(paths)
         if not frames:
             raise ValueError(f"{items[0]}: no frames listed")
