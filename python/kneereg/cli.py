@@ -210,11 +210,10 @@ def _register_main(a: argparse.Namespace) -> int:
     from .io.atomic import atomic_path
     from .io.ct import load_ct
     from .register import Registrar, default_model_path
-    from .track import is_sequence
+    from .track import is_frame_list, is_sequence
 
     sequence = is_sequence(a.xray)
-    frame_list = sequence and len(a.xray) == 1 and Path(a.xray[0]).suffix.lower() in (".txt", ".csv")
-    if not frame_list and len(a.view_pose or []) != len(a.xray) - 1:
+    if not is_frame_list(a.xray) and len(a.view_pose or []) != len(a.xray) - 1:
         raise ValueError(f"--view-pose: expected {len(a.xray) - 1} file(s) for {len(a.xray)} radiographs, got {len(a.view_pose or [])}")
     if sequence and (a.bone == "all" or a.overlay):
         raise ValueError("a sequence of frames (a glob pattern or a frame list in --xray) registers one bone, without --overlay")

@@ -17,7 +17,7 @@ import numpy as np
 from .geometry import Projector
 from .outcome import PreparedCT
 
-__all__ = ["point_labels", "match_every_pixel", "transfer_labels", "identity_consistency"]
+__all__ = ["point_labels", "match_every_pixel", "transfer_labels", "identity_consistency", "single_bone_truth"]
 
 
 def point_labels(ct: PreparedCT) -> np.ndarray:
@@ -67,18 +67,10 @@ def identity_consistency(match: dict, labels_of_points: np.ndarray, truth: np.nd
 
 def single_bone_truth(ct: PreparedCT, pose, projector: Projector) -> tuple[np.ndarray, np.ndarray]:
     """``(labels uint8, count)`` of a prepared whole-knee CT at ``pose`` (prepared frame
-    -> camera): each bone's voxels projected on their own; ``count`` bones per pixel,
-    ``labels`` the bone's value where exactly one bone lies on the ray, 0 elsewhere."""
-    from .drr import render_drr
+    -> camera): each bone's voxels projected on their own
+    (:func:`kneereg.segment.project_labels`)."""
+    from .segment import project_labels
     from .volume import Volume
 
     vol, lab = ct.bone.volume, ct.bone.label_map
-    h, w = projector.shape
-    count = np.zeros((h, w), np.int32)
-    truth = np.zeros((h, w), np.uint8)
-    for v in ct.bone.labels:
-        m = render_drr(Volume(np.where(lab == v, vol.data, 0).astype(np.float32), vol.spacing, vol.origin), pose, projector) > 0
-        count += m
-        truth[m] = v
-    truth[count != 1] = 0
-    return truth, count
+    return project_labels(((v, Volume(np.where(lab == v, vol.data, 0).astype(np.float32), vol.spacing, vol.origin), pose) for v in ct.bone.labels), projector)

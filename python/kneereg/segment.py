@@ -13,13 +13,14 @@ Single-bone pixels -- where exactly one bone's projected labels lie -- are what
 
 from __future__ import annotations
 
-from typing import Mapping
+from typing import Iterable, Mapping
 
 import numpy as np
 
 from .geometry import Pose, Projector
+from .volume import Volume
 
-__all__ = ["segment_radiograph", "segment_through_knee", "projected_labels", "single_bone_accuracy", "MIN_CONFIDENCE"]
+__all__ = ["segment_radiograph", "segment_through_knee", "project_labels", "projected_labels", "single_bone_accuracy", "MIN_CONFIDENCE"]
 
 MIN_CONFIDENCE = 0.5
 
@@ -52,22 +53,29 @@ def segment_through_knee(image: np.ndarray, projector: Projector, registrar: obj
     return seg, np.asarray(m["confidence"], np.float32)
 
 
-def projected_labels(ct, world_to_camera: Mapping[str, np.ndarray], projector: Projector, label_values: Mapping[str, int]) -> tuple[np.ndarray, np.ndarray]:
-    """The truth (or a registered pose's) label image: each bone's labels projected at
-    its pose; returns ``(labels uint8, count)`` with ``count`` the number of bones on each
-    pixel's ray (0 where none; > 1 where bones overlap, labelled 0)."""
+def project_labels(parts: Iterable[tuple[int, Volume, Pose]], projector: Projector) -> tuple[np.ndarray, np.ndarray]:
+    """``(labels uint8, count)`` of bones ``(label value, volume, pose)`` each projected on
+    its own: ``count`` bones on each pixel's ray, ``labels`` the value where exactly one
+    lies (0 where none does or bones overlap)."""
     from .drr import render_drr
 
     h, w = projector.shape
     count = np.zeros((h, w), np.int32)
     lab = np.zeros((h, w), np.uint8)
-    for bone, pose in world_to_camera.items():
-        v = label_values[bone]
-        m = render_drr(ct.volume(label=v), Pose.from_matrix(np.asarray(pose) @ ct.bone_to_world), projector) > 0
+    for v, vol, pose in parts:
+        m = render_drr(vol, pose, projector) > 0
         count += m
         lab[m] = v
     lab[count != 1] = 0
     return lab, count
+
+
+def projected_labels(ct, world_to_camera: Mapping[str, np.ndarray], projector: Projector, label_values: Mapping[str, int]) -> tuple[np.ndarray, np.ndarray]:
+    """The truth (or a registered pose's) label image: each bone's labels projected at
+    its pose; returns ``(labels uint8, count)`` with ``count`` the number of bones on each
+    pixel's ray (0 where none; > 1 where bones overlap, labelled 0)."""
+    return project_labels(((label_values[b], ct.volume(label=label_values[b]), Pose.from_matrix(np.asarray(pose) @ ct.bone_to_world))
+                           for b, pose in world_to_camera.items()), projector)
 
 
 def single_bone_accuracy(predicted: np.ndarray, truth: np.ndarray, count: np.ndarray) -> float:

@@ -17,6 +17,7 @@ from __future__ import annotations
 import csv
 import glob
 import os
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator, Sequence
@@ -26,7 +27,7 @@ import numpy as np
 from .geometry import Pose, Projector
 from .outcome import PreparedCT, Registration
 
-__all__ = ["TrackOptions", "read_sequence", "is_sequence", "track", "csv_row", "write_csv", "CSV_FIELDS"]
+__all__ = ["TrackOptions", "read_sequence", "is_sequence", "is_frame_list", "track", "csv_row", "write_csv", "CSV_FIELDS"]
 
 CSV_FIELDS = ("frame", "radiographs", "mode", "success", "p_success", "reason",
               "rx_deg", "ry_deg", "rz_deg", "tx_mm", "ty_mm", "tz_mm", "time_ms")
@@ -59,7 +60,9 @@ def read_sequence(spec: Sequence[str] | str, views: int = 1) -> list[list[str]]:
     items = [spec] if isinstance(spec, str) else list(spec)
     if not items:
         raise ValueError("sequence: no frames given")
-    if len(items) == 1 and Path(items[0]).suffix.lower() in (".txt", ".csv") and Path(items[0]).is_file():
+    if is_frame_list(items):
+        if not Path(items[0]).is_file():
+            raise FileNotFoundError(f"{items[0]}: no such frame list")
         base = Path(items[0]).parent
         frames = []
         for n, line in enumerate(Path(items[0]).read_text().splitlines(), 1):
@@ -89,9 +92,14 @@ def read_sequence(spec: Sequence[str] | str, views: int = 1) -> list[list[str]]:
     return [list(f) for f in zip(*columns)]
 
 
+def is_frame_list(paths: Sequence[str]) -> bool:
+    """Whether radiograph arguments are one frame-list file (``.txt`` / ``.csv``)."""
+    return len(paths) == 1 and Path(paths[0]).suffix.lower() in (".txt", ".csv")
+
+
 def is_sequence(paths: Sequence[str]) -> bool:
     """Whether radiograph arguments name a sequence (a glob pattern or a frame list)."""
-    return any(glob.has_magic(p) for p in paths) or (len(paths) == 1 and Path(paths[0]).suffix.lower() in (".txt", ".csv"))
+    return any(glob.has_magic(p) for p in paths) or is_frame_list(paths)
 
 
 def track(registrar, ct: PreparedCT, frames: Sequence[tuple[Sequence[np.ndarray], Sequence[Projector]]],
@@ -99,8 +107,6 @@ def track(registrar, ct: PreparedCT, frames: Sequence[tuple[Sequence[np.ndarray]
           start: Pose | None = None) -> Iterator[tuple[str, Registration, float]]:
     """Register each frame ``(images, projectors)`` in turn; yields ``(mode, outcome,
     milliseconds)``. ``start``: a known pose (prepared frame -> camera) for frame 0."""
-    import time
-
     seed: Pose | None = start
     others: dict[str, np.ndarray] = {}  # the other bones' placement relative to this one, carried frame to frame
     failed = 0  # frames in a row whose pose did not verify
