@@ -8,12 +8,15 @@
 #   kneereg synth --patients 20 --seed 13 --held-out 0 --out data/procedural
 #   kneereg synth --source llp26-ssm   --patients 4  --seed 14 --out data/llp26-ssm-val
 # then  kneereg train --config configs/train-femur-real.yaml [--resume]
+# Stage 2 (2026-12-20): steps 1200 -> 3000, resumed from training/femur/last.pt (step
+# 1200): the cosine schedule over the new total restarts the lr at ~0.75 x its peak
+# and decays it again to the end.
 # LLP26 subjects 4, 9, 14, 19, 22, 25 are in none of these (evaluation only).
 # One 3-D pass serves views_per_volume views of a CT: 2 CTs x 8 views per step.
 bone: femur
 out_dir: training/femur
 init: python/kneereg/assets/models/femur.pt
-steps: 1200
+steps: 3000
 batch_size: 16
 seed: 21
 log_every: 10

@@ -11,7 +11,10 @@ knees. *evaluation*: the held-out LLP26 subjects (4, 9, 14, 19, 22, 25) and othe
 fresh procedural seeds (710000+). For each knee and pose: a bone-only DRR and a
 realistic radiograph (whole knee, photon noise, blur, display gamma), one view and
 two (the second turned 90 deg), each registered globally and with refinement, as
-``kneereg register`` does; plus per knee a radiograph of noise and the knee's image
+``kneereg register`` does. In the radiographs the knee is flexed away from the CT's
+posture by a random 0..``--max-flexion`` deg (tibia and fibula about the femur's
+flexion axis, the patella by 2/3; the soft tissue stays with the femur), the normal
+case in kinematics; plus per knee a radiograph of noise and the knee's image
 registered with another knee's CT (wrong patient) and with its own CT mirrored (the
 other side's femur: both views, both image kinds), which must come out failed.
 ``collect`` writes one CSV row per registration (features, errors, raw SDs); ``fit``
@@ -33,9 +36,8 @@ import numpy as np
 import kneereg
 import kneereg.phantom
 from kneereg.calibrate import fit_calibration, reliability, reliability_figure, reliability_markdown
-from kneereg.capture import realistic_radiograph
+from kneereg.capture import degrade
 from kneereg.geometry import rotation_matrix
-from kneereg.io.ct import hu_to_mu
 from kneereg.metrics import pose_errors
 from kneereg.models.model import CorrespondenceModel
 from kneereg.register import Registrar, default_model_path
@@ -85,7 +87,7 @@ def row_of(out, truth: kneereg.Pose, ct, meta: dict) -> dict:
 
 def collect(args: argparse.Namespace) -> None:
     model = CorrespondenceModel.load(args.model or default_model_path(args.bone))
-    common = dict(verification=None)
+    common = dict(verification=None, threads=args.threads)
     regs = {
         ("drr", False): Registrar(model, refine=False, refine_volume="attenuation", **common),
         ("drr", True): Registrar(model, refine=True, refine_volume="attenuation", **common),
@@ -103,22 +105,24 @@ def collect(args: argparse.Namespace) -> None:
         if kid in done:  # --resume: this knee's rows are in the file already
             prev = knee
             continue
-        whole = kneereg.Volume(hu_to_mu(knee.hu), knee.spacing, knee.origin)
         rng = np.random.default_rng([args.seed, len(rows)])
         cts = {k: reg.prepare_arrays(knee.hu, knee.labels, knee.spacing, knee.origin, args.bone) for k, reg in regs.items()}
         ct0 = cts[("drr", False)]
+        posed = _Posture(knee, args.bone, ct0)
         for k in range(args.poses):
             truth = kneereg.sample_training_pose(rng, sod=700.0)
+            flexion = float(rng.uniform(0.0, args.max_flexion))
             poses = [truth, kneereg.Pose(truth.R @ rotation_matrix([0.0, 0.0, np.pi / 2]), truth.t)]
             rel = [(poses[1] @ truth.inverse()).matrix]
             imgs = {
                 "drr": [kneereg.render_drr(ct0.bone.volume, p, proj) for p in poses],
-                "radiograph": [realistic_radiograph(whole, kneereg.Pose.from_matrix(p.matrix @ ct0.bone.ct_to_bone), proj, np.random.default_rng([args.seed, k, j])) for j, p in enumerate(poses)],
+                "radiograph": [degrade(posed.render(p, flexion, proj), np.random.default_rng([args.seed, k, j])) for j, p in enumerate(poses)],
             }
             for (kind, refined), reg in regs.items():
                 for views in (1, 2):
                     out = reg.register(imgs[kind][:views], [proj] * views, cts[(kind, refined)], view_poses=rel[: views - 1] or None)
-                    rows.append(row_of(out, truth, cts[(kind, refined)], dict(knee=kid, pose=k, image=kind, views=views, case="normal", setting=setting_of(refined, views))))
+                    rows.append(row_of(out, truth, cts[(kind, refined)], dict(knee=kid, pose=k, image=kind, views=views, case="normal", setting=setting_of(refined, views),
+                                                                             flexion_deg=flexion if kind == "radiograph" else 0.0)))
                     print(f"{kid:18s} pose {k} {kind:10s} {views}v {'refined' if refined else 'global '} mTRE {rows[-1]['mtre']:8.2f}  ({out.reason[:60]}; {time.perf_counter() - t0:.0f} s)", flush=True)
         # failures by construction: the knee's CT mirrored (the other side's femur) for its
         # images; noise; another knee's CT for this knee's image (one view)
@@ -146,6 +150,35 @@ def collect(args: argparse.Namespace) -> None:
         prev = knee
         _write(out_path, rows)
     print(f"wrote {len(rows)} rows to {out_path} in {time.perf_counter() - t0:.0f} s")
+
+
+class _Posture:
+    """Whole-knee line integrals with the knee flexed about the femur's flexion axis
+    (kneereg.anatomy.flex); the registered bone stays where the truth puts it."""
+
+    def __init__(self, knee, bone: str, prepared) -> None:
+        from kneereg.anatomy import anatomical_frames, knee_side
+        from kneereg.data.bone import BONES
+        from kneereg.io.ct import CT
+        from kneereg.phantom.articulate import bone_volumes
+
+        self.ct = CT.from_grid(knee.hu, knee.spacing, knee.origin, knee.labels, source="calibration")
+        self.vols = bone_volumes(self.ct, BONES)
+        self.femur = anatomical_frames(self.ct.labels, self.ct.affine, BONES, knee_side(self.ct.labels, self.ct.affine, BONES))["femur"]
+        self.bone = bone
+        # world -> the prepared bone frame, in which the truth poses are drawn
+        self.world_to_prepared = np.linalg.inv(self.ct.bone_to_world @ prepared.bone.bone_to_ct())
+
+    def render(self, pose: kneereg.Pose, flexion_deg: float, projector: kneereg.Projector) -> np.ndarray:
+        from kneereg.anatomy import flex
+        from kneereg.phantom.articulate import render_posture
+
+        tib, pat = flex(self.femur, flexion_deg), flex(self.femur, 2.0 / 3.0 * flexion_deg)
+        moves = {"femur": np.eye(4), "tibia": tib, "fibula": tib, "patella": pat}
+        # the registered bone is where `pose` puts it: move the world with it
+        inv = np.linalg.inv(moves[self.bone])
+        cam = pose.matrix @ self.world_to_prepared
+        return render_posture(self.ct, self.vols, {b: cam @ inv @ m for b, m in moves.items()}, projector)
 
 
 def _write(path: Path, rows: list[dict]) -> None:
@@ -228,6 +261,8 @@ def main() -> None:
     c.add_argument("--poses", type=int, default=2)
     c.add_argument("--spacing", type=float, default=2.0)
     c.add_argument("--seed", type=int, default=5)
+    c.add_argument("--threads", type=int, default=None, help="CPU threads per registration (default: all)")
+    c.add_argument("--max-flexion", type=float, default=90.0, help="radiographs: knee flexed 0..this many deg away from the CT's posture")
     c.add_argument("--resume", action="store_true", help="keep the knees already in --out and collect the rest")
     for p in (c, f := sub.add_parser("fit"), r := sub.add_parser("report")):
         p.add_argument("--bone", default="femur")

@@ -8,6 +8,7 @@ import pytest
 
 import kneereg
 from kneereg.metrics import pose_errors
+from kneereg.outcome import Seed
 from kneereg.register import Registrar, default_model_path
 from kneereg.track import TrackOptions, is_sequence, read_sequence, track
 
@@ -58,16 +59,20 @@ def _moving(truth: kneereg.Pose, n: int, deg: float = 2.0, mm: float = 1.5) -> l
     return out
 
 
-def test_search_false_refines_only_the_start(setup):
+def test_a_seed_refines_only_its_pose(setup):
     reg, _, ct = setup
     proj = kneereg.Projector()
     truth = kneereg.sample_training_pose(np.random.default_rng(31))
     image = kneereg.render_drr(ct.bone.volume, truth, proj)
-    with pytest.raises(ValueError, match="search=False"):
-        reg.register([image], [proj], ct, refine=True, search=False)
     start = kneereg.Pose.from_axis_angle(truth.rotvec + np.array([0.03, -0.02, 0.02]), truth.t + np.array([2.0, -1.5, 4.0]))
-    out = reg.register([image], [proj], ct, refine=True, starts=[start], search=False)
-    assert out.hypotheses is None  # one start, no global hypotheses, no spins
+    with pytest.raises(ValueError, match="refine=True and no starts"):
+        reg.register([image], [proj], ct, refine=False, seed=Seed(start))
+    with pytest.raises(ValueError, match="first_level"):
+        reg.register([image], [proj], ct, refine=True, seed=Seed(start, first_level=3))
+    with pytest.raises(ValueError, match="display_gamma"):
+        Seed(start, display_gamma=-1.0)
+    out = reg.register([image], [proj], ct, refine=True, seed=Seed(start))
+    assert out.hypotheses is None and out.reason.startswith("ok")  # one start, no global hypotheses, no spins
     assert out.timings_ms["embed_match_ms"] > 0 and out.verification is not None  # matched for the verification
     assert pose_errors(ct.points, out.pose, truth).mtre < 1.0
 
@@ -108,13 +113,13 @@ def test_a_sequence_is_tracked_and_written_by_the_cli(setup, tmp_path):
 
 
 class _Counting:
-    """The real registrar, counting its init-free searches (register without search=False)."""
+    """The real registrar, counting its init-free searches (register without a seed)."""
 
     def __init__(self, reg):
         self.reg, self.searches = reg, 0
 
     def register(self, *args, **kw):
-        self.searches += kw.get("search", True)
+        self.searches += kw.get("seed") is None
         return self.reg.register(*args, **kw)
 
 
@@ -137,7 +142,7 @@ def test_unverified_frames_search_only_every_nth_time(setup):
 def test_the_other_bones_start_where_the_previous_frame_placed_them():
     """A radiograph whose patella sits 30 mm and 25 deg away from the CT's posture (far
     outside one refinement's reach from there): the femur registration places it only
-    when told where it was relative to the femur (``others_from``, as the previous
+    when told where it was relative to the femur (``Seed.others``, as the previous
     frame of a sequence tells it) and reports that placement for the next frame."""
     from kneereg.capture import degrade
     from kneereg.geometry import rotation_matrix
@@ -160,8 +165,17 @@ def test_the_other_bones_start_where_the_previous_frame_placed_them():
     image = degrade(render_posture(ct, bone_volumes(ct, {"femur": 1, "tibia": 2, "fibula": 3, "patella": 4}), poses, kneereg.Projector()), np.random.default_rng(1))
     rel = np.linalg.inv(B) @ move @ B  # the patella's placement relative to the femur, in the prepared frame
     name = next(n for n, _ in prep.others if "patella" in n)
-    out = reg.register([image], [kneereg.Projector()], prep, refine=True, starts=[truth], search=False, others_from={name: rel})
+    out = reg.register([image], [kneereg.Projector()], prep, refine=True, seed=Seed(truth, {name: rel}))
     placed = np.asarray(out.refinement["other_bones"][name]["pose_from_posture"])
     off = np.linalg.norm(placed[:3, 3] - rel[:3, 3])
     assert off < 3.0  # started at, and kept near, where it was
     assert pose_errors(prep.points, out.pose, truth).mtre < 2.0
+    gamma = out.refinement["display_gamma"]
+    assert gamma is not None and 0.4 < gamma < 0.8  # degrade's display map is gamma 0.6
+    # the next frame with the map known and the coarsest level skipped: no raw-image pass,
+    # the map is not estimated again, and the pose stays right
+    start = kneereg.Pose.from_axis_angle(truth.rotvec + np.array([0.01, 0.0, -0.01]), truth.t + np.array([1.0, -1.0, 2.0]))
+    fast = reg.register([image], [kneereg.Projector()], prep, refine=True, seed=Seed(start, {name: placed}, display_gamma=gamma, first_level=1))
+    assert fast.refinement["display_gamma"] == gamma and "similarity_before" not in fast.refinement
+    assert fast.refinement["linearized"]["applied"]
+    assert pose_errors(prep.points, fast.pose, truth).mtre < 2.0

@@ -106,6 +106,24 @@ def test_features_fall_when_the_pose_is_moved_off_the_truth(femur_case) -> None:
     assert f_true["inlier_share"] > f_off["inlier_share"]
 
 
+def test_the_chosen_hypothesis_is_never_its_own_runner_up(femur_case) -> None:
+    """A chosen hypothesis whose last passes moved it 30 mm is still the winner (no
+    margin); an unchosen one 30 mm away with a 0.05 lower similarity is the runner-up."""
+    from dataclasses import replace
+
+    reg, ct, proj, truth, img = femur_case
+    out = reg.register([img], [proj], ct)
+    pose_ct = kneereg.Pose.from_matrix(truth.matrix @ ct.bone.ct_to_bone)
+    far = pose_ct.matrix.copy()
+    far[:3, 3] += [30.0, 0.0, 0.0]
+    hyp = lambda chosen, sim: {"chosen": chosen, "similarity": sim, "pose_ct": far.tolist()}
+    base = replace(out, pose=truth, pose_ct=pose_ct, refinement=None)
+    alone = verification_features(replace(base, hypotheses=[hyp(True, 0.9)]), [proj], ct, [np.eye(4)], reg.solve_options.threshold_px)
+    rival = verification_features(replace(base, hypotheses=[hyp(True, 0.9), hyp(False, 0.85)]), [proj], ct, [np.eye(4)], reg.solve_options.threshold_px)
+    assert alone["runner_up_mm"] == 0.0 and alone["hypothesis_gap"] == pytest.approx(0.2)
+    assert rival["runner_up_mm"] == pytest.approx(30.0, abs=0.5) and rival["hypothesis_gap"] == pytest.approx(0.05)
+
+
 def test_empty_image_is_a_reported_failure(femur_case) -> None:
     reg, ct, proj, _, _ = femur_case
     out = reg.register([np.zeros(proj.shape, np.float32)], [proj], ct)

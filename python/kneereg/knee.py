@@ -223,12 +223,6 @@ class KneeRegistrar:
         out.refinement = {**own, "linearized": joint if joint.get("applied") else own.get("linearized"), "joint_pass": joint}
         assert out.pose is not None
         out.pose_ct = Pose.from_matrix(out.pose.matrix @ ct.bone.ct_to_bone)
-        # the chosen hypothesis is where it ended, not where its refinement left it before
-        # the last passes (which move it far when the other bones were misplaced): it must
-        # not count as its own runner-up in the verification's hypothesis margin
-        for h in out.hypotheses or []:
-            if h.get("chosen"):
-                h["pose_ct"] = out.pose_ct.matrix.tolist()
         out.success = True  # the consensus stood (p_success was computed); verify decides again
         verify(out, projectors, ct, rel, reg.solve_options.threshold_px, reg.calibration, reg.verify_options, bone_only=False)
 

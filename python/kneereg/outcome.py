@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Mapping
 
 import numpy as np
 
@@ -11,7 +12,7 @@ from .geometry import Pose
 from .pnp import PnPResult
 from .volume import Volume
 
-__all__ = ["PreparedCT", "Registration"]
+__all__ = ["PreparedCT", "Registration", "Seed"]
 
 
 @dataclass
@@ -24,6 +25,35 @@ class PreparedCT:
     key: str  # content hash (CT, labels, bone, model, sampling)
     context: Volume | None = None  # soft tissue around the bone (refine_volume="tissue")
     others: list[tuple[str, Volume]] = field(default_factory=list)  # the other bones' contrast at the CT posture (other_bones)
+
+
+@dataclass(frozen=True)
+class Seed:
+    """Where a tracked frame starts (:mod:`kneereg.track`): the previous frame's result.
+
+    pose: prepared bone frame -> first camera; the only hypothesis (no global search).
+    others: the other bones' placements relative to this bone
+        (``refinement["other_bones"][name]["pose_from_posture"]``); missing ones start
+        at the CT's posture.
+    display_gamma: the radiographs' display map found before (same detector): it is
+        undone at once, skipping the pass on the raw images and the estimate; None
+        estimates it as an init-free registration does.
+    first_level: refine from this pyramid level on (0: all; a seed from the previous
+        frame is close, and the coarse levels are for capture range).
+    """
+
+    pose: Pose
+    others: Mapping[str, np.ndarray] = field(default_factory=dict)
+    display_gamma: float | None = None
+    first_level: int = 0
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.pose, Pose):
+            raise TypeError(f"pose: expected a kneereg.Pose, got {type(self.pose).__name__}")
+        if self.display_gamma is not None and not (isinstance(self.display_gamma, (int, float)) and self.display_gamma > 0):
+            raise ValueError(f"display_gamma: expected a number > 0 or None, got {self.display_gamma!r}")
+        if isinstance(self.first_level, bool) or not (isinstance(self.first_level, int) and self.first_level >= 0):
+            raise ValueError(f"first_level: expected an integer >= 0, got {self.first_level!r}")
 
 
 @dataclass

@@ -37,7 +37,7 @@ from .hypotheses import GlobalSolve, _long_axis, _pick, _spun, _verified_similar
 from .labels import sample_points
 from .matching import Matching
 from .models.model import CorrespondenceModel
-from .outcome import PreparedCT, Registration
+from .outcome import PreparedCT, Registration, Seed
 from .options import LAST_PASS_FINE_SIGMA, REFINE_DEFAULTS, SPIN_DEFAULTS, MatchOptions, ScheduleOptions, SolveOptions, split_options
 from .schedule import RefinementSchedule, _refine_levels
 from .verify import verify
@@ -208,8 +208,7 @@ class Registrar(Matching, GlobalSolve, RefinementSchedule):
         view_poses: Sequence[np.ndarray] | None = None,
         refine: bool | None = None,
         starts: Sequence[Pose] | None = None,
-        search: bool = True,
-        others_from: dict[str, np.ndarray] | None = None,
+        seed: Seed | None = None,
     ) -> Registration:
         """Register ``ct`` to one or more radiographs.
 
@@ -223,14 +222,12 @@ class Registrar(Matching, GlobalSolve, RefinementSchedule):
                 refined as hypotheses beside the global solve's, competing the same
                 way -- e.g. the knee registration's flexion starts from a verified
                 femur (:mod:`kneereg.knee`).
-            search: ``False`` skips the init-free search (global solve, view
-                hypotheses, spins) and refines only ``starts`` -- tracking from the
-                previous frame's pose (:mod:`kneereg.track`); the matches are still
-                computed, for the verification.
-            others_from: the other bones' placements relative to this bone to start
-                their refinement from (``refinement["other_bones"][name]
-                ["pose_from_posture"]`` of an earlier registration, e.g. the previous
-                frame); default the CT's posture.
+            seed: track from the previous frame (:class:`~kneereg.outcome.Seed`,
+                :mod:`kneereg.track`): no init-free search (global solve, view
+                hypotheses, spins); only the seed's pose is refined, the other bones
+                start from the seed's placements, its display map is reused. The
+                matches are still computed, for the verification. Needs refinement;
+                not with ``starts``.
         """
         if isinstance(images, np.ndarray) and images.ndim == 2:
             images = [images]
@@ -239,8 +236,16 @@ class Registrar(Matching, GlobalSolve, RefinementSchedule):
         if len(images) != len(projectors) or not images:
             raise ValueError(f"images and projectors: expected one projector per image, got {len(images)} and {len(projectors)}")
         use_refine = self.schedule_options.refine if refine is None else refine
-        if not search and not (use_refine and starts):
-            raise ValueError("search=False: expected refinement (refine=True) and at least one start pose")
+        search = seed is None
+        n_levels = _refine_levels(self.schedule_options.refine_options)
+        if seed is not None:
+            if not isinstance(seed, Seed):
+                raise TypeError(f"seed: expected a kneereg.outcome.Seed, got {type(seed).__name__}")
+            if not use_refine or starts:
+                raise ValueError("seed: tracking refines the seed alone: expected refine=True and no starts")
+            if seed.first_level >= n_levels:
+                raise ValueError(f"seed.first_level: expected < {n_levels} (the refinement's pyramid levels), got {seed.first_level}")
+            starts = [seed.pose]
         rel = [np.eye(4)] + [Pose.from_matrix(v).matrix for v in (view_poses or [])]
         if len(rel) != len(images):
             raise ValueError(f"view_poses: expected {len(images) - 1} relative poses for {len(images)} views, got {len(rel) - 1}")
@@ -273,7 +278,7 @@ class Registrar(Matching, GlobalSolve, RefinementSchedule):
                 views_of.append(v)
         if use_refine:
             for st in starts or ():
-                candidates.append(Registration(True, "ok (start)", st, None, None, None, None, [np.zeros(k, bool) for k in n], matches, {}))
+                candidates.append(Registration(True, "ok (start)" if search else "ok (tracked)", st, None, None, None, None, [np.zeros(k, bool) for k in n], matches, {}))
                 views_of.append(None)
         spins: list[float] = [0.0] * len(candidates)
         timings["pnp_ms"] = (time.perf_counter() - t1) * 1e3
@@ -284,16 +289,18 @@ class Registrar(Matching, GlobalSolve, RefinementSchedule):
         if use_refine:
             t = time.perf_counter()
             vol = self._refine_volume(ct)
-            n_levels = _refine_levels(self.schedule_options.refine_options)
             n_hyp = len(candidates) + (len(self.schedule_options.spin_deg) if self.schedule_options.spin_deg and search else 0)
             screen = self.schedule_options.finish is not None and n_levels > 1 and n_hyp > self.schedule_options.finish
             coarse = (0, n_levels - 1) if screen else None
             baselines = [c.pose for c in candidates]  # what each hypothesis's refinement must beat
             axis = _long_axis(ct.points)
+            if seed is not None:
+                coarse = (seed.first_level, n_levels) if seed.first_level else None
             for c, v in zip(candidates, views_of):
                 if v is not None:
                     self._refine_in_view(c, v, axis, images, projectors, vol, rel, level_range=coarse)
-                self._refine(c, images, projectors, vol, rel, level_range=coarse)
+                if seed is None or seed.display_gamma is None or not self._last_pass_runs(ct):  # a known display map: straight to the last pass
+                    self._refine(c, images, projectors, vol, rel, level_range=coarse)
             if self.schedule_options.spin_deg and search:
                 base = candidates[0]
                 assert base.pose is not None
@@ -335,7 +342,7 @@ class Registrar(Matching, GlobalSolve, RefinementSchedule):
                 for j, (c, v, a) in enumerate(zip(candidates, sims, spins))
             ]
         if use_refine:
-            self._refine_linearized(out, images, projectors, vol, rel, self._placed_others(ct), others_from)
+            self._refine_linearized(out, images, projectors, vol, rel, self._placed_others(ct), seed)
             timings["refine_ms"] = (time.perf_counter() - t) * 1e3
         out.timings_ms = timings
         if out.pose is not None:

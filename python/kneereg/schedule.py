@@ -8,14 +8,14 @@ from __future__ import annotations
 import inspect
 import time
 from dataclasses import replace
-from typing import Any, Sequence
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 
 from .geometry import Pose, Projector
 from .hypotheses import _pick, _spun, _verified_similarity
 from .options import LAST_PASS_FINE_SIGMA, REFINE_DEFAULTS, SPIN_DEFAULTS
-from .outcome import PreparedCT, Registration
+from .outcome import PreparedCT, Registration, Seed
 from .volume import Volume
 
 __all__ = ["RefinementSchedule", "REFINE_DEFAULTS", "SPIN_DEFAULTS", "LAST_PASS_FINE_SIGMA"]
@@ -69,13 +69,14 @@ class RefinementSchedule:
         return bone_contrast(ct.bone.volume), ct.context if self.schedule_options.refine_volume == "tissue" else None
 
     def _refine_linearized(self, out: Registration, images: Sequence[np.ndarray], projectors: Sequence[Projector], vols: tuple[Volume, Volume | None], rel: Sequence[np.ndarray],
-                           others: list[tuple[str, Volume]] | None = None, others_from: dict[str, np.ndarray] | None = None) -> None:
+                           others: list[tuple[str, Volume]] | None = None, seed: Seed | None = None) -> None:
         """Undo the radiographs' display map and refine ``out`` again (in place).
 
         ``display_gamma="auto"`` estimates the map for radiographs (``refine_volume=
         "tissue"``: the DRR is attenuation there) at ``out``'s refined pose, since at the
         global poses the estimate was unreliable (measurements: docs/registration.md); a
-        number uses it as given, None (or bone-only DRRs) skips it.
+        number uses it as given, None (or bone-only DRRs) skips it. A tracking ``seed``
+        gives the other bones' starts, the map found before and the first level.
         """
         from .refine import estimate_display_gamma, linearize_display
 
@@ -89,6 +90,8 @@ class RefinementSchedule:
             g = None  # no display map to undo; the last pass still places the other bones
         at_posture = [(v, out.pose) for _, v in others]
         gamma_note = None
+        if g == "auto" and seed is not None and seed.display_gamma is not None:
+            g = float(seed.display_gamma)
         if g == "auto":
             try:
                 g = estimate_display_gamma(list(images), vols[0], out.pose, list(projectors), view_poses=list(rel) if len(images) > 1 else None,
@@ -97,8 +100,9 @@ class RefinementSchedule:
                 g, gamma_note = None, f"display map not estimated: {e}"
         first = out.refinement or {}
         lin = [linearize_display(a, 1.0 if g is None else float(g)) for a in images]  # gamma 1 only rescales
-        placed, report = self._refine_others(out.pose, others, lin, projectors, vols, rel, others_from)
-        self._refine(out, lin, projectors, vols, rel, fixed=placed, options=self._last_pass_options())
+        levels = (seed.first_level, _refine_levels(self.schedule_options.refine_options)) if seed is not None and seed.first_level else None
+        placed, report = self._refine_others(out.pose, others, lin, projectors, vols, rel, seed.others if seed is not None else None, levels)
+        self._refine(out, lin, projectors, vols, rel, level_range=levels, fixed=placed, options=self._last_pass_options())
         second = out.refinement or {}
         # the report keeps the first pass and nests the second (on the linearised images);
         # ``hypotheses`` keep the poses they were chosen among, before this pass
@@ -107,6 +111,12 @@ class RefinementSchedule:
             out.refinement["display_gamma_note"] = gamma_note
         if report:
             out.refinement["other_bones"] = report
+
+    def _last_pass_runs(self, ct: PreparedCT) -> bool:
+        """Whether :meth:`_refine_linearized` refines again (a display map to undo, or
+        other bones to place)."""
+        g = self.schedule_options.display_gamma
+        return bool(self._placed_others(ct)) or (g is not None and not (g == "auto" and self.schedule_options.refine_volume != "tissue"))
 
     def _last_pass_options(self) -> dict:
         """The last pass's refinement options: the finest level's local window widened to
@@ -124,12 +134,12 @@ class RefinementSchedule:
 
     def _refine_others(self, pose: Pose, others: list[tuple[str, Volume]], images: Sequence[np.ndarray], projectors: Sequence[Projector],
                        vols: tuple[Volume, Volume | None], rel: Sequence[np.ndarray],
-                       others_from: dict[str, np.ndarray] | None = None) -> tuple[list[tuple[Volume, Pose]], dict]:
+                       others_from: Mapping[str, np.ndarray] | None = None, level_range: tuple[int, int] | None = None) -> tuple[list[tuple[Volume, Pose]], dict]:
         """Place the other bones: each group refined in turn from the CT posture (relative
         to ``pose``) -- or from ``others_from[name]``, its placement relative to this
         bone found before (the previous frame of a sequence) -- with this bone, its
         context and the other groups held where they are; a group stays at its start
-        when its refinement does not improve."""
+        when its refinement does not improve. ``level_range``: part of the pyramid."""
         from .refine import refine_pose
 
         starts = others_from or {}
@@ -138,7 +148,7 @@ class RefinementSchedule:
         me = [(vols[0], pose)] + ([(vols[1], pose)] if vols[1] is not None else [])
         for i, (name, v) in enumerate(others):
             rr = refine_pose(list(images), v, placed[i][1], list(projectors), view_poses=list(rel) if len(images) > 1 else None,
-                             fixed=me + placed[:i] + placed[i + 1 :], **self.schedule_options.refine_options)
+                             fixed=me + placed[:i] + placed[i + 1 :], **{"level_range": level_range, **self.schedule_options.refine_options})
             kept = bool(rr.success and rr.improved)
             if kept:
                 placed[i] = (v, rr.pose)

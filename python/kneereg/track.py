@@ -1,10 +1,12 @@
 """Sequences: many frames of one CT, each started from the previous frame's pose.
 
 The CT is prepared once. Frame 0 is registered init-free (global solve + refinement)
-unless a start pose is given. Every later frame is *tracked*: refined from the seed
-pose (``Registrar.register(starts=[seed], search=False)``: no global solve, no spins)
-and verified like any registration; the other bones in its DRRs start where the
-previous frame placed them (relative to this bone). The seed is the previous frame's
+unless a start pose is given. Every later frame is *tracked*: refined from a
+:class:`~kneereg.outcome.Seed` (``Registrar.register(seed=...)``: no global solve, no
+spins) and verified like any registration; the other bones in its DRRs start where the
+previous frame placed them (relative to this bone), the display map found on the last
+verified frame is undone at once, and the refinement skips the coarsest pyramid
+levels (``TrackOptions.first_level``). The seed is the previous frame's
 pose, verified or not (tracking goes on through frames the verification refuses;
 their verdicts say so). A frame whose tracked pose does not verify
 also gets the init-free search on every ``retry_every``-th such frame in a row (1: each),
@@ -25,7 +27,7 @@ from typing import Iterator, Sequence
 import numpy as np
 
 from .geometry import Pose, Projector
-from .outcome import PreparedCT, Registration
+from .outcome import PreparedCT, Registration, Seed
 
 __all__ = ["TrackOptions", "read_sequence", "is_sequence", "is_frame_list", "track", "csv_row", "write_csv", "CSV_FIELDS"]
 
@@ -40,13 +42,23 @@ class TrackOptions:
     retry_every: while frames do not verify, run the init-free search on every n-th of
         them in a row (1: every one; larger is faster through a stretch the
         verification refuses).
+    first_level: tracked frames refine from this pyramid level on (0: all levels; the
+        previous frame's pose is close, the coarse levels are for capture range).
+    reuse_display_gamma: tracked frames undo the display map the last verified frame
+        found (same detector) instead of estimating it again.
     """
 
     retry_every: int = 1
+    first_level: int = 1
+    reuse_display_gamma: bool = True
 
     def __post_init__(self) -> None:
-        if isinstance(self.retry_every, bool) or not (isinstance(self.retry_every, int) and self.retry_every >= 1):
-            raise ValueError(f"retry_every: expected an integer >= 1, got {self.retry_every!r}")
+        for name in ("retry_every", "first_level"):
+            v, low = getattr(self, name), 1 if name == "retry_every" else 0
+            if isinstance(v, bool) or not (isinstance(v, int) and v >= low):
+                raise ValueError(f"{name}: expected an integer >= {low}, got {v!r}")
+        if not isinstance(self.reuse_display_gamma, bool):
+            raise ValueError(f"reuse_display_gamma: expected True or False, got {self.reuse_display_gamma!r}")
 
 
 def read_sequence(spec: Sequence[str] | str, views: int = 1) -> list[list[str]]:
@@ -107,15 +119,17 @@ def track(registrar, ct: PreparedCT, frames: Sequence[tuple[Sequence[np.ndarray]
           start: Pose | None = None) -> Iterator[tuple[str, Registration, float]]:
     """Register each frame ``(images, projectors)`` in turn; yields ``(mode, outcome,
     milliseconds)``. ``start``: a known pose (prepared frame -> camera) for frame 0."""
-    seed: Pose | None = start
+    pose: Pose | None = start
     others: dict[str, np.ndarray] = {}  # the other bones' placement relative to this one, carried frame to frame
+    gamma: float | None = None  # the display map of the last verified frame
     failed = 0  # frames in a row whose pose did not verify
     for images, projectors in frames:
         t0 = time.perf_counter()
         out: Registration | None = None
         mode = "search"
-        if seed is not None:
-            out = registrar.register(images, projectors, ct, view_poses=view_poses, refine=True, starts=[seed], search=False, others_from=others)
+        if pose is not None:
+            seed = Seed(pose, others, gamma if options.reuse_display_gamma else None, options.first_level)
+            out = registrar.register(images, projectors, ct, view_poses=view_poses, refine=True, seed=seed)
             mode = "tracked"
         if (out is None or not out.success) and failed % options.retry_every == 0:
             found = registrar.register(images, projectors, ct, view_poses=view_poses, refine=True)
@@ -125,8 +139,10 @@ def track(registrar, ct: PreparedCT, frames: Sequence[tuple[Sequence[np.ndarray]
             out = Registration(False, f"no pose to track from yet; the init-free search runs on every {options.retry_every}th frame", None, None, None, None, None, [], [], {})
             mode = "skipped"
         failed = 0 if out.success else failed + 1
+        if out.success and (out.refinement or {}).get("display_gamma") is not None:
+            gamma = float(out.refinement["display_gamma"])  # type: ignore[index]
         if out.pose is not None:
-            seed = out.pose
+            pose = out.pose
             placed = ((out.refinement or {}).get("other_bones") or {})
             others = {name: np.asarray(r["pose_from_posture"]) for name, r in placed.items()}
         yield mode, out, (time.perf_counter() - t0) * 1e3

@@ -12,7 +12,8 @@ already has -- no new renders beyond one bone silhouette per view:
   feature where the pose projects it;
 * ``similarity``: the refinement's image similarity at the pose (0 when not refined);
 * ``hypothesis_gap`` / ``runner_up_mm``: the similarity margin to, and the distance
-  from, the best other hypothesis more than 5 mm away (refined, several hypotheses);
+  from, the best other hypothesis more than 5 mm away (refined, several hypotheses;
+  the chosen one is never its own runner-up, however far its last passes moved it);
 * ``log_depth_sd``: the PnP covariance's depth spread (single-view depth is weak);
 * indicators ``refined``, ``two_views`` and ``bone_only`` (the images are bone-only
   DRRs: ``refine_volume="attenuation"``), and ``similarity_bone_only`` (the
@@ -224,7 +225,7 @@ def verification_features(
         best_sim = max((h["similarity"] for h in reg.hypotheses if h["similarity"] is not None), default=None)
         others = [
             h for h in reg.hypotheses
-            if h["pose_ct"] is not None and h["similarity"] is not None
+            if not h.get("chosen") and h["pose_ct"] is not None and h["similarity"] is not None
             and _pose_distance_mm(pts, np.asarray(h["pose_ct"]), reg.pose_ct.matrix) > DISTINCT_MM
         ]
         if others and best_sim is not None:
