@@ -38,6 +38,8 @@ import kneereg.phantom
 from kneereg.calibrate import fit_calibration, reliability, reliability_figure, reliability_markdown
 from kneereg.capture import degrade
 from kneereg.geometry import rotation_matrix
+from kneereg.io.ct import CT
+from kneereg.phantom.articulate import FlexedKnee
 from kneereg.metrics import pose_errors
 from kneereg.models.model import CorrespondenceModel
 from kneereg.register import Registrar, default_model_path
@@ -108,7 +110,8 @@ def collect(args: argparse.Namespace) -> None:
         rng = np.random.default_rng([args.seed, len(rows)])
         cts = {k: reg.prepare_arrays(knee.hu, knee.labels, knee.spacing, knee.origin, args.bone) for k, reg in regs.items()}
         ct0 = cts[("drr", False)]
-        posed = _Posture(knee, args.bone, ct0)
+        ct_obj = CT.from_grid(knee.hu, knee.spacing, knee.origin, knee.labels, source=kid)
+        posed = FlexedKnee(ct_obj, args.bone, ct_obj.bone_to_world @ ct0.bone.bone_to_ct())
         for k in range(args.poses):
             truth = kneereg.sample_training_pose(rng, sod=700.0)
             flexion = float(rng.uniform(0.0, args.max_flexion))
@@ -116,7 +119,7 @@ def collect(args: argparse.Namespace) -> None:
             rel = [(poses[1] @ truth.inverse()).matrix]
             imgs = {
                 "drr": [kneereg.render_drr(ct0.bone.volume, p, proj) for p in poses],
-                "radiograph": [degrade(posed.render(p, flexion, proj), np.random.default_rng([args.seed, k, j])) for j, p in enumerate(poses)],
+                "radiograph": [degrade(posed.lines(p, flexion, proj), np.random.default_rng([args.seed, k, j])) for j, p in enumerate(poses)],
             }
             for (kind, refined), reg in regs.items():
                 for views in (1, 2):
@@ -150,35 +153,6 @@ def collect(args: argparse.Namespace) -> None:
         prev = knee
         _write(out_path, rows)
     print(f"wrote {len(rows)} rows to {out_path} in {time.perf_counter() - t0:.0f} s")
-
-
-class _Posture:
-    """Whole-knee line integrals with the knee flexed about the femur's flexion axis
-    (kneereg.anatomy.flex); the registered bone stays where the truth puts it."""
-
-    def __init__(self, knee, bone: str, prepared) -> None:
-        from kneereg.anatomy import anatomical_frames, knee_side
-        from kneereg.data.bone import BONES
-        from kneereg.io.ct import CT
-        from kneereg.phantom.articulate import bone_volumes
-
-        self.ct = CT.from_grid(knee.hu, knee.spacing, knee.origin, knee.labels, source="calibration")
-        self.vols = bone_volumes(self.ct, BONES)
-        self.femur = anatomical_frames(self.ct.labels, self.ct.affine, BONES, knee_side(self.ct.labels, self.ct.affine, BONES))["femur"]
-        self.bone = bone
-        # world -> the prepared bone frame, in which the truth poses are drawn
-        self.world_to_prepared = np.linalg.inv(self.ct.bone_to_world @ prepared.bone.bone_to_ct())
-
-    def render(self, pose: kneereg.Pose, flexion_deg: float, projector: kneereg.Projector) -> np.ndarray:
-        from kneereg.anatomy import flex
-        from kneereg.phantom.articulate import render_posture
-
-        tib, pat = flex(self.femur, flexion_deg), flex(self.femur, 2.0 / 3.0 * flexion_deg)
-        moves = {"femur": np.eye(4), "tibia": tib, "fibula": tib, "patella": pat}
-        # the registered bone is where `pose` puts it: move the world with it
-        inv = np.linalg.inv(moves[self.bone])
-        cam = pose.matrix @ self.world_to_prepared
-        return render_posture(self.ct, self.vols, {b: cam @ inv @ m for b, m in moves.items()}, projector)
 
 
 def _write(path: Path, rows: list[dict]) -> None:

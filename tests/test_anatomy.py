@@ -99,3 +99,21 @@ def test_a_posture_render_at_the_ct_posture_is_the_whole_ct(knee_ct, projector) 
     # tissue + each bone's contrast over water = the CT (bone marrow below water aside)
     assert np.abs(parts - whole).max() < 3e-3 * whole.max()
     assert np.abs(parts - whole).mean() < 1e-4 * whole.max()
+
+
+@pytest.mark.parametrize("held", ["femur", "tibia", "patella"])
+def test_flexion_moves_hold_one_bone_and_flex_the_knee(knee_ct, held: str) -> None:
+    """Whichever bone is held, it does not move, and the tibia's flexion relative to the
+    femur grows by exactly the angle (the patella's by two thirds of it)."""
+    from kneereg.phantom.articulate import PATELLA_RATIO, flexion_moves
+
+    ct, _ = knee_ct
+    side = knee_side(ct.labels, ct.affine, BONES)
+    fr = anatomical_frames(ct.labels, ct.affine, BONES, side)
+    m = flexion_moves(fr["femur"], 30.0, held=held)
+    assert np.allclose(m[held], np.eye(4), atol=1e-12)
+    rel = np.linalg.inv(m["femur"]) @ m["tibia"]  # the tibia's move in the femur's frame
+    assert np.allclose(rel, flex(fr["femur"], 30.0), atol=1e-9)
+    assert np.allclose(np.linalg.inv(m["femur"]) @ m["patella"], flex(fr["femur"], PATELLA_RATIO * 30.0), atol=1e-9)
+    with pytest.raises(ValueError, match="held"):
+        flexion_moves(fr["femur"], 10.0, held="skull")

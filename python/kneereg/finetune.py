@@ -100,17 +100,11 @@ class _Prepared:
     """A film's frozen CT side: the prepared bone, its point pool and 3-D feature grid."""
 
     def __init__(self, model: Any, film: Film, bone: str, pool: int = 20000) -> None:
-        import torch
-
-        from .data.bone import prepare_bone
         from .labels import sample_points
 
-        cfg = model.config
         ct = film.ct
-        self.sample = prepare_bone(ct.hu, ct.labels, ct.spacing, ct.origin, bone, grid_size=cfg.grid_size, grid_spacing=cfg.grid_spacing, units="hu")
+        self.sample, self.grid_feat = model.prepare_ct(ct.hu, ct.labels, ct.spacing, ct.origin, bone)
         self.pool = sample_points(self.sample.volume, pool, seed=0).astype(np.float32)
-        with torch.no_grad():
-            self.grid_feat = model.encode_volume(torch.from_numpy(self.sample.grid)[None, None])
         # prepared bone frame -> camera
         self.pose = film.world_to_camera @ ct.bone_to_world @ self.sample.bone_to_ct()
 

@@ -88,16 +88,8 @@ class LandmarkAtlas:
 
 
 def _encode(model, hu: np.ndarray, labels: np.ndarray, spacing, origin, bone: str, label_values: Mapping[str, int] | None):
-    """The prepared bone and its (d, G, G, G) feature grid."""
-    import torch
-
-    from .data.bone import prepare_bone
-
-    cfg = model.config
-    sample = prepare_bone(hu, labels, spacing, origin, bone, grid_size=cfg.grid_size, grid_spacing=cfg.grid_spacing, units="hu", label_values=label_values)
-    with torch.no_grad():
-        feat = model.encode_volume(torch.from_numpy(sample.grid)[None, None])
-    return sample, feat
+    """The prepared bone and its (1, d, G, G, G) feature grid."""
+    return model.prepare_ct(hu, labels, spacing, origin, bone, label_values)
 
 
 def _features_at(model, feat, sample, points_ct: np.ndarray) -> np.ndarray:

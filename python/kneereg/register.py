@@ -172,16 +172,16 @@ class Registrar(Matching, GlobalSolve, RefinementSchedule):
         if key in self._memory:
             return self._memory[key]
         path = None if self.cache_dir is None else self.cache_dir / f"{key}.npz"
-        cfg = self.model.config
-        sample = prepare_bone(hu, labels, spacing, origin, bone, grid_size=cfg.grid_size, grid_spacing=cfg.grid_spacing, units="hu", label_values=label_values)
         if path is not None and path.is_file():
+            cfg = self.model.config
+            sample = prepare_bone(hu, labels, spacing, origin, bone, grid_size=cfg.grid_size, grid_spacing=cfg.grid_spacing, units="hu", label_values=label_values)
             with np.load(path) as z:
                 prepared = PreparedCT(sample, z["points"], z["features"], key)
         else:
+            with self._torch_threads():
+                sample, feat = self.model.prepare_ct(hu, labels, spacing, origin, bone, label_values)  # feat (1, d, G, G, G)
             points = sample_points(sample.volume, self.match_options.n_points, seed=self.seed)
             with torch.no_grad(), self._torch_threads():
-                grid = torch.from_numpy(sample.grid)[None, None].to(self.device)  # (1, 1, G, G, G)
-                feat = self.model.encode_volume(grid)  # (1, d, G, G, G)
                 f = self.model.point_features(feat, torch.from_numpy(points)[None].to(self.device))[0]  # (N, d)
             prepared = PreparedCT(sample, points, f.cpu().numpy().astype(np.float32), key)
             if path is not None:

@@ -5,4 +5,7 @@ hint when it is absent; ``import kneereg`` never imports them.
 
 * :mod:`kneereg.baselines.diffdrr` -- DiffDRR (``pip install "kneereg[dev]"``): the
   geometry conversion to DiffDRR's conventions (and the NCC + Adam registration baseline).
+* :mod:`kneereg.baselines.nanodrr` -- nanodrr (``pip install "kneereg[dev]"``), DiffDRR's
+  faster reimplementation: geometry, rendering, and its ``Registration`` module (NCC +
+  Adam) in :mod:`kneereg.baselines.nanodrr_registration`.
 """

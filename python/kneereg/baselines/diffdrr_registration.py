@@ -20,11 +20,11 @@ Example::
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
 
 import numpy as np
 
 from .diffdrr import pose_from_diffdrr, to_diffdrr  # raises ImportError with the hint
+from .result import PeerResult
 
 import torch  # noqa: E402  (diffdrr brings torch)
 from diffdrr.metrics import GradientNormalizedCrossCorrelation2d, NormalizedCrossCorrelation2d  # noqa: E402
@@ -36,25 +36,7 @@ from ..volume import Volume  # noqa: E402
 __all__ = ["DiffDRRResult", "register_diffdrr"]
 
 
-@dataclass
-class DiffDRRResult:
-    """Outcome of :func:`register_diffdrr`.
-
-    Attributes:
-        pose: bone -> camera estimate (kneereg convention).
-        ncc: the similarity at the last step.
-        steps: Adam steps taken.
-        converged: the stop criterion ``ncc > stop_ncc`` was met.
-        time: wall time (s), setup included.
-        history: the similarity per step.
-    """
-
-    pose: Pose
-    ncc: float
-    steps: int
-    converged: bool
-    time: float
-    history: list[float] = field(default_factory=list)
+DiffDRRResult = PeerResult  # the outcome record both peers' registrations return
 
 
 def _translate(c: np.ndarray) -> Pose:

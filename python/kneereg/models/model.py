@@ -87,6 +87,20 @@ class CorrespondenceModel(nn.Module):
         self.encoder2d = Encoder2D(c.feature_dim, c.width2d, c.depth2d, c.norm)
 
     # -- the two halves, usable on their own (registration caches the 3-D side) --
+    def prepare_ct(self, hu: Any, labels: Any, spacing: Any, origin: Any, bone: str | int | None = None, label_values: Any = None) -> Any:
+        """The CT's bone cropped and resampled onto this model's grid, and that grid's
+        ``(1, d, G, G, G)`` 3-D features (no gradient): ``(BoneSample, features)``.
+        ``bone`` defaults to the model's; see :func:`kneereg.data.bone.prepare_bone`."""
+        from ..data.bone import prepare_bone
+
+        c = self.config
+        sample = prepare_bone(hu, labels, spacing, origin, c.bone if bone is None else bone, grid_size=c.grid_size, grid_spacing=c.grid_spacing,
+                              units="hu", label_values=label_values)
+        device = next(self.parameters()).device
+        with torch.no_grad():
+            feat = self.encode_volume(torch.from_numpy(sample.grid)[None, None].to(device))
+        return sample, feat
+
     def encode_volume(self, volume: Tensor) -> Tensor:
         """``(U, 1, G, G, G)`` -> feature volume ``(U, d, G, G, G)``."""
         g = self.config.grid_size

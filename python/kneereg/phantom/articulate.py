@@ -4,7 +4,7 @@ The CT is split into its soft tissue (every bone voxel set to water; it moves wi
 femur) and each bone's contrast over water (``max(mu - mu_water, 0)`` on its voxels);
 a radiograph is the sum of their line integrals, each at its own pose. ``flex`` (:func:`kneereg.anatomy.flex`) turns the
 tibia and fibula about the femur's flexion axis (the anatomical frame's x through its
-origin, :mod:`kneereg.anatomy`) and the patella by ``patella_ratio`` of that angle -- the
+origin, :mod:`kneereg.anatomy`) and the patella by ``PATELLA_RATIO`` of that angle -- the
 patella tracks the trochlea at about two thirds of the tibia's angle. The soft tissue
 does not deform, which a real knee's would: at large angles the shaft of the tibia leaves
 the CT's tissue (moving the shank's tissue with the tibia instead was tried: the two
@@ -24,7 +24,9 @@ from ..geometry import Pose, Projector
 from ..io.ct import CT, MU_WATER, hu_to_mu
 from ..volume import Volume
 
-__all__ = ["bone_volumes", "flex", "render_posture"]  # flex: kneereg.anatomy.flex
+__all__ = ["FlexedKnee", "bone_volumes", "flex", "flexion_moves", "render_posture"]  # flex: kneereg.anatomy.flex
+
+PATELLA_RATIO = 2.0 / 3.0  # the patella turns by this share of the tibia's flexion
 
 
 def bone_volumes(ct: CT, values: Mapping[str, int]) -> dict[str, Volume]:
@@ -48,3 +50,37 @@ def render_posture(ct: CT, volumes: Mapping[str, Volume], world_to_camera: Mappi
         pose = world_to_camera["femur" if name == "tissue" else name]
         img += render_drr(vol, Pose.from_matrix(pose @ ct.bone_to_world), projector)
     return img
+
+
+def flexion_moves(femur_frame: np.ndarray, deg: float, held: str = "femur") -> dict[str, np.ndarray]:
+    """World -> world moves of each bone that flex the knee by ``deg`` away from the CT's
+    posture (the soft tissue goes with the femur), the ``held`` bone left where it is."""
+    tib = flex(femur_frame, deg)
+    moves = {"femur": np.eye(4), "tibia": tib, "fibula": tib, "patella": flex(femur_frame, PATELLA_RATIO * deg)}
+    if held not in moves:
+        raise ValueError(f"held: expected one of {sorted(moves)}, got {held!r}")
+    back = np.linalg.inv(moves[held])
+    return {b: back @ m for b, m in moves.items()}
+
+
+class FlexedKnee:
+    """Radiographs (line integrals) of a CT's knee flexed away from its posture, with
+    one bone (``bone``) held where a pose of its prepared frame puts it -- the truth of
+    a registration of that bone is then the pose itself."""
+
+    def __init__(self, ct: CT, bone: str, prepared_to_world: np.ndarray, values: Mapping[str, int] | None = None) -> None:
+        from ..anatomy import anatomical_frames, knee_side
+        from ..data.bone import BONES
+
+        values = dict(BONES if values is None else values)
+        self.ct, self.bone = ct, bone
+        self.volumes = bone_volumes(ct, values)
+        self.femur_frame = anatomical_frames(ct.labels, ct.affine, values, knee_side(ct.labels, ct.affine, values))["femur"]
+        self.world_to_prepared = np.linalg.inv(np.asarray(prepared_to_world, dtype=np.float64))
+
+    def lines(self, pose: Pose, flexion_deg: float, projector: Projector) -> np.ndarray:
+        """``(H, W)`` line integrals: ``bone`` at ``pose`` (prepared frame -> camera),
+        the rest of the knee flexed by ``flexion_deg`` about it."""
+        cam = pose.matrix @ self.world_to_prepared
+        moves = flexion_moves(self.femur_frame, flexion_deg, held=self.bone)
+        return render_posture(self.ct, self.volumes, {b: cam @ m for b, m in moves.items()}, projector)
