@@ -8,15 +8,16 @@
 #   kneereg synth --patients 20 --seed 13 --held-out 0 --out data/procedural
 #   kneereg synth --source llp26-ssm   --patients 4  --seed 14 --out data/llp26-ssm-val
 # then  kneereg train --config configs/train-femur-real.yaml [--resume]
-# Stage 2 (2026-12-20): steps 1200 -> 3000, resumed from training/femur/last.pt (step
-# 1200): the cosine schedule over the new total restarts the lr at ~0.75 x its peak
-# and decays it again to the end.
+# Stage 2 (2026-12-20): steps 1200 -> 2400, resumed from training/femur/last.pt (step
+# 1200): the cosine schedule over the new total restarts the lr at ~0.55 x its peak
+# and decays it again to the end (set first to 3000, cut to 2400 at step 1350 to fit
+# the session; the lr then stepped from 0.61 to 0.45 x peak).
 # LLP26 subjects 4, 9, 14, 19, 22, 25 are in none of these (evaluation only).
 # One 3-D pass serves views_per_volume views of a CT: 2 CTs x 8 views per step.
 bone: femur
 out_dir: training/femur
 init: python/kneereg/assets/models/femur.pt
-steps: 3000
+steps: 2400
 batch_size: 16
 seed: 21
 log_every: 10

@@ -318,3 +318,22 @@ def test_a_given_start_competes_as_a_hypothesis(setup):
     assert len(out.hypotheses) == len(plain.hypotheses) + 1
     assert sum(h["chosen"] for h in out.hypotheses) == 1
     assert pose_errors(ct.points, out.pose, truth).mtre < 1.0
+
+
+def test_polish_refines_the_finest_level_with_the_given_bones_held(setup):
+    """``polish`` (the knee's joint pass): from a pose 1.5 mm off, one finest-level pass
+    brings it back, reports itself and stands in for the last pass; a registration
+    without refinement is refused."""
+    from dataclasses import replace
+
+    reg, _, ct = setup
+    proj = kneereg.Projector()
+    truth = kneereg.sample_training_pose(np.random.default_rng(29))
+    image = kneereg.render_drr(ct.bone.volume, truth, proj)
+    out = reg.register([image], [proj], ct, refine=True)
+    off = replace(out, pose=kneereg.Pose(truth.R, truth.t + np.array([1.5, 0.0, 0.0])), timings_ms={})
+    reg.polish(off, [image], [proj], ct, [np.eye(4)], fixed=[], report_as="joint_pass")
+    assert off.refinement["joint_pass"]["applied"] and off.refinement["linearized"] is off.refinement["joint_pass"]
+    assert pose_errors(ct.points, off.pose, truth).mtre < 0.3 and "joint_pass_ms" in off.timings_ms
+    with pytest.raises(ValueError, match="refined registration"):
+        reg.polish(replace(out, refinement=None), [image], [proj], ct, [np.eye(4)], fixed=[])

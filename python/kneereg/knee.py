@@ -26,7 +26,6 @@ from .geometry import Pose, Projector
 from .io.ct import CT
 from .joints import JointAngles, joint_angles
 from .register import PreparedCT, Registrar, Registration, default_model_path, shipped_models
-from .schedule import _refine_levels
 
 __all__ = ["KneeOptions", "BoneResult", "KneeRegistration", "KneeRegistrar", "knee_joints", "knee_document", "csv_row", "FOLLOWERS", "JOINTS"]
 
@@ -189,7 +188,6 @@ class KneeRegistrar:
                     projectors: list[Projector], rel: list[np.ndarray]) -> None:
         """Refine ``bone`` once more with every other bone group at its registered pose;
         keep it only if the similarity rises, then verify again (in place)."""
-        from .refine import linearize_display
         from .verify import verify
 
         out = results[bone].registration
@@ -211,18 +209,7 @@ class KneeRegistrar:
                 fixed.append((vol, out.pose))
         if not from_others:
             return
-        g = out.refinement.get("display_gamma")
-        lin = [linearize_display(a, 1.0 if g is None else float(g)) for a in images]
-        own, timings = dict(out.refinement), dict(out.timings_ms)
-        n = _refine_levels(reg.schedule_options.refine_options)
-        # a polish of a refined pose: the finest level only
-        reg._refine(out, lin, projectors, reg._refine_volume(ct), rel, level_range=(n - 1, n), fixed=fixed, options=reg._last_pass_options())
-        joint = out.refinement or {}
-        out.timings_ms = {**timings, "joint_pass_ms": out.timings_ms.get("refine_ms", 0.0)}
-        # the joint pass stands in for the last pass: verification reads it as such
-        out.refinement = {**own, "linearized": joint if joint.get("applied") else own.get("linearized"), "joint_pass": joint}
-        assert out.pose is not None
-        out.pose_ct = Pose.from_matrix(out.pose.matrix @ ct.bone.ct_to_bone)
+        reg.polish(out, images, projectors, ct, rel, fixed, report_as="joint_pass")
         out.success = True  # the consensus stood (p_success was computed); verify decides again
         verify(out, projectors, ct, rel, reg.solve_options.threshold_px, reg.calibration, reg.verify_options, bone_only=False)
 

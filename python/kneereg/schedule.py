@@ -177,6 +177,27 @@ class RefinementSchedule:
             out.success = False
             out.reason = f"verification failed: similarity {best:.3f} < min_similarity {self.schedule_options.min_similarity:.3f} (the pose does not explain the image)"
 
+    def polish(self, out: Registration, images: Sequence[np.ndarray], projectors: Sequence[Projector], ct: PreparedCT, rel: Sequence[np.ndarray],
+               fixed: list[tuple[Volume, Pose]], report_as: str = "polish") -> None:
+        """Refine a refined registration once more (in place): the finest pyramid level
+        with the last pass's options, its display map undone, ``fixed`` (volume, pose)
+        bones rendered where the caller puts them. The report is kept as
+        ``refinement[report_as]`` and stands in for the last pass
+        (``refinement["linearized"]``) when it improved, as the verification reads it."""
+        from .refine import linearize_display
+
+        if out.pose is None or not out.refinement:
+            raise ValueError("polish: expected a refined registration with a pose")
+        g = out.refinement.get("display_gamma")
+        lin = [linearize_display(a, 1.0 if g is None else float(g)) for a in images]
+        own, timings = dict(out.refinement), dict(out.timings_ms)
+        n = _refine_levels(self.schedule_options.refine_options)
+        self._refine(out, lin, projectors, self._refine_volume(ct), rel, level_range=(n - 1, n), fixed=fixed, options=self._last_pass_options())
+        mine = out.refinement or {}
+        out.timings_ms = {**timings, f"{report_as}_ms": out.timings_ms.get("refine_ms", 0.0)}
+        out.refinement = {**own, "linearized": mine if mine.get("applied") else own.get("linearized"), report_as: mine}
+        out.pose_ct = Pose.from_matrix(out.pose.matrix @ ct.bone.ct_to_bone)
+
     def refine_from(self, images: Sequence[np.ndarray], projectors: Sequence[Projector], ct: PreparedCT, init_pose: Pose, view_poses: Sequence[np.ndarray] | None = None) -> Registration:
         """Stand-alone intensity registration from a user's ``init_pose`` (prepared
         bone frame -> camera): no correspondences, just :mod:`kneereg.refine`."""
