@@ -5,8 +5,8 @@ unless a start pose is given. Every later frame is *tracked*: refined from a
 :class:`~kneereg.outcome.Seed` (``Registrar.register(seed=...)``: no global solve, no
 spins) and verified like any registration; the other bones in its DRRs start where the
 previous frame placed them (relative to this bone), the display map found on the last
-verified frame is undone at once, and the refinement skips the coarsest pyramid
-levels (``TrackOptions.first_level``). The seed is the previous frame's
+verified frame is undone at once (no pass on the raw images, no new estimate), and
+the refinement may skip coarse pyramid levels (``TrackOptions.first_level``). The seed is the previous frame's
 pose, verified or not (tracking goes on through frames the verification refuses;
 their verdicts say so). A frame whose tracked pose does not verify
 also gets the init-free search on every ``retry_every``-th such frame in a row (1: each),
@@ -42,14 +42,15 @@ class TrackOptions:
     retry_every: while frames do not verify, run the init-free search on every n-th of
         them in a row (1: every one; larger is faster through a stretch the
         verification refuses).
-    first_level: tracked frames refine from this pyramid level on (0: all levels; the
-        previous frame's pose is close, the coarse levels are for capture range).
+    first_level: tracked frames refine from this pyramid level on (0, default: all
+        levels; the coarsest level is for capture range and costs ~8% of a pass, so
+        skipping it buys little for the risk when a frame moves far).
     reuse_display_gamma: tracked frames undo the display map the last verified frame
         found (same detector) instead of estimating it again.
     """
 
     retry_every: int = 1
-    first_level: int = 1
+    first_level: int = 0
     reuse_display_gamma: bool = True
 
     def __post_init__(self) -> None:
