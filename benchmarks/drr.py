@@ -1,4 +1,4 @@
-"""DRR rendering: kneereg (Siddon, trilinear) vs DiffDRR 0.6.1 (Siddon) and nanodrr 0.1.7 (trilinear), CPU.
+"""DRR rendering: kneereg (Siddon, trilinear, slices) vs DiffDRR 0.6.1 (Siddon) and nanodrr 0.1.7 (trilinear), CPU.
 
     python benchmarks/drr.py [--threads 1 2] [--peers diffdrr nanodrr] [--repeat-diffdrr 5]
                              [--repeat-nanodrr 10] [--repeat-kneereg 30]
@@ -29,14 +29,16 @@ own converged image (1024 samples/ray); nanodrr gets the fewest samples/ray of
 ``NANODRR_SAMPLES`` within rel. L1 ``MATCH_L1`` (5e-3) of it, and kneereg's trilinear
 march the largest step of ``STEP_FACTORS`` x finest spacing within the same tolerance of
 the same reference (each scan stops at its first miss, so a lucky coarse setting past a
-failing finer one is not taken). kneereg's Siddon image is compared too and timed
+failing finer one is not taken); kneereg's slice march (the same interpolant sampled on
+every k-th voxel-centre plane of each ray's dominant axis, four gathers a sample instead
+of eight) likewise the most planes per sample of ``SLICE_PLANES``. kneereg's Siddon image is compared too and timed
 where it is within tolerance. ``--peers nanodrr`` runs only this part and rewrites only
 its section of the results file.
 
 Voxel steps: for Siddon, the number of voxels each ray crosses inside the box (1 + the
 voxel-plane crossings strictly inside the box), counted exactly in numpy on every 4th
 row and column of the detector and scaled to all rays; for trilinear, the number of
-samples (chord length / step). ``steps/s = steps / median time``.
+samples (chord length / step); for slices, the planes crossed / k (+1 per ray). ``steps/s = steps / median time``.
 """
 
 from __future__ import annotations
@@ -137,6 +139,11 @@ def count_steps(volume, pose, projector, method: str, step: float | None, stride
     hit = tmax > tmin
     if method == "rays":
         return float(hit.sum()) * (h * w) / u.size
+    if method == "slices":  # samples on every k-th plane of each ray's dominant axis
+        m = np.argmax(np.abs(d[hit]), axis=1)
+        k = np.maximum(1, np.round(step / volume.spacing[m]))
+        planes = (tmax - tmin)[hit] * np.abs(d[hit][np.arange(len(m)), m])
+        return float(np.ceil(planes / k).sum() + hit.sum()) * (h * w) / u.size
     if method == "siddon":
         a = np.clip(s + tmin[:, None] * d, 0, n)[hit]
         b = np.clip(s + tmax[:, None] * d, 0, n)[hit]
@@ -249,6 +256,7 @@ MATCH_L1 = 5e-3
 NANODRR_REF_SAMPLES = 1024
 NANODRR_SAMPLES = (16, 32, 64, 128, 256, 512)
 STEP_FACTORS = (0.25, 0.5, 0.75, 1.0, 1.5, 2.0, 2.5, 3.0, 4.0, 5.0, 6.0, 8.0)  # x finest spacing, fine -> coarse
+SLICE_PLANES = (1, 2, 3, 4, 5, 6, 8)  # slices: a sample every k planes (step k x finest spacing)
 
 
 def rel_l1(img: np.ndarray, ref: np.ndarray) -> float:
@@ -283,6 +291,12 @@ def worker_nanodrr(threads: int, repeat_nanodrr: int, repeat_kneereg: int, sizes
                 step, err_k = f * h, e
             assert step is not None, f"{name} {size}: no kneereg trilinear step within {MATCH_L1} of nanodrr"
             settings = {"trilinear": (step, err_k)}
+            # kneereg slices: the most planes per sample (of the dominant axis), same scan
+            for k in SLICE_PLANES:
+                e = rel_l1(kneereg.render_drr(vol, pose, proj, method="slices", step=k * h), ref)
+                if e > MATCH_L1:
+                    break
+                settings["slices"] = (k * h, e)
             err_s = rel_l1(kneereg.render_drr(vol, pose, proj, method="siddon"), ref)
             if err_s <= MATCH_L1:
                 settings["siddon"] = (None, err_s)

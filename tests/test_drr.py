@@ -38,7 +38,7 @@ def test_sphere_within_discretization(projector):
     closest = src + along[:, None] * d
     dist = np.linalg.norm(closest, axis=1)
     want = (mu * 2 * np.sqrt(np.clip(r**2 - dist**2, 0, None))).reshape(projector.shape)
-    for method in ("siddon", "trilinear"):
+    for method in ("siddon", "trilinear", "slices"):
         img = kneereg.render_drr(vol, pose, projector, method=method)
         inner = dist.reshape(projector.shape) < r - 2  # away from the staircase rim
         err = np.abs(img - want)[inner]
@@ -189,8 +189,9 @@ def test_zero_padding_changes_nothing(projector, oblique_pose):
     data = np.pad(np.random.default_rng(5).random((10, 12, 14), dtype=np.float32) * 0.03, 1)
     vol = kneereg.Volume(data, spacing=(1.5, 1.0, 2.0))
     padded = kneereg.Volume(np.pad(data, ((7, 3), (0, 9), (4, 4))), vol.spacing, vol.origin - np.array([7, 0, 4]) * vol.spacing)
-    for method in ("siddon", "trilinear"):
-        a = kneereg.render_drr(vol, oblique_pose, projector, method=method, step=None if method == "siddon" else 0.3)
-        b = kneereg.render_drr(padded, oblique_pose, projector, method=method, step=None if method == "siddon" else 0.3)
-        tol = 1e-5 if method == "siddon" else 2e-3 * a.max()  # trilinear: sample positions shift
-        np.testing.assert_allclose(b, a, atol=tol, rtol=1e-4 if method == "siddon" else 0)
+    for method in ("siddon", "trilinear", "slices"):
+        step = 0.3 if method == "trilinear" else None  # slices: every plane, the same lattice padded or not
+        a = kneereg.render_drr(vol, oblique_pose, projector, method=method, step=step)
+        b = kneereg.render_drr(padded, oblique_pose, projector, method=method, step=step)
+        tol = 2e-3 * a.max() if method == "trilinear" else 1e-5  # trilinear: sample positions shift
+        np.testing.assert_allclose(b, a, atol=tol, rtol=0 if method == "trilinear" else 1e-4)

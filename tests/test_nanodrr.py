@@ -30,6 +30,7 @@ REL_L2 = 2e-4  # measured 3.4e-5 at (1024 samples/ray, step 0.1 mm); converged f
 CORR = 0.99999
 N_SAMPLES = 1024
 STEP = 0.1  # mm
+SLICES_REL_L2 = 1e-2  # one sample per voxel plane (measured 5.9e-3; trilinear at a 1 mm step 3.3e-3): the midpoint rule, not the float floor
 
 
 def _volume() -> kneereg.Volume:
@@ -53,6 +54,19 @@ def test_trilinear_matches_nanodrr(projector):
     assert rel_l2(kneereg.render_drr(mirrored, OBLIQUE, projector, method="trilinear", step=STEP), ref) > 0.05
     flipped = kneereg.Pose(np.diag([-1.0, -1.0, 1.0]) @ OBLIQUE.R, np.diag([-1.0, -1.0, 1.0]) @ OBLIQUE.t)
     assert rel_l2(kneereg.render_drr(vol, flipped, projector, method="trilinear", step=STEP), ref) > 0.05
+
+
+@pytest.mark.parametrize("projector", list(AGREEMENT_PROJECTORS.values()), ids=list(AGREEMENT_PROJECTORS))
+def test_slices_match_nanodrr(projector):
+    """The slice march (one sample per voxel-centre plane of the dominant axis) integrates
+    nanodrr's interpolant to the midpoint rule's error at one voxel."""
+    vol = _volume()
+    subject, drr, rt_inv = to_nanodrr(vol, OBLIQUE, projector)
+    ref = render(subject, drr, rt_inv, n_samples=N_SAMPLES)[0]
+    ours = kneereg.render_drr(vol, OBLIQUE, projector, method="slices")
+    assert rel_l2(ours, ref) < SLICES_REL_L2
+    mirrored = kneereg.Volume(vol.data[::-1].copy(), vol.spacing, vol.origin)
+    assert rel_l2(kneereg.render_drr(mirrored, OBLIQUE, projector, method="slices"), ref) > 0.05
 
 
 def test_batch_of_canonical_and_sampled_views_matches_nanodrr():

@@ -1,10 +1,11 @@
-"""DRR rendering through the compiled core (Siddon exact path, trilinear ray-march).
+"""DRR rendering through the compiled core (Siddon exact path, trilinear ray-march and
+its slice-aligned form).
 
 A pixel ``img[v, u]`` is the line integral of attenuation along the ray from the source
 to pixel centre ``(u, v)`` inside the volume box. Rendering releases the GIL and runs
 in parallel over 4x64 pixel tiles (``RAYON_NUM_THREADS`` sets the thread count); on
-x86-64 CPUs with AVX2 both methods trace neighbouring rays in SIMD packets (scalar loops
-elsewhere; they agree to ~1e-7 for Siddon, ~1e-5 for trilinear). A NaN
+x86-64 CPUs with AVX2 every method traces neighbouring rays in SIMD packets (scalar loops
+elsewhere; they agree to ~1e-7 for Siddon, ~1e-5 for trilinear and slices). A NaN
 or inf voxel that a ray reaches raises ``ValueError`` (``Volume`` rejects them up
 front; the core does not rescan the whole grid per render).
 """
@@ -33,7 +34,7 @@ def render_drr(
     volume: Volume,
     pose: Pose | np.ndarray | Sequence[Pose],
     projector: Projector,
-    method: Literal["siddon", "trilinear"] = "siddon",
+    method: Literal["siddon", "trilinear", "slices"] = "siddon",
     step: float | None = None,
 ) -> np.ndarray:
     """Render DRRs of ``volume`` seen under ``pose`` by ``projector``.
@@ -43,8 +44,11 @@ def render_drr(
         pose: bone -> camera; a :class:`Pose`, a ``(4, 4)`` array, a ``(B, 4, 4)``
             array or a list of poses.
         projector: detector geometry.
-        method: ``"siddon"`` (exact path lengths) or ``"trilinear"`` (midpoint samples of
-            the trilinear interpolant every ``step`` mm; default half the finest spacing).
+        method: ``"siddon"`` (exact path lengths), ``"trilinear"`` (midpoint samples of
+            the trilinear interpolant every ``step`` mm; default half the finest spacing)
+            or ``"slices"`` (the same interpolant sampled where each ray crosses every
+            k-th voxel-centre plane of its dominant axis, k = ``step`` / that axis's
+            spacing rounded, default 1: bilinear there, half the gathers).
 
     Returns:
         ``(H, W)`` float32 for one pose, ``(B, H, W)`` for a batch.

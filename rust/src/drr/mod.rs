@@ -1,5 +1,7 @@
 //! Digitally reconstructed radiographs: Siddon's exact radiological path (Jacobs'
-//! incremental form, [`siddon`]) and a trilinear ray-march.
+//! incremental form, [`siddon`]), a trilinear ray-march and its slice-aligned form
+//! ([`slices`]: the same interpolant sampled on the dominant axis's voxel planes,
+//! half the gathers).
 //!
 //! A DRR pixel `img[v, u]` is the line integral of the volume along the segment of
 //! the ray from the source (camera origin) to the detector point of pixel centre
@@ -13,9 +15,11 @@ use crate::volume::VolumeView;
 use nalgebra::Vector3;
 use rayon::prelude::*;
 use siddon::{Walk, LANES};
+use slices::Slices;
 use trilinear::March;
 
 mod siddon;
+mod slices;
 #[cfg(target_arch = "x86_64")]
 mod sums;
 mod trilinear;
@@ -44,6 +48,9 @@ pub enum Method {
     Siddon,
     /// Midpoint-rule samples of the trilinear interpolant, about `step` mm apart.
     Trilinear { step: f64 },
+    /// Samples of the trilinear interpolant on every k-th voxel-centre plane of each
+    /// ray's dominant axis, k = `step` / that axis's spacing rounded (>= 1).
+    Slices { step: f64 },
 }
 
 /// One ray in shifted voxel-index space, clipped to the box.
@@ -202,7 +209,7 @@ impl Clip {
 }
 
 fn check_method(method: Method, vol: &VolumeView) -> Result<()> {
-    if let Method::Trilinear { step } = method {
+    if let Method::Trilinear { step } | Method::Slices { step } = method {
         if !(step.is_finite() && step > 0.0) {
             return Err(Error::Invalid {
                 name: "step",
@@ -248,7 +255,7 @@ pub fn render(
     }
     let margin = match method {
         Method::Siddon => 0,
-        Method::Trilinear { .. } => 1,
+        Method::Trilinear { .. } | Method::Slices { .. } => 1,
     };
     let Some(clip) = Clip::occupied(vol, margin) else {
         out.iter_mut().for_each(|x| *x = 0.0);
@@ -271,6 +278,12 @@ pub fn render(
                 ray,
                 |r| March::new(r, step),
                 |ms, sums| trilinear::integrate(vol, ms, sums),
+            ),
+            Method::Slices { step } => packet_column::<Slices, { slices::LANES }>(
+                out,
+                ray,
+                |r| Slices::new(r, step, &vol.spacing),
+                |rs, sums| slices::integrate(vol, rs, sums),
             ),
         }
     };
@@ -534,6 +547,60 @@ mod tests {
         for (a, b) in tri.iter().zip(&img) {
             assert_relative_eq!(*a, *b, epsilon = 1e-4, max_relative = 1e-5);
         }
+        // and the slice march, on every plane and on every other / third plane: the end
+        // samples stand for their part of the clipped segment, so the chord is exact
+        for step in [1.0, 8.0, 13.0] {
+            let mut sl = vec![0f32; 32 * 32];
+            render(&vol, &[pose], &proj, Method::Slices { step }, &mut sl).unwrap();
+            for (a, b) in sl.iter().zip(&img) {
+                assert_relative_eq!(*a, *b, epsilon = 1e-4, max_relative = 1e-5);
+            }
+        }
+    }
+
+    #[test]
+    fn slices_agree_with_a_fine_trilinear_march_on_a_smooth_volume() {
+        // a smooth blob: one plane per sample integrates the same interpolant as a
+        // 0.05-voxel trilinear march, to the midpoint rule's O(h^2)
+        let shape = [40, 36, 30];
+        let spacing = [1.0, 1.2, 1.5];
+        let mut data = vec![0f32; 40 * 36 * 30];
+        for i in 0..40 {
+            for j in 0..36 {
+                for k in 0..30 {
+                    let r2 = ((i as f64 - 20.0) / 9.0).powi(2)
+                        + ((j as f64 - 17.0) / 8.0).powi(2)
+                        + ((k as f64 - 14.0) / 7.0).powi(2);
+                    data[(i * 36 + j) * 30 + k] = (0.03 * (-r2).exp()) as f32;
+                }
+            }
+        }
+        let vol = VolumeView::new(&data, shape, spacing, [-20.0, -21.0, -22.0]).unwrap();
+        let proj = projector(32);
+        for pose in [
+            Pose::from_axis_angle(Vector3::new(0.4, -0.7, 0.2), Vector3::new(1.0, -2.0, 700.0)),
+            Pose::canonical_view(0.0, 700.0),
+            Pose::canonical_view(45.0, 700.0),
+        ] {
+            let mut fine = vec![0f32; 32 * 32];
+            render(
+                &vol,
+                &[pose],
+                &proj,
+                Method::Trilinear { step: 0.05 },
+                &mut fine,
+            )
+            .unwrap();
+            let mut sl = vec![0f32; 32 * 32];
+            render(&vol, &[pose], &proj, Method::Slices { step: 1.0 }, &mut sl).unwrap();
+            let l1: f64 = fine.iter().map(|x| x.abs() as f64).sum();
+            let err: f64 = sl
+                .iter()
+                .zip(&fine)
+                .map(|(a, b)| (a - b).abs() as f64)
+                .sum();
+            assert!(l1 > 0.0 && err / l1 < 2e-3, "rel. L1 {}", err / l1);
+        }
     }
 
     #[test]
@@ -630,6 +697,19 @@ mod tests {
                     checked += 1;
                 }
             }
+            let sl: Vec<Slices> = rays
+                .iter()
+                .map(|r| Slices::new(r, 1.0 + (i % 3) as f64, &vol.spacing))
+                .collect();
+            for chunk in sl.chunks(1 + i % slices::LANES) {
+                let mut got = [0f64; slices::LANES];
+                slices::integrate(&vol, chunk, &mut got);
+                for (r, g) in chunk.iter().zip(got) {
+                    // f32 positions in the packets: a grazing ray's small integral differs most
+                    assert_relative_eq!(g, r.scalar(&vol), epsilon = 1e-8, max_relative = 1e-4);
+                    checked += 1;
+                }
+            }
             let marches: Vec<March> = rays.iter().map(|r| March::new(r, 0.7)).collect();
             for chunk in marches.chunks(1 + i % trilinear::LANES) {
                 let mut got = [0f64; trilinear::LANES];
@@ -640,7 +720,7 @@ mod tests {
                 }
             }
         }
-        assert!(checked > 4000, "{checked}");
+        assert!(checked > 6000, "{checked}");
     }
 
     #[test]

@@ -75,9 +75,13 @@ fn method(name: &str, step: Option<f64>, spacing: (f64, f64, f64)) -> PyResult<M
         ("trilinear", s) => Ok(Method::Trilinear {
             step: s.unwrap_or(0.5 * spacing.0.min(spacing.1).min(spacing.2)),
         }),
+        // Default step: every plane of the dominant axis.
+        ("slices", s) => Ok(Method::Slices {
+            step: s.unwrap_or(spacing.0.min(spacing.1).min(spacing.2)),
+        }),
         (other, _) => Err(Error::Invalid {
             name: "method",
-            expected: "'siddon' or 'trilinear'".into(),
+            expected: "'siddon', 'trilinear' or 'slices'".into(),
             actual: format!("'{other}'"),
         }
         .into()),

@@ -1,0 +1,273 @@
+//! The slice-aligned march: the line integral of the same trilinear interpolant as
+//! [`super::trilinear`], sampled only where the ray crosses the voxel-centre planes of
+//! its dominant axis (every `k`-th plane). On such a plane the trilinear interpolant
+//! is bilinear in the two other axes, so a sample needs four gathers instead of
+//! eight. Each sample stands for the `k` planes around it (the midpoint rule on a
+//! lattice aligned to the planes); the first and last stand for the part of theirs
+//! inside the ray's clipped segment, so a uniform box integrates to its exact chord.
+//! A scalar loop and an AVX2 loop over eight rays per packet, as in the trilinear march.
+
+use super::Ray;
+use crate::volume::VolumeView;
+
+/// `floor(x)` for a finite `x` without libm (see [`super::ceil_nonneg`]).
+fn floor_i(x: f64) -> i64 {
+    let t = x as i64;
+    if (t as f64) > x {
+        t - 1
+    } else {
+        t
+    }
+}
+
+/// A ray set up for the slice march (unshifted index space: voxel centres at integers).
+#[derive(Clone, Copy, Debug, Default)]
+pub(super) struct Slices {
+    /// The dominant axis `m` and the two in-plane axes `a`, `b`.
+    axes: [usize; 3],
+    /// The first sample's plane index along `m` (it may lie just outside the grid; it
+    /// is clamped like the interpolant) and the plane step between samples (+-k).
+    m0: i64,
+    dm: i64,
+    /// The first sample's in-plane position (index units) and its step per sample.
+    pa: [f64; 2],
+    da: [f64; 2],
+    count: usize,
+    /// Planes the first, interior and last samples stand for.
+    w_first: f64,
+    w_mid: f64,
+    w_last: f64,
+    /// Ray parameter per plane (times the ray's mm per unit parameter by the caller).
+    per_plane: f64,
+}
+
+impl Slices {
+    /// `step_mm`: the wanted sample spacing; samples fall on every
+    /// `k = max(1, round(step_mm / spacing[m]))`-th plane of the dominant axis `m`.
+    pub(super) fn new(ray: &Ray, step_mm: f64, spacing: &[f64; 3]) -> Slices {
+        let d = ray.dir;
+        let m = if d.x.abs() >= d.y.abs() && d.x.abs() >= d.z.abs() {
+            0
+        } else if d.y.abs() >= d.z.abs() {
+            1
+        } else {
+            2
+        };
+        let (a, b) = match m {
+            0 => (1, 2),
+            1 => (0, 2),
+            _ => (0, 1),
+        };
+        let k = ((step_mm / spacing[m] + 0.5) as i64).max(1);
+        let kf = k as f64;
+        let s = if d[m] >= 0.0 { 1.0 } else { -1.0 };
+        // the clipped segment along m, unshifted, as u = s * m (increasing along the ray)
+        let m_at = |t: f64| ray.p0[m] + t * d[m] - 0.5;
+        let (u_in, u_out) = (s * m_at(ray.a_min), s * m_at(ray.a_max));
+        let u0 = kf * floor_i(u_in / kf + 0.5) as f64;
+        let ul = kf * floor_i(u_out / kf + 0.5) as f64;
+        let count = (((ul - u0) / kf + 0.5) as usize) + 1;
+        let (w_first, w_last) = if count == 1 {
+            (u_out - u_in, 0.0)
+        } else {
+            ((u0 + 0.5 * kf).min(u_out) - u_in, u_out - (ul - 0.5 * kf))
+        };
+        // the ray parameter at the first sample's plane, and per sample
+        let t0 = (s * u0 + 0.5 - ray.p0[m]) / d[m];
+        let dt = s * kf / d[m];
+        let at = |ax: usize| ray.p0[ax] + t0 * d[ax] - 0.5;
+        Slices {
+            axes: [m, a, b],
+            m0: (s * u0) as i64,
+            dm: (s * kf) as i64,
+            pa: [at(a), at(b)],
+            da: [dt * d[a], dt * d[b]],
+            count,
+            w_first,
+            w_mid: kf,
+            w_last,
+            per_plane: 1.0 / d[m].abs(),
+        }
+    }
+
+    /// The interpolant at sample `j` (clamped to the grid like [`VolumeView::trilinear`]).
+    fn sample(&self, vol: &VolumeView, j: usize) -> f32 {
+        let n = vol.shape;
+        let [m, a, b] = self.axes;
+        let stride = [n[1] * n[2], n[2], 1];
+        let mi = (self.m0 + j as i64 * self.dm).clamp(0, n[m] as i64 - 1) as usize;
+        let mut base = mi * stride[m];
+        let mut fr = [0f32; 2];
+        let mut step = [0usize; 2];
+        for (q, ax) in [a, b].into_iter().enumerate() {
+            let x = (self.pa[q] + j as f64 * self.da[q]).clamp(0.0, (n[ax] - 1) as f64);
+            let i0 = (x as usize).min(n[ax] - 1);
+            fr[q] = (x - i0 as f64) as f32;
+            base += i0 * stride[ax];
+            step[q] = if i0 + 1 < n[ax] { stride[ax] } else { 0 };
+        }
+        let d = vol.data;
+        let lerp = |p: f32, q: f32, t: f32| p + t * (q - p);
+        let c0 = lerp(d[base], d[base + step[1]], fr[1]);
+        let c1 = lerp(d[base + step[0]], d[base + step[0] + step[1]], fr[1]);
+        lerp(c0, c1, fr[0])
+    }
+
+    /// The end samples' weights applied to a sum that weighed every sample `w_mid`.
+    fn end_correction(&self, vol: &VolumeView) -> f64 {
+        let first = (self.w_first - self.w_mid) * self.sample(vol, 0) as f64;
+        if self.count == 1 {
+            return first;
+        }
+        first + (self.w_last - self.w_mid) * self.sample(vol, self.count - 1) as f64
+    }
+
+    /// Parametric line integral (multiply by the ray's length in mm).
+    pub(super) fn scalar(&self, vol: &VolumeView) -> f64 {
+        let acc: f64 = (0..self.count).map(|j| self.sample(vol, j) as f64).sum();
+        (acc * self.w_mid + self.end_correction(vol)) * self.per_plane
+    }
+}
+
+/// Rays per call of [`integrate`]: two packets of eight.
+pub(super) const LANES: usize = 16;
+
+/// Parametric line integrals of up to [`LANES`] rays into `out[..rays.len()]`.
+pub(super) fn integrate(vol: &VolumeView, rays: &[Slices], out: &mut [f64]) {
+    debug_assert!(rays.len() <= LANES && out.len() >= rays.len());
+    #[cfg(target_arch = "x86_64")]
+    if rays.len() > 1 && vol.data.len() <= i32::MAX as usize && super::has_avx2_fma() {
+        // SAFETY: the CPU supports AVX2 and FMA (checked above).
+        unsafe { avx2::integrate(vol, rays, out) };
+        for (o, r) in out.iter_mut().zip(rays) {
+            *o = (*o * r.w_mid + r.end_correction(vol)) * r.per_plane;
+        }
+        return;
+    }
+    for (r, o) in rays.iter().zip(out.iter_mut()) {
+        *o = r.scalar(vol);
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+mod avx2 {
+    use super::super::sums::{Sums, FLUSH};
+    use super::{Slices, LANES};
+    use crate::volume::VolumeView;
+    use std::arch::x86_64::*;
+
+    /// Eight rays: per lane its plane index and step, in-plane positions and steps,
+    /// the strides and largest indices of its three axes (lanes may differ in axes).
+    struct Packet {
+        m0: __m256i,
+        dm: __m256i,
+        pa: [__m256; 2],
+        da: [__m256; 2],
+        stride: [__m256i; 3],
+        top_i: [__m256i; 3],
+        top_f: [__m256; 2],
+        count: __m256i,
+        sums: Sums,
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    fn pack(rs: &[Slices], n: [usize; 3]) -> Packet {
+        let stride_of = [n[1] * n[2], n[2], 1];
+        let mut fl = [[0f32; 8]; 6];
+        let mut it = [[0i32; 8]; 9];
+        for (j, r) in rs.iter().enumerate() {
+            for q in 0..2 {
+                fl[q][j] = r.pa[q] as f32;
+                fl[2 + q][j] = r.da[q] as f32;
+                fl[4 + q][j] = (n[r.axes[1 + q]] - 1) as f32;
+            }
+            it[0][j] = r.m0 as i32;
+            it[1][j] = r.dm as i32;
+            for q in 0..3 {
+                it[2 + q][j] = stride_of[r.axes[q]] as i32;
+                it[5 + q][j] = (n[r.axes[q]] - 1) as i32;
+            }
+            it[8][j] = r.count as i32;
+        }
+        // SAFETY: each row holds eight values.
+        let f = |r: &[f32; 8]| unsafe { _mm256_loadu_ps(r.as_ptr()) };
+        let i = |r: &[i32; 8]| unsafe { _mm256_loadu_si256(r.as_ptr() as *const __m256i) };
+        Packet {
+            m0: i(&it[0]),
+            dm: i(&it[1]),
+            pa: [f(&fl[0]), f(&fl[1])],
+            da: [f(&fl[2]), f(&fl[3])],
+            stride: [i(&it[2]), i(&it[3]), i(&it[4])],
+            top_i: [i(&it[5]), i(&it[6]), i(&it[7])],
+            top_f: [f(&fl[4]), f(&fl[5])],
+            count: i(&it[8]),
+            sums: Sums::new(),
+        }
+    }
+
+    /// Sample `s` of every lane (lanes past their count add nothing); every index is
+    /// clamped into the grid, which keeps each gather in bounds.
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    fn sample(p: &mut Packet, data: &[f32], s: i32) {
+        let si = _mm256_set1_epi32(s);
+        let active = _mm256_castsi256_ps(_mm256_cmpgt_epi32(p.count, si));
+        let zero = _mm256_setzero_si256();
+        let one = _mm256_set1_epi32(1);
+        let m = _mm256_min_epi32(
+            _mm256_max_epi32(_mm256_add_epi32(p.m0, _mm256_mullo_epi32(si, p.dm)), zero),
+            p.top_i[0],
+        );
+        let mut base = _mm256_mullo_epi32(m, p.stride[0]);
+        let fs = _mm256_set1_ps(s as f32);
+        let mut fr = [_mm256_setzero_ps(); 2];
+        let mut step = [zero; 2];
+        for q in 0..2 {
+            let x = _mm256_fmadd_ps(fs, p.da[q], p.pa[q]);
+            let c = _mm256_min_ps(_mm256_max_ps(x, _mm256_setzero_ps()), p.top_f[q]);
+            let ia = _mm256_min_epi32(_mm256_cvttps_epi32(c), p.top_i[1 + q]);
+            fr[q] = _mm256_sub_ps(c, _mm256_cvtepi32_ps(ia));
+            base = _mm256_add_epi32(base, _mm256_mullo_epi32(ia, p.stride[1 + q]));
+            let next = _mm256_sub_epi32(
+                _mm256_min_epi32(_mm256_add_epi32(ia, one), p.top_i[1 + q]),
+                ia,
+            ); // 0 or 1
+            step[q] = _mm256_mullo_epi32(next, p.stride[1 + q]);
+        }
+        // SAFETY: every offset is a clamped in-grid voxel (< data.len() <= i32::MAX).
+        let at = |o: __m256i| unsafe { _mm256_i32gather_ps::<4>(data.as_ptr(), o) };
+        let lerp = |a: __m256, b: __m256, t: __m256| _mm256_fmadd_ps(t, _mm256_sub_ps(b, a), a);
+        let ba = _mm256_add_epi32(base, step[0]);
+        let c0 = lerp(at(base), at(_mm256_add_epi32(base, step[1])), fr[1]);
+        let c1 = lerp(at(ba), at(_mm256_add_epi32(ba, step[1])), fr[1]);
+        p.sums.add(_mm256_and_ps(lerp(c0, c1, fr[0]), active));
+    }
+
+    /// Unweighted sums of every lane's samples into `out` (the caller weighs them).
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) fn integrate(vol: &VolumeView, rs: &[Slices], out: &mut [f64]) {
+        const P: usize = LANES / 8;
+        let used = rs.len().div_ceil(8);
+        let mut packets: [Packet; P] = std::array::from_fn(|q| {
+            pack(
+                &rs[(q * 8).min(rs.len())..((q + 1) * 8).min(rs.len())],
+                vol.shape,
+            )
+        });
+        let packets = &mut packets[..used];
+        let samples = rs.iter().map(|r| r.count).max().unwrap_or(0);
+        for s in 0..samples {
+            for p in packets.iter_mut() {
+                sample(p, vol.data, s as i32);
+            }
+            if s % FLUSH == FLUSH - 1 {
+                packets.iter_mut().for_each(|p| p.sums.flush());
+            }
+        }
+        let mut lanes = [0f64; LANES];
+        for (p, dst) in packets.iter_mut().zip(lanes.chunks_mut(8)) {
+            p.sums.store(dst);
+        }
+        out[..rs.len()].copy_from_slice(&lanes[..rs.len()]);
+    }
+}
