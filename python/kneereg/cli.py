@@ -379,7 +379,7 @@ def _add_register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-view-hypotheses", action="store_true", help="with --refine and two views: do not let each view's own global solve compete with the joint one")
     p.add_argument("--min-p", type=float, default=None, metavar="P", help="success=true only when the calibrated p_success (probability that the pose is within 5 mm) is >= P (default: the calibration's precision-first threshold)")
     p.add_argument("--init", help="start pose JSON (world -> camera): skip the global solve, refine from it (implies --refine)")
-    p.add_argument("--track-first-level", type=int, default=0, metavar="L", help="a sequence: tracked frames refine from this pyramid level on (0: all levels; default %(default)s)")
+    p.add_argument("--track-first-level", type=int, default=1, metavar="L", help="a sequence: tracked frames refine from this pyramid level on (0: all levels; default %(default)s)")
     p.add_argument("--retry-every", type=int, default=1, metavar="N", help="a sequence: of the frames in a row whose tracked pose does not verify, search init-free on every N-th only (default %(default)s: each)")
     p.add_argument("--out", required=True, help="pose JSON (a sequence: a directory)")
     p.add_argument("--overlay", help="PNG of the projected bone silhouette over the first radiograph")

@@ -42,15 +42,15 @@ class TrackOptions:
     retry_every: while frames do not verify, run the init-free search on every n-th of
         them in a row (1: every one; larger is faster through a stretch the
         verification refuses).
-    first_level: tracked frames refine from this pyramid level on (0, default: all
-        levels; the coarsest level is for capture range and costs ~8% of a pass, so
-        skipping it buys little for the risk when a frame moves far).
+    first_level: tracked frames refine from this pyramid level on (default 1: the
+        coarsest level is for capture range, and a neighbouring frame is close; 0 runs
+        all levels, for frames that move far). Measurements: docs/registration.md.
     reuse_display_gamma: tracked frames undo the display map the last verified frame
         found (same detector) instead of estimating it again.
     """
 
     retry_every: int = 1
-    first_level: int = 0
+    first_level: int = 1
     reuse_display_gamma: bool = True
 
     def __post_init__(self) -> None:
