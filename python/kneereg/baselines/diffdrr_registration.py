@@ -24,7 +24,7 @@ import time
 import numpy as np
 
 from .diffdrr import pose_from_diffdrr, to_diffdrr  # raises ImportError with the hint
-from .result import PeerResult
+from .protocol import PeerResult, adam_ncc
 
 import torch  # noqa: E402  (diffdrr brings torch)
 from diffdrr.metrics import GradientNormalizedCrossCorrelation2d, NormalizedCrossCorrelation2d  # noqa: E402
@@ -99,20 +99,7 @@ def register_diffdrr(
         maximize=True,
     )
     target = torch.as_tensor(img)[None, None]  # (1, 1, H, W)
-    history: list[float] = []
-    converged = False
-    steps = 0
-    for steps in range(1, max_steps + 1):
-        optimizer.zero_grad()
-        score = criterion(target, reg()).mean()
-        history.append(float(score.detach()))
-        if history[-1] > stop_ncc:
-            converged = True
-            break
-        if patience is not None and steps > patience and max(history[-patience:]) < max(history[:-patience]) + 1e-4:
-            break
-        score.backward()
-        optimizer.step()
+    history, steps, converged = adam_ncc(lambda: criterion(target, reg()).mean(), optimizer, max_steps, stop_ncc, patience)
     with torch.no_grad():
         est = pose_from_diffdrr(reg.pose)[0]
     pose = est @ _translate(-c)

@@ -24,7 +24,7 @@ from nanodrr.metrics import GradientNormalizedCrossCorrelation2d, NormalizedCros
 from nanodrr.registration import Registration  # noqa: E402
 
 from ..geometry import Pose, Projector  # noqa: E402
-from .result import PeerResult  # noqa: E402
+from .protocol import PeerResult, adam_ncc  # noqa: E402
 from ..volume import Volume  # noqa: E402
 
 __all__ = ["PeerResult", "register_nanodrr"]
@@ -70,18 +70,7 @@ def register_nanodrr(
     criterion = NormalizedCrossCorrelation2d() if similarity == "ncc" else GradientNormalizedCrossCorrelation2d()
     optimizer = torch.optim.Adam([{"params": [reg._rot], "lr": lr_rotation}, {"params": [reg._xyz], "lr": lr_translation}], maximize=True)
     target = torch.as_tensor(img)[None, None]  # (1, 1, H, W)
-    history: list[float] = []
-    converged = False
-    steps = 0
-    for steps in range(1, max_steps + 1):
-        optimizer.zero_grad()
-        score = criterion(target, reg(n_samples=n_samples)).mean()
-        history.append(float(score.detach()))
-        if history[-1] > stop_ncc:
-            converged = True
-            break
-        score.backward()
-        optimizer.step()
+    history, steps, converged = adam_ncc(lambda: criterion(target, reg(n_samples=n_samples)).mean(), optimizer, max_steps, stop_ncc)
     with torch.no_grad():
         pose = pose_from_nanodrr(reg.pose)[0]
     return PeerResult(pose, history[-1], steps, converged, time.perf_counter() - t0, history)
