@@ -52,8 +52,8 @@ def register_nanodrr(
         projector: detector geometry.
         lr_rotation, lr_translation: Adam learning rates (rad, mm).
         max_steps, stop_ncc: stop after ``max_steps`` or once NCC > ``stop_ncc``.
-        n_samples: samples per ray (nanodrr's accuracy / speed knob; 128 matches a
-            1 mm trilinear march on knee CT content, ``benchmarks/drr.py``).
+        n_samples: samples per ray (nanodrr's accuracy / speed knob; 128 is within
+            rel. L1 5e-3 of its converged image on knee and chest CT, ``benchmarks/drr.py``).
         similarity: ``"ncc"`` (the protocol) or ``"gradncc"`` (nanodrr's gradient NCC).
 
     Returns:
