@@ -30,10 +30,8 @@ from kneereg.data.bone import BONES
 from kneereg.geometry import Pose, Projector, rotation_matrix, sample_training_pose
 from kneereg.io.ct import CT
 from kneereg.joints import joint_angles
-from kneereg.knee import JOINTS, KneeRegistrar
-from kneereg.phantom.articulate import bone_volumes, flex, render_posture
-
-PATELLA_RATIO = 2.0 / 3.0
+from kneereg.knee import JOINTS, KneeOptions, KneeRegistrar
+from kneereg.phantom.articulate import bone_volumes, flexion_moves, render_posture
 
 
 def knees():
@@ -66,7 +64,7 @@ def run(a: argparse.Namespace) -> None:
     done = set()
     if a.resume and out.exists():
         done = {(r["knee"], r["views"]) for r in map(json.loads, filter(str.strip, out.read_text().splitlines()))}
-    reg = KneeRegistrar(refine_options={"psf_px": 1.0})
+    reg = KneeRegistrar(options=KneeOptions(place_registered=not a.no_place_registered), refine_options={"psf_px": 1.0})
     proj = Projector()
     for kid, knee in knees():
         if (kid, a.views) in done or (a.only and kid not in a.only):
@@ -81,7 +79,7 @@ def run(a: argparse.Namespace) -> None:
         shift = np.eye(4)
         shift[:3, 3] = -centre
         cams = [T.matrix @ shift, Pose(T.R @ rotation_matrix([0.0, 0.0, np.pi / 2]), T.t).matrix @ shift]
-        moves = {"femur": np.eye(4), "tibia": flex(frames["femur"], deg), "fibula": flex(frames["femur"], deg), "patella": flex(frames["femur"], PATELLA_RATIO * deg)}
+        moves = flexion_moves(frames["femur"], deg)
         vols = bone_volumes(ct, BONES)
         images = []
         for j, cam in enumerate(cams[: a.views]):
@@ -157,6 +155,7 @@ def main() -> None:
     ap.add_argument("--md", default="results/knee.md")
     ap.add_argument("--only", nargs="*", default=None)
     ap.add_argument("--resume", action="store_true")
+    ap.add_argument("--no-place-registered", action="store_true", help="each bone places the others itself (KneeOptions.place_registered=False)")
     a = ap.parse_args()
     run(a) if a.command == "run" else report(a)
 

@@ -104,3 +104,42 @@ def test_register_all_bones_from_the_command_line(knee_ct, tmp_path) -> None:
     rows = list(csv.DictReader((tmp_path / "knee.csv").open()))
     assert len(rows) == 1 and rows[0]["side"] == k.params.side
     assert (tmp_path / "knee.png").stat().st_size > 0
+
+
+def test_a_bone_registered_before_is_rendered_where_it_was_placed(knee_ct) -> None:
+    """``Registrar.register(placed=)``: the femur group of the tibia's CT is rendered at
+    the given femur pose (exactly the femur's DRR there), it is not placed again, and a
+    femur placed at its true pose in a radiograph flexed 30 deg away from the CT brings
+    the tibia home from a start 5 mm off and explains the image better than the femur
+    left at the CT's posture."""
+    from kneereg.drr import render_drr
+    from kneereg.geometry import Projector, sample_training_pose
+    from kneereg.metrics import pose_errors
+    from kneereg.phantom.articulate import FlexedKnee, flexion_moves
+    from kneereg.register import Registrar, default_model_path
+
+    ct, _ = knee_ct
+    reg = Registrar(default_model_path("tibia"), refine=True, display_gamma=None, hypotheses=1, spin_deg=(), view_hypotheses=False)
+    prep = reg.prepare_arrays(ct.hu, ct.labels, ct.spacing, ct.origin, "tibia")
+    proj = Projector()
+    truth = sample_training_pose(np.random.default_rng(5))
+    to_world = ct.bone_to_world @ prep.bone.bone_to_ct()
+    knee = FlexedKnee(ct, "tibia", to_world)
+    image = knee.lines(truth, 30.0, proj)
+    cam = truth.matrix @ np.linalg.inv(to_world)
+    femur = Pose.from_matrix(cam @ flexion_moves(knee.femur_frame, 30.0, held="tibia")["femur"] @ ct.bone_to_world)
+    known, rest = reg._known_others(prep, {"femur": femur})
+    assert [n for n, _ in rest] == ["patella"] and len(known) == 1
+    a, b = render_drr(known[0][0], known[0][1], proj), render_drr(knee.volumes["femur"], femur, proj)
+    assert b.max() > 0 and np.abs(a - b).sum() <= 1e-4 * np.abs(b).sum()
+    with pytest.raises(TypeError, match="placed"):
+        reg._known_others(prep, {"femur": femur.matrix})
+    near = Pose(truth.R, truth.t + np.array([2.0, -1.5, 4.0]))
+    sims = []
+    for placed in (femur, Pose.from_matrix(cam @ ct.bone_to_world)):  # the truth; the CT's posture
+        out = reg.register([image], [proj], prep, starts=[near], placed={"femur": placed})
+        assert "femur" not in out.refinement.get("other_bones", {})
+        sims.append(out.refinement["similarity_after"])
+        if not sims[1:]:
+            assert pose_errors(prep.points, out.pose, truth).mtre < 3.0
+    assert sims[0] > sims[1] + 0.1

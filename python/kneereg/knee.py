@@ -7,7 +7,9 @@ it moves with the tibia (the proximal tibiofibular joint barely moves), so it ta
 tibia's pose and verdict. A joint pass then refines each bone once more (the finest
 pyramid level) with every other bone rendered at its registered pose (instead of each
 registration's own estimate of where the others are), kept only where it raises the
-image similarity, and the bone is verified again. Joint angles follow
+image similarity, and the bone is verified again. With ``place_registered`` the bones
+verified before a bone (the femur first) are rendered at their poses already while it
+is registered. Joint angles follow
 :mod:`kneereg.joints` on the frames of :mod:`kneereg.anatomy`.
 """
 
@@ -53,11 +55,17 @@ class KneeOptions:
         beside its own global solve's, competing by image similarity (a knee flexes
         mostly about that axis; one refinement's capture range is ~20-40 deg). ``()``
         keeps every bone init-free on its own.
+    place_registered: each bone is registered with the bones verified before it (the
+        femur first) rendered at their registered poses in every refinement pass
+        (``Registrar.register(placed=)``), instead of placing them by its own
+        refinement from the CT's posture -- which a knee flexed away from the CT puts
+        far off, most harmfully for the patella, which the femur overlaps.
     """
 
     bones: tuple[str, ...] | None = None
     joint_pass: bool = True
     flexion_starts_deg: tuple[float, ...] = (-25.0, 0.0, 25.0, 50.0, 75.0)
+    place_registered: bool = True
 
 
 PATELLA_SHARE = 2.0 / 3.0  # the patella turns about this share of the knee's flexion (about 0.6-0.7 in vivo)
@@ -153,7 +161,9 @@ class KneeRegistrar:
             reg = self.registrar(bone)
             prepared[bone] = reg.prepare_arrays(ct.hu, ct.labels, ct.spacing, ct.origin, bone, label_values=values)
             starts = self._flexion_starts(bone, results.get("femur"), frames, ct, prepared[bone])
-            out = reg.register(list(images), list(projectors), prepared[bone], view_poses=view_poses, starts=starts)
+            placed = {b: r.registration.pose_ct for b, r in results.items()
+                      if self.options.place_registered and r.success and r.registration is not None and r.registration.pose_ct is not None}
+            out = reg.register(list(images), list(projectors), prepared[bone], view_poses=view_poses, starts=starts, placed=placed)
             results[bone] = BoneResult(out, out.pose_world(ct.bone_to_world))
             timings[f"{bone}_ms"] = (time.perf_counter() - t) * 1e3
         if self.options.joint_pass and len(prepared) > 1:

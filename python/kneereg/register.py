@@ -26,7 +26,7 @@ import os
 import time
 from dataclasses import replace
 from pathlib import Path
-from typing import Any, Iterator, Sequence
+from typing import Any, Iterator, Mapping, Sequence
 
 import numpy as np
 import torch
@@ -209,6 +209,7 @@ class Registrar(Matching, GlobalSolve, RefinementSchedule):
         refine: bool | None = None,
         starts: Sequence[Pose] | None = None,
         seed: Seed | None = None,
+        placed: Mapping[str, Pose] | None = None,
     ) -> Registration:
         """Register ``ct`` to one or more radiographs.
 
@@ -228,6 +229,11 @@ class Registrar(Matching, GlobalSolve, RefinementSchedule):
                 start from the seed's placements, its display map is reused. The
                 matches are still computed, for the verification. Needs refinement;
                 not with ``starts``.
+            placed: other bones already registered, ``{bone: pose}`` (CT world ->
+                first camera, as :attr:`Registration.pose_ct`): the groups of
+                ``ct.others`` they lead are rendered there in every refinement pass
+                instead of being placed by this registration (:mod:`kneereg.knee`
+                registers the femur first, then the bones beside it).
         """
         if isinstance(images, np.ndarray) and images.ndim == 2:
             images = [images]
@@ -249,6 +255,7 @@ class Registrar(Matching, GlobalSolve, RefinementSchedule):
         rel = [np.eye(4)] + [Pose.from_matrix(v).matrix for v in (view_poses or [])]
         if len(rel) != len(images):
             raise ValueError(f"view_poses: expected {len(images) - 1} relative poses for {len(images)} views, got {len(rel) - 1}")
+        known, others = self._known_others(ct, placed)
         for i, img in enumerate(images):
             a = np.asarray(img, dtype=np.float64)
             if a.size and a.std() <= 1e-6 * (np.abs(a).mean() + 1e-12):
@@ -298,9 +305,9 @@ class Registrar(Matching, GlobalSolve, RefinementSchedule):
                 coarse = (seed.first_level, n_levels) if seed.first_level else None
             for c, v in zip(candidates, views_of):
                 if v is not None:
-                    self._refine_in_view(c, v, axis, images, projectors, vol, rel, level_range=coarse)
-                if seed is None or seed.display_gamma is None or not self._last_pass_runs(ct):  # a known display map: straight to the last pass
-                    self._refine(c, images, projectors, vol, rel, level_range=coarse)
+                    self._refine_in_view(c, v, axis, images, projectors, vol, rel, level_range=coarse, fixed=known)
+                if seed is None or seed.display_gamma is None or not self._last_pass_runs(others):  # a known display map: straight to the last pass
+                    self._refine(c, images, projectors, vol, rel, level_range=coarse, fixed=known)
             if self.schedule_options.spin_deg and search:
                 base = candidates[0]
                 assert base.pose is not None
@@ -311,7 +318,7 @@ class Registrar(Matching, GlobalSolve, RefinementSchedule):
                     spun = replace(base, pose=_spun(base.pose, axis, deg), refinement=None,
                                    covariance=None, std_rotation_deg=None, std_translation_mm=None, pnp=None, timings_ms={})
                     baselines.append(spun.pose)
-                    self._refine(spun, images, projectors, vol, rel, level_range=coarse)
+                    self._refine(spun, images, projectors, vol, rel, level_range=coarse, fixed=known)
                     candidates.append(spun)
                     spins.append(deg)
                     views_of.append(None)
@@ -325,7 +332,7 @@ class Registrar(Matching, GlobalSolve, RefinementSchedule):
                 finished = [0] + rest[: self.schedule_options.finish - 1]
                 for i in finished:
                     c, screened = candidates[i], candidates[i].refinement
-                    self._refine(c, images, projectors, vol, rel, level_range=(n_levels - 1, n_levels), baseline=baselines[i])
+                    self._refine(c, images, projectors, vol, rel, level_range=(n_levels - 1, n_levels), baseline=baselines[i], fixed=known)
                     assert c.refinement is not None
                     c.refinement["screen"] = screened
         out = candidates[0]
@@ -342,7 +349,7 @@ class Registrar(Matching, GlobalSolve, RefinementSchedule):
                 for j, (c, v, a) in enumerate(zip(candidates, sims, spins))
             ]
         if use_refine:
-            self._refine_linearized(out, images, projectors, vol, rel, self._placed_others(ct), seed)
+            self._refine_linearized(out, images, projectors, vol, rel, others, seed, known)
             timings["refine_ms"] = (time.perf_counter() - t) * 1e3
         out.timings_ms = timings
         if out.pose is not None:

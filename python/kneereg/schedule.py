@@ -37,7 +37,8 @@ class RefinementSchedule:
     """Refinement of a registration's hypotheses with the registrar's options."""
 
     def _refine_in_view(self, c: Registration, v: int, axis: np.ndarray, images: Sequence[np.ndarray], projectors: Sequence[Projector],
-                        vols: tuple[Volume, Volume | None], rel: Sequence[np.ndarray], level_range: tuple[int, int] | None = None) -> None:
+                        vols: tuple[Volume, Volume | None], rel: Sequence[np.ndarray], level_range: tuple[int, int] | None = None,
+                        fixed: list[tuple[Volume, Pose]] | None = None) -> None:
         """Refine view ``v``'s own hypothesis on that view alone first (on the coarse
         levels: ``level_range``, default all but the finest), with its spins about the
         long ``axis`` competing as in a one-view registration, and start the
@@ -51,8 +52,9 @@ class RefinementSchedule:
             level_range = (0, n - 1) if n > 1 else None
         base = replace(c, pose=Pose.from_matrix(rel[v] @ c.pose.matrix), timings_ms={})
         tries = [base] + [replace(base, pose=_spun(base.pose, axis, d)) for d in self.schedule_options.spin_deg]
+        in_view = [(fv, Pose.from_matrix(rel[v] @ fp.matrix)) for fv, fp in fixed or ()]
         for t in tries:
-            self._refine(t, [images[v]], [projectors[v]], vols, [np.eye(4)], level_range=level_range)
+            self._refine(t, [images[v]], [projectors[v]], vols, [np.eye(4)], level_range=level_range, fixed=in_view)
         best = tries[_pick([_verified_similarity(t) for t in tries], self.schedule_options.hypothesis_margin)]
         assert best.pose is not None
         c.pose = Pose.from_matrix(np.linalg.inv(rel[v]) @ best.pose.matrix)
@@ -69,26 +71,28 @@ class RefinementSchedule:
         return bone_contrast(ct.bone.volume), ct.context if self.schedule_options.refine_volume == "tissue" else None
 
     def _refine_linearized(self, out: Registration, images: Sequence[np.ndarray], projectors: Sequence[Projector], vols: tuple[Volume, Volume | None], rel: Sequence[np.ndarray],
-                           others: list[tuple[str, Volume]] | None = None, seed: Seed | None = None) -> None:
+                           others: list[tuple[str, Volume]] | None = None, seed: Seed | None = None,
+                           known: list[tuple[Volume, Pose]] | None = None) -> None:
         """Undo the radiographs' display map and refine ``out`` again (in place).
 
         ``display_gamma="auto"`` estimates the map for radiographs (``refine_volume=
         "tissue"``: the DRR is attenuation there) at ``out``'s refined pose, since at the
         global poses the estimate was unreliable (measurements: docs/registration.md); a
         number uses it as given, None (or bone-only DRRs) skips it. A tracking ``seed``
-        gives the other bones' starts, the map found before and the first level.
+        gives the other bones' starts, the map found before and the first level;
+        ``known`` (volume, pose) bones are rendered where they are, not placed.
         """
         from .refine import estimate_display_gamma, linearize_display
 
         g = self.schedule_options.display_gamma
         if out.pose is None:
             return
-        others = others or []
+        others, known = others or [], known or []
         if g is None or (g == "auto" and self.schedule_options.refine_volume != "tissue"):
             if not others:
                 return
             g = None  # no display map to undo; the last pass still places the other bones
-        at_posture = [(v, out.pose) for _, v in others]
+        at_posture = known + [(v, out.pose) for _, v in others]
         gamma_note = None
         if g == "auto" and seed is not None and seed.display_gamma is not None:
             g = float(seed.display_gamma)
@@ -101,8 +105,8 @@ class RefinementSchedule:
         first = out.refinement or {}
         lin = [linearize_display(a, 1.0 if g is None else float(g)) for a in images]  # gamma 1 only rescales
         levels = (seed.first_level, _refine_levels(self.schedule_options.refine_options)) if seed is not None and seed.first_level else None
-        placed, report = self._refine_others(out.pose, others, lin, projectors, vols, rel, seed.others if seed is not None else None, levels)
-        self._refine(out, lin, projectors, vols, rel, level_range=levels, fixed=placed, options=self._last_pass_options())
+        placed, report = self._refine_others(out.pose, others, lin, projectors, vols, rel, seed.others if seed is not None else None, levels, known)
+        self._refine(out, lin, projectors, vols, rel, level_range=levels, fixed=known + placed, options=self._last_pass_options())
         second = out.refinement or {}
         # the report keeps the first pass and nests the second (on the linearised images);
         # ``hypotheses`` keep the poses they were chosen among, before this pass
@@ -112,11 +116,11 @@ class RefinementSchedule:
         if report:
             out.refinement["other_bones"] = report
 
-    def _last_pass_runs(self, ct: PreparedCT) -> bool:
+    def _last_pass_runs(self, others: Sequence[tuple[str, Volume]]) -> bool:
         """Whether :meth:`_refine_linearized` refines again (a display map to undo, or
-        other bones to place)."""
+        ``others``, bones to place)."""
         g = self.schedule_options.display_gamma
-        return bool(self._placed_others(ct)) or (g is not None and not (g == "auto" and self.schedule_options.refine_volume != "tissue"))
+        return bool(others) or (g is not None and not (g == "auto" and self.schedule_options.refine_volume != "tissue"))
 
     def _last_pass_options(self) -> dict:
         """The last pass's refinement options: the finest level's local window widened to
@@ -132,20 +136,42 @@ class RefinementSchedule:
         with ``other_bones="refine"``; bone-only DRRs hold none."""
         return ct.others if self.schedule_options.other_bones == "refine" and self.schedule_options.refine_volume == "tissue" else []
 
+    def _known_others(self, ct: PreparedCT, placed: Mapping[str, Pose] | None) -> tuple[list[tuple[Volume, Pose]], list[tuple[str, Volume]]]:
+        """Split :meth:`_placed_others` by ``placed`` (``{bone: CT world -> first
+        camera}``): the groups one of whose bones is placed, as ``(volume, prepared
+        frame -> first camera)`` pairs to render, and the rest, to place by refinement."""
+        others = self._placed_others(ct)
+        if not placed:
+            return [], others
+        for name, pose in placed.items():
+            if not isinstance(pose, Pose):
+                raise TypeError(f"placed[{name!r}]: expected a kneereg.Pose (CT world -> first camera), got {type(pose).__name__}")
+        to_ct = ct.bone.bone_to_ct()
+        known, rest = [], []
+        for name, vol in others:
+            lead = next((b for b in name.split("+") if b in placed), None)
+            if lead is None:
+                rest.append((name, vol))
+            else:
+                known.append((vol, Pose.from_matrix(placed[lead].matrix @ to_ct)))
+        return known, rest
+
     def _refine_others(self, pose: Pose, others: list[tuple[str, Volume]], images: Sequence[np.ndarray], projectors: Sequence[Projector],
                        vols: tuple[Volume, Volume | None], rel: Sequence[np.ndarray],
-                       others_from: Mapping[str, np.ndarray] | None = None, level_range: tuple[int, int] | None = None) -> tuple[list[tuple[Volume, Pose]], dict]:
+                       others_from: Mapping[str, np.ndarray] | None = None, level_range: tuple[int, int] | None = None,
+                       known: list[tuple[Volume, Pose]] | None = None) -> tuple[list[tuple[Volume, Pose]], dict]:
         """Place the other bones: each group refined in turn from the CT posture (relative
         to ``pose``) -- or from ``others_from[name]``, its placement relative to this
         bone found before (the previous frame of a sequence) -- with this bone, its
         context and the other groups held where they are; a group stays at its start
-        when its refinement does not improve. ``level_range``: part of the pyramid."""
+        when its refinement does not improve. ``level_range``: part of the pyramid;
+        ``known``: (volume, pose) bones held where they are."""
         from .refine import refine_pose
 
         starts = others_from or {}
         placed = [(v, Pose.from_matrix(pose.matrix @ np.asarray(starts[name])) if name in starts else pose) for name, v in others]
         report: dict[str, dict] = {}
-        me = [(vols[0], pose)] + ([(vols[1], pose)] if vols[1] is not None else [])
+        me = [(vols[0], pose)] + ([(vols[1], pose)] if vols[1] is not None else []) + list(known or ())
         for i, (name, v) in enumerate(others):
             rr = refine_pose(list(images), v, placed[i][1], list(projectors), view_poses=list(rel) if len(images) > 1 else None,
                              fixed=me + placed[:i] + placed[i + 1 :], **{"level_range": level_range, **self.schedule_options.refine_options})
