@@ -42,9 +42,48 @@ def test_interval_scale_recovers_a_known_underestimate() -> None:
         err = rng.normal(0.0, 3.0 * sd)  # the raw SDs are 3x too small
         rows.append({"setting": "global-2", "mtre": 1.0, **{f"err_{c}": e for c, e in zip("xyz", err[:3])},
                      "err_rot": abs(err[3]), **{f"sd_{c}": s for c, s in zip(("x", "y", "z", "rot"), sd)}})
-    scale, default = _std_tables(rows, np.ones(len(rows), bool))
+    scale, default, floor = _std_tables(rows, np.ones(len(rows), bool))
     np.testing.assert_allclose(scale["global-2"], 3.0, rtol=0.08)
-    assert "global-2" in default
+    assert "global-2" in default and max(floor["global-2"]) < 0.5  # small beside the errors (SD >= 1.5)
+
+
+def test_interval_model_recovers_an_error_floor() -> None:
+    """Errors with a floor no raw SD foresees, err ~ N(0, (2 sd)^2 + 0.5^2): the fit
+    finds both, and its 95% intervals cover ~95% of fresh errors at every raw SD."""
+    from kneereg.calibrate import _sd_model
+
+    rng = np.random.default_rng(4)
+    sd = rng.uniform(0.05, 2.0, 6000)
+    err = rng.normal(0.0, np.hypot(2.0 * sd, 0.5))
+    k, f = _sd_model(err, sd)
+    assert k == pytest.approx(2.0, rel=0.1) and f == pytest.approx(0.5, rel=0.2)
+    fresh = rng.normal(0.0, np.hypot(2.0 * sd, 0.5))
+    inside = np.abs(fresh) <= 1.96 * np.hypot(k * sd, f)
+    small = sd < 0.2  # where a factor alone would give intervals far too narrow
+    assert 0.93 <= inside.mean() <= 0.97 and 0.9 <= inside[small].mean() <= 0.99
+
+
+def test_each_image_kind_gets_its_own_interval_scale() -> None:
+    """Radiographs' errors wider than bone-only DRRs' at the same raw SDs: each kind's
+    factor recovers its own underestimate, and a row is scaled by its kind's."""
+    from kneereg.calibrate import calibrated_sd
+
+    rng = np.random.default_rng(3)
+    rows = []
+    for i in range(4000):
+        bone_only = i % 2 == 0
+        sd = rng.uniform(0.5, 2.0, 4)
+        err = rng.normal(0.0, (1.5 if bone_only else 4.0) * sd)
+        rows.append({"setting": "refined-2", "bone_only": float(bone_only), "mtre": 1.0, **{f"err_{c}": e for c, e in zip("xyz", err[:3])},
+                     "err_rot": abs(err[3]), **{f"sd_{c}": s for c, s in zip(("x", "y", "z", "rot"), sd)}})
+    scale, _, _ = _std_tables(rows, np.ones(len(rows), bool))
+    np.testing.assert_allclose(scale["refined-2 drr"], 1.5, rtol=0.08)
+    np.testing.assert_allclose(scale["refined-2 radiograph"], 4.0, rtol=0.08)
+    cal = Calibration(np.zeros(len(FEATURES)), np.ones(len(FEATURES)), np.zeros(len(FEATURES)), 0.0, 0.5, std_scale=scale)
+    one = {**rows[1], **{f"sd_{c}": 1.0 for c in ("x", "y", "z", "rot")}}
+    np.testing.assert_allclose(calibrated_sd(one, cal), scale["refined-2 radiograph"])
+    old = Calibration(np.zeros(len(FEATURES)), np.ones(len(FEATURES)), np.zeros(len(FEATURES)), 0.0, 0.5, std_scale={"refined-2": [2.0] * 4})
+    np.testing.assert_allclose(calibrated_sd(one, old), 2.0)  # a calibration fitted before the split still applies
 
 
 def _rows(n: int, rng: np.random.Generator) -> list[dict]:

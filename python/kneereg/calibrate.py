@@ -19,11 +19,13 @@ import numpy as np
 from scipy.optimize import minimize
 
 from .metrics import SUCCESS_MM
-from .verify import FEATURES, Calibration
+from .verify import FEATURES, Calibration, _lookup, std_groups
 
 Z95 = 1.959964
 Z68 = 0.994458
 COMPONENTS = ("x", "y", "z", "rot")
+MIN_SD = 0.05  # mm / deg: no interval claims finer; errors below it are rendering and interpolation noise that
+# calibration sets of ~200 registrations do not resolve (held-out refined errors of 0.01-0.08 mm vs fitted SDs of 0.01 mm)
 
 
 def _matrix(rows: Sequence[dict[str, Any]]) -> np.ndarray:
@@ -62,24 +64,53 @@ def _threshold_for_precision(p: np.ndarray, y: np.ndarray, precision: float, flo
     return 1.0
 
 
-def _std_tables(rows: Sequence[dict[str, Any]], accepted: np.ndarray) -> tuple[dict[str, list[float]], dict[str, list[float]]]:
-    """Per setting: factors on the raw SDs and SDs for poses without raw ones, such
-    that +-1.96 SD covers 95% of the accepted calibration errors."""
+def _groups(row: dict[str, Any]) -> tuple[str, str]:
+    return std_groups(row["setting"], float(row.get("bone_only") or 0.0) > 0.5)
+
+
+def _std_tables(rows: Sequence[dict[str, Any]], accepted: np.ndarray) -> tuple[dict[str, list[float]], dict[str, list[float]], dict[str, list[float]]]:
+    """Per setting, and per setting and image kind (:func:`kneereg.verify.std_groups`):
+    factors on the raw SDs, SDs for poses without raw ones, and floors added to the
+    scaled SDs in quadrature (:func:`_sd_model`, at least :data:`MIN_SD`), such that
+    +-1.96 SD covers 95% of the accepted calibration errors."""
     scale: dict[str, list[float]] = {}
     default: dict[str, list[float]] = {}
-    for setting in sorted({r["setting"] for r in rows}):
-        idx = [i for i, r in enumerate(rows) if r["setting"] == setting and accepted[i]]
-        if len(idx) < 4:  # too few accepted poses: fall back to every pose of the setting within 5 mm
-            idx = [i for i, r in enumerate(rows) if r["setting"] == setting and float(r["mtre"]) < SUCCESS_MM]
+    floor: dict[str, list[float]] = {}
+    for group in sorted({g for r in rows for g in _groups(r)}):
+        mine = [group in _groups(r) for r in rows]
+        idx = [i for i, r in enumerate(rows) if mine[i] and accepted[i]]
+        if len(idx) < 4:  # too few accepted poses: fall back to every pose of the group within 5 mm
+            idx = [i for i, r in enumerate(rows) if mine[i] and float(r["mtre"]) < SUCCESS_MM]
         if len(idx) < 2:
             continue
         err = np.array([[abs(float(rows[i][f"err_{c}"])) for c in COMPONENTS] for i in idx])
         sd = np.array([[float(rows[i][f"sd_{c}"]) for c in COMPONENTS] for i in idx])
-        default[setting] = [max(float(np.quantile(err[:, k], 0.95)) / Z95, 0.05) for k in range(4)]
+        default[group] = [max(float(np.quantile(err[:, k], 0.95)) / Z95, MIN_SD) for k in range(4)]
         ok = np.all(np.isfinite(sd) & (sd > 0), axis=1)
         if ok.sum() >= 2:
-            scale[setting] = [max(float(np.quantile(err[ok, k] / sd[ok, k], 0.95)) / Z95, 1e-3) for k in range(4)]
-    return scale, default
+            fits = [_sd_model(err[ok, k], sd[ok, k]) for k in range(4)]
+            scale[group] = [k for k, _ in fits]
+            floor[group] = [max(f, MIN_SD) for _, f in fits]
+    return scale, default, floor
+
+
+def _sd_model(err: np.ndarray, sd: np.ndarray) -> tuple[float, float]:
+    """``(k, f)`` of ``err ~ N(0, (k sd)^2 + f^2)``: the maximum-likelihood fit, both
+    then scaled so that +-1.96 of the modelled SD covers 95% of ``err``. The floor ``f``
+    is the error no raw SD foresees (rendering, noise; ~0.05 mm for a refined pose),
+    which a factor alone would stretch over the raw SDs' range."""
+    err, sd = np.abs(np.asarray(err, float)), np.asarray(sd, float)
+    lo, hi = np.log(1e-4), np.log(1e3)
+
+    def nll(p: np.ndarray) -> float:
+        k, f = np.exp(np.clip(p, lo, hi))
+        v = (k * sd) ** 2 + f**2
+        return float(0.5 * np.sum(np.log(v) + err**2 / v))
+
+    x0 = np.log(np.clip([np.quantile(err / sd, 0.68), np.quantile(err, 0.68) / 2], 1e-3, 1e2))
+    k, f = np.exp(np.clip(minimize(nll, x0, method="Nelder-Mead").x, lo, hi))
+    c = float(np.quantile(err / np.hypot(k * sd, f), 0.95)) / Z95
+    return max(float(k * c), 1e-4), max(float(f * c), 1e-4)
 
 
 def fit_calibration(rows: Sequence[dict[str, Any]], precision: float = 0.99, l2: float = 1.0, meta: dict[str, Any] | None = None) -> Calibration:
@@ -99,19 +130,21 @@ def fit_calibration(rows: Sequence[dict[str, Any]], precision: float = 0.99, l2:
     cal = Calibration(mean, scale, coef, b, 0.5, meta=dict(meta or {}))
     p = cal.p_success(x)
     cal.threshold = _threshold_for_precision(p, y, precision)
-    cal.std_scale, cal.std_default = _std_tables(use, p >= cal.threshold)
+    cal.std_scale, cal.std_default, cal.std_floor = _std_tables(use, p >= cal.threshold)
     cal.meta.update(n_rows=len(use), n_right=int(y.sum()), precision_target=precision)
     return cal
 
 
 def calibrated_sd(row: dict[str, Any], cal: Calibration) -> np.ndarray:
     """(4,) the SDs :func:`kneereg.verify.verify` would report for this row."""
-    setting = row["setting"]
+    keys = _groups(row)
     raw = np.array([float(row[f"sd_{c}"]) for c in COMPONENTS])
-    if setting in cal.std_scale and np.all(np.isfinite(raw) & (raw > 0)):
-        return raw * np.asarray(cal.std_scale[setting])
-    if setting in cal.std_default:
-        return np.asarray(cal.std_default[setting], dtype=np.float64)
+    scaled = cal.scaled_sd(keys, raw) if np.all(np.isfinite(raw) & (raw > 0)) else None
+    if scaled is not None:
+        return scaled[1]
+    default = _lookup(cal.std_default, keys)
+    if default is not None:
+        return np.asarray(default[1], dtype=np.float64)
     return np.full(4, np.nan)
 
 

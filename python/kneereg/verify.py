@@ -24,7 +24,8 @@ A logistic model over these (fitted by ``examples/calibrate_verification.py`` on
 calibration knees that are neither training nor evaluation knees, stored in
 ``assets/verification.json``) gives ``p_success`` = P(mTRE < 5 mm); ``success`` is
 ``p_success >= min_p``. The same file rescales the reported standard deviations per
-setting so that their 95% intervals cover 95% of calibration errors.
+setting and image kind (:func:`std_groups`) so that their 95% intervals cover 95% of
+calibration errors.
 """
 
 from __future__ import annotations
@@ -44,7 +45,7 @@ from .metrics import reprojection_errors
 if TYPE_CHECKING:
     from .register import PreparedCT, Registration
 
-__all__ = ["FEATURES", "Calibration", "VerifyOptions", "calibration_for", "default_calibration", "verification_features", "verify", "setting_of"]
+__all__ = ["FEATURES", "Calibration", "VerifyOptions", "calibration_for", "default_calibration", "verification_features", "verify", "setting_of", "std_groups"]
 
 FEATURES = (
     "inlier_share",
@@ -85,6 +86,18 @@ def setting_of(refined: bool, views: int) -> str:
     return f"{'refined' if refined else 'global'}-{min(int(views), 2)}"
 
 
+def std_groups(setting: str, bone_only: bool) -> tuple[str, str]:
+    """The interval tables' keys for a registration, most specific first: the setting
+    and the image kind ('refined-2 drr' / 'refined-2 radiograph': a radiograph's errors
+    are wider than a bone-only DRR's), then the setting alone (calibrations fitted
+    before the split hold only that)."""
+    return f"{setting} {'drr' if bone_only else 'radiograph'}", setting
+
+
+def _lookup(table: dict[str, list[float]], keys: Sequence[str]) -> tuple[str, list[float]] | None:
+    return next(((k, table[k]) for k in keys if k in table), None)
+
+
 @dataclass
 class Calibration:
     """A fitted verification model (see the module docstring)."""
@@ -97,6 +110,16 @@ class Calibration:
     std_scale: dict[str, list[float]] = field(default_factory=dict)  # setting -> (x, y, z, rotation) factors on the raw std
     std_default: dict[str, list[float]] = field(default_factory=dict)  # setting -> (x, y, z, rotation) when no raw std exists
     meta: dict[str, Any] = field(default_factory=dict)
+    std_floor: dict[str, list[float]] = field(default_factory=dict)  # setting -> (x, y, z, rotation) added in quadrature to the scaled std
+
+    def scaled_sd(self, keys: Sequence[str], raw: np.ndarray) -> tuple[str, np.ndarray] | None:
+        """(key, (4,) SDs) for raw SDs (x, y, z, rotation norm): ``sqrt((k raw)^2 + f^2)``
+        with the first of ``keys`` the tables hold; None when none does."""
+        hit = _lookup(self.std_scale, keys)
+        if hit is None:
+            return None
+        f = np.asarray(self.std_floor.get(hit[0], [0.0] * 4), float)
+        return hit[0], np.hypot(np.asarray(raw, float) * np.asarray(hit[1], float), f)
 
     def logit(self, x: np.ndarray) -> np.ndarray:
         z = (np.asarray(x, dtype=np.float64) - self.mean) / self.scale
@@ -121,6 +144,7 @@ class Calibration:
             "threshold": float(self.threshold),
             "std_scale": self.std_scale,
             "std_default": self.std_default,
+            "std_floor": self.std_floor,
             "meta": self.meta,
         }
 
@@ -133,6 +157,7 @@ class Calibration:
         return cls(
             np.asarray(d["mean"], float), np.asarray(d["scale"], float), np.asarray(d["coef"], float), float(d["intercept"]),
             float(d["threshold"]), dict(d.get("std_scale", {})), dict(d.get("std_default", {})), dict(d.get("meta", {})),
+            dict(d.get("std_floor", {})),
         )
 
     @classmethod
@@ -296,19 +321,24 @@ def verify(
     x = np.array([feat[f] for f in FEATURES])
     p = float(calibration.p_success(x))
     reg.p_success = p
-    setting = setting_of(bool(feat["refined"]), len(reg.matches))
+    keys = std_groups(setting_of(bool(feat["refined"]), len(reg.matches)), bone_only)
     raw_t = reg.std_translation_mm
     raw_r = reg.std_rotation_deg
-    scale = calibration.std_scale.get(setting)
-    default = calibration.std_default.get(setting)
-    if scale is not None and raw_t is not None and raw_r is not None and np.all(np.isfinite(raw_t)):
-        reg.std_translation_mm = np.asarray(raw_t, float) * np.asarray(scale[:3])
-        reg.std_rotation_deg = np.asarray(raw_r, float) * scale[3]
-        reg.std_source = f"calibrated ({setting})"
+    scale = None
+    if raw_t is not None and raw_r is not None and np.all(np.isfinite(raw_t)) and np.all(np.isfinite(raw_r)):
+        raw_r = np.asarray(raw_r, float)
+        scale = calibration.scaled_sd(keys, np.append(np.asarray(raw_t, float), np.linalg.norm(raw_r)))
+    default = _lookup(calibration.std_default, keys)
+    if scale is not None:
+        reg.std_translation_mm = scale[1][:3]
+        # the rotation's factor is on the norm of the three axes' SDs: each axis keeps its share
+        norm = float(np.linalg.norm(raw_r))
+        reg.std_rotation_deg = raw_r * (scale[1][3] / norm) if norm > 0 else np.full(3, scale[1][3] / math.sqrt(3.0))
+        reg.std_source = f"calibrated ({scale[0]})"
     elif default is not None:
-        reg.std_translation_mm = np.asarray(default[:3], float)
-        reg.std_rotation_deg = np.full(3, default[3] / math.sqrt(3.0))
-        reg.std_source = f"calibrated ({setting})"
+        reg.std_translation_mm = np.asarray(default[1][:3], float)
+        reg.std_rotation_deg = np.full(3, default[1][3] / math.sqrt(3.0))
+        reg.std_source = f"calibrated ({default[0]})"
     # else: no calibration data for this setting -- the PnP spread stays, labelled "pnp"
     threshold = calibration.threshold if options.min_p is None else options.min_p
     if p < threshold:
