@@ -2,6 +2,8 @@
 
     python examples/knee_registration.py run [--views 2] [--out results/knee/cases.jsonl] [--resume]
     python examples/knee_registration.py report [--out ...] [--md results/knee.md]
+    python examples/knee_registration.py run --set calibration --femur truth --poses 3 --views 2 --out results/knee/calibration.jsonl
+    python examples/knee_registration.py fit-knee --out results/knee/calibration.jsonl
 
 Knees: the held-out LLP26 subjects 4, 9, 14, 19, 22, 25 (never trained on; every other
 one mirrored to a right knee) and fresh procedural seeds 2040-2043. Each radiograph shows
@@ -13,14 +15,22 @@ the first turned 90 deg about the femur's long axis. :class:`kneereg.knee.KneeRe
 registers every bone with a model; errors are those of the tibia's and the patella's pose
 relative to the femur (rotation angle; translation of the bone's anatomical origin) and
 of the Grood & Suntay angles, against the truth on the same frames.
+
+Each run row also holds one verification row per registered bone (features, mTRE,
+errors). ``fit-knee`` fits the knee calibrations -- the verification of a bone
+registered beside a verified femur -- on the calibration knees of
+``examples/calibrate_verification.py`` with the femur given at its true pose
+(``KneeRegistrar.register(known=)``); ``report`` checks them on the held-out rows.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from pathlib import Path
+from typing import Sequence
 
 import numpy as np
 
@@ -31,17 +41,61 @@ from kneereg.geometry import Pose, Projector, rotation_matrix, sample_training_p
 from kneereg.io.ct import CT
 from kneereg.joints import joint_angles
 from kneereg.knee import JOINTS, KneeOptions, KneeRegistrar
+from kneereg.verify import FEATURES, setting_of
 from kneereg.phantom.articulate import bone_volumes, flexion_moves, render_posture
 
 
-def knees():
+def knees(which: str = "evaluation"):
+    """(id, knee): the held-out evaluation knees, or the verification calibration knees
+    (those of ``examples/calibrate_verification.py``: neither training nor evaluation)."""
     from kneereg.phantom import make_knee
     from kneereg.phantom.llp26 import LLP26_HELD_OUT, make_llp26_knee
 
+    if which == "calibration":
+        sys.path.insert(0, str(Path(__file__).parent))
+        from calibrate_verification import knees as calibration_knees
+
+        yield from calibration_knees("calibration", 1.0)
+        return
     for i, s in enumerate(LLP26_HELD_OUT):
         yield f"llp26-{s}", make_llp26_knee(s, spacing=1.0, seed=s, side="right" if i % 2 else None)
     for seed in (2040, 2041, 2042, 2043):
         yield f"procedural-{seed}", make_knee(seed, spacing=1.0)
+
+
+def bone_rows(res, ct: CT, truth: dict, kid: str, views: int, deg: float, rng: np.random.Generator) -> list[dict]:
+    """One verification row per registered bone (``kneereg.calibrate`` rows: features,
+    mTRE over the bone's voxels, centroid error in the camera frame, reported SDs), so a
+    knee calibration can be fitted on them and checked on others."""
+    out = []
+    for b, r in res.bones.items():
+        reg = r.registration
+        if r.follows or reg is None or reg.reason.startswith("given") or b not in BONES:
+            continue
+        pts = np.argwhere(ct.labels == BONES[b])
+        grid = pts[rng.choice(len(pts), min(len(pts), 3000), replace=False)] * ct.spacing + ct.origin
+        pts = grid @ ct.bone_to_world[:3, :3].T + ct.bone_to_world[:3, 3]  # CT world mm
+        row = {"knee": kid, "bone": b, "views": views, "flexion_deg": deg, "image": "radiograph", "case": "normal", "bone_only": 0.0,
+               "setting": setting_of(True, views),
+               "success_raw": bool(reg.success), "reason": reg.reason, "p_success": reg.p_success,
+               "has_pose": r.world_to_camera is not None and reg.verification is not None}
+        if row["has_pose"]:
+            E, T = np.asarray(r.world_to_camera), truth[b]
+            h = np.c_[pts, np.ones(len(pts))]
+            row["mtre"] = float(np.linalg.norm((h @ E.T - h @ T.T)[:, :3], axis=1).mean())
+            c = np.append(pts.mean(0), 1.0)
+            d = (E @ c - T @ c)[:3]
+            D = E[:3, :3] @ T[:3, :3].T
+            row.update(err_x=float(d[0]), err_y=float(d[1]), err_z=float(d[2]),
+                       err_rot=float(np.degrees(np.arccos(np.clip((np.trace(D) - 1) / 2, -1, 1)))))
+            sd_t = reg.std_translation_mm if reg.std_translation_mm is not None else [float("nan")] * 3
+            row.update(sd_x=float(sd_t[0]), sd_y=float(sd_t[1]), sd_z=float(sd_t[2]),
+                       sd_rot=float(np.linalg.norm(reg.std_rotation_deg)) if reg.std_rotation_deg is not None else float("nan"))
+            row.update({f: float(reg.verification[f]) for f in FEATURES})
+        else:
+            row["mtre"] = float("inf")
+        out.append(row)
+    return out
 
 
 def as_ct(knee, kid: str) -> CT:
@@ -63,55 +117,117 @@ def run(a: argparse.Namespace) -> None:
     out.parent.mkdir(parents=True, exist_ok=True)
     done = set()
     if a.resume and out.exists():
-        done = {(r["knee"], r["views"]) for r in map(json.loads, filter(str.strip, out.read_text().splitlines()))}
-    reg = KneeRegistrar(options=KneeOptions(place_registered=not a.no_place_registered), refine_options={"psf_px": 1.0})
+        done = {(r["knee"], r.get("pose", 0), r["views"]) for r in map(json.loads, filter(str.strip, out.read_text().splitlines()))}
+    options = KneeOptions(place_registered=not a.no_place_registered, tissue_with={} if a.no_tissue_with else KneeOptions().tissue_with)
+    reg = KneeRegistrar(options=options, refine_options={"psf_px": 1.0}, **({"verification": None} if a.set == "calibration" else {}))
     proj = Projector()
-    for kid, knee in knees():
-        if (kid, a.views) in done or (a.only and kid not in a.only):
-            continue
-        rng = np.random.default_rng([a.seed, sum(map(ord, kid))])
-        ct = as_ct(knee, kid)
-        side = knee_side(ct.labels, ct.affine, BONES)
-        frames = anatomical_frames(ct.labels, ct.affine, BONES, side)
-        deg = float(rng.uniform(0, 60))
-        centre = frames["femur"][:3, 3]  # the view centred on the joint (the distal femur origin)
-        T = sample_training_pose(rng, sod=700.0)
-        shift = np.eye(4)
-        shift[:3, 3] = -centre
-        cams = [T.matrix @ shift, Pose(T.R @ rotation_matrix([0.0, 0.0, np.pi / 2]), T.t).matrix @ shift]
-        moves = flexion_moves(frames["femur"], deg)
-        vols = bone_volumes(ct, BONES)
-        images = []
-        for j, cam in enumerate(cams[: a.views]):
-            truth = {b: cam @ m for b, m in moves.items()}
-            images.append(degrade(render_posture(ct, vols, truth, proj), np.random.default_rng([a.seed, j, sum(map(ord, kid))])))
-        truth = {b: cams[0] @ m for b, m in moves.items()}
-        rel = [cams[1] @ np.linalg.inv(cams[0])][: a.views - 1]
-        t0 = time.perf_counter()
-        res = reg.register(ct, images, [proj] * a.views, rel or None, side=side)
-        sec = time.perf_counter() - t0
-        row: dict = {"knee": kid, "side": side, "flexion_offset_deg": deg, "views": a.views, "seconds": sec, "timings_ms": res.timings_ms}
-        for b, r in res.bones.items():
-            est = r.world_to_camera
-            row[f"{b}_success"] = r.success
-            row[f"{b}_p"] = None if r.registration is None else r.registration.p_success
-            if est is not None:
-                o = np.append(frames.get(b, frames["tibia"])[:3, 3] if b in frames else np.argwhere(ct.labels == BONES[b]).mean(0) * ct.spacing + ct.origin, 1.0)
-                row[f"{b}_abs_mm"] = float(np.linalg.norm((est @ o - truth[b] @ o)[:3]))
-        for j, (pa, pb) in JOINTS.items():
-            ra, rb = res.bones.get(pa), res.bones.get(pb)
-            if ra is None or rb is None or ra.world_to_camera is None or rb.world_to_camera is None:
+    for kid, knee in knees(a.set):
+        for k in range(a.poses):
+            if (kid, k, a.views) in done or (a.only and kid not in a.only):
                 continue
-            row[f"{j}_rot_deg"], row[f"{j}_trans_mm"] = rel_error(ra.world_to_camera, rb.world_to_camera, truth[pa], truth[pb], frames[pb][:3, 3])
-            ta = joint_angles(truth[pa] @ frames[pa], truth[pb] @ frames[pb], side).as_dict()
-            ea = joint_angles(ra.world_to_camera @ frames[pa], rb.world_to_camera @ frames[pb], side).as_dict()
-            row[f"{j}_truth"] = ta
-            row[f"{j}_error"] = {k: ea[k] - ta[k] for k in ta}
-            row[f"{j}_reported"] = res.joints.get(j) is not None
-        with out.open("a") as f:
-            f.write(json.dumps(row) + "\n")
-        print(f"{kid}: flex +{deg:.0f} deg, {sec:.0f} s; " + ", ".join(f"{b} {'ok' if r.success else 'x'} {row.get(f'{b}_abs_mm', float('nan')):.1f} mm" for b, r in res.bones.items())
-              + "; " + ", ".join(f"{j} {row.get(f'{j}_rot_deg', float('nan')):.2f} deg / {row.get(f'{j}_trans_mm', float('nan')):.2f} mm" for j in JOINTS), flush=True)
+            rng = np.random.default_rng([a.seed, sum(map(ord, kid))] + ([k] if k else []))
+            ct = as_ct(knee, kid)
+            side = knee_side(ct.labels, ct.affine, BONES)
+            frames = anatomical_frames(ct.labels, ct.affine, BONES, side)
+            deg = float(rng.uniform(0, 60))
+            centre = frames["femur"][:3, 3]  # the view centred on the joint (the distal femur origin)
+            T = sample_training_pose(rng, sod=700.0)
+            shift = np.eye(4)
+            shift[:3, 3] = -centre
+            cams = [T.matrix @ shift, Pose(T.R @ rotation_matrix([0.0, 0.0, np.pi / 2]), T.t).matrix @ shift]
+            moves = flexion_moves(frames["femur"], deg)
+            vols = bone_volumes(ct, BONES)
+            images = []
+            for j, cam in enumerate(cams[: a.views]):
+                truth = {b: cam @ m for b, m in moves.items()}
+                images.append(degrade(render_posture(ct, vols, truth, proj), np.random.default_rng([a.seed, j, sum(map(ord, kid))])))
+            truth = {b: cams[0] @ m for b, m in moves.items()}
+            rel = [cams[1] @ np.linalg.inv(cams[0])][: a.views - 1]
+            t0 = time.perf_counter()
+            res = reg.register(ct, images, [proj] * a.views, rel or None, side=side, known={"femur": truth["femur"]} if a.femur == "truth" else None)
+            sec = time.perf_counter() - t0
+            row: dict = {"knee": kid, "pose": k, "side": side, "flexion_offset_deg": deg, "views": a.views, "seconds": sec, "timings_ms": res.timings_ms,
+                         "femur_given": a.femur == "truth", "bone_rows": bone_rows(res, ct, truth, kid, a.views, deg, np.random.default_rng(0))}
+            femur_ok = a.femur == "truth" or res.bones["femur"].success
+            for br in row["bone_rows"]:
+                br["placed"] = br["bone"] != "femur" and femur_ok
+            for b, r in res.bones.items():
+                est = r.world_to_camera
+                row[f"{b}_success"] = r.success
+                row[f"{b}_p"] = None if r.registration is None else r.registration.p_success
+                if est is not None:
+                    o = np.append(frames.get(b, frames["tibia"])[:3, 3] if b in frames else np.argwhere(ct.labels == BONES[b]).mean(0) * ct.spacing + ct.origin, 1.0)
+                    row[f"{b}_abs_mm"] = float(np.linalg.norm((est @ o - truth[b] @ o)[:3]))
+            for j, (pa, pb) in JOINTS.items():
+                ra, rb = res.bones.get(pa), res.bones.get(pb)
+                if ra is None or rb is None or ra.world_to_camera is None or rb.world_to_camera is None:
+                    continue
+                row[f"{j}_rot_deg"], row[f"{j}_trans_mm"] = rel_error(ra.world_to_camera, rb.world_to_camera, truth[pa], truth[pb], frames[pb][:3, 3])
+                ta = joint_angles(truth[pa] @ frames[pa], truth[pb] @ frames[pb], side).as_dict()
+                ea = joint_angles(ra.world_to_camera @ frames[pa], rb.world_to_camera @ frames[pb], side).as_dict()
+                row[f"{j}_truth"] = ta
+                row[f"{j}_error"] = {k: ea[k] - ta[k] for k in ta}
+                row[f"{j}_reported"] = res.joints.get(j) is not None
+            with out.open("a") as f:
+                f.write(json.dumps(row) + "\n")
+            print(f"{kid}: flex +{deg:.0f} deg, {sec:.0f} s; " + ", ".join(f"{b} {'ok' if r.success else 'x'} {row.get(f'{b}_abs_mm', float('nan')):.1f} mm" for b, r in res.bones.items())
+                  + "; " + ", ".join(f"{j} {row.get(f'{j}_rot_deg', float('nan')):.2f} deg / {row.get(f'{j}_trans_mm', float('nan')):.2f} mm" for j in JOINTS), flush=True)
+
+
+def _placed_rows(path: str, bone: str) -> list[dict]:
+    """The verification rows of ``bone`` registered with the femur placed (the knee path)."""
+    rows = [json.loads(line) for line in Path(path).read_text().splitlines() if line.strip()]
+    return [b for r in rows for b in r.get("bone_rows", []) if b["bone"] == bone and b.get("placed")]
+
+
+def fit_knee(a: argparse.Namespace) -> None:
+    """Fit each bone's knee calibration (``assets/verification/<bone>-knee.json``) on the
+    rows of ``--out`` (the calibration knees, ``run --set calibration --femur truth``)."""
+    from kneereg.calibrate import fit_calibration, reliability, reliability_markdown
+    from kneereg.register import Registrar, default_model_path
+    from kneereg.verify import CALIBRATION_DIR
+
+    for bone in a.bones:
+        rows = _placed_rows(a.out, bone)
+        path = default_model_path(bone)
+        model_id = Registrar(path, verification=None).model_id
+        cal = fit_calibration(rows, precision=0.99, meta={"model_id": model_id, "bone": bone, "model": Path(path).name, "rows": a.out,
+                                                           "path": "knee: registered with the femur placed (kneereg.knee)"})
+        dest = CALIBRATION_DIR / f"{bone}-knee.json"
+        dest.write_text(json.dumps(cal.to_dict(), indent=1) + "\n")
+        print(f"wrote {dest}: threshold {cal.threshold:.3f}, {cal.meta['n_right']}/{cal.meta['n_rows']} right")
+        print(reliability_markdown(reliability(rows, cal), f"{bone}: calibration rows (fitted on them)"))
+
+
+def verification_table(path: str, bones: Sequence[str]) -> str:
+    """Precision and recall of ``success`` for the bones registered with the femur placed:
+    as the run reported it (the single-bone calibration) and with the shipped knee
+    calibration applied to the same rows' features."""
+    from kneereg.metrics import SUCCESS_MM
+    from kneereg.verify import Calibration, CALIBRATION_DIR
+
+    lines = ["| bone | views | n | within 5 mm | verified (as run) | precision | recall | verified (knee calibration) | precision | recall |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for bone in bones:
+        f = CALIBRATION_DIR / f"{bone}-knee.json"
+        cal = Calibration.load(f) if f.is_file() else None
+        for views in (1, 2):
+            rows = [r for r in _placed_rows(path, bone) if r["views"] == views]
+            if not rows:
+                continue
+            right = np.array([r["mtre"] < SUCCESS_MM for r in rows])
+            cells = [bone, str(views), str(len(rows)), str(int(right.sum()))]
+            verdicts = [np.array([bool(r["success_raw"]) for r in rows])]
+            if cal is not None:
+                x = np.array([[r.get(k, np.nan) if r["has_pose"] else np.nan for k in FEATURES] for r in rows], dtype=float)
+                ok = np.all(np.isfinite(x), axis=1)
+                p = np.where(ok, cal.p_success(np.nan_to_num(x)), 0.0)
+                verdicts.append(ok & (p >= cal.threshold))
+            for v in verdicts:
+                cells += [str(int(v.sum())), f"{right[v].mean():.0%}" if v.any() else "-", f"{v[right].mean():.0%}" if right.any() else "-"]
+            cells += ["-"] * (10 - len(cells))
+            lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
 
 
 def report(a: argparse.Namespace) -> None:
@@ -141,6 +257,8 @@ def report(a: argparse.Namespace) -> None:
             cells = [f"{r.get(f'{b}_abs_mm', float('nan')):.1f} {'yes' if r.get(f'{b}_success') else 'no'}" if f"{b}_success" in r else "-" for b in ("femur", "tibia", "fibula", "patella")]
             md.append(f"| {r['knee']} | {r['flexion_offset_deg']:.0f} | {r['seconds']:.0f} | " + " | ".join(cells) + " |")
         md.append(f"\nmedian seconds per knee: {np.median([r['seconds'] for r in sub]):.1f}\n")
+    if any(r.get("bone_rows") for r in rows):
+        md += ["## Verification of the bones registered beside a verified femur", "", verification_table(a.out, [b for b in a.bones if b != "femur"])]
     text = "\n".join(md) + "\n"
     Path(a.md).write_text(text)
     print(text)
@@ -148,7 +266,7 @@ def report(a: argparse.Namespace) -> None:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("command", choices=["run", "report"])
+    ap.add_argument("command", choices=["run", "report", "fit-knee"])
     ap.add_argument("--views", type=int, default=2, choices=[1, 2])
     ap.add_argument("--seed", type=int, default=190)
     ap.add_argument("--out", default="results/knee/cases.jsonl")
@@ -156,8 +274,15 @@ def main() -> None:
     ap.add_argument("--only", nargs="*", default=None)
     ap.add_argument("--resume", action="store_true")
     ap.add_argument("--no-place-registered", action="store_true", help="each bone places the others itself (KneeOptions.place_registered=False)")
+    ap.add_argument("--no-tissue-with", action="store_true", help="every bone's soft tissue moves with it (KneeOptions.tissue_with={})")
+    ap.add_argument("--set", choices=["evaluation", "calibration"], default="evaluation",
+                    help="held-out knees, or the verification calibration knees (registered without a calibration, for fit-knee)")
+    ap.add_argument("--poses", type=int, default=1, help="poses per knee")
+    ap.add_argument("--bones", nargs="+", default=["tibia", "patella"], help="fit-knee / report: the bones registered beside the femur")
+    ap.add_argument("--femur", choices=["registered", "truth"], default="registered",
+                    help="truth: the femur given at its true pose (KneeRegistrar.register(known=)), the other bones registered beside it")
     a = ap.parse_args()
-    run(a) if a.command == "run" else report(a)
+    {"run": run, "report": report, "fit-knee": fit_knee}[a.command](a)
 
 
 if __name__ == "__main__":

@@ -66,6 +66,24 @@ def test_unknown_bone_and_missing_labels_are_clear_errors(knee_ct) -> None:
         reg.register(ct, [np.zeros((8, 8))], [None])
     with pytest.raises(ValueError, match="label map"):
         KneeRegistrar().register(CT(hu=ct.hu, affine=ct.affine), [np.zeros((8, 8))], [None])
+    only = KneeRegistrar(options=KneeOptions(bones=("femur",)), refine=False)
+    with pytest.raises(ValueError, match=r"known\['hip'\]"):
+        only.register(ct, [np.zeros((8, 8))], [None], known={"hip": np.eye(4)})
+    with pytest.raises(ValueError, match="rotation"):
+        only.register(ct, [np.zeros((8, 8))], [None], known={"femur": np.diag([2.0, 1.0, 1.0, 1.0])})
+
+
+def test_a_known_bone_is_given_not_registered(knee_ct) -> None:
+    """``known``: the bone is reported at the given pose, verified as given, and nothing
+    is registered for it."""
+    ct, _ = knee_ct
+    cam = Pose.from_axis_angle([0.1, 0.2, -0.3], [4.0, -6.0, 700.0]).matrix
+    res = KneeRegistrar(options=KneeOptions(bones=("femur",)), refine=False).register(ct, [np.zeros((8, 8))], [None], known={"femur": cam})
+    femur = res.bones["femur"]
+    assert femur.success and femur.registration.reason.startswith("given")
+    np.testing.assert_allclose(femur.world_to_camera, cam)
+    np.testing.assert_allclose(femur.registration.pose_ct.matrix, cam @ ct.bone_to_world, atol=1e-9)
+    assert "femur_ms" not in res.timings_ms
 
 
 def test_register_all_bones_from_the_command_line(knee_ct, tmp_path) -> None:
@@ -143,3 +161,37 @@ def test_a_bone_registered_before_is_rendered_where_it_was_placed(knee_ct) -> No
         if not sims[1:]:
             assert pose_errors(prep.points, out.pose, truth).mtre < 3.0
     assert sims[0] > sims[1] + 0.1
+
+
+def test_the_patellas_soft_tissue_can_move_with_the_femur(knee_ct) -> None:
+    """``tissue_with``: in a radiograph of the knee flexed 40 deg away from the CT (the
+    soft tissue with the femur), the patella's DRR at its true pose explains the image
+    far better with its tissue context held at the femur's pose than turning with the
+    patella; the refinement stays at the truth; a carrier not placed is a clear error."""
+    from kneereg.geometry import Projector, sample_training_pose
+    from kneereg.metrics import pose_errors
+    from kneereg.phantom.articulate import FlexedKnee, flexion_moves
+    from kneereg.register import Registrar, default_model_path
+
+    ct, _ = knee_ct
+    reg = Registrar(default_model_path("patella"), refine=True, display_gamma=None, hypotheses=1, spin_deg=(), view_hypotheses=False)
+    prep = reg.prepare_arrays(ct.hu, ct.labels, ct.spacing, ct.origin, "patella")
+    proj = Projector()
+    truth = sample_training_pose(np.random.default_rng(5))
+    to_world = ct.bone_to_world @ prep.bone.bone_to_ct()
+    knee = FlexedKnee(ct, "patella", to_world)
+    image = knee.lines(truth, 40.0, proj)
+    femur = Pose.from_matrix(truth.matrix @ np.linalg.inv(to_world) @ flexion_moves(knee.femur_frame, 40.0, held="patella")["femur"] @ ct.bone_to_world)
+    known, _ = reg._known_others(prep, {"femur": femur})
+    sims = {}
+    for carrier in (femur, None):
+        vols, fixed = reg._tissue_moved(prep, known, carrier)
+        assert (vols[1] is None) == (carrier is not None) and len(fixed) == len(known) + (carrier is not None)
+        at = Registration(True, "truth", truth, None, None, None, None, [], [], {})
+        reg._refine(at, [image], [proj], vols, [np.eye(4)], fixed=fixed)
+        sims[carrier is not None] = at.refinement["similarity_before"]
+        if carrier is not None:
+            assert pose_errors(prep.points, at.pose, truth).mtre < 0.5
+    assert sims[True] > 0.8 and sims[True] > sims[False] + 0.3
+    with pytest.raises(ValueError, match="tissue_with"):
+        reg.register([image], [proj], prep, placed={"femur": femur}, tissue_with="tibia")

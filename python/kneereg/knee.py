@@ -60,12 +60,17 @@ class KneeOptions:
         (``Registrar.register(placed=)``), instead of placing them by its own
         refinement from the CT's posture -- which a knee flexed away from the CT puts
         far off, most harmfully for the patella, which the femur overlaps.
+    tissue_with: bones whose soft-tissue context moves with another (verified) bone
+        rather than their own (``Registrar.register(tissue_with=)``): the patella sits
+        inside the thigh's tissue, and a context turning with the patella as the knee
+        flexes outweighs the small bone in the image similarity.
     """
 
     bones: tuple[str, ...] | None = None
     joint_pass: bool = True
     flexion_starts_deg: tuple[float, ...] = (-25.0, 0.0, 25.0, 50.0, 75.0)
     place_registered: bool = True
+    tissue_with: Mapping[str, str] = field(default_factory=lambda: {"patella": "femur"})
 
 
 PATELLA_SHARE = 2.0 / 3.0  # the patella turns about this share of the knee's flexion (about 0.6-0.7 in vivo)
@@ -141,12 +146,19 @@ class KneeRegistrar:
         label_values: Mapping[str, int] | None = None,
         landmarks: Mapping[str, np.ndarray] | None = None,
         side: Literal["left", "right"] | None = None,
+        known: Mapping[str, np.ndarray] | None = None,
     ) -> KneeRegistration:
-        """Register every bone of ``ct`` (with its label map) to the radiographs."""
+        """Register every bone of ``ct`` (with its label map) to the radiographs.
+
+        ``known``: bones whose pose is already known, ``{bone: (4, 4) CT world -> first
+        camera}`` (e.g. the femur from another source): not registered, reported as
+        given, and placed for the others as a verified bone is.
+        """
         if ct.labels is None:
             raise ValueError(f"{ct.source}: the knee registration needs the CT's label map")
         values = dict(label_values or BONES)
         bones = self._bones(ct, values)
+        given = _known_poses(known, bones)
         if not bones:
             raise ValueError(f"{ct.source}: no bone with a model in the label map (values {values}); models ship for {shipped_models()}")
         t0 = time.perf_counter()
@@ -156,14 +168,19 @@ class KneeRegistrar:
         rel = [np.eye(4)] + [Pose.from_matrix(v).matrix for v in (view_poses or [])]
         side = side or knee_side(ct.labels, ct.affine, values, landmarks)
         frames = anatomical_frames(ct.labels, ct.affine, values, side, landmarks)
-        for bone in (b for b in bones if b not in FOLLOWERS):
+        for bone, m in given.items():
+            pose_ct = Pose.from_matrix(m @ ct.bone_to_world)
+            results[bone] = BoneResult(Registration(True, "given: the caller's known pose", None, pose_ct, None, None, None, [], [], {}), m)
+        for bone in (b for b in bones if b not in FOLLOWERS and b not in given):
             t = time.perf_counter()
             reg = self.registrar(bone)
             prepared[bone] = reg.prepare_arrays(ct.hu, ct.labels, ct.spacing, ct.origin, bone, label_values=values)
             starts = self._flexion_starts(bone, results.get("femur"), frames, ct, prepared[bone])
             placed = {b: r.registration.pose_ct for b, r in results.items()
                       if self.options.place_registered and r.success and r.registration is not None and r.registration.pose_ct is not None}
-            out = reg.register(list(images), list(projectors), prepared[bone], view_poses=view_poses, starts=starts, placed=placed)
+            carrier = self.options.tissue_with.get(bone)
+            out = reg.register(list(images), list(projectors), prepared[bone], view_poses=view_poses, starts=starts, placed=placed,
+                               tissue_with=carrier if carrier in placed else None)
             results[bone] = BoneResult(out, out.pose_world(ct.bone_to_world))
             timings[f"{bone}_ms"] = (time.perf_counter() - t) * 1e3
         if self.options.joint_pass and len(prepared) > 1:
@@ -176,7 +193,7 @@ class KneeRegistrar:
             timings["joint_pass_ms"] = (time.perf_counter() - t) * 1e3
         for bone in bones:
             lead = FOLLOWERS.get(bone)
-            if lead is not None:
+            if lead is not None and bone not in given:
                 src = results.get(lead)
                 results[bone] = BoneResult(src.registration if src else None, None if src is None else src.world_to_camera, follows=lead)
         joints, reasons = knee_joints(results, frames, side)
@@ -219,9 +236,25 @@ class KneeRegistrar:
                 fixed.append((vol, out.pose))
         if not from_others:
             return
-        reg.polish(out, images, projectors, ct, rel, fixed, report_as="joint_pass")
+        carrier = results.get(self.options.tissue_with.get(bone, ""))
+        tissue = carrier.registration.pose_ct if carrier is not None and carrier.success and carrier.registration is not None else None
+        reg.polish(out, images, projectors, ct, rel, fixed, report_as="joint_pass", tissue_with=tissue)
         out.success = True  # the consensus stood (p_success was computed); verify decides again
         verify(out, projectors, ct, rel, reg.solve_options.threshold_px, reg.calibration, reg.verify_options, bone_only=False)
+
+
+def _known_poses(known: Mapping[str, np.ndarray] | None, bones: Sequence[str]) -> dict[str, np.ndarray]:
+    """``known`` checked: bones of this registration, each a finite rigid (4, 4) matrix."""
+    out: dict[str, np.ndarray] = {}
+    for bone, m in (known or {}).items():
+        if bone not in bones:
+            raise ValueError(f"known[{bone!r}]: not a bone of this registration (expected one of {list(bones)})")
+        a = np.asarray(m, dtype=np.float64)
+        if a.shape != (4, 4) or not np.all(np.isfinite(a)):
+            raise ValueError(f"known[{bone!r}]: expected a finite (4, 4) CT world -> camera matrix, got shape {a.shape}")
+        Pose.from_matrix(a)  # raises on a matrix that is not a rigid motion
+        out[bone] = a
+    return out
 
 
 def knee_joints(bones: Mapping[str, BoneResult], frames: Mapping[str, np.ndarray], side: Literal["left", "right"]) -> tuple[dict[str, JointAngles | None], dict[str, str]]:

@@ -136,6 +136,8 @@ class Registrar(Matching, GlobalSolve, RefinementSchedule):
         # "auto" or a file: a model without a calibration never claims success
         self.verify_options = VerifyOptions(min_p=min_p, require_calibration=verification is not None)
         self.calibration = calibration_for(verification, cfg.bone, self.model_id)
+        # registrations with other bones placed (the knee path) have their own calibration where one ships
+        self.placed_calibration = calibration_for(verification, f"{cfg.bone}-knee", self.model_id) if verification == "auto" else None
 
     @contextlib.contextmanager
     def _torch_threads(self) -> Iterator[None]:
@@ -210,6 +212,7 @@ class Registrar(Matching, GlobalSolve, RefinementSchedule):
         starts: Sequence[Pose] | None = None,
         seed: Seed | None = None,
         placed: Mapping[str, Pose] | None = None,
+        tissue_with: str | None = None,
     ) -> Registration:
         """Register ``ct`` to one or more radiographs.
 
@@ -233,7 +236,13 @@ class Registrar(Matching, GlobalSolve, RefinementSchedule):
                 first camera, as :attr:`Registration.pose_ct`): the groups of
                 ``ct.others`` they lead are rendered there in every refinement pass
                 instead of being placed by this registration (:mod:`kneereg.knee`
-                registers the femur first, then the bones beside it).
+                registers the femur first, then the bones beside it). Such a
+                registration is verified by the bone's knee calibration
+                (``assets/verification/<bone>-knee.json``) where one ships.
+            tissue_with: a bone of ``placed`` whose pose the soft-tissue context takes
+                instead of this bone's: the patella is a small bone inside the thigh's
+                tissue, which a context moving with the patella misplaces as the knee
+                flexes (:class:`kneereg.knee.KneeOptions`).
         """
         if isinstance(images, np.ndarray) and images.ndim == 2:
             images = [images]
@@ -256,6 +265,8 @@ class Registrar(Matching, GlobalSolve, RefinementSchedule):
         if len(rel) != len(images):
             raise ValueError(f"view_poses: expected {len(images) - 1} relative poses for {len(images)} views, got {len(rel) - 1}")
         known, others = self._known_others(ct, placed)
+        if tissue_with is not None and tissue_with not in (placed or {}):
+            raise ValueError(f"tissue_with: expected a bone of placed ({sorted(placed or {})}), got {tissue_with!r}")
         for i, img in enumerate(images):
             a = np.asarray(img, dtype=np.float64)
             if a.size and a.std() <= 1e-6 * (np.abs(a).mean() + 1e-12):
@@ -295,7 +306,7 @@ class Registrar(Matching, GlobalSolve, RefinementSchedule):
             return first_failure
         if use_refine:
             t = time.perf_counter()
-            vol = self._refine_volume(ct)
+            vol, known = self._tissue_moved(ct, known, None if tissue_with is None else placed[tissue_with])  # type: ignore[index]
             n_hyp = len(candidates) + (len(self.schedule_options.spin_deg) if self.schedule_options.spin_deg and search else 0)
             screen = self.schedule_options.finish is not None and n_levels > 1 and n_hyp > self.schedule_options.finish
             coarse = (0, n_levels - 1) if screen else None
@@ -355,7 +366,8 @@ class Registrar(Matching, GlobalSolve, RefinementSchedule):
         if out.pose is not None:
             out.pose_ct = Pose.from_matrix(out.pose.matrix @ ct.bone.ct_to_bone)
         t = time.perf_counter()
-        verify(out, projectors, ct, rel, self.solve_options.threshold_px, self.calibration, self.verify_options, bone_only=self.schedule_options.refine_volume == "attenuation")
+        calibration = (self.placed_calibration or self.calibration) if placed else self.calibration
+        verify(out, projectors, ct, rel, self.solve_options.threshold_px, calibration, self.verify_options, bone_only=self.schedule_options.refine_volume == "attenuation")
         timings["verify_ms"] = (time.perf_counter() - t) * 1e3
         timings["total_ms"] = (time.perf_counter() - t0) * 1e3
         return out

@@ -70,6 +70,15 @@ class RefinementSchedule:
             raise ValueError("refine_volume='tissue' needs the CT's soft tissue: prepare the CT with this registrar")
         return bone_contrast(ct.bone.volume), ct.context if self.schedule_options.refine_volume == "tissue" else None
 
+    def _tissue_moved(self, ct: PreparedCT, known: list[tuple[Volume, Pose]], carrier: Pose | None) -> tuple[tuple[Volume, Volume | None], list[tuple[Volume, Pose]]]:
+        """What the refinement renders and holds: :meth:`_refine_volume`, and ``known``
+        -- with the context moved to ``carrier``'s pose (a placed bone, CT -> first
+        camera) and held there when given, so that only the bone moves."""
+        vols = self._refine_volume(ct)
+        if carrier is None or vols[1] is None:
+            return vols, known
+        return (vols[0], None), known + [(vols[1], Pose.from_matrix(carrier.matrix @ ct.bone.bone_to_ct()))]
+
     def _refine_linearized(self, out: Registration, images: Sequence[np.ndarray], projectors: Sequence[Projector], vols: tuple[Volume, Volume | None], rel: Sequence[np.ndarray],
                            others: list[tuple[str, Volume]] | None = None, seed: Seed | None = None,
                            known: list[tuple[Volume, Pose]] | None = None) -> None:
@@ -204,10 +213,11 @@ class RefinementSchedule:
             out.reason = f"verification failed: similarity {best:.3f} < min_similarity {self.schedule_options.min_similarity:.3f} (the pose does not explain the image)"
 
     def polish(self, out: Registration, images: Sequence[np.ndarray], projectors: Sequence[Projector], ct: PreparedCT, rel: Sequence[np.ndarray],
-               fixed: list[tuple[Volume, Pose]], report_as: str = "polish") -> None:
+               fixed: list[tuple[Volume, Pose]], report_as: str = "polish", tissue_with: Pose | None = None) -> None:
         """Refine a refined registration once more (in place): the finest pyramid level
         with the last pass's options, its display map undone, ``fixed`` (volume, pose)
-        bones rendered where the caller puts them. The report is kept as
+        bones rendered where the caller puts them, the soft tissue at ``tissue_with``'s
+        pose (CT -> first camera; ``register(tissue_with=)``) if given. The report is kept as
         ``refinement[report_as]`` and stands in for the last pass
         (``refinement["linearized"]``) when it improved, as the verification reads it."""
         from .refine import linearize_display
@@ -218,7 +228,8 @@ class RefinementSchedule:
         lin = [linearize_display(a, 1.0 if g is None else float(g)) for a in images]
         own, timings = dict(out.refinement), dict(out.timings_ms)
         n = _refine_levels(self.schedule_options.refine_options)
-        self._refine(out, lin, projectors, self._refine_volume(ct), rel, level_range=(n - 1, n), fixed=fixed, options=self._last_pass_options())
+        vols, fixed = self._tissue_moved(ct, list(fixed), tissue_with)
+        self._refine(out, lin, projectors, vols, rel, level_range=(n - 1, n), fixed=fixed, options=self._last_pass_options())
         mine = out.refinement or {}
         out.timings_ms = {**timings, f"{report_as}_ms": out.timings_ms.get("refine_ms", 0.0)}
         out.refinement = {**own, "linearized": mine if mine.get("applied") else own.get("linearized"), report_as: mine}
