@@ -195,3 +195,16 @@ def test_the_patellas_soft_tissue_can_move_with_the_femur(knee_ct) -> None:
     assert sims[True] > 0.8 and sims[True] > sims[False] + 0.3
     with pytest.raises(ValueError, match="tissue_with"):
         reg.register([image], [proj], prep, placed={"femur": femur}, tissue_with="tibia")
+
+
+def test_knee_calibrations_ship_for_the_bones_registered_beside_the_femur() -> None:
+    """The tibia's and patella's knee calibrations load, were fitted for the shipped
+    models, and a registrar with ``verification=None`` uses none."""
+    from kneereg.register import Registrar, default_model_path
+
+    for bone in ("tibia", "patella"):
+        reg = Registrar(default_model_path(bone))
+        assert reg.placed_calibration is not None and reg.placed_calibration.meta["model_id"] == reg.model_id
+        assert reg.placed_calibration.meta["path"].startswith("knee")
+        assert Registrar(default_model_path(bone), verification=None).placed_calibration is None
+    assert Registrar(default_model_path("femur")).placed_calibration is None  # the femur is registered first, on its own
