@@ -222,7 +222,7 @@ def verification_table(path: str, bones: Sequence[str]) -> str:
                 x = np.array([[r.get(k, np.nan) if r["has_pose"] else np.nan for k in FEATURES] for r in rows], dtype=float)
                 ok = np.all(np.isfinite(x), axis=1)
                 p = np.where(ok, cal.p_success(np.nan_to_num(x)), 0.0)
-                verdicts.append(ok & (p >= cal.threshold))
+                verdicts.append(ok & (p >= cal.threshold) & np.array([cal.vouches(r["setting"]) for r in rows], dtype=bool))
             for v in verdicts:
                 cells += [str(int(v.sum())), f"{right[v].mean():.0%}" if v.any() else "-", f"{v[right].mean():.0%}" if right.any() else "-"]
             cells += ["-"] * (10 - len(cells))

@@ -98,6 +98,24 @@ def _rows(n: int, rng: np.random.Generator) -> list[dict]:
     return rows
 
 
+def test_a_setting_with_too_few_accepted_calibration_registrations_vouches_for_none(tmp_path) -> None:
+    """The fit records how many registrations each setting accepted; a setting below
+    MIN_SUPPORT is reported failed however high p is, and the counts round-trip."""
+    from kneereg.verify import MIN_SUPPORT
+
+    rows = _rows(60, np.random.default_rng(2))
+    cal = fit_calibration(rows)
+    assert cal.support["refined-1"] == reliability(rows, cal)["all"]["reported"] >= MIN_SUPPORT and cal.vouches("refined-1")
+    assert not cal.vouches("refined-2")  # no registration of it was accepted
+    cal.support["refined-1"] = MIN_SUPPORT - 1
+    assert not cal.vouches("refined-1") and reliability(rows, cal)["all"]["reported"] == 0
+    path = tmp_path / "c.json"
+    path.write_text(__import__("json").dumps(cal.to_dict()))
+    assert Calibration.load(path).support == cal.support
+    cal.support = {}  # a file fitted before the counts were recorded: every setting as before
+    assert cal.vouches("refined-2")
+
+
 def test_fitted_calibration_round_trips_and_separates(tmp_path) -> None:
     rows = _rows(60, np.random.default_rng(2))
     cal = fit_calibration(rows, meta={"model_id": "abc"})

@@ -131,6 +131,7 @@ def fit_calibration(rows: Sequence[dict[str, Any]], precision: float = 0.99, l2:
     p = cal.p_success(x)
     cal.threshold = _threshold_for_precision(p, y, precision)
     cal.std_scale, cal.std_default, cal.std_floor = _std_tables(use, p >= cal.threshold)
+    cal.support = {g: int(sum(1 for r, q in zip(use, p) if r["setting"] == g and q >= cal.threshold)) for g in sorted({r["setting"] for r in use})}
     cal.meta.update(n_rows=len(use), n_right=int(y.sum()), precision_target=precision)
     return cal
 
@@ -151,7 +152,8 @@ def calibrated_sd(row: dict[str, Any], cal: Calibration) -> np.ndarray:
 def reliability(rows: Sequence[dict[str, Any]], cal: Calibration, min_p: float | None = None) -> dict[str, dict[str, Any]]:
     """Per setting and overall: n, right (mTRE < 5 mm), reported success, precision,
     recall, and the 68% / 95% interval coverage of each component among reported
-    successes. Rows without a pose count as reported failures."""
+    successes. Rows without a pose, and rows of a setting the calibration does not vouch
+    for (:meth:`Calibration.vouches`), count as reported failures."""
     t = cal.threshold if min_p is None else float(min_p)
     out: dict[str, dict[str, Any]] = {}
     groups = sorted({r["setting"] for r in rows}) + ["all"]
@@ -159,7 +161,7 @@ def reliability(rows: Sequence[dict[str, Any]], cal: Calibration, min_p: float |
         sel = [r for r in rows if g == "all" or r["setting"] == g]
         right = np.array([float(r["mtre"]) < SUCCESS_MM for r in sel])
         p = np.array([float(cal.p_success(_matrix([r]))[0]) if r in _usable([r]) else 0.0 for r in sel])
-        said = p >= t
+        said = (p >= t) & np.array([cal.vouches(r["setting"]) for r in sel], dtype=bool)
         cov: dict[str, list[float]] = {}
         for c, k in zip(COMPONENTS, range(4)):
             z = []

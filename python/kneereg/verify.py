@@ -23,7 +23,8 @@ already has -- no new renders beyond one bone silhouette per view:
 A logistic model over these (fitted by ``examples/calibrate_verification.py`` on
 calibration knees that are neither training nor evaluation knees, stored in
 ``assets/verification.json``) gives ``p_success`` = P(mTRE < 5 mm); ``success`` is
-``p_success >= min_p``. The same file rescales the reported standard deviations per
+``p_success >= min_p`` in a setting where the calibration accepted at least
+:data:`MIN_SUPPORT` registrations (fewer cannot vouch for a pose). The same file rescales the reported standard deviations per
 setting and image kind (:func:`std_groups`) so that their 95% intervals cover 95% of
 calibration errors.
 """
@@ -81,6 +82,9 @@ class VerifyOptions:
             raise ValueError(f"min_p must be in [0, 1], got {self.min_p!r}")
 
 
+MIN_SUPPORT = 5  # a setting whose calibration accepted fewer registrations than this vouches for none
+
+
 def setting_of(refined: bool, views: int) -> str:
     """The calibration group of a registration: 'global-1', 'refined-2', ..."""
     return f"{'refined' if refined else 'global'}-{min(int(views), 2)}"
@@ -111,6 +115,12 @@ class Calibration:
     std_default: dict[str, list[float]] = field(default_factory=dict)  # setting -> (x, y, z, rotation) when no raw std exists
     meta: dict[str, Any] = field(default_factory=dict)
     std_floor: dict[str, list[float]] = field(default_factory=dict)  # setting -> (x, y, z, rotation) added in quadrature to the scaled std
+    support: dict[str, int] = field(default_factory=dict)  # setting -> calibration registrations accepted at the threshold (empty: not recorded)
+
+    def vouches(self, setting: str) -> bool:
+        """Whether the calibration accepted enough registrations of ``setting``
+        (:data:`MIN_SUPPORT`) to vouch for one; always, for a file without the counts."""
+        return not self.support or self.support.get(setting, 0) >= MIN_SUPPORT
 
     def scaled_sd(self, keys: Sequence[str], raw: np.ndarray) -> tuple[str, np.ndarray] | None:
         """(key, (4,) SDs) for raw SDs (x, y, z, rotation norm): ``sqrt((k raw)^2 + f^2)``
@@ -145,6 +155,7 @@ class Calibration:
             "std_scale": self.std_scale,
             "std_default": self.std_default,
             "std_floor": self.std_floor,
+            "support": self.support,
             "meta": self.meta,
         }
 
@@ -157,7 +168,7 @@ class Calibration:
         return cls(
             np.asarray(d["mean"], float), np.asarray(d["scale"], float), np.asarray(d["coef"], float), float(d["intercept"]),
             float(d["threshold"]), dict(d.get("std_scale", {})), dict(d.get("std_default", {})), dict(d.get("meta", {})),
-            dict(d.get("std_floor", {})),
+            dict(d.get("std_floor", {})), {k: int(v) for k, v in d.get("support", {}).items()},
         )
 
     @classmethod
@@ -341,6 +352,12 @@ def verify(
         reg.std_source = f"calibrated ({default[0]})"
     # else: no calibration data for this setting -- the PnP spread stays, labelled "pnp"
     threshold = calibration.threshold if options.min_p is None else options.min_p
+    setting = setting_of(bool(feat["refined"]), len(reg.matches))
     if p < threshold:
         reg.success = False
         reg.reason = _reason(feat, calibration.contributions(x), p)
+    elif not calibration.vouches(setting):
+        n = calibration.support.get(setting, 0)
+        reg.success = False
+        reg.reason = (f"unverified: p_success {p:.2f}, but the calibration accepted only {n} registration(s) of this setting ({setting}) -- "
+                      f"too few to vouch for a pose{'; add a second view' if len(reg.matches) < 2 else ''}")
