@@ -124,6 +124,25 @@ def test_register_all_bones_from_the_command_line(knee_ct, tmp_path) -> None:
     assert (tmp_path / "knee.png").stat().st_size > 0
 
 
+def _flexed_case(ct: CT, bone: str, deg: float):
+    """A registrar of ``bone`` (refined, one hypothesis), its prepared CT, and a
+    radiograph (line integrals) of the knee flexed ``deg`` away from the CT with ``bone``
+    at a training pose ``truth``; also the femur's true pose (CT -> camera) there."""
+    from kneereg.geometry import Projector, sample_training_pose
+    from kneereg.phantom.articulate import FlexedKnee, flexion_moves
+    from kneereg.register import Registrar, default_model_path
+
+    reg = Registrar(default_model_path(bone), refine=True, display_gamma=None, hypotheses=1, spin_deg=(), view_hypotheses=False)
+    prep = reg.prepare_arrays(ct.hu, ct.labels, ct.spacing, ct.origin, bone)
+    proj = Projector()
+    truth = sample_training_pose(np.random.default_rng(5))
+    to_world = ct.bone_to_world @ prep.bone.bone_to_ct()
+    knee = FlexedKnee(ct, bone, to_world)
+    cam = truth.matrix @ np.linalg.inv(to_world)  # CT world -> camera at the CT's posture
+    femur = Pose.from_matrix(cam @ flexion_moves(knee.femur_frame, deg, held=bone)["femur"] @ ct.bone_to_world)
+    return reg, prep, proj, truth, knee.lines(truth, deg, proj), femur, cam, knee
+
+
 def test_a_bone_registered_before_is_rendered_where_it_was_placed(knee_ct) -> None:
     """``Registrar.register(placed=)``: the femur group of the tibia's CT is rendered at
     the given femur pose (exactly the femur's DRR there), it is not placed again, and a
@@ -131,21 +150,10 @@ def test_a_bone_registered_before_is_rendered_where_it_was_placed(knee_ct) -> No
     the tibia home from a start 5 mm off and explains the image better than the femur
     left at the CT's posture."""
     from kneereg.drr import render_drr
-    from kneereg.geometry import Projector, sample_training_pose
     from kneereg.metrics import pose_errors
-    from kneereg.phantom.articulate import FlexedKnee, flexion_moves
-    from kneereg.register import Registrar, default_model_path
 
     ct, _ = knee_ct
-    reg = Registrar(default_model_path("tibia"), refine=True, display_gamma=None, hypotheses=1, spin_deg=(), view_hypotheses=False)
-    prep = reg.prepare_arrays(ct.hu, ct.labels, ct.spacing, ct.origin, "tibia")
-    proj = Projector()
-    truth = sample_training_pose(np.random.default_rng(5))
-    to_world = ct.bone_to_world @ prep.bone.bone_to_ct()
-    knee = FlexedKnee(ct, "tibia", to_world)
-    image = knee.lines(truth, 30.0, proj)
-    cam = truth.matrix @ np.linalg.inv(to_world)
-    femur = Pose.from_matrix(cam @ flexion_moves(knee.femur_frame, 30.0, held="tibia")["femur"] @ ct.bone_to_world)
+    reg, prep, proj, truth, image, femur, cam, knee = _flexed_case(ct, "tibia", 30.0)
     known, rest = reg._known_others(prep, {"femur": femur})
     assert [n for n, _ in rest] == ["patella"] and len(known) == 1
     a, b = render_drr(known[0][0], known[0][1], proj), render_drr(knee.volumes["femur"], femur, proj)
@@ -168,20 +176,10 @@ def test_the_patellas_soft_tissue_can_move_with_the_femur(knee_ct) -> None:
     soft tissue with the femur), the patella's DRR at its true pose explains the image
     far better with its tissue context held at the femur's pose than turning with the
     patella; the refinement stays at the truth; a carrier not placed is a clear error."""
-    from kneereg.geometry import Projector, sample_training_pose
     from kneereg.metrics import pose_errors
-    from kneereg.phantom.articulate import FlexedKnee, flexion_moves
-    from kneereg.register import Registrar, default_model_path
 
     ct, _ = knee_ct
-    reg = Registrar(default_model_path("patella"), refine=True, display_gamma=None, hypotheses=1, spin_deg=(), view_hypotheses=False)
-    prep = reg.prepare_arrays(ct.hu, ct.labels, ct.spacing, ct.origin, "patella")
-    proj = Projector()
-    truth = sample_training_pose(np.random.default_rng(5))
-    to_world = ct.bone_to_world @ prep.bone.bone_to_ct()
-    knee = FlexedKnee(ct, "patella", to_world)
-    image = knee.lines(truth, 40.0, proj)
-    femur = Pose.from_matrix(truth.matrix @ np.linalg.inv(to_world) @ flexion_moves(knee.femur_frame, 40.0, held="patella")["femur"] @ ct.bone_to_world)
+    reg, prep, proj, truth, image, femur, _, _ = _flexed_case(ct, "patella", 40.0)
     known, _ = reg._known_others(prep, {"femur": femur})
     sims = {}
     for carrier in (femur, None):
