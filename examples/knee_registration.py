@@ -63,20 +63,26 @@ def knees(which: str = "evaluation"):
         yield f"procedural-{seed}", make_knee(seed, spacing=1.0)
 
 
-def bone_rows(res, ct: CT, truth: dict, kid: str, views: int, deg: float, rng: np.random.Generator) -> list[dict]:
+def bone_points(ct: CT, bone: str, n: int = 3000) -> np.ndarray:
+    """(<= n, 3) of ``bone``'s voxel centres in CT world mm (a fixed subsample)."""
+    pts = np.argwhere(ct.labels == BONES[bone])
+    grid = pts[np.random.default_rng(0).choice(len(pts), min(len(pts), n), replace=False)] * ct.spacing + ct.origin
+    return grid @ ct.bone_to_world[:3, :3].T + ct.bone_to_world[:3, 3]
+
+
+def bone_rows(res, points: dict, truth: dict, kid: str, views: int, deg: float, given: set, placed: bool) -> list[dict]:
     """One verification row per registered bone (``kneereg.calibrate`` rows: features,
-    mTRE over the bone's voxels, centroid error in the camera frame, reported SDs), so a
-    knee calibration can be fitted on them and checked on others."""
+    mTRE over the bone's ``points``, centroid error in the camera frame, reported SDs),
+    so a knee calibration can be fitted on them and checked on others. ``placed``: the
+    bones beside the femur were registered with it placed (it was verified or given)."""
     out = []
     for b, r in res.bones.items():
         reg = r.registration
-        if r.follows or reg is None or reg.reason.startswith("given") or b not in BONES:
+        if r.follows or reg is None or b in given or b not in points:
             continue
-        pts = np.argwhere(ct.labels == BONES[b])
-        grid = pts[rng.choice(len(pts), min(len(pts), 3000), replace=False)] * ct.spacing + ct.origin
-        pts = grid @ ct.bone_to_world[:3, :3].T + ct.bone_to_world[:3, 3]  # CT world mm
+        pts = points[b]
         row = {"knee": kid, "bone": b, "views": views, "flexion_deg": deg, "image": "radiograph", "case": "normal", "bone_only": 0.0,
-               "setting": setting_of(True, views),
+               "setting": setting_of(True, views), "placed": placed and b != "femur",
                "success_raw": bool(reg.success), "reason": reg.reason, "p_success": reg.p_success,
                "has_pose": r.world_to_camera is not None and reg.verification is not None}
         if row["has_pose"]:
@@ -85,9 +91,7 @@ def bone_rows(res, ct: CT, truth: dict, kid: str, views: int, deg: float, rng: n
             row["mtre"] = float(np.linalg.norm((h @ E.T - h @ T.T)[:, :3], axis=1).mean())
             c = np.append(pts.mean(0), 1.0)
             d = (E @ c - T @ c)[:3]
-            D = E[:3, :3] @ T[:3, :3].T
-            row.update(err_x=float(d[0]), err_y=float(d[1]), err_z=float(d[2]),
-                       err_rot=float(np.degrees(np.arccos(np.clip((np.trace(D) - 1) / 2, -1, 1)))))
+            row.update(err_x=float(d[0]), err_y=float(d[1]), err_z=float(d[2]), err_rot=Pose.from_matrix(E).rotation_error_deg(Pose.from_matrix(T)))
             sd_t = reg.std_translation_mm if reg.std_translation_mm is not None else [float("nan")] * 3
             row.update(sd_x=float(sd_t[0]), sd_y=float(sd_t[1]), sd_z=float(sd_t[2]),
                        sd_rot=float(np.linalg.norm(reg.std_rotation_deg)) if reg.std_rotation_deg is not None else float("nan"))
@@ -106,8 +110,7 @@ def rel_error(est_f: np.ndarray, est_b: np.ndarray, true_f: np.ndarray, true_b: 
     """Rotation (deg) and origin translation (mm) error of bone b's pose relative to the femur."""
     e = np.linalg.inv(est_f) @ est_b
     t = np.linalg.inv(true_f) @ true_b
-    d = np.linalg.inv(t) @ e
-    ang = float(np.degrees(np.arccos(np.clip((np.trace(d[:3, :3]) - 1) / 2, -1, 1))))
+    ang = Pose.from_matrix(t).rotation_error_deg(Pose.from_matrix(e))
     o = np.append(origin, 1.0)
     return ang, float(np.linalg.norm((e @ o - t @ o)[:3]))
 
@@ -122,13 +125,16 @@ def run(a: argparse.Namespace) -> None:
     reg = KneeRegistrar(options=options, refine_options={"psf_px": 1.0}, **({"verification": None} if a.set == "calibration" else {}))
     proj = Projector()
     for kid, knee in knees(a.set):
-        for k in range(a.poses):
-            if (kid, k, a.views) in done or (a.only and kid not in a.only):
-                continue
+        todo = [k for k in range(a.poses) if (kid, k, a.views) not in done and not (a.only and kid not in a.only)]
+        if not todo:
+            continue
+        ct = as_ct(knee, kid)
+        side = knee_side(ct.labels, ct.affine, BONES)
+        frames = anatomical_frames(ct.labels, ct.affine, BONES, side)
+        vols = bone_volumes(ct, BONES)
+        points = {b: bone_points(ct, b) for b in BONES if b in vols}
+        for k in todo:
             rng = np.random.default_rng([a.seed, sum(map(ord, kid))] + ([k] if k else []))
-            ct = as_ct(knee, kid)
-            side = knee_side(ct.labels, ct.affine, BONES)
-            frames = anatomical_frames(ct.labels, ct.affine, BONES, side)
             deg = float(rng.uniform(0, 60))
             centre = frames["femur"][:3, 3]  # the view centred on the joint (the distal femur origin)
             T = sample_training_pose(rng, sod=700.0)
@@ -136,7 +142,6 @@ def run(a: argparse.Namespace) -> None:
             shift[:3, 3] = -centre
             cams = [T.matrix @ shift, Pose(T.R @ rotation_matrix([0.0, 0.0, np.pi / 2]), T.t).matrix @ shift]
             moves = flexion_moves(frames["femur"], deg)
-            vols = bone_volumes(ct, BONES)
             images = []
             for j, cam in enumerate(cams[: a.views]):
                 truth = {b: cam @ m for b, m in moves.items()}
@@ -144,13 +149,12 @@ def run(a: argparse.Namespace) -> None:
             truth = {b: cams[0] @ m for b, m in moves.items()}
             rel = [cams[1] @ np.linalg.inv(cams[0])][: a.views - 1]
             t0 = time.perf_counter()
-            res = reg.register(ct, images, [proj] * a.views, rel or None, side=side, known={"femur": truth["femur"]} if a.femur == "truth" else None)
+            known = {"femur": truth["femur"]} if a.femur == "truth" else {}
+            res = reg.register(ct, images, [proj] * a.views, rel or None, side=side, known=known)
             sec = time.perf_counter() - t0
+            placed = bool(known) or res.bones["femur"].success
             row: dict = {"knee": kid, "pose": k, "side": side, "flexion_offset_deg": deg, "views": a.views, "seconds": sec, "timings_ms": res.timings_ms,
-                         "femur_given": a.femur == "truth", "bone_rows": bone_rows(res, ct, truth, kid, a.views, deg, np.random.default_rng(0))}
-            femur_ok = a.femur == "truth" or res.bones["femur"].success
-            for br in row["bone_rows"]:
-                br["placed"] = br["bone"] != "femur" and femur_ok
+                         "femur_given": bool(known), "bone_rows": bone_rows(res, points, truth, kid, a.views, deg, set(known), placed)}
             for b, r in res.bones.items():
                 est = r.world_to_camera
                 row[f"{b}_success"] = r.success

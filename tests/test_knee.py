@@ -161,14 +161,11 @@ def test_a_bone_registered_before_is_rendered_where_it_was_placed(knee_ct) -> No
     with pytest.raises(TypeError, match="placed"):
         reg._known_others(prep, {"femur": femur.matrix})
     near = Pose(truth.R, truth.t + np.array([2.0, -1.5, 4.0]))
-    sims = []
-    for placed in (femur, Pose.from_matrix(cam @ ct.bone_to_world)):  # the truth; the CT's posture
-        out = reg.register([image], [proj], prep, starts=[near], placed={"femur": placed})
-        assert "femur" not in out.refinement.get("other_bones", {})
-        sims.append(out.refinement["similarity_after"])
-        if not sims[1:]:
-            assert pose_errors(prep.points, out.pose, truth).mtre < 3.0
-    assert sims[0] > sims[1] + 0.1
+    outs = [reg.register([image], [proj], prep, starts=[near], placed={"femur": placed})
+            for placed in (femur, Pose.from_matrix(cam @ ct.bone_to_world))]  # the femur at the truth; at the CT's posture
+    assert all("femur" not in out.refinement.get("other_bones", {}) for out in outs)
+    assert pose_errors(prep.points, outs[0].pose, truth).mtre < 3.0
+    assert outs[0].refinement["similarity_after"] > outs[1].refinement["similarity_after"] + 0.1
 
 
 def test_the_patellas_soft_tissue_can_move_with_the_femur(knee_ct) -> None:

@@ -24,8 +24,7 @@ from .verify import FEATURES, Calibration, _lookup, std_groups
 Z95 = 1.959964
 Z68 = 0.994458
 COMPONENTS = ("x", "y", "z", "rot")
-MIN_SD = 0.05  # mm / deg: no interval claims finer; errors below it are rendering and interpolation noise that
-# calibration sets of ~200 registrations do not resolve (held-out refined errors of 0.01-0.08 mm vs fitted SDs of 0.01 mm)
+MIN_SD = 0.05  # mm / deg: no interval claims finer (rendering and interpolation noise; docs/verification.md)
 
 
 def _matrix(rows: Sequence[dict[str, Any]]) -> np.ndarray:
@@ -97,8 +96,8 @@ def _std_tables(rows: Sequence[dict[str, Any]], accepted: np.ndarray) -> tuple[d
 def _sd_model(err: np.ndarray, sd: np.ndarray) -> tuple[float, float]:
     """``(k, f)`` of ``err ~ N(0, (k sd)^2 + f^2)``: the maximum-likelihood fit, both
     then scaled so that +-1.96 of the modelled SD covers 95% of ``err``. The floor ``f``
-    is the error no raw SD foresees (rendering, noise; ~0.05 mm for a refined pose),
-    which a factor alone would stretch over the raw SDs' range."""
+    is the error no raw SD foresees (rendering, noise), which a factor alone would
+    stretch over the raw SDs' range."""
     err, sd = np.abs(np.asarray(err, float)), np.asarray(sd, float)
     lo, hi = np.log(1e-4), np.log(1e3)
 

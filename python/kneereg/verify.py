@@ -332,7 +332,8 @@ def verify(
     x = np.array([feat[f] for f in FEATURES])
     p = float(calibration.p_success(x))
     reg.p_success = p
-    keys = std_groups(setting_of(bool(feat["refined"]), len(reg.matches)), bone_only)
+    setting = setting_of(bool(feat["refined"]), len(reg.matches))
+    keys = std_groups(setting, bone_only)
     raw_t = reg.std_translation_mm
     raw_r = reg.std_rotation_deg
     scale = None
@@ -352,7 +353,6 @@ def verify(
         reg.std_source = f"calibrated ({default[0]})"
     # else: no calibration data for this setting -- the PnP spread stays, labelled "pnp"
     threshold = calibration.threshold if options.min_p is None else options.min_p
-    setting = setting_of(bool(feat["refined"]), len(reg.matches))
     if p < threshold:
         reg.success = False
         reg.reason = _reason(feat, calibration.contributions(x), p)
