@@ -41,6 +41,27 @@ def knees(name: str):
             yield f"procedural-{seed}", make_knee(seed, spacing=1.0)
 
 
+def patients(model: CorrespondenceModel, raw: list) -> list:
+    """The knees ``raw`` ((name, knee) pairs) prepared for ``model``'s bone and grid."""
+    mc = model.config
+    return [build_patient(PatientSpec("cohort", kid, mc.bone, mc.grid_size, mc.grid_spacing, keep_full=True, pool_size=20000), knee=k, source=kid)
+            for kid, k in raw]
+
+
+def view_batches(pats: list, condition: str, views: int, n_points: int = 2048):
+    """One collated batch per knee: ``views`` fixed poses (seed 4242, no augmentation),
+    rendered for ``condition`` (``bone``, ``full`` or ``realistic``: the whole knee
+    through kneereg.capture.degrade with a per-view seed)."""
+    cfg = DataConfig(render="bone" if condition == "bone" else "full", views_per_volume=views, pool_size=20000, n_points=n_points)
+    ds = DrrDataset(pats, cfg, views, seed=4242, num_batches=len(pats), augment=False, order="cycle")
+    for b in range(len(pats)):
+        samples = ds.batch_samples(b)
+        if condition == "realistic":
+            for j, s in enumerate(samples):
+                s["drr"] = torch.from_numpy(degrade(s["drr"][0].numpy(), np.random.default_rng([b, j])))[None]
+        yield collate(samples)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--models", nargs="+", required=True)
@@ -57,21 +78,10 @@ def main() -> None:
     steps = args.steps if args.steps else [int(m.meta.get("step", 0)) for m in models]
     for path, model, step in zip(args.models, models, steps):
         mc = model.config
-        pats = [build_patient(PatientSpec("cohort", kid, mc.bone, mc.grid_size, mc.grid_spacing, keep_full=True, pool_size=20000), knee=k, source=kid) for kid, k in raw]
+        pats = patients(model, raw)
         for cond in args.conditions:
-            cfg = DataConfig(render="bone" if cond == "bone" else "full", views_per_volume=args.views, pool_size=20000)
-            ds = DrrDataset(pats, cfg, args.views, seed=4242, num_batches=len(pats), augment=False, order="cycle")
-
-            def batches():
-                for b in range(len(pats)):
-                    samples = ds.batch_samples(b)
-                    if cond == "realistic":
-                        for j, s in enumerate(samples):
-                            s["drr"] = torch.from_numpy(degrade(s["drr"][0].numpy(), np.random.default_rng([b, j])))[None]
-                    yield collate(samples)
-
             t = time.perf_counter()
-            m = evaluate(model, batches(), torch.device("cpu"))
+            m = evaluate(model, view_batches(pats, cond, args.views), torch.device("cpu"))
             row = {"model": path, "bone": mc.bone, "step": step, "set": args.set, "condition": cond, **m, "seconds": time.perf_counter() - t}
             results.append(row)
             print(f"{path:50s} {args.set:10s} {cond:10s} acc {m['val_acc']:.3f} (chance {m['val_chance']:.3f}, fg IoU {m['val_fg_iou']:.2f})", flush=True)

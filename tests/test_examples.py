@@ -19,10 +19,11 @@ ROOT = Path(__file__).resolve().parents[1]
         ("examples/evaluate.py", ["--patients", "1", "--poses", "1"], "median mTRE"),
         ("examples/diagnose_global.py", ["--patients", "1", "--poses", "1"], "2 views: median mTRE"),
         ("examples/evaluate_llp26.py", ["--subjects", "4", "--poses", "1"], "radiograph 1 view(s): median mTRE"),
+        ("examples/embedding_bound.py", ["--models", str(ROOT / "python/kneereg/assets/models/patella.pt"), "--knees", "1", "--views", "1"], "oracle  <3px"),
     ],
 )
 def test_example_runs(script, args, expect, tmp_path):
-    if "llp26" in script:
+    if "llp26" in script or "bound" in script:
         pytest.importorskip("musculoskeletal.models")  # the LLP26 shape model (the llp26 extra)
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     out = subprocess.run(

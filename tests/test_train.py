@@ -153,6 +153,40 @@ def test_init_fine_tunes_from_a_model_file_on_another_grid(tmp_path) -> None:
         train(bad)
 
 
+def test_refiner_seeded_by_a_plain_model_starts_as_it_and_frozen_parts_stay(tmp_path) -> None:
+    """A model with a stacked 2-D refiner (``model.refine2d``) seeded from one without
+    it gives the seed's pixel features exactly before training; with the rest frozen,
+    20 steps change only the refiner's weights. A freeze prefix that names no
+    parameter is refused by name."""
+    cfg = tiny_config(tmp_path / "a", tmp_path / "cache", "steps=2", "ckpt_every=2", "eval_every=0")
+    src = train(cfg)["model"]
+    src.save(tmp_path / "src.pt")
+    from kneereg.models.model import CorrespondenceModel
+    from kneereg.train import _init_weights
+
+    refined = CorrespondenceModel(load_config(None, [*TINY, "model.refine2d=4"]).model)
+    _init_weights(refined, str(tmp_path / "src.pt"))
+    img = torch.rand(2, 1, 48, 48)
+    with torch.no_grad():
+        torch.testing.assert_close(refined.encode_image(img)[0], src.encode_image(img)[0], rtol=0, atol=0)
+    frozen = ["encoder3d", "encoder2d.unet", "encoder2d.head", "encoder2d.confidence"]
+    fine = tiny_config(tmp_path / "b", tmp_path / "cache", "steps=20", "ckpt_every=20", "eval_every=0", "model.refine2d=4",
+                       f"init={tmp_path / 'src.pt'}", f"freeze={frozen}")
+    got = train(fine)["model"]
+    before = src.state_dict()
+    for k, v in got.state_dict().items():
+        if k.startswith("encoder2d.refine"):
+            continue
+        torch.testing.assert_close(v, before[k], rtol=0, atol=0, msg=k)
+    moved = [k for k, v in got.state_dict().items() if k.startswith("encoder2d.refine_head") and v.abs().sum() > 0]
+    assert moved, "the refiner's output layer did not leave zero"
+    with torch.no_grad():
+        assert (got.encode_image(img)[0] - src.encode_image(img)[0]).abs().max() > 1e-4
+    bad = tiny_config(tmp_path / "c", tmp_path / "cache", "steps=1", "freeze=[encoder4d]")
+    with pytest.raises(ValueError, match="encoder4d"):
+        train(bad)
+
+
 def _ddp_worker(rank: int, world: int, port: int, out: str, cache: str, result_dir: str) -> None:
     os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank), WORLD_SIZE=str(world), LOCAL_RANK=str(rank))
     cfg = load_config(None, [*TINY, "data.patients=2", f"out_dir={out}", f"data.cache_dir={cache}", "steps=4", "ckpt_every=4", "log_every=2", "device=cpu"])

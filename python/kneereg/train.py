@@ -101,6 +101,7 @@ class TrainConfig:
     keep_checkpoints: int = 0  # keep only the newest k step checkpoints (0: keep all)
     resume: bool = False  # continue from out_dir/last.pt
     init: str = ""  # start from this model file's weights (fine-tuning; grid size/spacing may differ)
+    freeze: tuple[str, ...] = ()  # parameter-name prefixes held at their start values, e.g. encoder3d
     device: str = "auto"  # auto (cuda if available) | cpu | cuda | cuda:N
     amp: bool = True  # bf16 autocast, GPU only
     threads: int = 0  # torch CPU threads (0: torch's default)
@@ -282,9 +283,23 @@ def lr_lambda(step: int, warmup: int, total: int, min_ratio: float) -> float:
     return min_ratio + (1.0 - min_ratio) * 0.5 * (1.0 + math.cos(math.pi * progress))
 
 
+def _freeze(model: torch.nn.Module, prefixes: Sequence[str]) -> None:
+    """Stop the gradient of every parameter whose name starts with one of ``prefixes``
+    (so a fixed 3-D embedding costs one forward pass and no backward)."""
+    names = [n for n, _ in model.named_parameters()]
+    for pre in prefixes:
+        if not any(n.startswith(pre) for n in names):
+            tops = sorted({n.split(".")[0] for n in names})
+            raise ValueError(f"freeze: no parameter name starts with {pre!r} (the model's modules: {tops})")
+    for n, p in model.named_parameters():
+        if any(n.startswith(pre) for pre in prefixes):
+            p.requires_grad_(False)
+
+
 def _param_groups(model: torch.nn.Module, wd: float) -> list[dict[str, Any]]:
-    decay = [p for p in model.parameters() if p.ndim >= 2]
-    rest = [p for p in model.parameters() if p.ndim < 2]
+    params = [p for p in model.parameters() if p.requires_grad]
+    decay = [p for p in params if p.ndim >= 2]
+    rest = [p for p in params if p.ndim < 2]
     return [{"params": decay, "weight_decay": wd}, {"params": rest, "weight_decay": 0.0}]
 
 
@@ -532,6 +547,7 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     # -- model and optimizer --
     torch.manual_seed(cfg.seed)
     model = CorrespondenceModel(mc).to(device)
+    _freeze(model, cfg.freeze)
     opt = torch.optim.AdamW(_param_groups(model, cfg.optim.weight_decay), lr=cfg.optim.lr, betas=cfg.optim.betas)
     sched = torch.optim.lr_scheduler.LambdaLR(
         opt, lambda s: lr_lambda(s, cfg.optim.warmup_steps, cfg.steps, cfg.optim.min_lr_ratio)
@@ -672,6 +688,7 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
 # Model-config fields that do not change the shapes of the weights: the 3-D grid's geometry,
 # and the bone (a femur model is a good start for a tibia model).
 _WEIGHT_FREE = ("grid_size", "grid_spacing", "bone")
+_REFINER = "encoder2d.refine"  # parameter-name prefix of the stacked 2-D refiner
 
 
 def _init_weights(model: CorrespondenceModel, path: str) -> None:
@@ -679,13 +696,18 @@ def _init_weights(model: CorrespondenceModel, path: str) -> None:
 
     The architecture must match; the 3-D grid's size and spacing and the bone may
     differ (the convolutions do not depend on them), which is how a coarse-grid model
-    seeds a finer one and one bone's model another's."""
+    seeds a finer one and one bone's model another's. A model without a 2-D refiner
+    may seed one with it (``model.refine2d``): the refiner keeps its fresh weights and,
+    its output starting at zero, the model starts as the seed."""
     src = CorrespondenceModel.load(path)
     a, b = dataclasses.asdict(src.config), dataclasses.asdict(model.config)
-    diff = {k: (a.get(k), v) for k, v in b.items() if a.get(k) != v and k not in _WEIGHT_FREE}
+    adds_refiner = a.get("refine2d", 0) == 0 and b["refine2d"] > 0
+    diff = {k: (a.get(k), v) for k, v in b.items() if a.get(k) != v and k not in _WEIGHT_FREE and not (k == "refine2d" and adds_refiner)}
     if diff:
         raise ValueError(f"init={path!r}: its architecture differs from the configured model (init, configured): {diff}")
-    model.load_state_dict(src.state_dict())
+    missing, unexpected = model.load_state_dict(src.state_dict(), strict=not adds_refiner)
+    if unexpected or any(not k.startswith(_REFINER) for k in missing):
+        raise ValueError(f"init={path!r}: weights do not fit the configured model (missing {missing}, unexpected {unexpected})")
 
 
 def export_model(checkpoint: str | os.PathLike[str], path: str | os.PathLike[str], **meta: Any) -> CorrespondenceModel:

@@ -1,6 +1,11 @@
 """The 2-D encoder: a U-Net over a radiograph -> a d-channel feature map at full
 resolution plus a per-pixel foreground (confidence) logit.
 
+An optional second U-Net (``refine_width > 0``) is stacked on the first: it reads the
+image and the first U-Net's full-resolution features and adds a residual to the
+pixel features. Its output convolution starts at zero, so a refiner added to a trained
+encoder starts as exactly that encoder (the fine-tuning path that adds 2-D capacity).
+
 Intensity normalisation happens inside the model: each image is standardised by
 its own mean and standard deviation, so the absolute scale and offset (DRR line
 integrals, 8/12/16-bit radiographs) do not matter. Polarity is not changed: inputs
@@ -45,18 +50,30 @@ class Encoder2D(nn.Module):
         width: int = 16,
         depth: int = 4,
         norm: str = "group",
+        refine_width: int = 0,
     ) -> None:
         super().__init__()
         if feature_dim < 1:
             raise ValueError(f"feature_dim must be >= 1, got {feature_dim!r}")
+        if refine_width < 0:
+            raise ValueError(f"refine_width must be >= 0 (0: no refiner), got {refine_width!r}")
         self.unet = UNet(2, 1, width=width, depth=depth, norm=norm)
         self.head = nn.Conv2d(self.unet.out_channels, feature_dim, 1)
         self.confidence = nn.Conv2d(self.unet.out_channels, 1, 1)
         self.feature_dim = feature_dim
+        self.refiner: UNet | None = None
+        if refine_width:
+            self.refiner = UNet(2, 1 + self.unet.out_channels, width=refine_width, depth=depth, norm=norm, max_width=4 * refine_width)
+            self.refine_head = nn.Conv2d(self.refiner.out_channels, feature_dim, 1)
+            nn.init.zeros_(self.refine_head.weight)
+            nn.init.zeros_(self.refine_head.bias)
 
     def forward(self, image: Tensor) -> tuple[Tensor, Tensor]:
         if image.ndim != 4 or image.shape[1] != 1:
             raise ValueError(f"image must be (B, 1, H, W); got shape {tuple(image.shape)}")
         x = standardize_images(image.float())  # (B, 1, H, W)
         y = self.unet(x)  # (B, w, H, W)
-        return self.head(y), self.confidence(y)  # (B, d, H, W), (B, 1, H, W)
+        feats = self.head(y)  # (B, d, H, W)
+        if self.refiner is not None:
+            feats = feats + self.refine_head(self.refiner(torch.cat([x, y], dim=1)))
+        return feats, self.confidence(y)  # (B, d, H, W), (B, 1, H, W)

@@ -41,6 +41,7 @@ class ModelConfig:
     depth3d: int = 3  # 3-D U-Net down-sampling steps (grid_size % 2**depth3d == 0)
     width2d: int = 8  # 2-D U-Net channels at full image resolution
     depth2d: int = 4  # 2-D U-Net down-sampling steps (H, W % 2**depth2d == 0)
+    refine2d: int = 0  # width of a second 2-D U-Net refining the pixel features (0: none)
     norm: str = "group"  # group | instance | batch | none
     normalize: bool = True  # L2-normalise pixel and point features (cosine similarity)
     grid_size: int = 32  # G: the 3-D encoder reads a (G, G, G) grid
@@ -84,7 +85,7 @@ class CorrespondenceModel(nn.Module):
         self.config = config or ModelConfig()
         c = self.config
         self.encoder3d = Encoder3D(c.feature_dim, c.width3d, c.depth3d, c.norm, c.input_scale)
-        self.encoder2d = Encoder2D(c.feature_dim, c.width2d, c.depth2d, c.norm)
+        self.encoder2d = Encoder2D(c.feature_dim, c.width2d, c.depth2d, c.norm, c.refine2d)
 
     # -- the two halves, usable on their own (registration caches the 3-D side) --
     def prepare_ct(self, hu: Any, labels: Any, spacing: Any, origin: Any, bone: str | int | None = None, label_values: Any = None) -> Any:
