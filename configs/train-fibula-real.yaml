@@ -11,50 +11,10 @@
 # then  kneereg train --config configs/train-fibula-real.yaml [--resume]
 # LLP26 subjects 4, 9, 14, 19, 22, 25 are in none of these (evaluation only).
 # One 3-D pass serves views_per_volume views of a CT: 2 CTs x 8 views per step.
+# Cohorts, augmentation, optimisation: as train-femur-real.yaml (the base).
+base: train-femur-real.yaml
 bone: fibula
 out_dir: training/fibula
 init: python/kneereg/assets/models/tibia.pt
 steps: 1500
-batch_size: 16
 seed: 25
-log_every: 10
-eval_every: 250
-eval_views: 8
-ckpt_every: 50
-keep_checkpoints: 1
-threads: 1
-model:
-  feature_dim: 16
-  width3d: 8
-  depth3d: 3
-  width2d: 8
-  depth2d: 4
-  norm: group
-  normalize: true
-  grid_size: 48
-  grid_spacing: 3.0
-data:
-  source: cohort
-  cohort_dir: [data/llp26-train, data/llp26-ssm, data/procedural, data/llp26-ssm-val]
-  patients: 104          # 40 + 40 + 20 training, the last 4 (shape-model samples of another seed) for validation
-  val_patients: 4
-  n_points: 2048
-  image_size: 128
-  pixel_spacing: 1.6
-  render: full           # whole-knee radiographs
-  views_per_volume: 8
-  num_workers: 1
-  augment:
-    p_background: 0.0
-    p_poisson: 0.5
-    p_blur: 0.5
-    p_gamma: 0.5
-    p_noise: 0.3
-    p_offset: 0.3
-optim:
-  lr: 1.0e-3
-  warmup_steps: 50
-loss:
-  tau: 0.07
-  pixels_per_image: 512
-  fg_weight: 0.5

@@ -91,6 +91,22 @@ def test_config_overrides_and_errors(tmp_path) -> None:
         assert shipped.bone == name
 
 
+def test_config_base_is_merged_under_the_file(tmp_path) -> None:
+    """``base:`` reads another file first; nested sections merge key by key, this
+    file's values win, and a cycle of bases is refused."""
+    (tmp_path / "a.yaml").write_text("steps: 7\nmodel:\n  width2d: 4\n  feature_dim: 12\nloss:\n  tau: 0.1\n")
+    (tmp_path / "sub").mkdir()
+    (tmp_path / "sub" / "b.yaml").write_text("base: ../a.yaml\nmodel:\n  feature_dim: 20\n")
+    cfg = load_config(tmp_path / "sub" / "b.yaml", ["loss.tau=0.2"])
+    assert (cfg.steps, cfg.model.width2d, cfg.model.feature_dim, cfg.loss.tau) == (7, 4, 20, 0.2)
+    (tmp_path / "a.yaml").write_text("base: sub/b.yaml\n")
+    with pytest.raises(ValueError, match="cycle"):
+        load_config(tmp_path / "sub" / "b.yaml")
+    with pytest.raises(FileNotFoundError, match="nowhere.yaml"):
+        (tmp_path / "c.yaml").write_text("base: nowhere.yaml\n")
+        load_config(tmp_path / "c.yaml")
+
+
 def _run_until_checkpoint(args: list[str], out: Path, step: int, timeout: float = 90.0) -> tuple[list[str], dict, subprocess.Popen]:
     """Start ``python -m kneereg.train`` in a subprocess and wait for its checkpoint of ``step``."""
     env = {**os.environ, "PYTHONPATH": PYTHON_DIR + os.pathsep + os.environ.get("PYTHONPATH", "")}

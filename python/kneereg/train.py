@@ -227,18 +227,39 @@ def apply_overrides(d: dict[str, Any], overrides: Sequence[str]) -> dict[str, An
     return d
 
 
-def load_config(path: str | os.PathLike[str] | None = None, overrides: Sequence[str] = ()) -> TrainConfig:
-    """A :class:`TrainConfig` from a YAML (or JSON) file plus ``key=value`` overrides."""
+def _merge(base: dict[str, Any], top: dict[str, Any]) -> dict[str, Any]:
+    """``top`` over ``base``, section by section (nested mappings merge, other values replace)."""
+    out = dict(base)
+    for k, v in top.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def _read_config(p: Path, seen: tuple[Path, ...] = ()) -> dict[str, Any]:
+    """A config file as a dict, its ``base:`` (a file path relative to it) merged under it."""
     import yaml
 
-    d: dict[str, Any] = {}
-    if path is not None:
-        p = Path(path)
-        if not p.is_file():
-            raise FileNotFoundError(f"config file not found: {p}")
-        d = yaml.safe_load(p.read_text()) or {}
-        if not isinstance(d, dict):
-            raise ValueError(f"{p}: a config must be a mapping of keys, got {type(d).__name__}")
+    if not p.is_file():
+        raise FileNotFoundError(f"config file not found: {p}")
+    if p.resolve() in seen:
+        raise ValueError(f"{p}: config bases form a cycle ({' -> '.join(str(s) for s in seen)})")
+    d = yaml.safe_load(p.read_text()) or {}
+    if not isinstance(d, dict):
+        raise ValueError(f"{p}: a config must be a mapping of keys, got {type(d).__name__}")
+    base = d.pop("base", None)
+    if base is None:
+        return d
+    if not isinstance(base, str):
+        raise ValueError(f"{p}: base must be a config file path, got {base!r}")
+    return _merge(_read_config(p.parent / base, (*seen, p.resolve())), d)
+
+
+def load_config(path: str | os.PathLike[str] | None = None, overrides: Sequence[str] = ()) -> TrainConfig:
+    """A :class:`TrainConfig` from a YAML (or JSON) file plus ``key=value`` overrides.
+
+    A file may start from another: ``base: train-femur-real.yaml`` (relative to the
+    file) reads that one first and lets this file's keys replace its values."""
+    d = _read_config(Path(path)) if path is not None else {}
     d = apply_overrides(d, overrides)
     return from_dict(TrainConfig, d)
 
