@@ -14,6 +14,7 @@ Medians are printed and written to ``benchmarks/results/cli_start.md``.
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import subprocess
 import sys
@@ -54,6 +55,7 @@ def main() -> int:
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "cli_start.md"))
     a = ap.parse_args()
     py = sys.executable
+    load_before = os.getloadavg()[0]
     with tempfile.TemporaryDirectory() as tmp:
         ct = Path(tmp) / "ct256.nii.gz"
         _ct_256(ct)
@@ -66,7 +68,9 @@ def main() -> int:
     lines = [
         "# Command start-up (fresh process each, median of %d)" % a.repeat,
         "",
-        "`python benchmarks/cli_start.py`; 256^3 int16 CT (procedural knee padded with air, gzipped NIfTI).",
+        "`python benchmarks/cli_start.py`; 256^3 int16 CT (procedural knee padded with air, gzipped NIfTI); "
+        f"{os.cpu_count()} logical CPUs, 1-min load average before / after: {load_before:.1f} / {os.getloadavg()[0]:.1f}"
+        + (" (other processes shared the cores)." if max(load_before, os.getloadavg()[0]) > 1.0 else "."),
         "",
         "| command | median s |",
         "|---|---|",

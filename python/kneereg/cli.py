@@ -4,20 +4,24 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from pathlib import Path
-from typing import Sequence
+from typing import TYPE_CHECKING, Sequence
 
-import numpy as np
+from .defaults import DEFAULT_PIXEL_SPACING, DEFAULT_SDD, DEFAULT_SHAPE, DEFAULT_SOD
 
-from .geometry import DEFAULT_PIXEL_SPACING, DEFAULT_SDD, DEFAULT_SHAPE, DEFAULT_SOD, Pose, Projector
+if TYPE_CHECKING:  # numpy and the geometry load when a command runs, not for --help
+    import numpy as np
+
+    from .geometry import Pose, Projector
 
 
 
 def _finite_json(x: object) -> object:
     """``x`` with NaN/inf floats replaced by None (strict JSON for other tools)."""
     if isinstance(x, float):
-        return x if np.isfinite(x) else None
+        return x if math.isfinite(x) else None
     if isinstance(x, dict):
         return {k: _finite_json(v) for k, v in x.items()}
     if isinstance(x, (list, tuple)):
@@ -39,6 +43,8 @@ def projector_given(a: argparse.Namespace) -> bool:
 
 def projector_from_args(a: argparse.Namespace, shape: tuple[int, int] | None = None) -> Projector:
     """The projector the options describe (``shape`` fills an omitted ``--shape``)."""
+    from .geometry import Projector
+
     ps = a.pixel_spacing or list(DEFAULT_PIXEL_SPACING)
     ps = ps if len(ps) == 2 else ps * 2
     sh = tuple(a.shape) if a.shape else (shape or DEFAULT_SHAPE)
@@ -47,6 +53,10 @@ def projector_from_args(a: argparse.Namespace, shape: tuple[int, int] | None = N
 
 def read_pose_json(path: str | Path) -> np.ndarray:
     """The ``"matrix"`` 4x4 of a pose JSON file (CT world mm -> camera)."""
+    import numpy as np
+
+    from .geometry import Pose
+
     p = Path(path)
     try:
         doc = json.loads(p.read_text())
@@ -61,12 +71,19 @@ def read_pose_json(path: str | Path) -> np.ndarray:
 
 def view_pose(azimuth_deg: float, centre: np.ndarray, sod: float) -> Pose:
     """Canonical view at ``azimuth_deg`` with bone-frame point ``centre`` at depth ``sod``."""
+    import numpy as np
+
+    from .geometry import Pose
+
     base = Pose.canonical_view(azimuth_deg, 0.0)
     return Pose(base.R, np.array([0.0, 0.0, sod]) - base.R @ centre)
 
 
 def _render_main(a: argparse.Namespace) -> int:
+    import numpy as np
+
     from .drr import render_drr, render_drr_labels
+    from .geometry import Pose
     from .io.ct import load_ct
     from .io.images import write_image
 
@@ -160,6 +177,7 @@ def _register_knee(a: argparse.Namespace, ct: object, rads: list, view_poses: li
     import csv
 
     from .anatomy import read_landmarks
+    from .geometry import Pose
     from .io.atomic import atomic_path
     from .data.bone import BONES
     from .knee import CSV_FIELDS, KneeOptions, KneeRegistrar, csv_row, knee_document
@@ -207,6 +225,7 @@ def _register_knee(a: argparse.Namespace, ct: object, rads: list, view_poses: li
 
 
 def _register_main(a: argparse.Namespace) -> int:
+    from .geometry import Pose
     from .io.atomic import atomic_path
     from .io.ct import load_ct
     from .register import Registrar, default_model_path
@@ -263,6 +282,10 @@ def _read_radiographs(a: argparse.Namespace, paths: list[str]) -> list:
 
 def _pose_document(a: argparse.Namespace, reg, ct, out, xray: list[str], rads: list) -> dict:
     """The pose.json of one single-bone registration (docs/conventions.md)."""
+    import numpy as np
+
+    from .geometry import Pose
+
     doc: dict = {
         "success": out.success,
         "reason": out.reason,

@@ -29,10 +29,7 @@ __all__ = [
     "DEFAULT_SOD",
 ]
 
-DEFAULT_SDD = 1000.0  # mm, source to detector
-DEFAULT_PIXEL_SPACING = (1.6, 1.6)  # mm (du, dv)
-DEFAULT_SHAPE = (128, 128)  # (H, W)
-DEFAULT_SOD = 700.0  # mm, source to object
+from .defaults import DEFAULT_PIXEL_SPACING, DEFAULT_SDD, DEFAULT_SHAPE, DEFAULT_SOD  # noqa: E402
 
 
 def _finite(name: str, x: np.ndarray) -> np.ndarray:
