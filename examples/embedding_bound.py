@@ -18,14 +18,12 @@ For held-out LLP26 views (as ``examples/heldout_accuracy.py``) it reports, per m
 from __future__ import annotations
 
 import argparse
-import json
-from pathlib import Path
 
 import numpy as np
 import torch
 from torch.nn import functional as F
 
-from heldout_accuracy import knees, patients, view_batches  # type: ignore[import-not-found]
+from heldout_accuracy import append_json, knees, patients, view_batches  # type: ignore[import-not-found]
 from kneereg.models.model import CorrespondenceModel
 
 
@@ -78,10 +76,7 @@ def main() -> None:
                    "median_px": float(np.median(e)), "pixels": int(len(e))}
             rows.append(row)
             print(f"{path:48s} {k:7s} <3px {row['acc_3px']:.3f}  <5px {row['acc_5px']:.3f}  <10px {row['acc_10px']:.3f}  median {row['median_px']:.2f} px", flush=True)
-    if args.json:
-        p = Path(args.json)
-        old = json.loads(p.read_text()) if p.exists() else []
-        p.write_text(json.dumps(old + rows, indent=1))
+    append_json(args.json, rows)
 
 
 if __name__ == "__main__":

@@ -62,6 +62,14 @@ def view_batches(pats: list, condition: str, views: int, n_points: int = 2048):
         yield collate(samples)
 
 
+def append_json(path: str | None, rows: list[dict]) -> None:
+    """Append ``rows`` to the JSON list in ``path`` (created if missing; nothing if None)."""
+    if path:
+        p = Path(path)
+        old = json.loads(p.read_text()) if p.exists() else []
+        p.write_text(json.dumps(old + rows, indent=1))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--models", nargs="+", required=True)
@@ -85,10 +93,7 @@ def main() -> None:
             row = {"model": path, "bone": mc.bone, "step": step, "set": args.set, "condition": cond, **m, "seconds": time.perf_counter() - t}
             results.append(row)
             print(f"{path:50s} {args.set:10s} {cond:10s} acc {m['val_acc']:.3f} (chance {m['val_chance']:.3f}, fg IoU {m['val_fg_iou']:.2f})", flush=True)
-    if args.json:
-        p = Path(args.json)
-        old = json.loads(p.read_text()) if p.exists() else []
-        p.write_text(json.dumps(old + results, indent=1))
+    append_json(args.json, results)
 
 
 if __name__ == "__main__":
