@@ -1,4 +1,4 @@
-# Femur, stage 3 (issue 17): more 2-D capacity. With each pixel's feature replaced by
+# Femur, refiner stage (issue 17; after the two real-shape stages): more 2-D capacity. With each pixel's feature replaced by
 # the mean of its positives' 3-D features (the best a 2-D encoder could do against this
 # 3-D embedding), the stage-2 femur would reach 0.81 on held-out LLP26 radiographs
 # instead of 0.42 (docs/training.md): the 2-D encoder binds. So the 3-D encoder and the
