@@ -18,8 +18,27 @@ def test_help_and_render_parser_do_not_import_torch() -> None:
     help_run = "from kneereg.cli import main\ntry:\n    main(['--help'])\nexcept SystemExit:\n    pass"
     mods = _modules_after("import contextlib, io\nwith contextlib.redirect_stdout(io.StringIO()):\n    " + help_run.replace("\n", "\n    "))
     assert "torch" not in mods and "scipy" not in mods, sorted(m for m in mods if m.split(".")[0] in ("torch", "scipy"))
+    assert "numpy" not in mods, "kneereg --help imported numpy"
     mods = _modules_after("from kneereg.cli import build_parser\nbuild_parser('render').parse_args(['render', 'ct.nii.gz', '--out', 'x.png'])")
     assert "torch" not in mods and "scipy" not in mods
+
+
+def test_package_names_resolve_on_first_use() -> None:
+    """``import kneereg`` loads nothing heavy; its public names still resolve, unknown
+    ones raise AttributeError."""
+    assert "numpy" not in _modules_after("import kneereg")
+    mods = _modules_after("import kneereg\nassert kneereg.Pose.__name__ == 'Pose' and callable(kneereg.solve_pnp)\n"
+                          "from kneereg import Volume, __version__\nassert isinstance(__version__, str)")
+    assert "kneereg.geometry" in mods and "kneereg.pnp" in mods
+    import kneereg
+
+    assert set(kneereg.__all__) <= set(dir(kneereg))
+    try:
+        kneereg.no_such_name  # noqa: B018
+    except AttributeError as e:
+        assert "no_such_name" in str(e)
+    else:
+        raise AssertionError("kneereg.no_such_name did not raise")
 
 
 def test_listing_help_is_each_commands_own() -> None:
