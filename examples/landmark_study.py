@@ -25,7 +25,7 @@ import numpy as np
 
 from kneereg.landmarks import LANDMARK_BONES, REGIONS, build_atlas, decode_lopo, landmark_features, landmark_offsets, locate
 from kneereg.models.model import CorrespondenceModel
-from kneereg.register import default_model_path, model_id
+from kneereg.register import default_model_path, embedding_id
 
 CACHE = Path("results/landmarks/knees")
 WEIGHTS = (0.0, 5.0, 10.0, 20.0, 50.0, 100.0)  # the embedding's weight against the prior, chosen by LOO on training knees
@@ -105,7 +105,7 @@ def main() -> None:
 
         def atlas_without(subject: int | None):
             keep = [k for k in train if k[0] != subject]
-            return build_atlas(model, model_id(model), [feats[k] for k in keep], [offs[k] for k in keep])
+            return build_atlas(model, embedding_id(model), [feats[k] for k in keep], [offs[k] for k in keep])
 
         def errors(keys, atlas_of, weight) -> list[float]:
             out = []

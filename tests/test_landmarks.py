@@ -9,7 +9,7 @@ import pytest
 from kneereg.landmarks import LandmarkAtlas, build_atlas, decode_lopo, landmark_features, landmark_offsets, locate
 from kneereg.models.model import CorrespondenceModel
 from kneereg.phantom import FEMORAL_LANDMARKS, make_knee
-from kneereg.register import default_model_path, model_id
+from kneereg.register import default_model_path, embedding_id
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
@@ -55,7 +55,7 @@ def test_locate_finds_a_knees_own_landmarks_from_its_own_atlas() -> None:
     feats = landmark_features(model, k.hu, k.labels, k.spacing, k.origin, lm)
     assert set(feats) == set(FEMORAL_LANDMARKS)
     offs = landmark_offsets(k.labels, k.spacing, k.origin, lm, "femur")
-    atlas = build_atlas(model, model_id(model), [feats], [offs])
+    atlas = build_atlas(model, embedding_id(model), [feats], [offs])
     got = locate(model, atlas, k.hu, k.labels, k.spacing, k.origin, weight=20.0)  # the embedding weighed in
     err = [np.linalg.norm(np.asarray(got[n]["xyz"]) - lm[n]) for n in FEMORAL_LANDMARKS]
     # the prior is exact here and the landmark's own feature matches best near it: a few mm (2 mm voxels)

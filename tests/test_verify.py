@@ -282,3 +282,28 @@ def test_a_radiograph_of_noise_refined_over_tissue_is_reported_not_raised(calibr
     for seed in range(3):
         out = reg.register([np.random.default_rng(seed).random(proj.shape).astype(np.float32)], [proj], ct)
         assert not out.success and out.reason
+
+
+def test_every_shipped_calibration_and_atlas_fits_its_shipped_model() -> None:
+    """Each shipped verification calibration names its shipped model's fingerprint and
+    each landmark atlas its model's 3-D embedding's, so none is silently unused. (A field
+    added to ModelConfig once changed every fingerprint; ``ModelConfig.fingerprint``
+    leaves out new fields at their neutral value.)"""
+    import json
+
+    from kneereg.landmarks import LandmarkAtlas
+    from kneereg.models.model import CorrespondenceModel
+    from kneereg.register import default_model_path, embedding_id, model_id
+    from kneereg.verify import CALIBRATION_DIR
+
+    files = sorted(CALIBRATION_DIR.glob("*.json"))
+    assert files
+    for path in files:
+        bone = path.stem.removesuffix("-knee")
+        model = CorrespondenceModel.load(default_model_path(bone))
+        assert json.loads(path.read_text())["meta"]["model_id"] == model_id(model), path.name
+    atlases = sorted((CALIBRATION_DIR.parent / "landmarks").glob("*.json"))
+    assert atlases
+    for path in atlases:
+        model = CorrespondenceModel.load(default_model_path(path.stem))
+        assert LandmarkAtlas.load(path).embedding_id == embedding_id(model), path.name

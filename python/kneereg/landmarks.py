@@ -56,10 +56,11 @@ class LandmarkAtlas:
     """Per landmark: the unit centroid of the training patients' features at it, their
     similarities to it (how tight the atlas is), and the landmark's mean position and
     SD in the bone's anatomical frame (right-knee form, mm: the search prior).
-    ``model_id`` ties it to the model whose embedding it was built from."""
+    ``embedding_id`` (:func:`kneereg.register.embedding_id`) ties it to the 3-D embedding
+    it was built from: a model with a new 2-D side and the same 3-D encoder keeps it."""
 
     bone: str
-    model_id: str
+    embedding_id: str
     names: list[str]
     centroids: np.ndarray  # (L, d)
     self_similarity: list[list[float]]
@@ -71,7 +72,7 @@ class LandmarkAtlas:
     def save(self, path: str | os.PathLike) -> None:
         from .io.atomic import atomic_path
 
-        doc = {"format": "kneereg-landmark-atlas/1", "bone": self.bone, "model_id": self.model_id, "names": self.names,
+        doc = {"format": "kneereg-landmark-atlas/1", "bone": self.bone, "embedding_id": self.embedding_id, "names": self.names,
                "centroids": np.round(self.centroids, 6).tolist(), "self_similarity": [[round(x, 5) for x in s] for s in self.self_similarity],
                "patients": self.patients, "offsets_mm": np.round(self.offsets, 3).tolist(), "offsets_sd_mm": np.round(self.offsets_sd, 3).tolist(),
                "similarity_weight": self.similarity_weight}
@@ -83,7 +84,7 @@ class LandmarkAtlas:
         doc = json.loads(Path(path).read_text())
         if doc.get("format") != "kneereg-landmark-atlas/1":
             raise ValueError(f"{path}: not a kneereg landmark atlas")
-        return cls(doc["bone"], doc["model_id"], list(doc["names"]), np.asarray(doc["centroids"], np.float32), doc["self_similarity"], int(doc["patients"]),
+        return cls(doc["bone"], doc["embedding_id"], list(doc["names"]), np.asarray(doc["centroids"], np.float32), doc["self_similarity"], int(doc["patients"]),
                    np.asarray(doc["offsets_mm"], np.float64), np.asarray(doc["offsets_sd_mm"], np.float64), float(doc.get("similarity_weight", 0.0)))
 
 
@@ -135,7 +136,7 @@ def _bone_frame(labels, spacing, origin, bone, label_values, side):
     return frames[bone], side
 
 
-def build_atlas(model, model_id: str, per_patient: Sequence[Mapping[str, np.ndarray]], offsets: Sequence[Mapping[str, np.ndarray]]) -> LandmarkAtlas:
+def build_atlas(model, embedding_id: str, per_patient: Sequence[Mapping[str, np.ndarray]], offsets: Sequence[Mapping[str, np.ndarray]]) -> LandmarkAtlas:
     """The atlas of landmark features ``per_patient`` (from :func:`landmark_features`)
     and their anatomical-frame positions ``offsets`` (:func:`landmark_offsets`)."""
     names = sorted({n for p in per_patient for n in p}, key=list(LANDMARK_BONES).index)
@@ -151,7 +152,7 @@ def build_atlas(model, model_id: str, per_patient: Sequence[Mapping[str, np.ndar
         o = np.stack([p[n] for p in offsets if n in p])
         mean.append(o.mean(0))
         sd.append(o.std(0))
-    return LandmarkAtlas(str(model.config.bone), model_id, names, np.stack(cents).astype(np.float32), selfs, len(per_patient), np.stack(mean), np.stack(sd))
+    return LandmarkAtlas(str(model.config.bone), embedding_id, names, np.stack(cents).astype(np.float32), selfs, len(per_patient), np.stack(mean), np.stack(sd))
 
 
 def locate(model, atlas: LandmarkAtlas, hu: np.ndarray, labels: np.ndarray, spacing, origin,
@@ -246,7 +247,7 @@ def _landmarks_main(a) -> int:
     from .io.atomic import atomic_path
     from .io.ct import load_ct
     from .models.model import CorrespondenceModel
-    from .register import default_model_path, model_id
+    from .register import default_model_path, embedding_id
 
     ct = load_ct(a.ct, a.labels)
     values = _parse_label_values(a.label)
@@ -256,15 +257,15 @@ def _landmarks_main(a) -> int:
     for bone in bones:
         atlas = LandmarkAtlas.load(default_atlas_path(bone))
         model = CorrespondenceModel.load(default_model_path(bone)).eval()
-        mid = model_id(model)
-        if mid != atlas.model_id:
-            raise ValueError(f"the {bone} atlas was built for model {atlas.model_id}, the shipped model is {mid}: rebuild it (examples/landmark_study.py)")
+        mid = embedding_id(model)
+        if mid != atlas.embedding_id:
+            raise ValueError(f"the {bone} atlas was built for the 3-D embedding {atlas.embedding_id}, the shipped model's is {mid}: rebuild it (examples/landmark_study.py)")
         got = locate(model, atlas, ct.hu, ct.labels, ct.spacing, ct.origin, label_values=values)
         for name, r in got.items():
             xyz = ct.bone_to_world @ np.append(np.asarray(r["xyz"]), 1.0)
             out[name] = {**r, "xyz": xyz[:3].tolist()}
         models[bone] = mid
-    doc = {"frame": "CT world (mm, NIfTI/DICOM affine as nibabel reports it)", "ct": str(a.ct), "landmarks": out, "model_ids": models,
+    doc = {"frame": "CT world (mm, NIfTI/DICOM affine as nibabel reports it)", "ct": str(a.ct), "landmarks": out, "embedding_ids": models,
            "confidence": "share of the atlas's training patients whose own landmark matched the atlas less well (kneereg.landmarks)"}
     with atomic_path(a.out) as tmp:
         Path(tmp).write_text(json.dumps(_finite_json(doc), indent=2, allow_nan=False))

@@ -42,7 +42,7 @@ from .options import LAST_PASS_FINE_SIGMA, REFINE_DEFAULTS, SPIN_DEFAULTS, Match
 from .schedule import RefinementSchedule, _refine_levels
 from .verify import verify
 
-__all__ = ["PreparedCT", "Registration", "Registrar", "default_model_path", "shipped_models", "model_id", "REFINE_DEFAULTS", "SPIN_DEFAULTS", "LAST_PASS_FINE_SIGMA"]
+__all__ = ["PreparedCT", "Registration", "Registrar", "default_model_path", "shipped_models", "model_id", "embedding_id", "REFINE_DEFAULTS", "SPIN_DEFAULTS", "LAST_PASS_FINE_SIGMA"]
 
 _ASSETS = Path(__file__).parent / "assets" / "models"
 
@@ -61,8 +61,14 @@ def default_model_path(bone: str) -> Path:
 
 
 def model_id(model: CorrespondenceModel) -> str:
-    """A model's fingerprint (its config and weights): what calibrations and atlases are tied to."""
-    return _hash_arrays(repr(model.config), *[v.detach().cpu().numpy() for v in model.state_dict().values()])[:16]
+    """A model's fingerprint (its config and weights): what calibrations are tied to."""
+    return _hash_arrays(model.config.fingerprint(), *[v.detach().cpu().numpy() for v in model.state_dict().values()])[:16]
+
+
+def embedding_id(model: CorrespondenceModel) -> str:
+    """The fingerprint of a model's 3-D embedding alone (its 3-D config and encoder
+    weights): what landmark atlases are tied to, so a new 2-D side keeps them."""
+    return _hash_arrays(model.config.embedding_fingerprint(), *[v.detach().cpu().numpy() for k, v in model.state_dict().items() if k.startswith("encoder3d.")])[:16]
 
 
 def _hash_arrays(*parts: object) -> str:

@@ -32,6 +32,10 @@ from .encoder2d import Encoder2D
 from .encoder3d import MU_WATER, Encoder3D, sample_point_features
 
 
+#: Fields added after models had shipped, and their value that means "as before".
+_NEUTRAL: dict[str, Any] = {"refine2d": 0}
+
+
 @dataclass
 class ModelConfig:
     """Architecture and the geometry the model expects (all saved with it)."""
@@ -57,6 +61,19 @@ class ModelConfig:
             )
         if not self.grid_spacing > 0:
             raise ValueError(f"grid_spacing must be > 0 mm, got {self.grid_spacing!r}")
+
+    def fingerprint(self) -> str:
+        """The config as ``repr`` gives it, without the fields added later that sit at
+        the value meaning "as before" (``refine2d=0``): a model made before a field
+        existed keeps its fingerprint, and with it its calibrations."""
+        parts = [f"{f.name}={getattr(self, f.name)!r}" for f in dataclasses.fields(self)
+                 if not (f.name in _NEUTRAL and getattr(self, f.name) == _NEUTRAL[f.name])]
+        return f"{type(self).__qualname__}({', '.join(parts)})"
+
+    def embedding_fingerprint(self) -> str:
+        """The fields the 3-D embedding depends on (grid, input scale, 3-D encoder)."""
+        keys = ("feature_dim", "width3d", "depth3d", "norm", "normalize", "grid_size", "grid_spacing", "input_scale", "bone")
+        return "ModelConfig3D(" + ", ".join(f"{k}={getattr(self, k)!r}" for k in keys) + ")"
 
     @property
     def grid_origin(self) -> float:
