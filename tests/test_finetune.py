@@ -53,7 +53,7 @@ def test_films_are_read_and_only_the_2d_encoder_moves(film_dir) -> None:
     before3d = [p.detach().clone() for p in model.encoder3d.parameters()]
     before2d = [p.detach().clone() for p in model.encoder2d.parameters()]
     acc0 = film_accuracy(model, films, "femur")
-    finetune(model, films, FinetuneConfig(steps=25, batch_size=2))  # the default lr (1e-3 overshoots the stage-2 femur model: 0.542 -> 0.529)
+    finetune(model, films, FinetuneConfig(steps=50, batch_size=2))  # the default lr; a converged encoder needs more than 25 steps to gain on 2 films
     assert all(torch.equal(a, b) for a, b in zip(before3d, model.encoder3d.parameters()))
     assert any(not torch.equal(a, b) for a, b in zip(before2d, model.encoder2d.parameters()))
     assert all(p.requires_grad for p in model.encoder3d.parameters())  # restored for later training
