@@ -171,6 +171,7 @@ class KneeRegistrar:
         for bone, m in given.items():
             pose_ct = Pose.from_matrix(m @ ct.bone_to_world)
             results[bone] = BoneResult(Registration(True, "given: the caller's known pose", None, pose_ct, None, None, None, [], [], {}), m)
+        beside: set[str] = set()  # bones registered beside placed ones (their calibration differs)
         for bone in (b for b in bones if b not in FOLLOWERS and b not in given):
             t = time.perf_counter()
             reg = self.registrar(bone)
@@ -182,11 +183,13 @@ class KneeRegistrar:
             out = reg.register(list(images), list(projectors), prepared[bone], view_poses=view_poses, starts=starts, placed=placed,
                                tissue_with=carrier if carrier in placed else None)
             results[bone] = BoneResult(out, out.pose_world(ct.bone_to_world))
+            if placed:
+                beside.add(bone)
             timings[f"{bone}_ms"] = (time.perf_counter() - t) * 1e3
         if self.options.joint_pass and len(prepared) > 1:
             t = time.perf_counter()
             for bone in prepared:
-                self._joint_pass(bone, results, prepared, list(images), list(projectors), rel)
+                self._joint_pass(bone, results, prepared, list(images), list(projectors), rel, beside=bone in beside)
                 r = results[bone].registration
                 assert r is not None
                 results[bone].world_to_camera = r.pose_world(ct.bone_to_world)
@@ -212,9 +215,11 @@ class KneeRegistrar:
         return [Pose.from_matrix(femur.world_to_camera @ flex(frames["femur"], share * d) @ to_ct) for d in self.options.flexion_starts_deg]
 
     def _joint_pass(self, bone: str, results: dict[str, BoneResult], prepared: dict[str, PreparedCT], images: list[np.ndarray],
-                    projectors: list[Projector], rel: list[np.ndarray]) -> None:
+                    projectors: list[Projector], rel: list[np.ndarray], beside: bool = False) -> None:
         """Refine ``bone`` once more with every other bone group at its registered pose;
-        keep it only if the similarity rises, then verify again (in place)."""
+        keep it only if the similarity rises, then verify again (in place) -- with the
+        calibration ``register`` used: the placed one when the bone was registered
+        ``beside`` placed bones."""
         from .verify import verify
 
         out = results[bone].registration
@@ -240,7 +245,8 @@ class KneeRegistrar:
         tissue = carrier.registration.pose_ct if carrier is not None and carrier.success and carrier.registration is not None else None
         reg.polish(out, images, projectors, ct, rel, fixed, report_as="joint_pass", tissue_with=tissue)
         out.success = True  # the consensus stood (p_success was computed); verify decides again
-        verify(out, projectors, ct, rel, reg.solve_options.threshold_px, reg.calibration, reg.verify_options, bone_only=False)
+        calibration = (reg.placed_calibration or reg.calibration) if beside else reg.calibration
+        verify(out, projectors, ct, rel, reg.solve_options.threshold_px, calibration, reg.verify_options, bone_only=False)
 
 
 def _known_poses(known: Mapping[str, np.ndarray] | None, bones: Sequence[str]) -> dict[str, np.ndarray]:
