@@ -17,6 +17,8 @@ from typing import Sequence
 
 import numpy as np
 
+from .defaults import DEFAULT_PIXEL_SPACING, DEFAULT_SDD, DEFAULT_SHAPE, DEFAULT_SOD
+
 __all__ = [
     "Projector",
     "Pose",
@@ -28,8 +30,6 @@ __all__ = [
     "DEFAULT_SHAPE",
     "DEFAULT_SOD",
 ]
-
-from .defaults import DEFAULT_PIXEL_SPACING, DEFAULT_SDD, DEFAULT_SHAPE, DEFAULT_SOD  # noqa: E402
 
 
 def _finite(name: str, x: np.ndarray) -> np.ndarray:

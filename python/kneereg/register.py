@@ -62,13 +62,18 @@ def default_model_path(bone: str) -> Path:
 
 def model_id(model: CorrespondenceModel) -> str:
     """A model's fingerprint (its config and weights): what calibrations are tied to."""
-    return _hash_arrays(model.config.fingerprint(), *[v.detach().cpu().numpy() for v in model.state_dict().values()])[:16]
+    return _weights_id(model, model.config.fingerprint())
 
 
 def embedding_id(model: CorrespondenceModel) -> str:
     """The fingerprint of a model's 3-D embedding alone (its 3-D config and encoder
     weights): what landmark atlases are tied to, so a new 2-D side keeps them."""
-    return _hash_arrays(model.config.embedding_fingerprint(), *[v.detach().cpu().numpy() for k, v in model.state_dict().items() if k.startswith("encoder3d.")])[:16]
+    return _weights_id(model, model.config.embedding_fingerprint(), "encoder3d.")
+
+
+def _weights_id(model: CorrespondenceModel, config: str, prefix: str = "") -> str:
+    """16 hex digits of the hash of ``config`` and the weights named ``prefix*``."""
+    return _hash_arrays(config, *[v.detach().cpu().numpy() for k, v in model.state_dict().items() if k.startswith(prefix)])[:16]
 
 
 def _hash_arrays(*parts: object) -> str:

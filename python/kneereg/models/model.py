@@ -22,7 +22,7 @@ import dataclasses
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Sequence
 
 import torch
 from torch import Tensor, nn
@@ -66,14 +66,17 @@ class ModelConfig:
         """The config as ``repr`` gives it, without the fields added later that sit at
         the value meaning "as before" (``refine2d=0``): a model made before a field
         existed keeps its fingerprint, and with it its calibrations."""
-        parts = [f"{f.name}={getattr(self, f.name)!r}" for f in dataclasses.fields(self)
-                 if not (f.name in _NEUTRAL and getattr(self, f.name) == _NEUTRAL[f.name])]
-        return f"{type(self).__qualname__}({', '.join(parts)})"
+        keys = [f.name for f in dataclasses.fields(self) if not (f.name in _NEUTRAL and getattr(self, f.name) == _NEUTRAL[f.name])]
+        return self._repr(type(self).__qualname__, keys)
 
     def embedding_fingerprint(self) -> str:
         """The fields the 3-D embedding depends on (grid, input scale, 3-D encoder)."""
         keys = ("feature_dim", "width3d", "depth3d", "norm", "normalize", "grid_size", "grid_spacing", "input_scale", "bone")
-        return "ModelConfig3D(" + ", ".join(f"{k}={getattr(self, k)!r}" for k in keys) + ")"
+        return self._repr("ModelConfig3D", keys)
+
+    def _repr(self, name: str, keys: Sequence[str]) -> str:
+        """``name(key=value, ...)`` in the dataclass repr's format."""
+        return f"{name}({', '.join(f'{k}={getattr(self, k)!r}' for k in keys)})"
 
     @property
     def grid_origin(self) -> float:
