@@ -254,13 +254,28 @@ class _Bone:
     points: np.ndarray  # (N, 3) bone frame, mm: a subsample of occupied voxel centres
 
 
+def _nonzero_box(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """``(lo, hi)``: the index box (``hi`` exclusive) of ``mask``'s True voxels, or None
+    -- from its three axis projections, far cheaper than listing the voxels."""
+    lo, hi = [], []
+    for ax in range(mask.ndim):
+        hit = np.flatnonzero(mask.any(axis=tuple(a for a in range(mask.ndim) if a != ax)))
+        if hit.size == 0:
+            return None
+        lo.append(hit[0])
+        hi.append(hit[-1] + 1)
+    return np.array(lo), np.array(hi)
+
+
 def _bone(volume: Volume, max_points: int = 2000) -> _Bone:
     d = volume.data
-    idx = np.argwhere(d > 0)
-    if len(idx) == 0:
+    box = _nonzero_box(d > 0)
+    if box is None:
         raise ValueError("volume: every voxel is zero; there is no bone to render")
-    w = d[tuple(idx.T)].astype(np.float64)
-    pts = volume.origin + idx * volume.spacing  # (N, 3)
+    sub = d[tuple(slice(a, b) for a, b in zip(*box))]
+    idx = np.argwhere(sub > 0)
+    w = sub[tuple(idx.T)].astype(np.float64)
+    pts = volume.origin + (idx + box[0]) * volume.spacing  # (N, 3)
     c = (pts * w[:, None]).sum(0) / w.sum()
     radius = float(np.sqrt((((pts - c) ** 2).sum(1) * w).sum() / w.sum()))
     step = max(1, len(pts) // max_points)
@@ -270,9 +285,11 @@ def _bone(volume: Volume, max_points: int = 2000) -> _Bone:
 def _crop(volume: Volume) -> Volume:
     """The smallest sub-grid holding every non-zero voxel (+1 voxel): same DRRs, less
     empty space for the rays to cross."""
-    nz = np.argwhere(volume.data != 0)
-    lo = np.maximum(nz.min(0) - 1, 0)
-    hi = np.minimum(nz.max(0) + 2, volume.shape)
+    box = _nonzero_box(volume.data != 0)
+    if box is None:
+        raise ValueError("volume: every voxel is zero; nothing to crop to")
+    lo = np.maximum(box[0] - 1, 0)
+    hi = np.minimum(box[1] + 1, volume.shape)
     sl = tuple(slice(a, b) for a, b in zip(lo, hi))
     return Volume(np.ascontiguousarray(volume.data[sl]), tuple(volume.spacing), volume.origin + lo * volume.spacing)
 
