@@ -31,7 +31,7 @@ from kneereg.geometry import Projector, sample_training_pose
 from kneereg.io.ct import CT
 from kneereg.models.model import CorrespondenceModel
 from kneereg.phantom.articulate import bone_volumes, render_posture
-from kneereg.register import default_model_path
+from kneereg.register import default_model_path, model_id
 
 
 def new_detector(line: np.ndarray, rng: np.random.Generator) -> np.ndarray:
@@ -85,7 +85,7 @@ def main() -> None:
     minutes = (time.perf_counter() - t0) / 60
     after = {k: film_accuracy(model, v, "femur") for k, v in evals.items()}
     md = ["# Fine-tuning the 2-D encoder on a new detector (`examples/finetune_new_detector.py`)", "",
-          f"Femur model; {len(train)} films of LLP26 training subjects (new detector: raw linear counts, bone dark, 2.2 px blur), "
+          f"Shipped femur model (id {model_id(base)}); {len(train)} films of LLP26 training subjects (new detector: raw linear counts, bone dark, 2.2 px blur), "
           f"{a.steps} steps of 4 films, {minutes:.1f} CPU minutes (one thread, a shared machine); evaluated on 12 films of the six "
           "held-out subjects, never used for fine-tuning.", "",
           "| evaluation films | accuracy before | after | change |", "|---|---|---|---|"]
