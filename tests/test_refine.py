@@ -278,6 +278,36 @@ def test_tissue_context_is_the_ct_without_the_other_bones():
     assert np.allclose(c2.spacing, 6.0) and np.allclose(c2.data.sum() * 8, ctx.data.sum(), rtol=1e-5)
 
 
+def test_a_bones_group_mates_keep_their_attenuation_in_its_context():
+    """``group_mates``: the fibula moves with the tibia and the tibia with the fibula,
+    the femur and the patella with nothing; ``tissue_context(rigid_with=)`` keeps those
+    bones' CT attenuation where they would be water, and changes nothing else."""
+    from kneereg.data.bone import BONES, _context_arrays, group_mates, prepare_bone, tissue_context
+    from kneereg.io.ct import MU_WATER
+    from kneereg.phantom import make_knee
+
+    assert group_mates([BONES["tibia"]]) == (BONES["fibula"],) and group_mates([BONES["fibula"]]) == (BONES["tibia"],)
+    assert group_mates([BONES["femur"]]) == () and group_mates([BONES["patella"]]) == ()
+    assert group_mates([7], {"tibia": 7, "fibula": 9, "femur": 1}) == (9,)
+    k = make_knee(1, spacing=3.0)
+    sample = prepare_bone(k.hu, k.labels, k.spacing, k.origin, "tibia")
+    args = (k.hu, k.labels, k.spacing, k.origin, sample)
+    plain = tissue_context(*args, voxel_mm=None)
+    mates = tissue_context(*args, voxel_mm=None, rigid_with=group_mates(sample.labels))
+    mu, lab, _, org = _context_arrays(*args, margin_mm=50.0, units="hu")
+    np.testing.assert_allclose(mates.origin, org)
+    fib = lab == BONES["fibula"]
+    assert fib.sum() > 10
+    np.testing.assert_allclose(mates.data - plain.data, np.where(fib, mu - MU_WATER, 0.0), atol=1e-6)
+    # the registrar: by default the tibia's prepared context holds the fibula; off, it does not
+    from kneereg.register import Registrar, default_model_path
+
+    ctx = {m: Registrar(default_model_path("tibia"), refine=True, group_mates=m, context_voxel_mm=None).prepare_arrays(k.hu, k.labels, k.spacing, k.origin, "tibia").context
+           for m in (True, False)}
+    assert Registrar(default_model_path("tibia")).schedule_options.group_mates
+    np.testing.assert_allclose(ctx[True].data - ctx[False].data, np.where(fib, mu - MU_WATER, 0.0), atol=1e-6)
+
+
 def _bone_in_tissue() -> tuple[Volume, Volume]:
     """An asymmetric bone inside a block of soft tissue with an oblique fat layer and
     a skin edge (the tissue as a context on the bone's lattice)."""

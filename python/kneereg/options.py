@@ -119,6 +119,11 @@ class ScheduleOptions:
         (tibia + fibula, the patella, the femur) placed by its own refinement before the
         last pass; ``"posture"``: they move with this bone at the CT's posture; None:
         left out.
+    group_mates: the bones in a rigid group with this one (the fibula with the tibia,
+        :func:`~kneereg.data.bone.group_mates`) keep their attenuation in the soft-tissue
+        context, moving with the bone; off: they are water there (and, sharing the
+        bone's group, are not placed either), so the tibia's DRR lacks the fibula
+        that the radiograph shows beside it (docs/registration.md).
     last_pass_options: :func:`~kneereg.refine.refine_pose` options for the last pass,
         laid over ``refine_options`` (by default the finest level's local window widens
         to :data:`LAST_PASS_FINE_SIGMA`).
@@ -137,6 +142,7 @@ class ScheduleOptions:
     context_voxel_mm: float | None = 1.5
     finish: int | None = None
     other_bones: str | None = "refine"
+    group_mates: bool = True
     last_pass_options: Mapping[str, Any] = field(default_factory=dict)
     view_hypotheses: bool = True
 

@@ -203,10 +203,12 @@ class Registrar(Matching, GlobalSolve, RefinementSchedule):
                 with atomic_path(path, suffix=".npz") as tmp:
                     np.savez(tmp, points=prepared.points, features=prepared.features)
         if self.schedule_options.refine_volume == "tissue":
-            from .data.bone import other_bones, tissue_context
+            from .data.bone import group_mates, other_bones, tissue_context
 
             # "posture": a rigid knee, the other bones inside the context, moving with this one
-            prepared.context = tissue_context(hu, labels, spacing, origin, sample, voxel_mm=self.schedule_options.context_voxel_mm, keep_other_bones=self.schedule_options.other_bones == "posture")
+            mates = group_mates(sample.labels, label_values) if self.schedule_options.group_mates else ()
+            prepared.context = tissue_context(hu, labels, spacing, origin, sample, voxel_mm=self.schedule_options.context_voxel_mm,
+                                              keep_other_bones=self.schedule_options.other_bones == "posture", rigid_with=mates)
             if self.schedule_options.other_bones == "refine":
                 prepared.others = other_bones(hu, labels, spacing, origin, sample, label_values=label_values)
         self._memory[key] = prepared

@@ -265,6 +265,7 @@ def tissue_context(
     units: str = "hu",
     voxel_mm: float | None = 1.5,
     keep_other_bones: bool = False,
+    rigid_with: Sequence[int] = (),
 ) -> Volume:
     """The soft tissue around a prepared bone: what a radiograph shows besides it.
 
@@ -281,6 +282,8 @@ def tissue_context(
     femur's context is ~5 M voxels); the refinement then renders the two volumes
     separately. ``None`` keeps the CT's voxels. ``keep_other_bones``: the other bones
     keep their attenuation too -- a rigid knee, in which they move with this bone.
+    ``rigid_with``: label values of bones that keep their attenuation because they move
+    with this one (:func:`group_mates`: the fibula with the tibia).
     """
     mu, lab, sp, org_b = _context_arrays(hu_or_mu, labels, spacing, origin, sample, margin_mm, units)
     # the bone's own voxels beyond its prepared crop (the shaft past the model's box) are
@@ -292,6 +295,8 @@ def tissue_context(
     water = (lab > 0) & ~beyond
     if keep_other_bones:
         water &= np.isin(lab, sample.labels)
+    if len(rigid_with):
+        water &= ~np.isin(lab, np.asarray(rigid_with, dtype=lab.dtype))
     mu = np.where(water, np.float32(MU_WATER), mu).astype(np.float32)
     out = Volume(np.ascontiguousarray(mu), sp, org_b)
     if voxel_mm is not None:
@@ -330,6 +335,20 @@ def _context_box(shape: tuple[int, ...], sp: np.ndarray, org: np.ndarray, sample
 
 OTHER_BONE_GROUPS: tuple[tuple[str, ...], ...] = (("tibia", "fibula"), ("patella",), ("femur",))
 """The rigid groups :func:`other_bones` splits a knee into (the fibula moves with the tibia)."""
+
+
+def group_mates(labels: Sequence[int], label_values: Mapping[str, int] | None = None,
+                groups: Sequence[Sequence[str]] = OTHER_BONE_GROUPS) -> tuple[int, ...]:
+    """Label values of the bones in a rigid group with a bone of ``labels`` (its group
+    of ``groups`` less itself): the fibula for the tibia, the tibia for the fibula."""
+    table = dict(BONES if label_values is None else label_values)
+    mine = {int(v) for v in labels}
+    out: set[int] = set()
+    for group in groups:
+        values = {int(table[name]) for name in group if name in table}
+        if mine & values:
+            out |= values - mine
+    return tuple(sorted(out))
 
 
 def other_bones(
