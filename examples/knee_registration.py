@@ -178,6 +178,11 @@ def run(a: argparse.Namespace) -> None:
                   + "; " + ", ".join(f"{j} {row.get(f'{j}_rot_deg', float('nan')):.2f} deg / {row.get(f'{j}_trans_mm', float('nan')):.2f} mm" for j in JOINTS), flush=True)
 
 
+KNEE_VOUCHES_FOR = ("refined-2",)
+KNEE_VOUCHES_NOTE = ("one view: 5-8 of the 14 one-view calibration registrations per bone were right, too few to vouch "
+                     "from, and the held-out knee study saw confident wrong one-view poses (docs/knee.md)")
+
+
 def _placed_rows(path: str, bone: str) -> list[dict]:
     """The verification rows of ``bone`` registered with the femur placed (the knee path)."""
     rows = [json.loads(line) for line in Path(path).read_text().splitlines() if line.strip()]
@@ -196,7 +201,8 @@ def fit_knee(a: argparse.Namespace) -> None:
         path = default_model_path(bone)
         model_id = Registrar(path, verification=None).model_id
         cal = fit_calibration(rows, precision=0.99, meta={"model_id": model_id, "bone": bone, "model": Path(path).name, "rows": a.out,
-                                                           "path": "knee: registered with the femur placed (kneereg.knee)"})
+                                                           "path": "knee: registered with the femur placed (kneereg.knee)",
+                                                           "vouches_for": list(KNEE_VOUCHES_FOR), "vouches_note": KNEE_VOUCHES_NOTE})
         dest = CALIBRATION_DIR / f"{bone}-knee.json"
         dest.write_text(json.dumps(cal.to_dict(), indent=1) + "\n")
         print(f"wrote {dest}: threshold {cal.threshold:.3f}, {cal.meta['n_right']}/{cal.meta['n_rows']} right")
@@ -238,7 +244,8 @@ def report(a: argparse.Namespace) -> None:
     rows = [json.loads(line) for line in Path(a.out).read_text().splitlines() if line.strip()]
     md = [f"# The whole knee in one call (`examples/knee_registration.py`, {a.out})", "",
           "Realistic radiographs of held-out knees flexed U(0, 60) deg away from their CT; "
-          "relative pose of each bone to the femur and Grood & Suntay angle errors.", ""]
+          "relative pose of each bone to the femur and Grood & Suntay angle errors. Rows last written "
+          f"{time.strftime('%Y-%m-%d', time.gmtime(Path(a.out).stat().st_mtime))}.", ""]
     for views in sorted({r["views"] for r in rows}):
         sub = [r for r in rows if r["views"] == views]
         md += [f"## {views} view(s), {len(sub)} knees", "",

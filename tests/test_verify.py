@@ -116,6 +116,26 @@ def test_a_setting_with_too_few_accepted_calibration_registrations_vouches_for_n
     assert cal.vouches("refined-2")
 
 
+def test_a_calibration_vouches_only_for_the_settings_it_names(tmp_path) -> None:
+    """``meta["vouches_for"]``: a setting outside it is not vouched for whatever its
+    support (no row reported), the list round-trips; the shipped knee calibrations
+    vouch for two views only (docs/knee.md)."""
+    from kneereg.verify import CALIBRATION_DIR
+
+    rows = _rows(60, np.random.default_rng(2))
+    cal = fit_calibration(rows, meta={"vouches_for": ["refined-2"], "vouches_note": "test"})
+    assert cal.support["refined-1"] > 0 and not cal.covers("refined-1") and not cal.vouches("refined-1")
+    assert reliability(rows, cal)["all"]["reported"] == 0
+    path = tmp_path / "c.json"
+    path.write_text(__import__("json").dumps(cal.to_dict()))
+    assert not Calibration.load(path).vouches("refined-1")
+    cal.meta.pop("vouches_for")
+    assert cal.vouches("refined-1") and reliability(rows, cal)["all"]["reported"] > 0
+    for bone in ("tibia", "patella"):
+        knee = Calibration.load(CALIBRATION_DIR / f"{bone}-knee.json")
+        assert knee.covers("refined-2") and not knee.covers("refined-1")
+
+
 def test_fitted_calibration_round_trips_and_separates(tmp_path) -> None:
     rows = _rows(60, np.random.default_rng(2))
     cal = fit_calibration(rows, meta={"model_id": "abc"})

@@ -119,8 +119,17 @@ class Calibration:
 
     def vouches(self, setting: str) -> bool:
         """Whether the calibration accepted enough registrations of ``setting``
-        (:data:`MIN_SUPPORT`) to vouch for one; always, for a file without the counts."""
+        (:data:`MIN_SUPPORT`) to vouch for one (always, for a file without the counts),
+        and ``setting`` is among its ``meta["vouches_for"]`` where that is given."""
+        if not self.covers(setting):
+            return False
         return not self.support or self.support.get(setting, 0) >= MIN_SUPPORT
+
+    def covers(self, setting: str) -> bool:
+        """Whether ``setting`` is among the settings the calibration was fitted to vouch
+        for (``meta["vouches_for"]``; all when not given)."""
+        only = self.meta.get("vouches_for")
+        return only is None or setting in only
 
     def scaled_sd(self, keys: Sequence[str], raw: np.ndarray) -> tuple[str, np.ndarray] | None:
         """(key, (4,) SDs) for raw SDs (x, y, z, rotation norm): ``sqrt((k raw)^2 + f^2)``
@@ -356,6 +365,10 @@ def verify(
     if p < threshold:
         reg.success = False
         reg.reason = _reason(feat, calibration.contributions(x), p)
+    elif not calibration.covers(setting):
+        reg.success = False
+        reg.reason = (f"unverified: p_success {p:.2f}, but this calibration vouches only for {', '.join(calibration.meta['vouches_for'])} "
+                      f"({calibration.meta.get('vouches_note', 'not fitted for this setting')}){'; add a second view' if len(reg.matches) < 2 else ''}")
     elif not calibration.vouches(setting):
         n = calibration.support.get(setting, 0)
         reg.success = False
