@@ -345,10 +345,15 @@ def group_mates(labels: Sequence[int], label_values: Mapping[str, int] | None = 
     mine = {int(v) for v in labels}
     out: set[int] = set()
     for group in groups:
-        values = {int(table[name]) for name in group if name in table}
+        values = _group_values(group, table)
         if mine & values:
             out |= values - mine
     return tuple(sorted(out))
+
+
+def _group_values(group: Sequence[str], table: Mapping[str, int]) -> set[int]:
+    """The label values of ``group``'s bones that ``table`` holds."""
+    return {int(table[name]) for name in group if name in table}
 
 
 def other_bones(
@@ -379,7 +384,7 @@ def other_bones(
     table = dict(BONES if label_values is None else label_values)
     out = []
     for group in groups:
-        values = sorted({int(table[name]) for name in group if name in table})  # a group the user's labels lack is skipped
+        values = sorted(_group_values(group, table))  # a group the user's labels lack is skipped
         if not values or mine & set(values):
             continue
         inside = np.isin(lab, values)
