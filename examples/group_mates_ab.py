@@ -27,14 +27,13 @@ sys.path.insert(0, str(Path(__file__).parent))
 
 
 def run(a: argparse.Namespace) -> None:
-    from knee_registration import as_ct, knees
+    from knee_registration import as_ct, knee_case, knees
 
     from kneereg.anatomy import anatomical_frames, knee_side
-    from kneereg.capture import degrade
     from kneereg.data.bone import BONES
-    from kneereg.geometry import Pose, Projector, rotation_matrix, sample_training_pose
+    from kneereg.geometry import Pose, Projector, rotation_matrix
     from kneereg.metrics import pose_errors
-    from kneereg.phantom.articulate import bone_volumes, flexion_moves, render_posture
+    from kneereg.phantom.articulate import bone_volumes
     from kneereg.register import Registrar, default_model_path
 
     regs = {m: Registrar(default_model_path("tibia"), refine=True, hypotheses=1, spin_deg=(), view_hypotheses=False, group_mates=m,
@@ -48,18 +47,7 @@ def run(a: argparse.Namespace) -> None:
         ct = as_ct(knee, kid)
         side = knee_side(ct.labels, ct.affine, BONES)
         frames = anatomical_frames(ct.labels, ct.affine, BONES, side)
-        vols = bone_volumes(ct, BONES)
-        rng = np.random.default_rng([a.seed, sum(map(ord, kid))])  # the knee study's first pose
-        deg = float(rng.uniform(0, 60))
-        T = sample_training_pose(rng, sod=700.0)
-        shift = np.eye(4)
-        shift[:3, 3] = -frames["femur"][:3, 3]
-        cams = [T.matrix @ shift, Pose(T.R @ rotation_matrix([0.0, 0.0, np.pi / 2]), T.t).matrix @ shift]
-        moves = flexion_moves(frames["femur"], deg)
-        images = [degrade(render_posture(ct, vols, {b: cam @ m for b, m in moves.items()}, proj), np.random.default_rng([a.seed, j, sum(map(ord, kid))]))
-                  for j, cam in enumerate(cams)]
-        truth = {b: cams[0] @ m for b, m in moves.items()}
-        rel = [cams[1] @ np.linalg.inv(cams[0])]
+        deg, images, truth, rel = knee_case(ct, frames, bone_volumes(ct, BONES), kid, a.seed, 0, 2, proj)  # the knee study's first pose
         femur = Pose.from_matrix(truth["femur"] @ ct.bone_to_world)
         r = np.random.default_rng([7, sum(map(ord, kid))])
         ax = r.normal(size=3)

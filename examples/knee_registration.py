@@ -115,6 +115,25 @@ def rel_error(est_f: np.ndarray, est_b: np.ndarray, true_f: np.ndarray, true_b: 
     return ang, float(np.linalg.norm((e @ o - t @ o)[:3]))
 
 
+def knee_case(ct: CT, frames: dict, vols: dict, kid: str, seed: int, k: int, views: int, proj: Projector):
+    """The study's case ``k`` of knee ``kid``: the flexion offset U(0, 60) deg, the
+    cameras (the second turned 90 deg about the first's axis, both centred on the
+    distal femur), the realistic radiographs, the bones' true world -> first camera
+    poses and the views' relative poses. Returns ``(deg, images, truth, rel)``."""
+    rng = np.random.default_rng([seed, sum(map(ord, kid))] + ([k] if k else []))
+    deg = float(rng.uniform(0, 60))
+    T = sample_training_pose(rng, sod=700.0)
+    shift = np.eye(4)
+    shift[:3, 3] = -frames["femur"][:3, 3]  # the view centred on the joint (the distal femur origin)
+    cams = [T.matrix @ shift, Pose(T.R @ rotation_matrix([0.0, 0.0, np.pi / 2]), T.t).matrix @ shift]
+    moves = flexion_moves(frames["femur"], deg)
+    images = [degrade(render_posture(ct, vols, {b: cam @ m for b, m in moves.items()}, proj), np.random.default_rng([seed, j, sum(map(ord, kid))]))
+              for j, cam in enumerate(cams[:views])]
+    truth = {b: cams[0] @ m for b, m in moves.items()}
+    rel = [cams[1] @ np.linalg.inv(cams[0])][: views - 1]
+    return deg, images, truth, rel
+
+
 def run(a: argparse.Namespace) -> None:
     out = Path(a.out)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -134,20 +153,7 @@ def run(a: argparse.Namespace) -> None:
         vols = bone_volumes(ct, BONES)
         points = {b: bone_points(ct, b) for b in BONES if b in vols}
         for k in todo:
-            rng = np.random.default_rng([a.seed, sum(map(ord, kid))] + ([k] if k else []))
-            deg = float(rng.uniform(0, 60))
-            centre = frames["femur"][:3, 3]  # the view centred on the joint (the distal femur origin)
-            T = sample_training_pose(rng, sod=700.0)
-            shift = np.eye(4)
-            shift[:3, 3] = -centre
-            cams = [T.matrix @ shift, Pose(T.R @ rotation_matrix([0.0, 0.0, np.pi / 2]), T.t).matrix @ shift]
-            moves = flexion_moves(frames["femur"], deg)
-            images = []
-            for j, cam in enumerate(cams[: a.views]):
-                truth = {b: cam @ m for b, m in moves.items()}
-                images.append(degrade(render_posture(ct, vols, truth, proj), np.random.default_rng([a.seed, j, sum(map(ord, kid))])))
-            truth = {b: cams[0] @ m for b, m in moves.items()}
-            rel = [cams[1] @ np.linalg.inv(cams[0])][: a.views - 1]
+            deg, images, truth, rel = knee_case(ct, frames, vols, kid, a.seed, k, a.views, proj)
             t0 = time.perf_counter()
             known = {"femur": truth["femur"]} if a.femur == "truth" else {}
             res = reg.register(ct, images, [proj] * a.views, rel or None, side=side, known=known)

@@ -238,6 +238,22 @@ def test_a_right_two_view_registration_is_verified(calibrated_case) -> None:
     assert good.std_source.startswith("calibrated") and np.all(np.asarray(good.std_translation_mm) > 0)
 
 
+def test_a_setting_the_calibration_does_not_vouch_for_is_reported_unverified(calibrated_case) -> None:
+    """The same right two-view registration scored by the shipped calibration limited to
+    one-view settings (``meta["vouches_for"]``): p stays high, but success is false with
+    a reason naming what the calibration vouches for."""
+    from dataclasses import replace
+
+    from kneereg.verify import verify
+
+    reg, knee, ct, proj, truth, imgs, rel, good = calibrated_case
+    cal = replace(reg.calibration, meta={**reg.calibration.meta, "vouches_for": ["refined-1"], "vouches_note": "one view only, for this test"})
+    out = replace(good, success=True, reason="ok (refined)", p_success=None)
+    verify(out, [proj] * 2, ct, [np.eye(4)] + rel, reg.solve_options.threshold_px, cal, reg.verify_options, bone_only=True)
+    assert out.p_success >= cal.threshold and out.p_success == pytest.approx(good.p_success)
+    assert not out.success and "vouches only for refined-1" in out.reason and "one view only, for this test" in out.reason
+
+
 def test_a_model_without_a_calibration_never_claims_success(calibrated_case) -> None:
     """The same right registration by a model the calibration was not fitted for (the
     femur model's weights nudged: a fine-tuned model): unverified under "auto", with
