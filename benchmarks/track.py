@@ -47,6 +47,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--subject", type=int, default=4, help="held-out LLP26 subject")
     p.add_argument("--max-flexion", type=float, default=90.0)
     p.add_argument("--first-level", type=int, default=None, help="tracked frames refine from this pyramid level (default TrackOptions')")
+    p.add_argument("--others-every", type=int, default=None, help="tracked frames place the other bones on every n-th frame (default TrackOptions')")
     p.add_argument("--no-reuse-gamma", action="store_true", help="tracked frames estimate the display map again (the pre-Seed behaviour, with --first-level 0)")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--md", default=None, help="default benchmarks/results/track_<bone>.md")
@@ -102,7 +103,8 @@ def main(argv: list[str] | None = None) -> int:
         return pose_errors(prepared.points, out.pose, Pose.from_matrix(truths[i] @ to_prepared)).mtre
 
     topts = TrackOptions(retry_every=a.retry_every, reuse_display_gamma=not a.no_reuse_gamma,
-                         **({} if a.first_level is None else {"first_level": a.first_level}))
+                         **({} if a.first_level is None else {"first_level": a.first_level}),
+                         **({} if a.others_every is None else {"others_every": a.others_every}))
     tracked = []
     t = time.perf_counter()
     for i, (mode, out, ms) in enumerate(track(reg, prepared, seq, rel, topts)):
@@ -124,7 +126,7 @@ def main(argv: list[str] | None = None) -> int:
         f"Held-out LLP26 subject {a.subject} ({side} knee), the {a.bone}, {a.frames} frames flexing 0-{a.max_flexion:.0f} deg "
         f"({a.max_flexion / max(a.frames - 1, 1):.1f} deg per frame), the leg turned 0-{a.orbit_deg:.0f} deg about the femur's long axis, "
         f"{a.views} view(s), realistic radiographs (soft tissue with the femur); shipped {a.bone} model; "
-        f"tracking searches on every {a.retry_every}th unverified frame in a row, tracked frames refine from level {topts.first_level} "
+        f"tracking searches on every {a.retry_every}th unverified frame in a row, tracked frames refine from level {topts.first_level} and place the other bones on every {topts.others_every}th frame "
         f"{'reusing' if topts.reuse_display_gamma else 'estimating again'} the display map; {a.threads} thread(s); {platform.processor() or platform.machine()}, Python {sys.version.split()[0]}; "
         f"load average {load0[0]:.1f} at the start, {load1[0]:.1f} at the end (2 cores).", "",
         f"CT prepared once: {prep_s:.1f} s.", "",

@@ -179,3 +179,9 @@ def test_the_other_bones_start_where_the_previous_frame_placed_them():
     assert fast.refinement["display_gamma"] == gamma and "similarity_before" not in fast.refinement
     assert fast.refinement["linearized"]["applied"]
     assert pose_errors(prep.points, fast.pose, truth).mtre < 2.0
+    # place_others=False: the other bones move with the femur exactly as carried in, unrefined
+    carried = reg.register([image], [kneereg.Projector()], prep, refine=True, seed=Seed(start, {name: placed}, display_gamma=gamma, first_level=1, place_others=False))
+    rep = carried.refinement["other_bones"]
+    assert all(not r["applied"] and r["reason"].startswith("carried") for r in rep.values())
+    np.testing.assert_allclose(np.asarray(rep[name]["pose_from_posture"]), placed, atol=1e-9)
+    assert pose_errors(prep.points, carried.pose, truth).mtre < 2.0

@@ -40,14 +40,20 @@ class Seed:
         estimates it as an init-free registration does.
     first_level: refine from this pyramid level on (0: all; a seed from the previous
         frame is close, and the coarse levels are for capture range).
+    place_others: refine the other bones' placements on this frame (False: render
+        them where ``others`` puts them, relative to this bone, and refine this bone
+        only -- about a third of a tracked frame's refinements).
     """
 
     pose: Pose
     others: Mapping[str, np.ndarray] = field(default_factory=dict)
     display_gamma: float | None = None
     first_level: int = 0
+    place_others: bool = True
 
     def __post_init__(self) -> None:
+        if not isinstance(self.place_others, bool):
+            raise ValueError(f"place_others: expected True or False, got {self.place_others!r}")
         if not isinstance(self.pose, Pose):
             raise TypeError(f"pose: expected a kneereg.Pose, got {type(self.pose).__name__}")
         if self.display_gamma is not None and not (isinstance(self.display_gamma, (int, float)) and self.display_gamma > 0):

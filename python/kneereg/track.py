@@ -47,15 +47,19 @@ class TrackOptions:
         all levels, for frames that move far). Measurements: docs/registration.md.
     reuse_display_gamma: tracked frames undo the display map the last verified frame
         found (same detector) instead of estimating it again.
+    others_every: refine the other bones' placements on every n-th tracked frame
+        (1: each); in between they move with this bone, as placed before, and only this
+        bone is refined. A frame after one that did not verify always places them.
     """
 
     retry_every: int = 1
     first_level: int = 1
     reuse_display_gamma: bool = True
+    others_every: int = 1
 
     def __post_init__(self) -> None:
-        for name in ("retry_every", "first_level"):
-            v, low = getattr(self, name), 1 if name == "retry_every" else 0
+        for name in ("retry_every", "first_level", "others_every"):
+            v, low = getattr(self, name), 0 if name == "first_level" else 1
             if isinstance(v, bool) or not (isinstance(v, int) and v >= low):
                 raise ValueError(f"{name}: expected an integer >= {low}, got {v!r}")
         if not isinstance(self.reuse_display_gamma, bool):
@@ -124,14 +128,17 @@ def track(registrar, ct: PreparedCT, frames: Sequence[tuple[Sequence[np.ndarray]
     others: dict[str, np.ndarray] = {}  # the other bones' placement relative to this one, carried frame to frame
     gamma: float | None = None  # the display map of the last verified frame
     failed = 0  # frames in a row whose pose did not verify
+    since = 0  # tracked frames since the other bones were last placed
     for images, projectors in frames:
         t0 = time.perf_counter()
         out: Registration | None = None
         mode = "search"
         if pose is not None:
-            seed = Seed(pose, others, gamma if options.reuse_display_gamma else None, options.first_level)
+            place = failed > 0 or not others or since + 1 >= options.others_every
+            seed = Seed(pose, others, gamma if options.reuse_display_gamma else None, options.first_level, place)
             out = registrar.register(images, projectors, ct, view_poses=view_poses, refine=True, seed=seed)
             mode = "tracked"
+            since = 0 if place else since + 1
         if (out is None or not out.success) and failed % options.retry_every == 0:
             found = registrar.register(images, projectors, ct, view_poses=view_poses, refine=True)
             if out is None or found.success:  # else keep the tracked (unverified) pose
