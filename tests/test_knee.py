@@ -86,9 +86,10 @@ def test_a_known_bone_is_given_not_registered(knee_ct) -> None:
     assert "femur_ms" not in res.timings_ms
 
 
-def test_register_all_bones_from_the_command_line(knee_ct, tmp_path) -> None:
+def test_register_all_bones_from_the_command_line(knee_ct, tmp_path, capsys) -> None:
     """Every shipped bone is registered, the fibula follows the
-    tibia when a tibia model ships, the JSON and the CSV row are written."""
+    tibia when a tibia model ships, the JSON and the CSV row are written, and each
+    bone's start and verdict are reported on stderr as it goes."""
     import nibabel as nib
 
     from kneereg.capture import realistic_radiograph
@@ -121,6 +122,11 @@ def test_register_all_bones_from_the_command_line(knee_ct, tmp_path) -> None:
         assert m.shape == (4, 4), b
     rows = list(csv.DictReader((tmp_path / "knee.csv").open()))
     assert len(rows) == 1 and rows[0]["side"] == k.params.side
+    err = capsys.readouterr().err
+    registered = [b for b in doc["bones"] if b != "fibula" or "tibia" not in doc["bones"]]
+    for i, b in enumerate(registered):
+        assert f"[{i + 1}/{len(registered)}] {b}: registering" in err
+        assert f"[{i + 1}/{len(registered)}] {b}: {'verified' if doc['bones'][b]['success'] else 'not verified'}" in err
     assert (tmp_path / "knee.png").stat().st_size > 0
 
 

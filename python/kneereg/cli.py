@@ -187,7 +187,7 @@ def _register_knee(a: argparse.Namespace, ct: object, rads: list, view_poses: li
     knee = KneeRegistrar(options=KneeOptions(joint_pass=not a.no_joint_pass), refine=a.refine, **_registrar_options(a))
     landmarks = read_landmarks(a.landmarks) if a.landmarks else None
     out = knee.register(ct, [r.image for r in rads], [r.projector for r in rads], view_poses, label_values=_parse_label_values(a.label) or None,
-                        landmarks=landmarks, side=a.side)
+                        landmarks=landmarks, side=a.side, progress=lambda line: print(line, file=sys.stderr, flush=True))
     doc = {**knee_document(out, ct, knee._registrars), "radiographs": [str(x) for x in a.xray], "projectors": [r.projector.to_dict() for r in rads]}
     with atomic_path(a.out) as tmp:
         tmp.write_text(json.dumps(_finite_json(doc), indent=2, allow_nan=False))

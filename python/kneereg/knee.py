@@ -18,7 +18,7 @@ from __future__ import annotations
 import os
 import time
 from dataclasses import dataclass, field
-from typing import Any, Literal, Mapping, Sequence
+from typing import Any, Callable, Literal, Mapping, Sequence
 
 import numpy as np
 
@@ -147,13 +147,16 @@ class KneeRegistrar:
         landmarks: Mapping[str, np.ndarray] | None = None,
         side: Literal["left", "right"] | None = None,
         known: Mapping[str, np.ndarray] | None = None,
+        progress: Callable[[str], None] | None = None,
     ) -> KneeRegistration:
         """Register every bone of ``ct`` (with its label map) to the radiographs.
 
         ``known``: bones whose pose is already known, ``{bone: (4, 4) CT world -> first
         camera}`` (e.g. the femur from another source): not registered, reported as
-        given, and placed for the others as a verified bone is.
+        given, and placed for the others as a verified bone is. ``progress``: called with
+        a line of text as each bone starts and ends (a call takes minutes).
         """
+        say = progress or (lambda _: None)
         if ct.labels is None:
             raise ValueError(f"{ct.source}: the knee registration needs the CT's label map")
         values = dict(label_values or BONES)
@@ -172,13 +175,15 @@ class KneeRegistrar:
             pose_ct = Pose.from_matrix(m @ ct.bone_to_world)
             results[bone] = BoneResult(Registration(True, "given: the caller's known pose", None, pose_ct, None, None, None, [], [], {}), m)
         beside: set[str] = set()  # bones registered beside placed ones (their calibration differs)
-        for bone in (b for b in bones if b not in FOLLOWERS and b not in given):
+        todo = [b for b in bones if b not in FOLLOWERS and b not in given]
+        for i, bone in enumerate(todo):
             t = time.perf_counter()
             reg = self.registrar(bone)
             prepared[bone] = reg.prepare_arrays(ct.hu, ct.labels, ct.spacing, ct.origin, bone, label_values=values)
             starts = self._flexion_starts(bone, results.get("femur"), frames, ct, prepared[bone])
             placed = {b: r.registration.pose_ct for b, r in results.items()
                       if self.options.place_registered and r.success and r.registration is not None and r.registration.pose_ct is not None}
+            say(f"[{i + 1}/{len(todo)}] {bone}: registering" + (f" beside the {', '.join(placed)}" if placed else "") + " ...")
             carrier = self.options.tissue_with.get(bone)
             out = reg.register(list(images), list(projectors), prepared[bone], view_poses=view_poses, starts=starts, placed=placed,
                                tissue_with=carrier if carrier in placed else None)
@@ -186,7 +191,10 @@ class KneeRegistrar:
             if placed:
                 beside.add(bone)
             timings[f"{bone}_ms"] = (time.perf_counter() - t) * 1e3
+            p_txt = "" if out.p_success is None else f", p_success {out.p_success:.2f}"
+            say(f"[{i + 1}/{len(todo)}] {bone}: {'verified' if out.success else 'not verified'}{p_txt} ({timings[f'{bone}_ms'] / 1e3:.0f} s)")
         if self.options.joint_pass and len(prepared) > 1:
+            say(f"joint pass: each of {', '.join(prepared)} refined with the others at their poses ...")
             t = time.perf_counter()
             for bone in prepared:
                 self._joint_pass(bone, results, prepared, list(images), list(projectors), rel, beside=bone in beside)
