@@ -87,7 +87,7 @@ def test_bad_inputs(setup):
     assert not noise.success or noise.pose is not None  # never success without a pose
 
 
-def test_register_cli_writes_world_pose(setup, tmp_path):
+def test_register_cli_writes_world_pose(setup, tmp_path, capsys):
     import nibabel as nib
 
     from kneereg.cli import main
@@ -123,6 +123,7 @@ def test_register_cli_writes_world_pose(setup, tmp_path):
     rc = main(["register", "--ct", str(tmp_path / "ct.nii.gz"), "--labels", str(tmp_path / "seg.nii.gz"), "--bone", "femur", "--xray", str(tmp_path / "ap.npy"),
                "--out", str(tmp_path / "refined.json"), "--refine", "--refine-volume", "attenuation", "--hypotheses", "1", "--spin-deg", "30"])
     doc = json.loads((tmp_path / "refined.json").read_text())
+    assert "femur: global solve done in" in capsys.readouterr().err  # a refined registration reports its progress
     if doc["success"]:
         hyps = doc["hypotheses"]
         assert [h["spin_deg"] for h in hyps] == [0.0, 30.0]

@@ -251,7 +251,7 @@ def _register_main(a: argparse.Namespace) -> int:
         init = Pose.from_matrix(read_pose_json(a.init) @ ct.bone_to_world @ prepared.bone.bone_to_ct())
         out = reg.refine_from(images, projectors, prepared, init, view_poses)
     else:
-        out = reg.register(images, projectors, prepared, view_poses=view_poses)
+        out = reg.register(images, projectors, prepared, view_poses=view_poses, progress=lambda line: print(line, file=sys.stderr, flush=True))
     doc = _pose_document(a, reg, ct, out, a.xray, rads)
     with atomic_path(a.out) as tmp:
         tmp.write_text(json.dumps(_finite_json(doc), indent=2, allow_nan=False))

@@ -186,7 +186,7 @@ class KneeRegistrar:
             say(f"[{i + 1}/{len(todo)}] {bone}: registering" + (f" beside the {', '.join(placed)}" if placed else "") + " ...")
             carrier = self.options.tissue_with.get(bone)
             out = reg.register(list(images), list(projectors), prepared[bone], view_poses=view_poses, starts=starts, placed=placed,
-                               tissue_with=carrier if carrier in placed else None)
+                               tissue_with=carrier if carrier in placed else None, progress=None if progress is None else (lambda line: say(f"  {line}")))
             results[bone] = BoneResult(out, out.pose_world(ct.bone_to_world))
             if placed:
                 beside.add(bone)

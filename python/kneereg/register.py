@@ -26,7 +26,7 @@ import os
 import time
 from dataclasses import replace
 from pathlib import Path
-from typing import Any, Iterator, Mapping, Sequence
+from typing import Any, Callable, Iterator, Mapping, Sequence
 
 import numpy as np
 import torch
@@ -226,6 +226,7 @@ class Registrar(Matching, GlobalSolve, RefinementSchedule):
         seed: Seed | None = None,
         placed: Mapping[str, Pose] | None = None,
         tissue_with: str | None = None,
+        progress: Callable[[str], None] | None = None,
     ) -> Registration:
         """Register ``ct`` to one or more radiographs.
 
@@ -256,6 +257,8 @@ class Registrar(Matching, GlobalSolve, RefinementSchedule):
                 instead of this bone's: the patella is a small bone inside the thigh's
                 tissue, which a context moving with the patella misplaces as the knee
                 flexes (:class:`kneereg.knee.KneeOptions`).
+            progress: called with a line of text when the global solve is done and
+                the refinement starts (a refined registration takes seconds to a minute).
         """
         if isinstance(images, np.ndarray) and images.ndim == 2:
             images = [images]
@@ -318,6 +321,10 @@ class Registrar(Matching, GlobalSolve, RefinementSchedule):
             first_failure.timings_ms = timings
             return first_failure
         if use_refine:
+            if progress is not None:
+                n_spin = len(self.schedule_options.spin_deg) if self.schedule_options.spin_deg and search else 0
+                progress(f"{self.bone_name}: global solve done in {(time.perf_counter() - t0):.1f} s; refining {len(candidates)} hypothesis(es)"
+                         + (f" and {n_spin} spin(s)" if n_spin else "") + " ...")
             t = time.perf_counter()
             vol, known = self._tissue_moved(ct, known, None if tissue_with is None else placed[tissue_with])  # type: ignore[index]
             n_hyp = len(candidates) + (len(self.schedule_options.spin_deg) if self.schedule_options.spin_deg and search else 0)
