@@ -404,7 +404,7 @@ def _add_register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--init", help="start pose JSON (world -> camera): skip the global solve, refine from it (implies --refine)")
     p.add_argument("--track-first-level", type=int, default=1, metavar="L", help="a sequence: tracked frames refine from this pyramid level on (0: all levels; default %(default)s)")
     p.add_argument("--track-others-every", type=int, default=1, metavar="N", help="a sequence: tracked frames place the other bones on every N-th frame, carrying them with this bone in between (default %(default)s)")
-    p.add_argument("--retry-every", type=int, default=1, metavar="N", help="a sequence: of the frames in a row whose tracked pose does not verify, search init-free on every N-th only (default %(default)s: each)")
+    p.add_argument("--retry-every", type=int, default=10, metavar="N", help="a sequence: of the frames in a row whose tracked pose does not verify, search init-free on every N-th only (default %(default)s; 1: each, a search of a minute or two per refused frame)")
     p.add_argument("--out", required=True, help="pose JSON (a sequence: a directory)")
     p.add_argument("--overlay", help="PNG of the projected bone silhouette over the first radiograph")
     add_projector_args(p)

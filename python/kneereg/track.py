@@ -9,7 +9,7 @@ verified frame is undone at once (no pass on the raw images, no new estimate), a
 the refinement may skip coarse pyramid levels (``TrackOptions.first_level``). The seed is the previous frame's
 pose, verified or not (tracking goes on through frames the verification refuses;
 their verdicts say so). A frame whose tracked pose does not verify
-also gets the init-free search on every ``retry_every``-th such frame in a row (1: each),
+also gets the init-free search on every ``retry_every``-th such frame in a row (default 10; 1: each),
 and the search's pose replaces the tracked one only if it verifies -- so a track that
 drifted is re-found as soon as a search verifies.
 """
@@ -40,8 +40,9 @@ class TrackOptions:
     """How a sequence is followed.
 
     retry_every: while frames do not verify, run the init-free search on every n-th of
-        them in a row (1: every one; larger is faster through a stretch the
-        verification refuses).
+        them in a row (default 10; 1: every one, which re-finds a lost track soonest but
+        costs a search -- a minute or two -- per frame through a stretch the
+        verification refuses, such as a knee flexed past ~50 deg).
     first_level: tracked frames refine from this pyramid level on (default 1: the
         coarsest level is for capture range, and a neighbouring frame is close; 0 runs
         all levels, for frames that move far). Measurements: docs/registration.md.
@@ -52,7 +53,7 @@ class TrackOptions:
         bone is refined. A frame after one that did not verify always places them.
     """
 
-    retry_every: int = 1
+    retry_every: int = 10
     first_level: int = 1
     reuse_display_gamma: bool = True
     others_every: int = 1
