@@ -42,7 +42,7 @@ class Seed:
         frame is close, and the coarse levels are for capture range).
     place_others: refine the other bones' placements on this frame (False: render
         them where ``others`` puts them, relative to this bone, and refine this bone
-        only -- about a third of a tracked frame's refinements).
+        only -- for the femur two of a tracked frame's three refinements, about half its time).
     """
 
     pose: Pose
