@@ -304,8 +304,9 @@ def _reason(feat: dict[str, float], contrib: dict[str, float], p: float) -> str:
         return (f"two hypotheses disagree by {feat['runner_up_mm']:.0f} mm with nearly equal image similarity "
                 f"(gap {feat['hypothesis_gap']:.3f}): add a second view")
     if feat["two_views"] and feat["min_view_inlier_share"] < 0.1:
-        return (f"the views disagree: in one view only {feat['min_view_inlier_share']:.0%} of the matches support the joint pose "
-                "(check the views' relative pose, or the wrong bone/side in one view)")
+        return (f"one view barely supports the pose: only {feat['min_view_inlier_share']:.0%} of its matches agree with the joint pose "
+                "(the views' relative pose or the bone/side in that view may be wrong, or the model's matches there are poor, "
+                "as on a strongly flexed knee: check the overlay)")
     if not feat["two_views"] and not feat["refined"]:
         return "depth undetermined from one view: the global solve's depth is unreliable; add a second view or --refine"
     if not feat["refined"]:
