@@ -321,13 +321,13 @@ class Registrar(Matching, GlobalSolve, RefinementSchedule):
             first_failure.timings_ms = timings
             return first_failure
         if use_refine:
+            n_spin = len(self.schedule_options.spin_deg) if self.schedule_options.spin_deg and search else 0
             if progress is not None:
-                n_spin = len(self.schedule_options.spin_deg) if self.schedule_options.spin_deg and search else 0
                 progress(f"{self.bone_name}: global solve done in {(time.perf_counter() - t0):.1f} s; refining {len(candidates)} hypothesis(es)"
                          + (f" and {n_spin} spin(s)" if n_spin else "") + " ...")
             t = time.perf_counter()
             vol, known = self._tissue_moved(ct, known, None if tissue_with is None else placed[tissue_with])  # type: ignore[index]
-            n_hyp = len(candidates) + (len(self.schedule_options.spin_deg) if self.schedule_options.spin_deg and search else 0)
+            n_hyp = len(candidates) + n_spin
             screen = self.schedule_options.finish is not None and n_levels > 1 and n_hyp > self.schedule_options.finish
             coarse = (0, n_levels - 1) if screen else None
             baselines = [c.pose for c in candidates]  # what each hypothesis's refinement must beat
