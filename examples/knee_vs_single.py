@@ -28,12 +28,13 @@ sys.path.insert(0, str(Path(__file__).parent))
 
 
 def run(a: argparse.Namespace) -> None:
-    from knee_registration import as_ct, bone_points, knee_case, knees
+    from knee_registration import as_ct, bone_points, knee_case, knees, world_mtre
 
     from kneereg.anatomy import anatomical_frames, knee_side
     from kneereg.data.bone import BONES
     from kneereg.geometry import Projector
     from kneereg.knee import KneeRegistrar
+    from kneereg.phantom.articulate import bone_volumes
     from kneereg.register import Registrar, default_model_path, shipped_models
 
     opts = {"refine_options": {"psf_px": 1.0}, "threads": 1}
@@ -51,17 +52,11 @@ def run(a: argparse.Namespace) -> None:
         ct = as_ct(knee, kid)
         side = knee_side(ct.labels, ct.affine, BONES)
         frames = anatomical_frames(ct.labels, ct.affine, BONES, side)
-        from kneereg.phantom.articulate import bone_volumes
-
         deg, images, truth, rel = knee_case(ct, frames, bone_volumes(ct, BONES), kid, a.seed, 0, a.views, proj)
         points = {b: bone_points(ct, b) for b in singles}
 
         def mtre(bone: str, world_to_camera) -> float | None:
-            if world_to_camera is None:
-                return None
-            p = points[bone]
-            d = (p @ np.asarray(world_to_camera)[:3, :3].T + np.asarray(world_to_camera)[:3, 3]) - (p @ truth[bone][:3, :3].T + truth[bone][:3, 3])
-            return round(float(np.linalg.norm(d, axis=1).mean()), 3)
+            return None if world_to_camera is None else round(world_mtre(points[bone], world_to_camera, truth[bone]), 3)
 
         t = time.perf_counter()
         res = knee_reg.register(ct, images, [proj] * a.views, rel or None, side=side)
