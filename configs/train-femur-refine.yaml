@@ -8,6 +8,8 @@
 #   kneereg train --config configs/train-femur-refine.yaml [--resume]
 # Planned for 2000 steps, cut to 1600 at step 250 to fit the session (resumed: the
 # cosine then continues from the shorter plan).
+# init (from the base): femur.pt, which is now this stage's result; to rerun the stage from
+# its start, point init at the stage-2 checkpoint, init=training/femur/last.pt.
 base: train-femur-real.yaml
 out_dir: training/femur-refine
 freeze: [encoder3d, encoder2d.unet, encoder2d.head, encoder2d.confidence]

@@ -198,6 +198,12 @@ def test_refiner_seeded_by_a_plain_model_starts_as_it_and_frozen_parts_stay(tmp_
     assert moved, "the refiner's output layer did not leave zero"
     with torch.no_grad():
         assert (got.encode_image(img)[0] - src.encode_image(img)[0]).abs().max() > 1e-4
+    # and the refined model seeds a plain one as the model it was stacked on: the seed's weights exactly
+    got.save(tmp_path / "refined.pt")
+    plain = CorrespondenceModel(load_config(None, list(TINY)).model)
+    _init_weights(plain, str(tmp_path / "refined.pt"))
+    for k, v in plain.state_dict().items():
+        torch.testing.assert_close(v, before[k], rtol=0, atol=0, msg=k)
     bad = tiny_config(tmp_path / "c", tmp_path / "cache", "steps=1", "freeze=[encoder4d]")
     with pytest.raises(ValueError, match="encoder4d"):
         train(bad)

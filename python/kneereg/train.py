@@ -719,14 +719,20 @@ def _init_weights(model: CorrespondenceModel, path: str) -> None:
     differ (the convolutions do not depend on them), which is how a coarse-grid model
     seeds a finer one and one bone's model another's. A model without a 2-D refiner
     may seed one with it (``model.refine2d``): the refiner keeps its fresh weights and,
-    its output starting at zero, the model starts as the seed."""
+    its output starting at zero, the model starts as the seed. A model with a refiner
+    seeds one without it as the model it was stacked on (its refiner's weights dropped;
+    the refiner stage freezes the rest), so a recipe whose init names a shipped file
+    still runs after that file gains a refiner stage."""
     src = CorrespondenceModel.load(path)
     a, b = dataclasses.asdict(src.config), dataclasses.asdict(model.config)
     adds_refiner = a.get("refine2d", 0) == 0 and b["refine2d"] > 0
-    diff = {k: (a.get(k), v) for k, v in b.items() if a.get(k) != v and k not in _WEIGHT_FREE and not (k == "refine2d" and adds_refiner)}
+    drops_refiner = a.get("refine2d", 0) > 0 and b["refine2d"] == 0
+    diff = {k: (a.get(k), v) for k, v in b.items()
+            if a.get(k) != v and k not in _WEIGHT_FREE and not (k == "refine2d" and (adds_refiner or drops_refiner))}
     if diff:
         raise ValueError(f"init={path!r}: its architecture differs from the configured model (init, configured): {diff}")
-    missing, unexpected = model.load_state_dict(src.state_dict(), strict=not adds_refiner)
+    state = {k: v for k, v in src.state_dict().items() if not (drops_refiner and k.startswith(_REFINER))}
+    missing, unexpected = model.load_state_dict(state, strict=not adds_refiner)
     if unexpected or any(not k.startswith(_REFINER) for k in missing):
         raise ValueError(f"init={path!r}: weights do not fit the configured model (missing {missing}, unexpected {unexpected})")
 
