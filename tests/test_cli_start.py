@@ -52,3 +52,18 @@ def test_each_command_parses_its_own_options_only_when_chosen() -> None:
     p = build_parser("render")
     a = p.parse_args(["render", "ct.nii.gz", "--out", "x.png", "--view", "lateral"])
     assert a.view == "lateral" and a.command == "render"
+
+
+def test_render_of_a_nifti_keeps_pydicom_out_yet_importable(tmp_path) -> None:
+    """``kneereg render`` of a NIfTI never imports pydicom (nibabel would, for DICOM header
+    extensions kneereg does not read: ~0.4 s of start-up), and pydicom still imports after
+    it, for DICOM series."""
+    import nibabel as nib
+    import numpy as np
+
+    nib.save(nib.Nifti1Image(np.full((24, 24, 24), 40, np.int16), np.diag([2.0, 2.0, 2.0, 1.0])), tmp_path / "ct.nii.gz")
+    run = (f"from kneereg.cli import main\nassert main(['render', {str(tmp_path / 'ct.nii.gz')!r}, '--out', {str(tmp_path / 'drr.png')!r}]) == 0\n"
+           "import sys\nprint('PYDICOM', 'pydicom' in sys.modules)\nimport pydicom\nprint('IMPORTED', pydicom.__name__)")
+    out = subprocess.run([sys.executable, "-c", run], check=True, capture_output=True, text=True).stdout
+    assert "PYDICOM False" in out and "IMPORTED pydicom" in out, out
+    assert (tmp_path / "drr.png").stat().st_size > 0

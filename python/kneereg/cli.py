@@ -444,12 +444,28 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     return parser
 
 
+def _import_nibabel_lean() -> None:
+    """Import nibabel with pydicom kept out of it. nibabel's NIfTI module imports pydicom
+    (~0.3-0.5 s here: it pulls in requests and PIL) only to parse DICOM header extensions
+    of NIfTI files, which kneereg never reads (they stay raw bytes). pydicom itself stays
+    importable, so a DICOM series is still read with it. Done for the CLI's own process
+    only; importing the kneereg library leaves nibabel's imports alone."""
+    if "nibabel" in sys.modules or "pydicom" in sys.modules:
+        return
+    sys.modules["pydicom"] = None  # type: ignore[assignment]  # importing it now raises ImportError: nibabel treats it as absent
+    try:
+        import nibabel  # noqa: F401
+    finally:
+        del sys.modules["pydicom"]
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     first = next((x for x in argv if not x.startswith("-")), None)
     known = {name for name, *_ in COMMANDS}
     parser = build_parser(first if first in known else "")
     args = parser.parse_args(argv)
+    _import_nibabel_lean()
     try:
         return int(args.func(args) or 0)
     except (ValueError, FileNotFoundError) as e:
