@@ -150,3 +150,15 @@ def test_render_cli_writes_each_format(tmp_path):
     assert not list(tmp_path.glob("*.jpg")) and not list(tmp_path.glob(".x.jpg*"))
     (tmp_path / "badpose.json").write_text("{\"matrix\": [[1, 0], [0, 1]]}")
     assert main(["render", str(tmp_path / "ct.nii.gz"), "--pose", str(tmp_path / "badpose.json"), "--out", str(tmp_path / "y.npy")]) == 2
+
+
+def test_a_float_ct_with_nan_is_refused_by_name_and_an_integer_one_loads(tmp_path):
+    """Integer voxels skip the finiteness scan (they cannot be NaN); float ones are scanned."""
+    data = np.full((6, 5, 4), 40.0, np.float32)
+    data[2, 3, 1] = np.nan
+    nib.save(nib.Nifti1Image(data, np.eye(4)), tmp_path / "nan.nii.gz")
+    with pytest.raises(ValueError, match=r"nan\.nii\.gz: CT contains NaN or inf"):
+        load_ct(tmp_path / "nan.nii.gz")
+    nib.save(nib.Nifti1Image(np.full((6, 5, 4), -1000, np.int16), np.eye(4)), tmp_path / "int.nii.gz")
+    ct = load_ct(tmp_path / "int.nii.gz")
+    assert ct.hu.dtype == np.float32 and ct.hu.flags["C_CONTIGUOUS"] and np.all(ct.hu == -1000.0)

@@ -243,8 +243,9 @@ def load_ct(path: str | os.PathLike, labels: str | os.PathLike | None = None, la
             DESIGN.md's (1 femur, 2 tibia, 3 fibula, 4 patella); unmapped values -> 0.
     """
     hu, aff = _read(path)
+    integer = hu.dtype.kind in "iub"  # integer voxels (most CTs) are finite: no scan needed
     hu = np.ascontiguousarray(hu, dtype=np.float32)
-    if not np.isfinite(hu).all():
+    if not integer and not np.isfinite(hu).all():
         raise ValueError(f"{path}: CT contains NaN or inf voxels")
     lab = None
     if labels is not None:
