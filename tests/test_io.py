@@ -8,7 +8,7 @@ import pytest
 
 import kneereg
 from kneereg.cli import main
-from kneereg.io.ct import CT, hu_to_mu, load_ct
+from kneereg.io.ct import CT, c_order, hu_to_mu, load_ct
 
 
 def _world_consistent(ct: CT, original: np.ndarray, world_to_index) -> None:
@@ -162,3 +162,20 @@ def test_a_float_ct_with_nan_is_refused_by_name_and_an_integer_one_loads(tmp_pat
     nib.save(nib.Nifti1Image(np.full((6, 5, 4), -1000, np.int16), np.eye(4)), tmp_path / "int.nii.gz")
     ct = load_ct(tmp_path / "int.nii.gz")
     assert ct.hu.dtype == np.float32 and ct.hu.flags["C_CONTIGUOUS"] and np.all(ct.hu == -1000.0)
+
+
+@pytest.mark.parametrize("order", ["C", "F"])
+def test_c_order_equals_numpys_copy_for_every_axis_order_and_flip(order):
+    """The slice-wise copy to C order gives numpy's ``ascontiguousarray`` exactly, for
+    every permutation and flip of a C- or Fortran-ordered block (a reoriented NIfTI)."""
+    import itertools
+
+    base = np.asarray(np.random.default_rng(0).integers(-1000, 2000, (7, 5, 6)), dtype=np.int16, order=order)
+    for perm in itertools.permutations(range(3)):
+        for flips in itertools.product([1, -1], repeat=3):
+            view = base.transpose(perm)[:: flips[0], :: flips[1], :: flips[2]]
+            got = c_order(view, np.float32)
+            assert got.flags.c_contiguous and got.dtype == np.float32
+            np.testing.assert_array_equal(got, np.ascontiguousarray(view, dtype=np.float32))
+    done = np.zeros((2, 3, 4), np.float32)
+    assert c_order(done, np.float32) is done  # already C-ordered float32: no copy

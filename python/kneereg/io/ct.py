@@ -15,6 +15,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
+import numpy.typing as npt
 
 from ..volume import Volume
 
@@ -233,6 +234,27 @@ def _read(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
     raise ValueError(f"{p}: expected a .nii/.nii.gz file or a DICOM series directory")
 
 
+def c_order(a: np.ndarray, dtype: npt.DTypeLike) -> np.ndarray:
+    """``a`` as a C-contiguous array of ``dtype`` (no copy if it is one already).
+
+    A NIfTI volume arrives in Fortran order (x fastest) and reoriented as a strided view;
+    numpy's one-pass copy to C order then reads one element per cache line (~0.5 s for a
+    256^3 CT). Copied one slice of the axis that is neither the source's fastest nor the
+    destination's at a time, both sides of each slice stay in cache (~5x faster)."""
+    a = np.asarray(a)
+    if a.ndim != 3 or a.flags.c_contiguous or a.size == 0:
+        return np.ascontiguousarray(a, dtype=dtype)
+    fast = int(np.argmin(np.abs(a.strides)))
+    if fast == 2:  # rows already run along the last axis: a streaming copy
+        return np.ascontiguousarray(a, dtype=dtype)
+    m = 1 if fast == 0 else 0
+    out = np.empty(a.shape, dtype=dtype)
+    for s in range(a.shape[m]):
+        idx = (slice(None),) * m + (s,)
+        out[idx] = a[idx]
+    return out
+
+
 def load_ct(path: str | os.PathLike, labels: str | os.PathLike | None = None, label_map: dict[int, int] | None = None) -> CT:
     """Load a CT (NIfTI file or DICOM series directory) and optionally its segmentation.
 
@@ -244,7 +266,7 @@ def load_ct(path: str | os.PathLike, labels: str | os.PathLike | None = None, la
     """
     hu, aff = _read(path)
     integer = hu.dtype.kind in "iub"  # integer voxels (most CTs) are finite: no scan needed
-    hu = np.ascontiguousarray(hu, dtype=np.float32)
+    hu = c_order(hu, np.float32)
     if not integer and not np.isfinite(hu).all():
         raise ValueError(f"{path}: CT contains NaN or inf voxels")
     lab = None
@@ -254,6 +276,7 @@ def load_ct(path: str | os.PathLike, labels: str | os.PathLike | None = None, la
             raise ValueError(f"{labels}: label map shape {lab.shape} differs from the CT's {hu.shape} ({path})")
         if not np.allclose(laff, aff, atol=1e-3):
             raise ValueError(f"{labels}: label map affine differs from the CT's ({path}):\n{laff}\nvs\n{aff}")
+        lab = c_order(lab, lab.dtype if lab.dtype.kind in "iu" else np.float32)  # one cache-friendly copy to C order
         lab = lab.astype(np.int64) if lab.dtype.kind in "iu" else np.rint(lab).astype(np.int64)
         if label_map:
             out = np.zeros(lab.shape, np.uint8)
