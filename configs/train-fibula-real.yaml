@@ -15,8 +15,8 @@
 base: train-femur-real.yaml
 bone: fibula
 out_dir: training/fibula
-# (tibia.pt has a 2-D refiner stage since 2026-12-21: init drops it, which leaves exactly the
-# tibia model this fibula started from)
+# (were tibia.pt to gain a 2-D refiner stage, init would drop it, leaving exactly the
+# stage-1 tibia this fibula started from)
 init: python/kneereg/assets/models/tibia.pt
 steps: 1500
 seed: 25

@@ -5,9 +5,7 @@
 base: train-femur-refine.yaml
 bone: tibia
 out_dir: training/tibia-refine
-# init: the tibia model before this stage. tibia.pt is now this stage's result (2026-12-21,
-# step 1600); to rerun the stage from its start, point init at the stage-1 tibia
-# (git show 19e8584:python/kneereg/assets/models/tibia.pt -- the same weights as tibia.pt
-# without encoder2d.refiner.*, which this stage froze).
+# Run to step 1600 (2026-12-21) and not shipped: better 3-px accuracy, no better registrations
+# (docs/training.md); tibia.pt is still the stage-1 model this stage starts from.
 init: python/kneereg/assets/models/tibia.pt
 seed: 23
