@@ -85,7 +85,8 @@ def report(a: argparse.Namespace) -> None:
     bones = list(rows[0]["single_bones"])
     md = ["# The whole knee in one call vs four single-bone calls (`examples/knee_vs_single.py`)", "",
           f"{len(rows)} held-out knees of the knee study ({rows[0]['views']} view(s), realistic radiographs, flexed away from the CT), "
-          "one process, one thread, models loaded before the clocks; load average at each row's end in the table (2 cores, other jobs running).", "",
+          "one process, one thread, models loaded before the clocks; load average at each row's end in the table (2 cores"
+          + ("; above 1.2, other jobs shared them and the times are inflated)." if max(r["load_average"] for r in rows) > 1.2 else ", no other job running)."), "",
           "| knee | flex (deg) | knee call (s) | " + " | ".join(f"{b} call (s)" for b in bones) + " | four calls (s) | ratio | load |",
           "|---|---|---|" + "---|" * len(bones) + "---|---|---|"]
     for r in rows:
