@@ -90,6 +90,8 @@ def bone_rows(res, points: dict, truth: dict, kid: str, views: int, deg: float, 
         row = {"knee": kid, "bone": b, "views": views, "flexion_deg": deg, "image": "radiograph", "case": "normal", "bone_only": 0.0,
                "setting": setting_of(True, views), "placed": placed and b != "femur",
                "success_raw": bool(reg.success), "reason": reg.reason, "p_success": reg.p_success,
+               # which hypothesis won (global / view / start / spin): e.g. how often a flexion start decides
+               "chosen_source": next((h.get("source") for h in reg.hypotheses or [] if h["chosen"]), None),
                "has_pose": r.world_to_camera is not None and reg.verification is not None}
         if row["has_pose"]:
             E, T = np.asarray(r.world_to_camera), truth[b]

@@ -41,6 +41,7 @@ def test_global_solve_then_refinement(setup):
         if ref.hypotheses is not None:  # several global poses were refined: the rule that picked one
             sims = [h["similarity"] if h["similarity"] is not None else -np.inf for h in ref.hypotheses]
             spins = [h["spin_deg"] for h in ref.hypotheses]
+            assert [h["source"] for h in ref.hypotheses] == ["global"] * (len(spins) - len(reg.schedule_options.spin_deg)) + ["spin"] * len(reg.schedule_options.spin_deg)
             # the consensus hypotheses (spin 0), then the best one turned by each spin
             assert spins[-len(reg.schedule_options.spin_deg):] == list(reg.schedule_options.spin_deg)
             assert 1 + len(reg.schedule_options.spin_deg) <= len(sims) <= reg.schedule_options.hypotheses + len(reg.schedule_options.spin_deg)
@@ -307,7 +308,8 @@ def test_a_views_own_hypothesis_is_registered_on_that_view_before_the_joint_refi
 
 def test_a_given_start_competes_as_a_hypothesis(setup):
     """``starts`` (the knee registration's flexion starts) are refined beside the global
-    hypotheses: one more hypothesis, exactly one marked chosen, and from near the truth
+    hypotheses: one more hypothesis, reported as from a start after the global ones and
+    before the spins, exactly one marked chosen, and from near the truth
     the registration ends within a millimetre of it."""
     reg, _, ct = setup
     proj = kneereg.Projector()
@@ -318,6 +320,10 @@ def test_a_given_start_competes_as_a_hypothesis(setup):
     out = reg.register([image], [proj], ct, refine=True, starts=[start])
     assert len(out.hypotheses) == len(plain.hypotheses) + 1
     assert sum(h["chosen"] for h in out.hypotheses) == 1
+    sources = [h["source"] for h in out.hypotheses]
+    k = sources.index("start")
+    assert sources.count("start") == 1 and sources[:k] + sources[k + 1 :] == [h["source"] for h in plain.hypotheses]
+    assert set(sources[:k]) <= {"global", "view"} and set(sources[k + 1 :]) <= {"spin"}
     assert pose_errors(ct.points, out.pose, truth).mtre < 1.0
 
 

@@ -78,7 +78,7 @@ class Registration:
     timings_ms: dict[str, float] = field(default_factory=dict)
     pnp: PnPResult | None = None
     refinement: dict | None = None  # similarity before/after, improved, reason (refine=True)
-    hypotheses: list[dict] | None = None  # with refinement and several global hypotheses: each one's outcome and pose_ct (4x4 list)
+    hypotheses: list[dict] | None = None  # with refinement and several hypotheses: each one's outcome, source (global / view / start / seed / spin) and pose_ct (4x4 list)
     verification: dict[str, float] | None = None  # the verification score's components (kneereg.verify)
     p_success: float | None = None  # calibrated P(mTRE < 5 mm); None without a calibration
     std_source: str = "pnp"  # where std_* come from: the PnP inlier scatter, or 'calibrated (<setting>)'

@@ -306,14 +306,17 @@ class Registrar(Matching, GlobalSolve, RefinementSchedule):
             # the next hypothesis: the best consensus among the matches no earlier one explains
             keep = [k & ~i for k, i in zip(keep, cand.inliers)]
         views_of: list[int | None] = [None] * len(candidates)
+        sources = ["global"] * len(candidates)  # where each hypothesis came from (reported with it)
         if search and use_refine and candidates and self.schedule_options.view_hypotheses and len(images) > 1:
             for v, cand in self._view_hypotheses(matches, projectors, rel, candidates):
                 candidates.append(cand)
                 views_of.append(v)
+                sources.append("view")
         if use_refine:
             for st in starts or ():
                 candidates.append(Registration(True, "ok (start)" if search else "ok (tracked)", st, None, None, None, None, [np.zeros(k, bool) for k in n], matches, {}))
                 views_of.append(None)
+                sources.append("start" if search else "seed")
         spins: list[float] = [0.0] * len(candidates)
         timings["pnp_ms"] = (time.perf_counter() - t1) * 1e3
         if not candidates:
@@ -353,6 +356,7 @@ class Registrar(Matching, GlobalSolve, RefinementSchedule):
                     candidates.append(spun)
                     spins.append(deg)
                     views_of.append(None)
+                    sources.append("spin")
             finished = list(range(len(candidates)))
             if screen:
                 # finish the best consensus and the most similar others at full resolution,
@@ -374,7 +378,7 @@ class Registrar(Matching, GlobalSolve, RefinementSchedule):
             chosen = _pick(sims, self.schedule_options.hypothesis_margin)
             out = candidates[chosen]
             out.hypotheses = [
-                {"chosen": j == chosen, "similarity": v if np.isfinite(v) else None, "inliers": int(sum(int(i.sum()) for i in c.inliers)), "success": c.success, "reason": c.reason,
+                {"chosen": j == chosen, "source": sources[j], "similarity": v if np.isfinite(v) else None, "inliers": int(sum(int(i.sum()) for i in c.inliers)), "success": c.success, "reason": c.reason,
                  "spin_deg": a, "view": views_of[j], "finished": j in finished, "screen_similarity": _verified_similarity(c, screen=True) if screen else None,
                  "pose_ct": (c.pose.matrix @ ct.bone.ct_to_bone).tolist() if c.pose is not None else None}
                 for j, (c, v, a) in enumerate(zip(candidates, sims, spins))
