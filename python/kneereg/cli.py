@@ -446,8 +446,8 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
 
 def _import_nibabel_lean() -> None:
     """Import nibabel with pydicom kept out of it. nibabel's NIfTI module imports pydicom
-    (~0.3-0.5 s here: it pulls in requests and PIL) only to parse DICOM header extensions
-    of NIfTI files, which kneereg never reads (they stay raw bytes). pydicom itself stays
+    (slow: it pulls in requests and PIL) only to parse DICOM header extensions of NIfTI
+    files, which kneereg never reads (they stay raw bytes). pydicom itself stays
     importable, so a DICOM series is still read with it. Done for the CLI's own process
     only; importing the kneereg library leaves nibabel's imports alone."""
     if "nibabel" in sys.modules or "pydicom" in sys.modules:

@@ -238,9 +238,9 @@ def c_order(a: np.ndarray, dtype: npt.DTypeLike) -> np.ndarray:
     """``a`` as a C-contiguous array of ``dtype`` (no copy if it is one already).
 
     A NIfTI volume arrives in Fortran order (x fastest) and reoriented as a strided view;
-    numpy's one-pass copy to C order then reads one element per cache line (~0.5 s for a
-    256^3 CT). Copied one slice of the axis that is neither the source's fastest nor the
-    destination's at a time, both sides of each slice stay in cache (~5x faster)."""
+    numpy's one-pass copy to C order then reads one element per cache line. Copied one
+    slice of the axis that is neither the source's fastest nor the destination's at a
+    time, both sides of each slice stay in cache (timings: README, benchmarks/cli_start.py)."""
     a = np.asarray(a)
     if a.ndim != 3 or a.flags.c_contiguous or a.size == 0:
         return np.ascontiguousarray(a, dtype=dtype)
@@ -276,8 +276,7 @@ def load_ct(path: str | os.PathLike, labels: str | os.PathLike | None = None, la
             raise ValueError(f"{labels}: label map shape {lab.shape} differs from the CT's {hu.shape} ({path})")
         if not np.allclose(laff, aff, atol=1e-3):
             raise ValueError(f"{labels}: label map affine differs from the CT's ({path}):\n{laff}\nvs\n{aff}")
-        lab = c_order(lab, lab.dtype if lab.dtype.kind in "iu" else np.float32)  # one cache-friendly copy to C order
-        lab = lab.astype(np.int64) if lab.dtype.kind in "iu" else np.rint(lab).astype(np.int64)
+        lab = c_order(lab, np.int64) if lab.dtype.kind in "iu" else np.rint(c_order(lab, lab.dtype)).astype(np.int64)
         if label_map:
             out = np.zeros(lab.shape, np.uint8)
             for src, dst in label_map.items():
