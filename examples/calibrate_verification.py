@@ -35,7 +35,7 @@ import numpy as np
 
 import kneereg
 import kneereg.phantom
-from kneereg.calibrate import fit_calibration, reliability, reliability_figure, reliability_markdown
+from kneereg.calibrate import REFINED, choose_fit_on, fit_calibration, reliability, reliability_figure, reliability_markdown
 from kneereg.capture import degrade
 from kneereg.geometry import rotation_matrix
 from kneereg.io.ct import CT
@@ -46,7 +46,8 @@ from kneereg.register import Registrar, default_model_path
 from kneereg.verify import CALIBRATION_DIR, FEATURES, Calibration, setting_of
 
 SETS = {
-    "calibration": {"procedural": [700000, 700001, 700002], "ssm": [15000000, 15000001, 15000002, 15000003], "llp26": []},
+    # knees 700003-700004 and 15000004-15000006 joined on 2026-12-21 (the femur's set; --resume adds them to a bone's rows)
+    "calibration": {"procedural": [700000, 700001, 700002, 700003, 700004], "ssm": [15000000, 15000001, 15000002, 15000003, 15000004, 15000005, 15000006], "llp26": []},
     "evaluation": {"procedural": [710000, 710001, 710002], "ssm": [], "llp26": [4, 9, 14, 19, 22, 25]},
 }
 
@@ -176,7 +177,16 @@ def fit(args: argparse.Namespace) -> None:
     rows = _read(args.csv)
     model_path = args.model or default_model_path(args.bone)
     reg = Registrar(CorrespondenceModel.load(model_path), verification=None)
-    cal = fit_calibration(rows, precision=args.precision, meta={"model_id": reg.model_id, "bone": args.bone, "model": str(Path(model_path).name), "rows": args.csv})
+    fit_on = {"all": None, "refined": REFINED}.get(args.fit_on)
+    oof = None
+    if args.fit_on == "auto":
+        fit_on, oof = choose_fit_on(rows, args.precision)
+        print("leave one knee out, refined registrations accepted (right, wrong): "
+              + ", ".join(f"fitted on {k} rows {v}" for k, v in oof.items()) + f" -> fit on {'refined' if fit_on else 'all'} rows")
+    meta = {"model_id": reg.model_id, "bone": args.bone, "model": str(Path(model_path).name), "rows": args.csv}
+    if oof is not None:
+        meta["fit_on_out_of_fold"] = {k: {"right": v[0], "wrong": v[1]} for k, v in oof.items()}
+    cal = fit_calibration(rows, precision=args.precision, meta=meta, fit_on=fit_on)
     out = Path(args.calibration or CALIBRATION_DIR / f"{args.bone}.json")
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(cal.to_dict(), indent=1) + "\n")
@@ -213,7 +223,8 @@ def report(args: argparse.Namespace) -> None:
         if sub:
             parts[name] = reliability(sub, cal, args.min_p)
     md = [f"## Verification reliability: {args.csv}", "", f"threshold p >= {cal.threshold if args.min_p is None else args.min_p:.3f}; "
-          f"calibration {cal.meta.get('rows')} ({cal.meta.get('n_rows')} registrations); model {cal.meta.get('model')} ({cal.meta.get('model_id')})", ""]
+          f"calibration {cal.meta.get('rows')} ({cal.meta.get('n_rows')} registrations"
+          f"{' of ' + ', '.join(cal.meta['fitted_on']) if cal.meta.get('fitted_on') else ''}); model {cal.meta.get('model')} ({cal.meta.get('model_id')})", ""]
     md.append(reliability_markdown(rel, "all registrations"))
     for name, r in parts.items():
         md.append(reliability_markdown(r, name))
@@ -244,6 +255,8 @@ def main() -> None:
         p.add_argument("--calibration", default=None)
     f.add_argument("--csv", required=True)
     f.add_argument("--precision", type=float, default=0.99)
+    f.add_argument("--fit-on", choices=("auto", "all", "refined"), default="auto",
+                   help="rows the logistic model is fitted on; auto: refined-only where leave-one-knee-out says so (kneereg.calibrate.choose_fit_on)")
     r.add_argument("--csv", required=True)
     r.add_argument("--min-p", type=float, default=None)
     r.add_argument("--md", default="results/reliability.md")

@@ -116,6 +116,34 @@ def test_a_setting_with_too_few_accepted_calibration_registrations_vouches_for_n
     assert cal.vouches("refined-2")
 
 
+def test_a_calibration_fitted_on_refined_rows_scores_only_those(tmp_path) -> None:
+    """``fit_on``: the logistic model sees only those settings' rows (its weights equal a
+    fit on them alone), scores no other setting (p 0 in ``reliability``, no support), the
+    list round-trips; and ``choose_fit_on`` takes it where global rows whose evidence
+    points the other way would spoil the shared fit, its counts being ``out_of_fold``'s."""
+    from kneereg.calibrate import REFINED, choose_fit_on, out_of_fold
+
+    rng = np.random.default_rng(5)
+    refined = [{**r, "silhouette_iou": r["silhouette_iou"] if r["mtre"] < 5 else r["silhouette_iou"] / 3} for r in _rows(60, rng)]
+    glob = [{**r, "setting": "global-2", "refined": 0.0, "mtre": 30.0 if r["mtre"] < 5 else 1.0} for r in _rows(120, rng)]
+    for i, r in enumerate(refined + glob):
+        r["knee"] = f"k{(i // 2) % 6}"  # each knee has right and wrong rows
+    cal = fit_calibration(refined + glob, fit_on=REFINED)
+    alone = fit_calibration(refined)
+    np.testing.assert_allclose(cal.coef, alone.coef)
+    assert cal.intercept == pytest.approx(alone.intercept)
+    assert cal.scores("refined-1") and not cal.scores("global-2") and not cal.vouches("global-2") and cal.support["global-2"] == 0
+    assert reliability(glob, cal)["all"]["p"] == [0.0] * len(glob)
+    path = tmp_path / "c.json"
+    path.write_text(__import__("json").dumps(cal.to_dict()))
+    assert not Calibration.load(path).scores("global-2")
+    with pytest.raises(ValueError, match="names no setting"):
+        fit_calibration(refined, fit_on=("refined-7",))
+    choice, counts = choose_fit_on(refined + glob)
+    assert counts["refined"] == out_of_fold(refined + glob, REFINED) and counts["all"] == out_of_fold(refined + glob, None)
+    assert choice == REFINED and counts["refined"][0] > counts["all"][0]
+
+
 def test_a_calibration_vouches_only_for_the_settings_it_names(tmp_path) -> None:
     """``meta["vouches_for"]``: a setting outside it is not vouched for whatever its
     support (no row reported), the list round-trips; the shipped knee calibrations
@@ -290,7 +318,11 @@ def test_the_same_pose_pushed_40_mm_in_depth_fails(calibrated_case) -> None:
     pushed = replace(good, pose=kneereg.Pose(good.pose.R, good.pose.t + 40.0 * ray), success=True, reason="ok", hypotheses=None, refinement=None)
     pushed.pose_ct = kneereg.Pose.from_matrix(pushed.pose.matrix @ ct.bone.ct_to_bone)
     verify(pushed, [proj] * 2, ct, [np.eye(4), *rel], reg.solve_options.threshold_px, reg.calibration, bone_only=True)
-    assert not pushed.success and pushed.p_success < reg.calibration.threshold and pushed.reason
+    assert not pushed.success and pushed.reason
+    if reg.calibration.scores("global-2"):
+        assert pushed.p_success < reg.calibration.threshold
+    else:  # the shipped femur calibration is fitted on refined registrations only: no p for a global pose
+        assert pushed.p_success is None and "registrations only, not global-2" in pushed.reason
 
 
 def test_noise_a_mirrored_femur_and_another_bone_fail_with_reasons(calibrated_case) -> None:

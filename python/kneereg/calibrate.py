@@ -112,27 +112,67 @@ def _sd_model(err: np.ndarray, sd: np.ndarray) -> tuple[float, float]:
     return max(float(k * c), 1e-4), max(float(f * c), 1e-4)
 
 
-def fit_calibration(rows: Sequence[dict[str, Any]], precision: float = 0.99, l2: float = 1.0, meta: dict[str, Any] | None = None) -> Calibration:
+REFINED = ("refined-1", "refined-2")
+
+
+def fit_calibration(rows: Sequence[dict[str, Any]], precision: float = 0.99, l2: float = 1.0, meta: dict[str, Any] | None = None,
+                    fit_on: Sequence[str] | None = None) -> Calibration:
     """Fit the verification model on calibration rows (module docstring).
 
     ``precision``: the default threshold is the lowest p (>= 0.5) at which the
-    calibration rows it accepts are this share right.
+    calibration rows it accepts are this share right. ``fit_on``: the settings whose
+    rows the logistic model is fitted on (all when None); the calibration then scores
+    only those (``meta["fitted_on"]``). The interval tables use every row either way.
     """
     use = _usable(rows)
-    if len(use) < 10:
-        raise ValueError(f"need >= 10 calibration registrations with a pose, got {len(use)}")
+    if fit_on is not None:
+        if not set(fit_on) & {r["setting"] for r in use}:
+            raise ValueError(f"fit_on {list(fit_on)} names no setting of the calibration rows ({sorted({r['setting'] for r in use})})")
+    on = np.array([fit_on is None or r["setting"] in fit_on for r in use], dtype=bool)
+    if on.sum() < 10:
+        raise ValueError(f"need >= 10 calibration registrations with a pose{'' if fit_on is None else f' in {list(fit_on)}'}, got {int(on.sum())}")
     x = _matrix(use)
     y = np.array([float(r["mtre"]) < SUCCESS_MM for r in use], dtype=np.float64)
-    if y.min() == y.max():
+    if y[on].min() == y[on].max():
         raise ValueError("calibration rows are all right or all wrong: the score cannot be fitted")
-    mean, scale, coef, b = fit_logistic(x, y, l2)
+    mean, scale, coef, b = fit_logistic(x[on], y[on], l2)
     cal = Calibration(mean, scale, coef, b, 0.5, meta=dict(meta or {}))
-    p = cal.p_success(x)
-    cal.threshold = _threshold_for_precision(p, y, precision)
+    if fit_on is not None:
+        cal.meta["fitted_on"] = sorted(fit_on)
+    p = np.where(on, cal.p_success(x), 0.0)
+    cal.threshold = _threshold_for_precision(p[on], y[on], precision)
     cal.std_scale, cal.std_default, cal.std_floor = _std_tables(use, p >= cal.threshold)
     cal.support = {g: int(sum(1 for r, q in zip(use, p) if r["setting"] == g and q >= cal.threshold)) for g in sorted({r["setting"] for r in use})}
-    cal.meta.update(n_rows=len(use), n_right=int(y.sum()), precision_target=precision)
+    cal.meta.update(n_rows=int(on.sum()), n_right=int(y[on].sum()), precision_target=precision)
     return cal
+
+
+def out_of_fold(rows: Sequence[dict[str, Any]], fit_on: Sequence[str] | None, precision: float = 0.99) -> tuple[int, int]:
+    """(right, wrong) refined registrations accepted when each knee's rows (``row["knee"]``:
+    its mirrored and other-patient cases too) are scored by a calibration fitted on the
+    other knees' rows."""
+    right = wrong = 0
+    use = _usable(rows)
+    for knee in sorted({r["knee"] for r in use}):
+        cal = fit_calibration([r for r in use if r["knee"] != knee], precision, fit_on=fit_on)
+        for r in use:
+            if r["knee"] == knee and r["setting"] in REFINED and cal.vouches(r["setting"]):
+                if float(cal.p_success(_matrix([r]))[0]) >= cal.threshold:
+                    right += float(r["mtre"]) < SUCCESS_MM
+                    wrong += float(r["mtre"]) >= SUCCESS_MM
+    return int(right), int(wrong)
+
+
+def choose_fit_on(rows: Sequence[dict[str, Any]], precision: float = 0.99) -> tuple[tuple[str, ...] | None, dict[str, tuple[int, int]]]:
+    """Fit on the refined settings only, or on all rows: refined-only where, leave one
+    knee out, it accepts no more wrong refined registrations and at least as many right
+    ones, one more of either kind decides (global poses are never vouched for by the
+    shipped calibrations, and a model fitted on them spends weights on telling wrong
+    global poses apart). Returns the choice and both (right, wrong) counts."""
+    counts = {"all": out_of_fold(rows, None, precision), "refined": out_of_fold(rows, REFINED, precision)}
+    (ra, wa), (rr, wr) = counts["all"], counts["refined"]
+    better = wr <= wa and rr >= ra and (rr, -wr) != (ra, -wa)
+    return (REFINED if better else None), counts
 
 
 def calibrated_sd(row: dict[str, Any], cal: Calibration) -> np.ndarray:
@@ -152,14 +192,15 @@ def reliability(rows: Sequence[dict[str, Any]], cal: Calibration, min_p: float |
     """Per setting and overall: n, right (mTRE < 5 mm), reported success, precision,
     recall, and the 68% / 95% interval coverage of each component among reported
     successes. Rows without a pose, and rows of a setting the calibration does not vouch
-    for (:meth:`Calibration.vouches`), count as reported failures."""
+    for (:meth:`Calibration.vouches`), count as reported failures (p 0 where it does not
+    score the setting)."""
     t = cal.threshold if min_p is None else float(min_p)
     out: dict[str, dict[str, Any]] = {}
     groups = sorted({r["setting"] for r in rows}) + ["all"]
     for g in groups:
         sel = [r for r in rows if g == "all" or r["setting"] == g]
         right = np.array([float(r["mtre"]) < SUCCESS_MM for r in sel])
-        p = np.array([float(cal.p_success(_matrix([r]))[0]) if r in _usable([r]) else 0.0 for r in sel])
+        p = np.array([float(cal.p_success(_matrix([r]))[0]) if r in _usable([r]) and cal.scores(r["setting"]) else 0.0 for r in sel])
         said = (p >= t) & np.array([cal.vouches(r["setting"]) for r in sel], dtype=bool)
         cov: dict[str, list[float]] = {}
         for c, k in zip(COMPONENTS, range(4)):
@@ -204,7 +245,8 @@ def reliability_markdown(rel: dict[str, dict[str, Any]], title: str) -> str:
 
 
 def reliability_figure(rel: dict[str, dict[str, Any]], rows: Sequence[dict[str, Any]], cal: Calibration, path: str) -> None:
-    """Calibration plot (predicted vs observed success rate) and z-score histograms."""
+    """Calibration plot (predicted vs observed success rate; the settings the calibration
+    scores) and z-score histograms."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -213,8 +255,10 @@ def reliability_figure(rel: dict[str, dict[str, Any]], rows: Sequence[dict[str, 
     from .io.atomic import atomic_path
 
     fig, ax = plt.subplots(1, 2, figsize=(10, 4))
-    p = np.asarray(rel["all"]["p"])
-    y = np.asarray(rel["all"]["is_right"], dtype=float)
+    scored = np.array([cal.scores(r["setting"]) for r in rows], dtype=bool)
+    rows = [r for r, s in zip(rows, scored) if s]
+    p = np.asarray(rel["all"]["p"])[scored]
+    y = np.asarray(rel["all"]["is_right"], dtype=float)[scored]
     bins = np.linspace(0, 1, 6)
     idx = np.clip(np.digitize(p, bins) - 1, 0, len(bins) - 2)
     xs, ys, ns = [], [], []
@@ -251,4 +295,4 @@ def reliability_figure(rel: dict[str, dict[str, Any]], rows: Sequence[dict[str, 
     plt.close(fig)
 
 
-__all__ = ["fit_calibration", "fit_logistic", "reliability", "reliability_markdown", "reliability_figure", "calibrated_sd"]
+__all__ = ["REFINED", "choose_fit_on", "out_of_fold", "fit_calibration", "fit_logistic", "reliability", "reliability_markdown", "reliability_figure", "calibrated_sd"]

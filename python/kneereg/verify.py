@@ -24,7 +24,9 @@ A logistic model over these (fitted by ``examples/calibrate_verification.py`` on
 calibration knees that are neither training nor evaluation knees, stored in
 ``assets/verification.json``) gives ``p_success`` = P(mTRE < 5 mm); ``success`` is
 ``p_success >= min_p`` in a setting where the calibration accepted at least
-:data:`MIN_SUPPORT` registrations (fewer cannot vouch for a pose). The same file rescales the reported standard deviations per
+:data:`MIN_SUPPORT` registrations (fewer cannot vouch for a pose). A calibration fitted
+on some settings only (``meta["fitted_on"]``: the refined ones, where the logistic
+model then spends its weights) reports no p for the others. The same file rescales the reported standard deviations per
 setting and image kind (:func:`std_groups`) so that their 95% intervals cover 95% of
 calibration errors.
 """
@@ -125,11 +127,18 @@ class Calibration:
             return False
         return not self.support or self.support.get(setting, 0) >= MIN_SUPPORT
 
+    def scores(self, setting: str) -> bool:
+        """Whether the logistic model was fitted on registrations of ``setting``
+        (``meta["fitted_on"]``; all when not given): outside them p would be an
+        extrapolation, so none is reported."""
+        only = self.meta.get("fitted_on")
+        return only is None or setting in only
+
     def covers(self, setting: str) -> bool:
         """Whether ``setting`` is among the settings the calibration was fitted to vouch
-        for (``meta["vouches_for"]``; all when not given)."""
+        for (``meta["vouches_for"]``; all when not given) and scores (:meth:`scores`)."""
         only = self.meta.get("vouches_for")
-        return only is None or setting in only
+        return self.scores(setting) and (only is None or setting in only)
 
     def scaled_sd(self, keys: Sequence[str], raw: np.ndarray) -> tuple[str, np.ndarray] | None:
         """(key, (4,) SDs) for raw SDs (x, y, z, rotation norm): ``sqrt((k raw)^2 + f^2)``
@@ -340,9 +349,9 @@ def verify(
                           "(fit one: examples/calibrate_verification.py; or verification=None to keep the consensus verdict)")
         return
     x = np.array([feat[f] for f in FEATURES])
-    p = float(calibration.p_success(x))
-    reg.p_success = p
     setting = setting_of(bool(feat["refined"]), len(reg.matches))
+    p = float(calibration.p_success(x))
+    reg.p_success = p if calibration.scores(setting) else None
     keys = std_groups(setting, bone_only)
     raw_t = reg.std_translation_mm
     raw_r = reg.std_rotation_deg
@@ -363,7 +372,11 @@ def verify(
         reg.std_source = f"calibrated ({default[0]})"
     # else: no calibration data for this setting -- the PnP spread stays, labelled "pnp"
     threshold = calibration.threshold if options.min_p is None else options.min_p
-    if p < threshold:
+    if not calibration.scores(setting):
+        reg.success = False
+        reg.reason = (f"unverified: this calibration scores {', '.join(calibration.meta['fitted_on'])} registrations only, "
+                      f"not {setting}{' (a global pose is often tens of mm off): use --refine' if not feat['refined'] else ''}")
+    elif p < threshold:
         reg.success = False
         reg.reason = _reason(feat, calibration.contributions(x), p)
     elif not calibration.covers(setting):
