@@ -46,8 +46,8 @@ from kneereg.register import Registrar, default_model_path
 from kneereg.verify import CALIBRATION_DIR, FEATURES, Calibration, setting_of
 
 SETS = {
-    # knees 700003-700004 and 15000004-15000006 joined on 2026-12-21 (the femur's set; --resume adds them to a bone's rows)
-    "calibration": {"procedural": [700000, 700001, 700002, 700003, 700004], "ssm": [15000000, 15000001, 15000002, 15000003, 15000004, 15000005, 15000006], "llp26": []},
+    # 700003-700007 and 15000004-15000011 joined on 2026-12-21 (20 knees, was 7; --resume adds them to a bone's rows)
+    "calibration": {"procedural": list(range(700000, 700008)), "ssm": list(range(15000000, 15000012)), "llp26": []},
     "evaluation": {"procedural": [710000, 710001, 710002], "ssm": [], "llp26": [4, 9, 14, 19, 22, 25]},
 }
 
