@@ -63,6 +63,32 @@ def test_interval_model_recovers_an_error_floor() -> None:
     assert 0.93 <= inside.mean() <= 0.97 and 0.9 <= inside[small].mean() <= 0.99
 
 
+def test_covering_quantile_is_the_conformal_order_statistic() -> None:
+    from kneereg.calibrate import _covering
+
+    z = np.arange(1.0, 40.0)  # 39 values: ceil(40 * 0.95) = 38th smallest
+    assert _covering(-z) == 38.0 and _covering(z[:19]) == 19.0 and _covering(z[:5]) == 5.0
+
+
+def test_out_of_fold_intervals_hold_on_new_knees() -> None:
+    """Ten calibration knees of four poses whose errors share a per-knee scale (a knee is
+    easy or hard as a whole): the interval scale from leave-one-knee-out z-scores covers
+    ~95% of a new knee's errors, the in-sample one less."""
+    from kneereg.calibrate import Z95, _sd_model
+
+    rng = np.random.default_rng(7)
+    inside, oof = [], []
+    for _ in range(40):
+        sd = rng.uniform(0.5, 2.0, (10, 4))
+        err = rng.normal(0.0, np.exp(rng.normal(0.0, 0.5, 10))[:, None] * sd)
+        fresh_sd = rng.uniform(0.5, 2.0, 2000)
+        fresh = rng.normal(0.0, np.exp(rng.normal(0.0, 0.5, 2000)) * fresh_sd)
+        for out, knees in ((inside, None), (oof, np.repeat(np.arange(10), 4))):
+            k, f = _sd_model(err.ravel(), sd.ravel(), knees)
+            out.append(np.mean(np.abs(fresh) <= Z95 * np.hypot(k * fresh_sd, f)))
+    assert np.mean(oof) >= 0.94 and np.mean(oof) > np.mean(inside) + 0.01
+
+
 def test_each_image_kind_gets_its_own_interval_scale() -> None:
     """Radiographs' errors wider than bone-only DRRs' at the same raw SDs: each kind's
     factor recovers its own underestimate, and a row is scaled by its kind's."""

@@ -71,34 +71,69 @@ def _std_tables(rows: Sequence[dict[str, Any]], accepted: np.ndarray) -> tuple[d
     """Per setting, and per setting and image kind (:func:`kneereg.verify.std_groups`):
     factors on the raw SDs, SDs for poses without raw ones, and floors added to the
     scaled SDs in quadrature (:func:`_sd_model`, at least :data:`MIN_SD`), such that
-    +-1.96 SD covers 95% of the accepted calibration errors."""
+    +-1.96 SD covers 95% of the errors of the accepted calibration poses within 5 mm --
+    of each calibration knee's errors under the model fitted without that knee, where the
+    rows name >= 3 knees. The few wrong poses a threshold lets through are left out: an
+    interval is for a registration that is right (whether it is, is ``p_success``'s
+    job), and one 34 deg outlier set a setting's floor to 6 deg."""
     scale: dict[str, list[float]] = {}
     default: dict[str, list[float]] = {}
     floor: dict[str, list[float]] = {}
     for group in sorted({g for r in rows for g in _groups(r)}):
         mine = [group in _groups(r) for r in rows]
-        idx = [i for i, r in enumerate(rows) if mine[i] and accepted[i]]
+        right = [mine[i] and float(r["mtre"]) < SUCCESS_MM for i, r in enumerate(rows)]
+        idx = [i for i in range(len(rows)) if right[i] and accepted[i]]
         if len(idx) < 4:  # too few accepted poses: fall back to every pose of the group within 5 mm
-            idx = [i for i, r in enumerate(rows) if mine[i] and float(r["mtre"]) < SUCCESS_MM]
+            idx = [i for i in range(len(rows)) if right[i]]
         if len(idx) < 2:
             continue
         err = np.array([[abs(float(rows[i][f"err_{c}"])) for c in COMPONENTS] for i in idx])
         sd = np.array([[float(rows[i][f"sd_{c}"]) for c in COMPONENTS] for i in idx])
-        default[group] = [max(float(np.quantile(err[:, k], 0.95)) / Z95, MIN_SD) for k in range(4)]
+        knees = np.array([str(rows[i].get("knee", i)) for i in idx])
+        default[group] = [max(_covering(err[:, k]) / Z95, MIN_SD) for k in range(4)]
         ok = np.all(np.isfinite(sd) & (sd > 0), axis=1)
         if ok.sum() >= 2:
-            fits = [_sd_model(err[ok, k], sd[ok, k]) for k in range(4)]
+            fits = [_sd_model(err[ok, k], sd[ok, k], knees[ok], MIN_SD) for k in range(4)]
             scale[group] = [k for k, _ in fits]
             floor[group] = [max(f, MIN_SD) for _, f in fits]
     return scale, default, floor
 
 
-def _sd_model(err: np.ndarray, sd: np.ndarray) -> tuple[float, float]:
+def _covering(z: np.ndarray, level: float = 0.95) -> float:
+    """The split-conformal quantile of ``|z|``: the ceil((n + 1) level)-th smallest value
+    (the largest when n is too small), which a new draw from the same population stays
+    below with probability >= ``level`` -- the plain empirical quantile undershoots that
+    for the few dozen accepted poses a setting has."""
+    z = np.sort(np.abs(np.asarray(z, float)))
+    return float(z[min(int(math.ceil((len(z) + 1) * level)), len(z)) - 1])
+
+
+def _sd_model(err: np.ndarray, sd: np.ndarray, knees: np.ndarray | None = None, min_floor: float = 0.0) -> tuple[float, float]:
     """``(k, f)`` of ``err ~ N(0, (k sd)^2 + f^2)``: the maximum-likelihood fit, both
     then scaled so that +-1.96 of the modelled SD covers 95% of ``err``. The floor ``f``
     is the error no raw SD foresees (rendering, noise), which a factor alone would
-    stretch over the raw SDs' range."""
+    stretch over the raw SDs' range. With ``knees`` (one id per row, >= 3 distinct) the
+    95% is of out-of-fold z-scores, each knee's rows scored by the fit without that knee:
+    intervals are for knees the calibration has not seen, and in-sample they came out
+    too narrow on new knees (docs/verification.md). ``min_floor``: the least floor the
+    intervals will report, applied before the z-scores (a fit whose floor collapsed to 0
+    on errors of ~0 would score a new knee's 0.1 mm as thousands of SDs)."""
     err, sd = np.abs(np.asarray(err, float)), np.asarray(sd, float)
+    k, f = _sd_ml(err, sd, min_floor)
+    z = err / np.hypot(k * sd, f)
+    if knees is not None and len(set(knees)) >= 3:
+        knees = np.asarray(knees)
+        for kid in set(knees):
+            out = knees == kid
+            if (~out).sum() >= 2:
+                ko, fo = _sd_ml(err[~out], sd[~out], min_floor)
+                z[out] = err[out] / np.hypot(ko * sd[out], fo)
+    c = _covering(z) / Z95
+    return max(float(k * c), 1e-4), max(float(f * c), 1e-4)
+
+
+def _sd_ml(err: np.ndarray, sd: np.ndarray, min_floor: float = 0.0) -> tuple[float, float]:
+    """The maximum-likelihood ``(k, f)`` of ``err ~ N(0, (k sd)^2 + f^2)``, ``f`` raised to ``min_floor``."""
     lo, hi = np.log(1e-4), np.log(1e3)
 
     def nll(p: np.ndarray) -> float:
@@ -108,8 +143,7 @@ def _sd_model(err: np.ndarray, sd: np.ndarray) -> tuple[float, float]:
 
     x0 = np.log(np.clip([np.quantile(err / sd, 0.68), np.quantile(err, 0.68) / 2], 1e-3, 1e2))
     k, f = np.exp(np.clip(minimize(nll, x0, method="Nelder-Mead").x, lo, hi))
-    c = float(np.quantile(err / np.hypot(k * sd, f), 0.95)) / Z95
-    return max(float(k * c), 1e-4), max(float(f * c), 1e-4)
+    return float(k), max(float(f), min_floor)
 
 
 REFINED = ("refined-1", "refined-2")
