@@ -75,7 +75,7 @@ def _std_tables(rows: Sequence[dict[str, Any]], accepted: np.ndarray) -> tuple[d
     of each calibration knee's errors under the model fitted without that knee, where the
     rows name >= 3 knees. The few wrong poses a threshold lets through are left out: an
     interval is for a registration that is right (whether it is, is ``p_success``'s
-    job), and one 34 deg outlier set a setting's floor to 6 deg."""
+    job), and a single outlier would set a setting's floor (docs/verification.md)."""
     scale: dict[str, list[float]] = {}
     default: dict[str, list[float]] = {}
     floor: dict[str, list[float]] = {}
@@ -159,9 +159,8 @@ def fit_calibration(rows: Sequence[dict[str, Any]], precision: float = 0.99, l2:
     only those (``meta["fitted_on"]``). The interval tables use every row either way.
     """
     use = _usable(rows)
-    if fit_on is not None:
-        if not set(fit_on) & {r["setting"] for r in use}:
-            raise ValueError(f"fit_on {list(fit_on)} names no setting of the calibration rows ({sorted({r['setting'] for r in use})})")
+    if fit_on is not None and not set(fit_on) & {r["setting"] for r in use}:
+        raise ValueError(f"fit_on {list(fit_on)} names no setting of the calibration rows ({sorted({r['setting'] for r in use})})")
     on = np.array([fit_on is None or r["setting"] in fit_on for r in use], dtype=bool)
     if on.sum() < 10:
         raise ValueError(f"need >= 10 calibration registrations with a pose{'' if fit_on is None else f' in {list(fit_on)}'}, got {int(on.sum())}")
@@ -189,11 +188,13 @@ def out_of_fold(rows: Sequence[dict[str, Any]], fit_on: Sequence[str] | None, pr
     use = _usable(rows)
     for knee in sorted({r["knee"] for r in use}):
         cal = fit_calibration([r for r in use if r["knee"] != knee], precision, fit_on=fit_on)
-        for r in use:
-            if r["knee"] == knee and r["setting"] in REFINED and cal.vouches(r["setting"]):
-                if float(cal.p_success(_matrix([r]))[0]) >= cal.threshold:
-                    right += float(r["mtre"]) < SUCCESS_MM
-                    wrong += float(r["mtre"]) >= SUCCESS_MM
+        mine = [r for r in use if r["knee"] == knee and r["setting"] in REFINED and cal.vouches(r["setting"])]
+        if not mine:
+            continue
+        ok = np.array([float(r["mtre"]) < SUCCESS_MM for r in mine])
+        said = cal.p_success(_matrix(mine)) >= cal.threshold
+        right += int(np.sum(said & ok))
+        wrong += int(np.sum(said & ~ok))
     return int(right), int(wrong)
 
 
