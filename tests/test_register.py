@@ -173,6 +173,45 @@ def test_long_axis_is_the_principal_direction():
     assert abs(float(_long_axis(pts) @ d)) > 0.999
 
 
+def test_in_view_share_is_the_share_of_points_between_source_and_detector_and_on_it():
+    """Closed form on a grid of points 1 mm apart: centred at 700 mm every point is in
+    view; moved sideways by half the field of view (at that depth) half are; pushed
+    beyond the detector or behind the source, none; two views take the lesser share."""
+    from kneereg.hypotheses import in_view_share
+
+    proj = kneereg.Projector()  # 128 px x 1.6 mm at 1000 mm: 143.36 mm wide at 700 mm
+    g = np.arange(-19.5, 20.0, 1.0)
+    pts = np.stack(np.meshgrid(g, g, g, indexing="ij"), -1).reshape(-1, 3)
+    at = lambda x, z: kneereg.Pose(np.eye(3), np.array([x, 0.0, z]))  # noqa: E731
+    assert in_view_share(at(0.0, 700.0), pts, [proj], [np.eye(4)]) == 1.0
+    half_fov = 0.5 * 128 * 1.6 * 700.0 / 1000.0
+    # the bone's centre on the image's edge: the points with x < 0 (half of them) project onto it
+    assert in_view_share(at(half_fov, 700.0), pts, [proj], [np.eye(4)]) == pytest.approx(0.5, abs=0.03)
+    assert in_view_share(at(0.0, 1100.0), pts, [proj], [np.eye(4)]) == 0.0  # beyond the detector
+    assert in_view_share(at(0.0, -700.0), pts, [proj], [np.eye(4)]) == 0.0  # behind the source
+    shift = np.eye(4)
+    shift[0, 3] = 500.0  # a second view that sees the same pose 500 mm off its axis
+    assert in_view_share(at(0.0, 700.0), pts, [proj, proj], [np.eye(4), shift]) == 0.0
+    assert in_view_share(at(0.0, 700.0), np.zeros((0, 3)), [proj], [np.eye(4)]) == 0.0
+
+
+def test_an_out_of_view_hypothesis_ranks_last(setup):
+    """However similar, a hypothesis that puts the bone off the detector ranks -inf (a
+    pose the image cannot show); ``min_in_view=0`` ranks it by its similarity."""
+    from kneereg.register import Registration
+
+    reg, _, ct = setup
+    proj = kneereg.Projector()
+    rep = {"applied": True, "similarity_before": 0.2, "similarity_after": 0.9}
+    off = Registration(True, "ok", kneereg.Pose(np.eye(3), np.array([400.0, 0.0, 700.0])), None, None, None, None, [], [], {}, refinement=rep)
+    on = Registration(True, "ok", kneereg.Pose(np.eye(3), np.array([0.0, 0.0, 700.0])), None, None, None, None, [], [], {}, refinement=dict(rep))
+    assert reg._rank(off, ct.points, [proj], [np.eye(4)]) == float("-inf")
+    assert reg._rank(on, ct.points, [proj], [np.eye(4)]) == 0.9
+    assert Registrar(reg.model, min_in_view=0.0)._rank(off, ct.points, [proj], [np.eye(4)]) == 0.9
+    with pytest.raises(ValueError, match="min_in_view"):
+        Registrar(reg.model, min_in_view=1.5)
+
+
 def test_radiograph_display_map_is_estimated_and_undone(setup):
     """A tissue registrar refines a realistic radiograph (display gamma 0.6), estimates
     the map at the refined pose, undoes it and refines again; the report nests that pass."""
@@ -287,7 +326,7 @@ def test_a_views_own_hypothesis_is_registered_on_that_view_before_the_joint_refi
     """A one-view pose 40 mm off along its own ray (exact in that view, 40 mm sideways in
     the lateral one): the joint refinement cannot reach it; refined on its own view
     first, then jointly, it ends at the truth."""
-    from kneereg.register import Registration, _long_axis
+    from kneereg.register import Registration
 
     reg, _, ct = setup
     proj = kneereg.Projector()
@@ -300,7 +339,7 @@ def test_a_views_own_hypothesis_is_registered_on_that_view_before_the_joint_refi
     joint, first = (Registration(True, "ok", start, None, None, None, None, [], [], {}) for _ in range(2))
     reg._refine(joint, images, [proj, proj], vol, rel)
     assert pose_errors(ct.points, joint.pose, truth).mtre > 20.0
-    reg._refine_in_view(first, 0, _long_axis(ct.points), images, [proj, proj], vol, rel)
+    reg._refine_in_view(first, 0, ct.points, images, [proj, proj], vol, rel)
     reg._refine(first, images, [proj, proj], vol, rel)
     assert pose_errors(ct.points, first.pose, truth).mtre < 0.5
 

@@ -13,7 +13,7 @@ from .geometry import Pose, Projector, rotation_matrix
 from .outcome import Registration
 from .pnp import solve_pnp, solve_pnp_multiview
 
-__all__ = ["GlobalSolve"]
+__all__ = ["GlobalSolve", "in_view_share"]
 
 
 def _long_axis(points: np.ndarray) -> np.ndarray:
@@ -32,6 +32,27 @@ def _verified_similarity(r: Registration, screen: bool = False) -> float:
         return float("-inf")
     v = rep["similarity_after"] if rep["applied"] else rep["similarity_before"]
     return float(v) if np.isfinite(v) else float("-inf")
+
+
+def in_view_share(pose: Pose, points: np.ndarray, projectors: Sequence[Projector], rel: Sequence[np.ndarray]) -> float:
+    """The least share, over the views, of ``points`` (``(N, 3)``, the pose's bone
+    frame) that lie between the source and the detector (``0 < z < sdd`` in the view's
+    camera frame) and project onto it: a pose that puts the bone beside the image, or
+    beyond the detector, cannot be what the image shows."""
+    p = np.asarray(points, dtype=np.float64)
+    if not len(p):
+        return 0.0
+    shares = []
+    for pr, r in zip(projectors, rel):
+        m = np.asarray(r, dtype=np.float64) @ pose.matrix
+        xc = p @ m[:3, :3].T + m[:3, 3]
+        z = xc[:, 2]
+        front = (z > 0) & (z < pr.sdd)
+        uv = (xc @ pr.K.T)[:, :2] / np.where(front, z, 1.0)[:, None]
+        h, w = pr.shape
+        on = front & (uv[:, 0] >= -0.5) & (uv[:, 0] <= w - 0.5) & (uv[:, 1] >= -0.5) & (uv[:, 1] <= h - 0.5)
+        shares.append(float(on.mean()))
+    return min(shares) if shares else 0.0
 
 
 def _spun(pose: Pose, axis: np.ndarray, deg: float) -> Pose:
@@ -58,6 +79,13 @@ def _same_pose(a: Pose, b: Pose, deg: float = 5.0, mm: float = 10.0) -> bool:
 
 class GlobalSolve:
     """The global solve: PnP on the matches with the consensus checks, and the view hypotheses."""
+
+    def _rank(self, r: Registration, points: np.ndarray, projectors: Sequence[Projector], rel: Sequence[np.ndarray], screen: bool = False) -> float:
+        """What hypotheses compete on: :func:`_verified_similarity`, or -inf when the pose
+        puts less than ``min_in_view`` of the bone's ``points`` in view (:func:`in_view_share`)."""
+        if r.pose is None or in_view_share(r.pose, points, projectors, rel) < self.schedule_options.min_in_view:
+            return float("-inf")
+        return _verified_similarity(r, screen)
 
     def _solve(self, matches: list[dict], projectors: Sequence[Projector], rel: Sequence[np.ndarray], keep: list[np.ndarray]) -> Registration:
         """RANSAC-PnP on the matches selected by ``keep`` (per view), consensus checks;

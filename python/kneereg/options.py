@@ -129,6 +129,10 @@ class ScheduleOptions:
         to :data:`LAST_PASS_FINE_SIGMA`).
     view_hypotheses: with several views, each view's own best consensus competes too
         (first registered on its own view, then on all).
+    min_in_view: a hypothesis that puts less than this share of the bone's points
+        between the source and the detector and onto it (in its least-covered view) is
+        ranked below every other: it cannot explain the image, however its similarity
+        compares (:func:`kneereg.hypotheses.in_view_share`); 0 turns this off.
     """
 
     refine: bool = False
@@ -145,6 +149,7 @@ class ScheduleOptions:
     group_mates: bool = True
     last_pass_options: Mapping[str, Any] = field(default_factory=dict)
     view_hypotheses: bool = True
+    min_in_view: float = 0.2
 
     def __post_init__(self) -> None:
         from .refine import _check_psf, refine_pose
@@ -176,6 +181,8 @@ class ScheduleOptions:
         f = self.finish
         if f is not None and not (isinstance(f, (int, np.integer)) and not isinstance(f, bool) and f >= 1):
             raise ValueError(f"finish: expected None or a number of hypotheses >= 1, got {f!r}")
+        if not (isinstance(self.min_in_view, (int, float)) and 0.0 <= float(self.min_in_view) <= 1.0):
+            raise ValueError(f"min_in_view: expected a share in [0, 1], got {self.min_in_view!r}")
         if self.other_bones not in (None, "refine", "posture"):
             raise ValueError(f"other_bones: expected 'refine', 'posture' or None, got {self.other_bones!r}")
         set_ = lambda k, x: object.__setattr__(self, k, x)  # noqa: E731 (normalise the frozen fields once)

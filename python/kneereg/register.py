@@ -33,7 +33,7 @@ import torch
 
 from .data.bone import prepare_bone
 from .geometry import Pose, Projector
-from .hypotheses import GlobalSolve, _long_axis, _pick, _spun, _verified_similarity
+from .hypotheses import GlobalSolve, _long_axis, _pick, _spun, _verified_similarity, in_view_share
 from .labels import sample_points
 from .matching import Matching
 from .models.model import CorrespondenceModel
@@ -339,7 +339,7 @@ class Registrar(Matching, GlobalSolve, RefinementSchedule):
                 coarse = (seed.first_level, n_levels) if seed.first_level else None
             for c, v in zip(candidates, views_of):
                 if v is not None:
-                    self._refine_in_view(c, v, axis, images, projectors, vol, rel, level_range=coarse, fixed=known)
+                    self._refine_in_view(c, v, ct.points, images, projectors, vol, rel, level_range=coarse, fixed=known)
                 if seed is None or seed.display_gamma is None or not self._last_pass_runs(others):  # a known display map: straight to the last pass
                     self._refine(c, images, projectors, vol, rel, level_range=coarse, fixed=known)
             if self.schedule_options.spin_deg and search:
@@ -362,7 +362,7 @@ class Registrar(Matching, GlobalSolve, RefinementSchedule):
                 # finish the best consensus and the most similar others at full resolution,
                 # each compared with (and falling back to) its own start
                 assert self.schedule_options.finish is not None
-                coarse_sims = [_verified_similarity(c) for c in candidates]
+                coarse_sims = [self._rank(c, ct.points, projectors, rel) for c in candidates]
                 rest = sorted(range(1, len(candidates)), key=lambda i: -coarse_sims[i])
                 finished = [0] + rest[: self.schedule_options.finish - 1]
                 for i in finished:
@@ -374,12 +374,13 @@ class Registrar(Matching, GlobalSolve, RefinementSchedule):
         if len(candidates) > 1:
             # another hypothesis replaces the best consensus only if it is clearly more
             # similar: on a near-symmetric bone (patella) two unconverged poses score alike
-            sims = [_verified_similarity(c) if i in finished else float("-inf") for i, c in enumerate(candidates)]
+            sims = [self._rank(c, ct.points, projectors, rel) if i in finished else float("-inf") for i, c in enumerate(candidates)]
             chosen = _pick(sims, self.schedule_options.hypothesis_margin)
             out = candidates[chosen]
             out.hypotheses = [
                 {"chosen": j == chosen, "source": sources[j], "similarity": v if np.isfinite(v) else None, "inliers": int(sum(int(i.sum()) for i in c.inliers)), "success": c.success, "reason": c.reason,
                  "spin_deg": a, "view": views_of[j], "finished": j in finished, "screen_similarity": _verified_similarity(c, screen=True) if screen else None,
+                 "in_view": in_view_share(c.pose, ct.points, projectors, rel) if c.pose is not None else None,
                  "pose_ct": (c.pose.matrix @ ct.bone.ct_to_bone).tolist() if c.pose is not None else None}
                 for j, (c, v, a) in enumerate(zip(candidates, sims, spins))
             ]

@@ -13,7 +13,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from .geometry import Pose, Projector
-from .hypotheses import _pick, _spun, _verified_similarity
+from .hypotheses import _long_axis, _pick, _spun
 from .options import LAST_PASS_FINE_SIGMA, REFINE_DEFAULTS, SPIN_DEFAULTS
 from .outcome import PreparedCT, Registration, Seed
 from .volume import Volume
@@ -36,12 +36,13 @@ def _refine_levels(options: dict) -> int:
 class RefinementSchedule:
     """Refinement of a registration's hypotheses with the registrar's options."""
 
-    def _refine_in_view(self, c: Registration, v: int, axis: np.ndarray, images: Sequence[np.ndarray], projectors: Sequence[Projector],
+    def _refine_in_view(self, c: Registration, v: int, points: np.ndarray, images: Sequence[np.ndarray], projectors: Sequence[Projector],
                         vols: tuple[Volume, Volume | None], rel: Sequence[np.ndarray], level_range: tuple[int, int] | None = None,
                         fixed: list[tuple[Volume, Pose]] | None = None) -> None:
         """Refine view ``v``'s own hypothesis on that view alone first (on the coarse
         levels: ``level_range``, default all but the finest), with its spins about the
-        long ``axis`` competing as in a one-view registration, and start the
+        long axis of the bone's ``points`` competing as in a one-view registration (out-of-view
+        poses ranked last, :meth:`~kneereg.hypotheses.GlobalSolve._rank`), and start the
         joint refinement from the winner (in place): a one-view pose's depth is loose by
         tens of mm, which the other views see as an in-plane shift beyond the joint
         refinement's reach."""
@@ -51,11 +52,12 @@ class RefinementSchedule:
             n = _refine_levels(self.schedule_options.refine_options)
             level_range = (0, n - 1) if n > 1 else None
         base = replace(c, pose=Pose.from_matrix(rel[v] @ c.pose.matrix), timings_ms={})
+        axis = _long_axis(points)
         tries = [base] + [replace(base, pose=_spun(base.pose, axis, d)) for d in self.schedule_options.spin_deg]
         in_view = [(fv, Pose.from_matrix(rel[v] @ fp.matrix)) for fv, fp in fixed or ()]
         for t in tries:
             self._refine(t, [images[v]], [projectors[v]], vols, [np.eye(4)], level_range=level_range, fixed=in_view)
-        best = tries[_pick([_verified_similarity(t) for t in tries], self.schedule_options.hypothesis_margin)]
+        best = tries[_pick([self._rank(t, points, [projectors[v]], [np.eye(4)]) for t in tries], self.schedule_options.hypothesis_margin)]  # type: ignore[attr-defined]
         assert best.pose is not None
         c.pose = Pose.from_matrix(np.linalg.inv(rel[v]) @ best.pose.matrix)
 
