@@ -225,6 +225,10 @@ def test_bad_input(femur):
     assert not res.success and "outside" in res.reason and res.pose is res.initial_pose
     behind = Pose(truth.R, truth.t * np.array([1, 1, -1]))
     assert not refine_pose(img, femur, behind, PROJ).success
+    # beyond the detector a pinhole still projects the bone onto it: no X-ray passes there
+    beyond = Pose(truth.R, truth.t + np.array([0.0, 0.0, PROJ.sdd]))
+    res = refine_pose(img, femur, beyond, PROJ)
+    assert not res.success and "outside" in res.reason
 
 
 def test_batched_gaussian_equals_scipy():

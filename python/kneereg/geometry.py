@@ -98,6 +98,16 @@ class Projector:
         cu, cv = self.principal_point  # type: ignore[misc]
         return np.array([[self.sdd / du, 0.0, cu], [0.0, self.sdd / dv, cv], [0.0, 0.0, 1.0]])
 
+    def in_view(self, points: np.ndarray) -> np.ndarray:
+        """``(N,)`` bool: which camera-frame ``(N, 3)`` points lie between the source and
+        the detector (``0 < z < sdd``) and project onto it (pixel centres -0.5 .. W - 0.5)."""
+        xc = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        z = xc[:, 2]
+        front = (z > 1e-6) & (z < self.sdd)
+        uv = (xc @ self.K.T)[:, :2] / np.where(front, z, 1.0)[:, None]
+        h, w = self.shape
+        return front & (uv[:, 0] >= -0.5) & (uv[:, 0] <= w - 0.5) & (uv[:, 1] >= -0.5) & (uv[:, 1] <= h - 0.5)
+
     def core_args(self) -> tuple[float, tuple[float, float], tuple[int, int], tuple[float, float]]:
         """The plain values the compiled core takes: ``(sdd, spacing, shape, principal)``."""
         return self.sdd, self.pixel_spacing, self.shape, self.principal_point  # type: ignore[return-value]

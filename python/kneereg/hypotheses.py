@@ -36,22 +36,16 @@ def _verified_similarity(r: Registration, screen: bool = False) -> float:
 
 def in_view_share(pose: Pose, points: np.ndarray, projectors: Sequence[Projector], rel: Sequence[np.ndarray]) -> float:
     """The least share, over the views, of ``points`` (``(N, 3)``, the pose's bone
-    frame) that lie between the source and the detector (``0 < z < sdd`` in the view's
-    camera frame) and project onto it: a pose that puts the bone beside the image, or
-    beyond the detector, cannot be what the image shows."""
+    frame) in view (:meth:`~kneereg.geometry.Projector.in_view`: between the source and
+    the detector and onto it): a pose that puts the bone beside the image, or beyond the
+    detector, cannot be what the image shows."""
     p = np.asarray(points, dtype=np.float64)
     if not len(p):
         return 0.0
     shares = []
     for pr, r in zip(projectors, rel):
         m = np.asarray(r, dtype=np.float64) @ pose.matrix
-        xc = p @ m[:3, :3].T + m[:3, 3]
-        z = xc[:, 2]
-        front = (z > 0) & (z < pr.sdd)
-        uv = (xc @ pr.K.T)[:, :2] / np.where(front, z, 1.0)[:, None]
-        h, w = pr.shape
-        on = front & (uv[:, 0] >= -0.5) & (uv[:, 0] <= w - 0.5) & (uv[:, 1] >= -0.5) & (uv[:, 1] <= h - 0.5)
-        shares.append(float(on.mean()))
+        shares.append(float(pr.in_view(p @ m[:3, :3].T + m[:3, 3]).mean()))
     return min(shares) if shares else 0.0
 
 

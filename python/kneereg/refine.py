@@ -307,16 +307,8 @@ def _step_pose(T: np.ndarray, p: np.ndarray, bone: _Bone) -> np.ndarray:
 
 
 def _visible_share(bone: _Bone, T: np.ndarray, projector: Projector) -> float:
-    xc = bone.points @ T[:3, :3].T + T[:3, 3]
-    z = xc[:, 2]
-    front = z > 1e-6
-    if not front.any():
-        return 0.0
-    uvw = xc[front] @ projector.K.T
-    uv = uvw[:, :2] / uvw[:, 2:3]
-    h, w = projector.shape
-    inside = (uv[:, 0] >= -0.5) & (uv[:, 0] <= w - 0.5) & (uv[:, 1] >= -0.5) & (uv[:, 1] <= h - 0.5)
-    return float(inside.sum() / len(z))
+    """The share of the bone's points that pose ``T`` puts in view (:meth:`Projector.in_view`)."""
+    return float(projector.in_view(bone.points @ T[:3, :3].T + T[:3, 3]).mean())
 
 
 # ------------------------------------------------------------------------ features
