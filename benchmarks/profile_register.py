@@ -9,8 +9,9 @@ radiograph (whole knee, photon noise, 1 px blur, gamma 0.6; ``psf_px=1``), exact
 every call is given to one stage by the innermost kneereg or library function it is in:
 
 * **render**: the Rust DRR renderer (``_core.render_drr*``);
-* **similarity**: image filters and similarity arithmetic (scipy.ndimage, cv2, numpy
-  reductions called from :mod:`kneereg.refine`);
+* **similarity**: image filters and similarity arithmetic (:mod:`kneereg.similarity`,
+  :mod:`kneereg.display`, scipy.ndimage, cv2, numpy reductions called from them or from
+  :mod:`kneereg.refine`);
 * **LM + bookkeeping**: the rest of :mod:`kneereg.refine` (Jacobian assembly, solves,
   pyramids, Python);
 * **encoders**: torch (2-D encoder; the CT side is prepared before timing);
@@ -51,6 +52,8 @@ def _stage(file: str, fn: str) -> str | None:
         return "encoders"
     if file.endswith("kneereg/verify.py"):
         return "verify"
+    if file.endswith(("kneereg/similarity.py", "kneereg/display.py")):
+        return "similarity"
     if file.endswith("kneereg/refine.py"):
         return "LM + bookkeeping"
     if "scipy/ndimage" in file or "cv2" in fn or "cv2" in file:
@@ -74,6 +77,9 @@ def profile(call) -> tuple[float, dict[str, float], int, int]:
             # numpy / builtins: to the stage of the calling kneereg module
             stage = "other"
             for (cfile, _cl, cfn) in callers:
+                if cfile.endswith(("kneereg/similarity.py", "kneereg/display.py")):
+                    stage = "similarity"
+                    break
                 if cfile.endswith("kneereg/refine.py"):
                     stage = "similarity" if fn.startswith(("<method 'sum'", "<method 'mean'", "<built-in method numpy")) or "ufunc" in fn else "LM + bookkeeping"
                     break

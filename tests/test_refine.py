@@ -11,7 +11,8 @@ import pytest
 import kneereg
 from kneereg import Pose, Projector, Volume, render_drr
 from kneereg.geometry import rotation_matrix
-from kneereg.refine import RefineResult, bone_contrast, refine_pose, similarity
+from kneereg.refine import RefineResult, bone_contrast, refine_pose
+from kneereg.similarity import similarity
 
 PROJ = Projector()  # the paper's detector: 128^2, 1.6 mm, sdd 1000 mm
 
@@ -237,7 +238,7 @@ def test_batched_gaussian_equals_scipy():
     128-channel limit."""
     from scipy import ndimage
 
-    from kneereg.refine import _gauss
+    from kneereg.similarity import _gauss
 
     rng = np.random.default_rng(3)
     for b, sigma in ((1, 0.5), (3, 1.5), (600, 2.0)):
@@ -399,7 +400,7 @@ def test_fine_level_converges_to_the_exact_pose():
 def test_display_gamma_is_estimated_and_undone():
     """A radiograph shown as ``(L / L_max) ** gamma``: the estimate at the true pose is
     the grid's gamma, and :func:`linearize_display` gives back ``L / L_max`` exactly."""
-    from kneereg.refine import GAMMA_GRID, estimate_display_gamma, linearize_display
+    from kneereg.display import GAMMA_GRID, estimate_display_gamma, linearize_display
 
     bone, ctx = _bone_in_tissue()
     full = Volume(bone.data + ctx.data, 2.0)

@@ -61,7 +61,8 @@ from .geometry import Pose, Projector, rotation_matrix
 from .io.ct import MU_WATER, hu_to_mu
 from .labels import sample_points
 from .metrics import SUCCESS_MM, pose_errors
-from .refine import SIMILARITIES, bone_contrast, refine_pose
+from .refine import bone_contrast, refine_pose
+from .similarity import SIMILARITIES
 from .volume import Volume
 
 __all__ = [

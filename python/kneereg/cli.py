@@ -371,7 +371,7 @@ def _register_sequence(a: argparse.Namespace, ct: object, view_poses: list[np.nd
 
 
 def _add_register(sub: argparse._SubParsersAction) -> None:
-    from .refine import SIMILARITIES
+    from .similarity import SIMILARITIES
 
     p = sub.add_parser("register", help=_HELP["register"])
     p.add_argument("--ct", required=True, help="CT: .nii/.nii.gz or DICOM series directory (HU)")

@@ -93,7 +93,7 @@ class RefinementSchedule:
         gives the other bones' starts, the map found before and the first level;
         ``known`` (volume, pose) bones are rendered where they are, not placed.
         """
-        from .refine import estimate_display_gamma, linearize_display
+        from .display import estimate_display_gamma, linearize_display
 
         g = self.schedule_options.display_gamma
         if out.pose is None:
@@ -227,7 +227,7 @@ class RefinementSchedule:
         pose (CT -> first camera; ``register(tissue_with=)``) if given. The report is kept as
         ``refinement[report_as]`` and stands in for the last pass
         (``refinement["linearized"]``) when it improved, as the verification reads it."""
-        from .refine import linearize_display
+        from .display import linearize_display
 
         if out.pose is None or not out.refinement:
             raise ValueError("polish: expected a refined registration with a pose")
