@@ -222,6 +222,19 @@ def femur_case():
     return reg, ct, proj, truth, img
 
 
+def test_a_near_tie_of_distinct_hypotheses_gets_advice_that_fits_the_views() -> None:
+    """Two hypotheses 60 mm apart at nearly equal similarity: one view is told to add a
+    second; with two views that advice would be wrong, so the reason says the views do
+    not decide."""
+    from kneereg.verify import _reason
+
+    feat = {"silhouette_iou": 0.6, "runner_up_mm": 60.0, "hypothesis_gap": 0.001, "min_view_inlier_share": 0.3, "refined": 1.0}
+    one = _reason({**feat, "two_views": 0.0}, {"similarity": -1.0}, 0.3)
+    two = _reason({**feat, "two_views": 1.0}, {"similarity": -1.0}, 0.3)
+    assert "60 mm" in one and one.endswith("add a second view")
+    assert "60 mm" in two and "second view" not in two and "views do not decide" in two
+
+
 def test_features_fall_when_the_pose_is_moved_off_the_truth(femur_case) -> None:
     from dataclasses import replace
 

@@ -311,7 +311,8 @@ def _reason(feat: dict[str, float], contrib: dict[str, float], p: float) -> str:
                 f"{feat['silhouette_iou']:.0%} (wrong bone, patient or side, or no bone in view?)")
     if feat["runner_up_mm"] > DISTINCT_MM and feat["hypothesis_gap"] < 0.02:
         return (f"two hypotheses disagree by {feat['runner_up_mm']:.0f} mm with nearly equal image similarity "
-                f"(gap {feat['hypothesis_gap']:.3f}): add a second view")
+                f"(gap {feat['hypothesis_gap']:.3f}): " + ("the views do not decide between them (check the overlay; the model's matches may be poor on this knee)"
+                                                           if feat["two_views"] else "add a second view"))
     if feat["two_views"] and feat["min_view_inlier_share"] < 0.1:
         return (f"one view barely supports the pose: only {feat['min_view_inlier_share']:.0%} of its matches agree with the joint pose "
                 "(the views' relative pose or the bone/side in that view may be wrong, or the model's matches there are poor, "
