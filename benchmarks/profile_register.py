@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import cProfile
+import os
 import pstats
 import time
 from pathlib import Path
@@ -109,6 +110,7 @@ def main() -> None:
     import torch
 
     torch.set_num_threads(1)
+    load = os.getloadavg()
     knee = make_llp26_knee(a.subject, spacing=1.0, seed=a.subject)
     whole = kneereg.Volume(hu_to_mu(knee.hu), knee.spacing, knee.origin)
     regs = {"bone-only DRR": Registrar(default_model_path(a.bone), refine=True, refine_volume="attenuation"),
@@ -140,7 +142,7 @@ def main() -> None:
                       + ", ".join(f"{s} {v:.2f}" for s, v in stages.items()), flush=True)
     md = [f"# Where a registration's seconds go (`benchmarks/profile_register.py`, {a.bone})", "",
           f"Held-out LLP26 subject {a.subject}, {a.poses} poses, `--refine` as the CLI runs it; cProfile, one torch thread; "
-          "the other core was busy with a training job while this ran (the shares matter more than the seconds).", "",
+          f"1-min load average {load[0]:.1f} at the start, {os.getloadavg()[0]:.1f} at the end (2 cores; above 1, other work shared them: the shares matter more than the seconds).", "",
           "| image | views | median s | " + " | ".join(STAGES) + " | renders | refine_pose calls | hypotheses | median mTRE (mm) |",
           "|---|---|---|" + "---|" * len(STAGES) + "---|---|---|---|"]
     for kind in regs:
