@@ -246,6 +246,31 @@ def test_batched_gaussian_equals_scipy():
         np.testing.assert_allclose(_gauss(x, sigma), ndimage.gaussian_filter(x, (0, sigma, sigma), mode="nearest"), atol=1e-12)
 
 
+def test_float32_features_give_the_float64_similarity(femur):
+    """The refinement's float32 features (filters and local standardisation) give every
+    similarity within 1e-5 of float64's on a DRR against a noisy, blurred, gamma-mapped
+    one and a moved pose's; flat images are still flagged, not NaN."""
+    from kneereg.similarity import SIMILARITIES, _Features
+
+    truth = _truth(femur, 0.0)
+    rng = np.random.default_rng(5)
+    img = render_drr(femur, truth, PROJ)
+    moved = render_drr(femur, Pose.from_axis_angle([0.02, -0.01, 0.03], [1.5, -2.0, 3.0]) @ truth, PROJ)
+    target = np.clip(img / img.max() + rng.normal(0, 0.02, img.shape), 0, None) ** 0.6
+    mask = img > 0.05 * img.max()
+    for kind in SIMILARITIES:
+        for blur, sigma in ((1.0, 6.0), (0.5, 1.5)):
+            sims = []
+            for dtype in (np.float64, np.float32):
+                f = _Features(kind, mask, blur, 1.0, sigma, dtype=dtype)
+                z, ok = f(np.stack([target, img, moved]))
+                assert ok.all() and np.isfinite(z).all()
+                sims.append(z[1:] @ z[0])
+            np.testing.assert_allclose(sims[1], sims[0], atol=1e-5, err_msg=f"{kind} {blur} {sigma}")
+    z, ok = _Features("lgradncc", mask, 0.5, 1.0, 1.5, dtype=np.float32)(np.zeros((2, *img.shape)))
+    assert not ok.any() and np.isfinite(z).all()
+
+
 def test_tissue_context_is_the_ct_without_the_other_bones():
     """``tissue_context + bone_contrast(bone)`` is, on the bone's box, the CT's
     attenuation with every other bone replaced by water (closed form); the bone's own

@@ -577,7 +577,7 @@ def refine_pose(
             if keep.sum() < 16:
                 raise _Fail(f"view {j}: fewer than 16 usable pixels at level {f}")
             rois.append(keep)
-            feats = _Features(similarity, keep, blur_px, vw, local_sigma)
+            feats = _Features(similarity, keep, blur_px, vw, local_sigma, dtype=np.float32)
             tgt, ok = feats(img[None])
             if not ok[0]:
                 raise _Fail(f"view {j}: the image is flat inside the region of interest at level {f}")

@@ -91,14 +91,20 @@ def _local_standardize(x: np.ndarray, mask: np.ndarray, sigma: float) -> np.ndar
     mu = _gauss(x, sigma)
     var = np.maximum(_gauss(x * x, sigma) - mu * mu, 0.0)
     floor = _LOCAL_FLOOR**2 * x[:, mask].var(axis=1)[:, None, None]
-    return (x - mu) / np.sqrt(var + floor + 1e-300)
+    tiny = 1e-300 if x.dtype == np.float64 else float(np.finfo(x.dtype).tiny)  # keeps 0 / 0 out of flat windows
+    return (x - mu) / np.sqrt(var + floor + tiny)
 
 
 class _Features:
     """Maps a batch of images ``(B, h, w)`` to weighted z-scored feature vectors whose
-    inner product with the target's is the similarity (see the module doc)."""
+    inner product with the target's is the similarity (see the module doc).
 
-    def __init__(self, similarity: str, mask: np.ndarray, blur: float, weight: float, local_sigma: float = 2.0):
+    ``dtype``: the precision of the filters and the local standardisation (the z-scores
+    are float64 either way). The refinement uses float32, half the time of float64 for
+    similarities within ~1e-6 of it (docs/registration.md); :func:`similarity` keeps
+    float64, exact to rounding."""
+
+    def __init__(self, similarity: str, mask: np.ndarray, blur: float, weight: float, local_sigma: float = 2.0, dtype: type = np.float64):
         self.kinds = {"ncc": ["i"], "gradncc": ["gx", "gy"], "ncc+gradncc": ["i", "gx", "gy"], "lgradncc": ["gx", "gy"]}[similarity]
         self.local_sigma = local_sigma if similarity == "lgradncc" else 0.0
         if similarity == "ncc+gradncc":
@@ -108,9 +114,10 @@ class _Features:
         self.weights = [w * weight for w in self.weights]
         self.mask = mask
         self.blur = blur
+        self.dtype = dtype
 
     def __call__(self, imgs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        x = imgs.astype(np.float64)
+        x = imgs.astype(self.dtype)
         if self.blur > 0:
             x = _gauss(x, self.blur)
         parts, ok = [], np.ones(len(x), dtype=bool)
@@ -118,7 +125,7 @@ class _Features:
             m = x if kind == "i" else np.gradient(x, axis=2 if kind == "gx" else 1)
             if self.local_sigma > 0:
                 m = _local_standardize(m, self.mask, self.local_sigma)
-            z, good = _zscore(m[:, self.mask])  # (B, M)
+            z, good = _zscore(np.asarray(m[:, self.mask], dtype=np.float64))  # (B, M)
             parts.append(wgt * z)
             ok &= good
         return np.concatenate(parts, axis=1), ok
