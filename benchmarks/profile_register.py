@@ -9,7 +9,7 @@ radiograph (whole knee, photon noise, 1 px blur, gamma 0.6; ``psf_px=1``), exact
 every call is given to one stage by the innermost kneereg or library function it is in:
 
 * **render**: the Rust DRR renderer (``_core.render_drr*``);
-* **similarity**: image filters and similarity arithmetic (:mod:`kneereg.similarity`,
+* **similarity**: image filters and similarity arithmetic (``_core.similarity_features``, :mod:`kneereg.similarity`,
   :mod:`kneereg.display`, scipy.ndimage, cv2, numpy reductions called from them or from
   :mod:`kneereg.refine`);
 * **LM + bookkeeping**: the rest of :mod:`kneereg.refine` (Jacobian assembly, solves,
@@ -47,6 +47,8 @@ def _stage(file: str, fn: str) -> str | None:
     """The stage a profiled function's own time belongs to (None: attribute to caller)."""
     if "_core" in fn and ("render" in fn):
         return "render"
+    if "_core" in fn and "similarity" in fn:
+        return "similarity"
     if "_core" in fn and ("pnp" in fn or "match" in fn):
         return "PnP + matching"
     if "torch" in file:

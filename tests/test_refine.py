@@ -246,10 +246,11 @@ def test_batched_gaussian_equals_scipy():
         np.testing.assert_allclose(_gauss(x, sigma), ndimage.gaussian_filter(x, (0, sigma, sigma), mode="nearest"), atol=1e-12)
 
 
-def test_float32_features_give_the_float64_similarity(femur):
-    """The refinement's float32 features (filters and local standardisation) give every
-    similarity within 1e-5 of float64's on a DRR against a noisy, blurred, gamma-mapped
-    one and a moved pose's; flat images are still flagged, not NaN."""
+def test_compiled_features_give_the_reference_similarity(femur):
+    """The refinement's features (the compiled core's fused float32 kernel) give every
+    similarity within 1e-5 of the float64 numpy reference's on a DRR against a noisy,
+    blurred, gamma-mapped one and a moved pose's, with and without the detector blur
+    (of counts or of line integrals); flat images are still flagged, not NaN."""
     from kneereg.similarity import SIMILARITIES, _Features
 
     truth = _truth(femur, 0.0)
@@ -259,15 +260,18 @@ def test_float32_features_give_the_float64_similarity(femur):
     target = np.clip(img / img.max() + rng.normal(0, 0.02, img.shape), 0, None) ** 0.6
     mask = img > 0.05 * img.max()
     for kind in SIMILARITIES:
-        for blur, sigma in ((1.0, 6.0), (0.5, 1.5)):
+        for blur, sigma, psf, counts in ((1.0, 6.0, 0.0, True), (0.5, 1.5, 0.0, True), (0.5, 1.5, 1.2, True), (0.0, 3.0, 2.0, False)):
             sims = []
-            for dtype in (np.float64, np.float32):
-                f = _Features(kind, mask, blur, 1.0, sigma, dtype=dtype)
-                z, ok = f(np.stack([target, img, moved]))
+            for compiled in (False, True):
+                f = _Features(kind, mask, blur, 1.0, sigma, compiled=compiled)
+                zt, _ = f(target[None])
+                z, ok = f(np.stack([img, moved]), psf=psf, psf_counts=counts)
                 assert ok.all() and np.isfinite(z).all()
-                sims.append(z[1:] @ z[0])
-            np.testing.assert_allclose(sims[1], sims[0], atol=1e-5, err_msg=f"{kind} {blur} {sigma}")
-    z, ok = _Features("lgradncc", mask, 0.5, 1.0, 1.5, dtype=np.float32)(np.zeros((2, *img.shape)))
+                sims.append(z @ zt[0])
+            np.testing.assert_allclose(sims[1], sims[0], atol=1e-5, err_msg=f"{kind} {blur} {sigma} {psf} {counts}")
+            if psf > 0:  # the blur changed the similarity by more than the tolerance
+                assert np.abs(sims[0] - _Features(kind, mask, blur, 1.0, sigma)(np.stack([img, moved]))[0] @ zt[0]).max() > 1e-3
+    z, ok = _Features("lgradncc", mask, 0.5, 1.0, 1.5, compiled=True)(np.zeros((2, *img.shape)))
     assert not ok.any() and np.isfinite(z).all()
 
 
@@ -354,13 +358,20 @@ def _bone_in_tissue() -> tuple[Volume, Volume]:
 
 
 def test_context_refinement_recovers_the_pose():
+    from kneereg import volume_cache
+
     bone, ctx = _bone_in_tissue()
     pts = kneereg.sample_points(bone, 500, seed=0).astype(np.float64)
     full = Volume(bone.data + ctx.data, 2.0)
     truth = _truth(bone, 30.0)
     img = render_drr(full, truth, PROJ)
     start = _perturb(truth, _centre(bone), 3.0, 3.0, seed=5)
+    volume_cache.clear()
     res = refine_pose(img, bone, start, PROJ, context=ctx, similarity="lgradncc", local_sigma=(6.0, 3.0, 1.5), max_iters=(20, 12, 12))
+    # the second call reuses the derived volumes (crop, merge, pyramid): the same result, bit for bit
+    assert len(volume_cache._items) >= 3
+    again = refine_pose(img, bone, start, PROJ, context=ctx, similarity="lgradncc", local_sigma=(6.0, 3.0, 1.5), max_iters=(20, 12, 12))
+    np.testing.assert_array_equal(again.pose.matrix, res.pose.matrix)
     assert res.success, res.reason
     assert _mtre(pts, res.pose, truth) < 0.5
     # without the tissue the oblique fat layer and the skin pull the bone away (measured 20 mm)
@@ -395,7 +406,8 @@ def test_psf_models_the_detector_blur():
     truth = _truth(bone, 30.0)
     img = _detector_blur(render_drr(full, truth, PROJ), 2.0)
     opts = dict(context=ctx, similarity="lgradncc", levels=(1.0,), max_iters=1, blur=0.0, local_sigma=1.5)
-    assert refine_pose(img, bone, truth, PROJ, psf_px=2.0, **opts).history[0] == pytest.approx(1.0, abs=1e-9)
+    # 1 to float32 rounding: the refinement blurs its DRRs in float32, the image was blurred in float64
+    assert refine_pose(img, bone, truth, PROJ, psf_px=2.0, **opts).history[0] == pytest.approx(1.0, abs=1e-6)
     assert refine_pose(img, bone, truth, PROJ, psf_px=2.0, psf_counts=False, **opts).history[0] < 1.0 - 1e-4
     assert refine_pose(img, bone, truth, PROJ, **opts).history[0] < 1.0 - 1e-3
     start = _perturb(truth, _centre(bone), 2.0, 2.0, seed=7)

@@ -21,6 +21,7 @@ __all__ = [
     "__version__",
     "render_drr",
     "render_drr_labels",
+    "similarity_features",
     "sample_points",
     "project_points",
     "positive_sets",
@@ -60,6 +61,28 @@ def render_drr_labels(
     principal_point: tuple[float, float],
 ) -> npt.NDArray[np.float32]:
     """``(B, L, H, W)``: channel ``c`` integrates voxels with ``label_map == labels[c]``."""
+
+# --- similarity features (rust/src/py/features.rs) ---
+
+def similarity_features(
+    images: npt.NDArray[np.float64],
+    mask: npt.NDArray[np.bool_],
+    kinds: list[str],
+    weights: list[float],
+    blur: float = 0.0,
+    local_sigma: float = 0.0,
+    local_floor: float = 0.1,
+    psf: float = 0.0,
+    psf_counts: bool = True,
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.bool_]]:
+    """The refinement's similarity features (``kneereg.similarity._Features``, fused) of
+    a ``(B, h, w)`` batch on a ``(h, w)`` mask: ``(B, len(kinds) * M)`` weighted
+    z-scored parts (``kinds`` of ``"i"``, ``"gx"``, ``"gy"``; M mask pixels, row-major)
+    and ``(B,)`` whether every part had spread. ``psf`` (Gaussian sigma, px) first
+    blurs each image like the detector (of ``exp(-x)`` when ``psf_counts``); then
+    ``blur``; ``local_sigma > 0`` standardises each part in that Gaussian window, its
+    variance floored at ``(local_floor * spread over the mask)^2``. Gaussians are
+    truncated at ``round(4 sigma)`` px, edges replicated; filters in float32."""
 
 # --- Labels (rust/src/py/labels.rs) ---
 

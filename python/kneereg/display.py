@@ -10,7 +10,7 @@ import numpy as np
 
 from .drr import render_drr
 from .geometry import Pose, Projector
-from .refine import _as_fixed, _as_views, _crop, _drr, _roi, _static_drr, _with_context
+from .refine import _as_fixed, _as_views, _drr, _roi, _static_drr, _volumes
 from .similarity import _zscore
 from .volume import Volume
 
@@ -70,8 +70,7 @@ def estimate_display_gamma(
     """
     ims, projs, views = _as_views(images, projectors, view_poses)
     T = (pose if isinstance(pose, Pose) else Pose.from_matrix(pose)).matrix
-    bone_vol = _crop(volume)
-    vols = [bone_vol] if context is None else _with_context(bone_vol, context)
+    _, bone_vol, vols = _volumes(volume, context)
     statics = _as_fixed(fixed)
     xs, ys = [], []
     for j, (a, p, V) in enumerate(zip(ims, projs, views)):

@@ -87,6 +87,7 @@ from .drr import render_drr
 from .geometry import Pose, Projector, rotation_matrix
 from .similarity import _EPS_STD, SIMILARITIES, Similarity, _check_local_sigma, _Features, _gauss, _resample, similarity
 from .volume import Volume
+from .volume_cache import derived
 
 __all__ = ["RefineResult", "refine_pose", "SIMILARITIES", "similarity", "bone_contrast"]
 
@@ -314,6 +315,14 @@ class _LevelView:
         out = _drr(volumes, self.view @ poses, proj, self.psf, self.psf_counts, self.background)  # blurred on the render grid, like the detector
         return out if self.render_projector is None else _resample(out, self.projector.shape)
 
+    def drr_features(self, volumes: list[Volume], poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The features of :meth:`drr`'s images and their validity; on the level's own
+        grid the detector blur is left to the features' fused kernel."""
+        if self.render_projector is not None:
+            return self.features(self.drr(volumes, poses))
+        raw = _drr(volumes, self.view @ poses, self.projector, 0.0, background=self.background)
+        return self.features(raw, psf=self.psf, psf_counts=self.psf_counts)
+
 
 def _drr(volumes: list[Volume], poses: np.ndarray, projector: Projector, psf: float = 0.0, counts: bool = True, background: np.ndarray | None = None) -> np.ndarray:
     """``(B, h, w)`` DRRs of ``(B, 4, 4)`` camera poses summed over ``volumes`` (line
@@ -338,20 +347,12 @@ class _Objective:
         self.views = views
         self.renders = 0
 
-    def render(self, poses: np.ndarray) -> list[np.ndarray]:
-        """DRRs ``[(B, h, w)]`` per view of ``(B, 4, 4)`` reference poses, one batched
-        call per view."""
-        out = []
-        for lv in self.views:
-            out.append(lv.drr(self.volumes, poses))
-            self.renders += len(poses)
-        return out
-
     def residuals(self, poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``(B, M_total)`` residuals and ``(B,)`` validity (DRR not flat on the mask)."""
         res, ok = [], np.ones(len(poses), dtype=bool)
-        for lv, drr in zip(self.views, self.render(poses)):
-            f, good = lv.features(drr)
+        for lv in self.views:
+            f, good = lv.drr_features(self.volumes, poses)
+            self.renders += len(poses)
             res.append(f - lv.target)
             ok &= good
         return np.concatenate(res, axis=1), ok
@@ -533,9 +534,7 @@ def refine_pose(
     if not 0 <= a < b <= len(levels):
         raise ValueError(f"level_range: expected (a, b) with 0 <= a < b <= {len(levels)} (the number of levels), got {level_range!r}")
 
-    bone = _bone(volume)
-    bone_vol = _crop(volume)
-    vols = [bone_vol] if context is None else _with_context(bone_vol, context)
+    bone, bone_vol, vols = _volumes(volume, context)
     statics = _as_fixed(fixed)
 
     def fail(reason: str, before: float = float("nan")) -> RefineResult:
@@ -559,7 +558,8 @@ def refine_pose(
             rfoot = foot * f if area else foot  # the rays' spacing at the bone
 
             def coarse(v: Volume) -> Volume:
-                return v.block_mean(max(1, int(np.floor(0.5 * rfoot / float(v.spacing.min())))))  # voxel <= half a ray spacing
+                k = max(1, int(np.floor(0.5 * rfoot / float(v.spacing.min()))))  # voxel <= half a ray spacing
+                return derived(("block_mean", k), (v,), lambda: v.block_mean(k))
 
             lvols = [coarse(v) for v in vols]
             lbone = lvols[0] if vols[0] is bone_vol else coarse(bone_vol)
@@ -577,7 +577,7 @@ def refine_pose(
             if keep.sum() < 16:
                 raise _Fail(f"view {j}: fewer than 16 usable pixels at level {f}")
             rois.append(keep)
-            feats = _Features(similarity, keep, blur_px, vw, local_sigma, dtype=np.float32)
+            feats = _Features(similarity, keep, blur_px, vw, local_sigma, compiled=True)
             tgt, ok = feats(img[None])
             if not ok[0]:
                 raise _Fail(f"view {j}: the image is flat inside the region of interest at level {f}")
@@ -651,12 +651,23 @@ def _as_fixed(fixed) -> list[tuple[Volume, np.ndarray]]:
             raise ValueError(f"fixed[{i}]: expected a (Volume, pose) pair, got {type(item).__name__}") from None
         if not isinstance(v, Volume):
             raise ValueError(f"fixed[{i}]: expected a kneereg.Volume, got {type(v).__name__}")
-        if not np.isfinite(v.data).all():
+        if derived("nonfinite", (v,), lambda: not np.isfinite(v.data).all()):
             raise ValueError(f"fixed[{i}]: the volume contains NaN or inf")
         M = (P if isinstance(P, Pose) else Pose.from_matrix(P)).matrix
-        if np.any(v.data != 0):
-            out.append((_crop(v), M))
+        crop = derived("fixed", (v,), lambda: _crop(v) if np.any(v.data != 0) else None)
+        if crop is not None:
+            out.append((crop, M))
     return out
+
+
+def _volumes(volume: Volume, context: Volume | None) -> tuple[_Bone, Volume, list[Volume]]:
+    """The bone's statistics, its cropped volume and the volumes to render for it over
+    ``context`` (:func:`_with_context`), from the cache of earlier calls when the same
+    Volumes come again (:mod:`kneereg.volume_cache`)."""
+    bone = derived("bone", (volume,), lambda: _bone(volume))
+    bone_vol = derived("crop", (volume,), lambda: _crop(volume))
+    vols = [bone_vol] if context is None else derived("with_context", (bone_vol, context), lambda: _with_context(bone_vol, context))
+    return bone, bone_vol, vols
 
 
 def _static_drr(statics: list[tuple[Volume, np.ndarray]], view: np.ndarray, projector: Projector) -> np.ndarray | None:

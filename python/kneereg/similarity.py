@@ -27,6 +27,8 @@ import cv2
 import numpy as np
 from scipy import ndimage
 
+from . import _core
+
 __all__ = ["SIMILARITIES", "Similarity", "similarity"]
 
 Similarity = Literal["ncc", "gradncc", "ncc+gradncc", "lgradncc"]
@@ -99,12 +101,14 @@ class _Features:
     """Maps a batch of images ``(B, h, w)`` to weighted z-scored feature vectors whose
     inner product with the target's is the similarity (see the module doc).
 
-    ``dtype``: the precision of the filters and the local standardisation (the z-scores
-    are float64 either way). The refinement uses float32, half the time of float64 for
-    similarities within ~1e-6 of it (docs/registration.md); :func:`similarity` keeps
-    float64, exact to rounding."""
+    ``compiled``: run the compiled core's fused version (``_core.similarity_features``:
+    filters in float32, z-scores in float64), several times faster for similarities
+    within ~1e-7 of the reference -- the refinement's. Else numpy / OpenCV compute them
+    here, the filters in ``dtype`` (float64: the reference, :func:`similarity`). A
+    call's ``psf`` first blurs the images like the detector (of the photon counts
+    ``exp(-x)`` when ``psf_counts``): the DRR side's model of the radiograph."""
 
-    def __init__(self, similarity: str, mask: np.ndarray, blur: float, weight: float, local_sigma: float = 2.0, dtype: type = np.float64):
+    def __init__(self, similarity: str, mask: np.ndarray, blur: float, weight: float, local_sigma: float = 2.0, dtype: type = np.float64, compiled: bool = False):
         self.kinds = {"ncc": ["i"], "gradncc": ["gx", "gy"], "ncc+gradncc": ["i", "gx", "gy"], "lgradncc": ["gx", "gy"]}[similarity]
         self.local_sigma = local_sigma if similarity == "lgradncc" else 0.0
         if similarity == "ncc+gradncc":
@@ -115,9 +119,16 @@ class _Features:
         self.mask = mask
         self.blur = blur
         self.dtype = dtype
+        self.compiled = compiled
 
-    def __call__(self, imgs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def __call__(self, imgs: np.ndarray, psf: float = 0.0, psf_counts: bool = True) -> tuple[np.ndarray, np.ndarray]:
+        if self.compiled:
+            return _core.similarity_features(np.ascontiguousarray(imgs, dtype=np.float64), np.ascontiguousarray(self.mask), self.kinds,
+                                             [float(w) for w in self.weights], float(self.blur), float(self.local_sigma), _LOCAL_FLOOR,
+                                             float(psf), bool(psf_counts))
         x = imgs.astype(self.dtype)
+        if psf > 0:
+            x = -np.log(_gauss(np.exp(-x), psf)) if psf_counts else _gauss(x, psf)
         if self.blur > 0:
             x = _gauss(x, self.blur)
         parts, ok = [], np.ones(len(x), dtype=bool)

@@ -1,4 +1,5 @@
-//! kneereg's compiled core: DRR rendering, projection labels and RANSAC-PnP.
+//! kneereg's compiled core: DRR rendering, projection labels, RANSAC-PnP and the
+//! refinement's similarity features.
 //!
 //! The algorithm modules take slices and nalgebra types and return
 //! [`error::Result`]; only [`py`] (behind the `python` feature) touches PyO3.
@@ -6,6 +7,7 @@
 
 pub mod drr;
 pub mod error;
+pub mod features;
 pub mod geometry;
 pub mod labels;
 pub mod matching;

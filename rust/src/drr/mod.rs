@@ -33,7 +33,7 @@ fn ceil_nonneg(x: f64) -> usize {
 
 /// Whether the packet loops can run (checked once).
 #[cfg(target_arch = "x86_64")]
-fn has_avx2_fma() -> bool {
+pub(crate) fn has_avx2_fma() -> bool {
     use std::sync::OnceLock;
     static HAS: OnceLock<bool> = OnceLock::new();
     *HAS.get_or_init(|| {

@@ -12,6 +12,7 @@ use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
 
 mod drr;
+mod features;
 mod labels;
 mod matching;
 mod pnp;
@@ -84,6 +85,7 @@ pub(crate) fn projector(
 fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     drr::register(m)?;
+    features::register(m)?;
     labels::register(m)?;
     matching::register(m)?;
     pnp::register(m)?;
