@@ -275,6 +275,21 @@ def test_compiled_features_give_the_reference_similarity(femur):
     assert not ok.any() and np.isfinite(z).all()
 
 
+def test_compiled_features_reject_bad_input_by_name():
+    """``_core.similarity_features`` raises ValueError naming the argument and what it expected."""
+    from kneereg import _core
+
+    imgs, mask = np.zeros((2, 8, 9)), np.ones((8, 9), dtype=bool)
+    for args, msg in (((imgs[0], mask, ["gx"], [1.0]), "images: expected shape"),
+                      ((imgs, mask[:, :4], ["gx"], [1.0]), "mask: expected shape"),
+                      ((imgs, mask, ["gz"], [1.0]), "kinds: expected 'i', 'gx' or 'gy'"),
+                      ((imgs, mask, ["gx", "gy"], [1.0]), "weights: expected shape one per kind"),
+                      ((imgs, np.zeros_like(mask), ["gx"], [1.0]), "mask: expected at least one pixel"),
+                      ((imgs, mask, ["gx"], [1.0], -1.0), "blur: expected a finite value >= 0")):
+        with pytest.raises(ValueError, match=msg):
+            _core.similarity_features(*args)
+
+
 def test_tissue_context_is_the_ct_without_the_other_bones():
     """``tissue_context + bone_contrast(bone)`` is, on the bone's box, the CT's
     attenuation with every other bone replaced by water (closed form); the bone's own
