@@ -379,6 +379,18 @@ pub fn features(
 mod tests {
     use super::*;
 
+    /// A spec without PSF and with the registrar's variance floor.
+    fn spec(blur: f64, local_sigma: f64, parts: Vec<(Kind, f64)>) -> FeatureSpec {
+        FeatureSpec {
+            psf: 0.0,
+            psf_counts: true,
+            blur,
+            local_sigma,
+            local_floor: 0.1,
+            parts,
+        }
+    }
+
     /// Direct (unseparated, unpadded) Gaussian with clamped indices, in f64.
     fn gauss_ref(x: &[f64], h: usize, w: usize, sigma: f64) -> Vec<f64> {
         let taps: Vec<f64> = gaussian_taps(sigma)
@@ -450,14 +462,7 @@ mod tests {
         let (h, w) = (16, 20);
         let x = image(h, w, 7);
         let mask = vec![true; h * w];
-        let spec = FeatureSpec {
-            psf: 0.0,
-            psf_counts: true,
-            blur: 0.0,
-            local_sigma: 0.0,
-            local_floor: 0.1,
-            parts: vec![(Kind::GradX, 0.5), (Kind::GradY, 2.0)],
-        };
+        let spec = spec(0.0, 0.0, vec![(Kind::GradX, 0.5), (Kind::GradY, 2.0)]);
         let (f, ok) = features(&x, h, w, &mask, &spec).unwrap();
         assert!(ok[0]);
         let n = h * w;
@@ -480,14 +485,7 @@ mod tests {
         let (h, w) = (8, 8);
         let x = vec![2.5; 2 * h * w];
         let mask = vec![true; h * w];
-        let spec = FeatureSpec {
-            psf: 0.0,
-            psf_counts: true,
-            blur: 1.0,
-            local_sigma: 1.5,
-            local_floor: 0.1,
-            parts: vec![(Kind::GradX, 1.0), (Kind::GradY, 1.0)],
-        };
+        let spec = spec(1.0, 1.5, vec![(Kind::GradX, 1.0), (Kind::GradY, 1.0)]);
         let (f, ok) = features(&x, h, w, &mask, &spec).unwrap();
         assert_eq!(ok, vec![false, false]);
         assert!(f.iter().all(|v| *v == 0.0));
@@ -495,14 +493,7 @@ mod tests {
 
     #[test]
     fn bad_shapes_are_errors() {
-        let spec = FeatureSpec {
-            psf: 0.0,
-            psf_counts: true,
-            blur: 0.0,
-            local_sigma: 0.0,
-            local_floor: 0.1,
-            parts: vec![(Kind::Intensity, 1.0)],
-        };
+        let spec = spec(0.0, 0.0, vec![(Kind::Intensity, 1.0)]);
         assert!(features(&[0.0; 10], 3, 3, &[true; 9], &spec).is_err());
         assert!(features(&[0.0; 9], 3, 3, &[false; 9], &spec).is_err());
         assert!(features(&[0.0; 9], 3, 3, &[true; 8], &spec).is_err());
