@@ -48,3 +48,13 @@ def test_a_failing_make_caches_nothing():
         except ValueError:
             pass
     assert not volume_cache._items
+
+
+def test_results_beyond_the_byte_budget_go(monkeypatch):
+    volume_cache.clear()
+    monkeypatch.setattr(volume_cache, "MAX_BYTES", 3 * 4000)  # three 1000-voxel float32 results
+    vols = [Volume(np.zeros((10, 10, 10), np.float32)) for _ in range(5)]
+    for v in vols:
+        volume_cache.derived("copy", (v,), lambda v=v: Volume(v.data.copy()))
+    assert len(volume_cache._items) == 3
+    assert volume_cache.derived("copy", (vols[0],), lambda: "again") == "again"

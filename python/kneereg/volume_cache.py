@@ -8,7 +8,7 @@ the next call with the same :class:`~kneereg.volume.Volume` objects.
 
 Entries are keyed by the objects' identity, their data buffer, shape, spacing and
 origin, and hold the objects themselves (so an id is not reused while cached); the
-least recently used go beyond :data:`SIZE`. Changing a Volume's data *in place* is not
+least recently used go beyond :data:`SIZE` entries or :data:`MAX_BYTES` of results. Changing a Volume's data *in place* is not
 seen: make a new Volume (as every kneereg function does).
 """
 
@@ -20,10 +20,13 @@ from typing import Any, Callable, Hashable, TypeVar
 
 from .volume import Volume
 
-__all__ = ["derived", "clear", "SIZE"]
+__all__ = ["derived", "clear", "SIZE", "MAX_BYTES"]
 
 SIZE = 32
 """Entries kept (a knee registration uses ~15: four bones, their contexts and levels)."""
+
+MAX_BYTES = 1 << 30
+"""At most this much voxel data is kept (a femur's merged context is ~25 MB at 1 mm)."""
 
 T = TypeVar("T")
 _items: OrderedDict[tuple, tuple[tuple, Any]] = OrderedDict()
@@ -40,6 +43,14 @@ def _key(obj: Any) -> Hashable:
     return obj
 
 
+def _nbytes(obj: Any) -> int:
+    if isinstance(obj, Volume):
+        return int(obj.data.nbytes)
+    if isinstance(obj, (list, tuple)):
+        return sum(_nbytes(o) for o in obj)
+    return 0
+
+
 def derived(kind: Hashable, objects: tuple, make: Callable[[], T]) -> T:
     """``make()``, or its result from an earlier call with the same ``kind`` and
     ``objects`` (Volumes by identity, anything else by value)."""
@@ -52,8 +63,9 @@ def derived(kind: Hashable, objects: tuple, make: Callable[[], T]) -> T:
     out = make()
     with _lock:
         _items[key] = (objects, out)
-        while len(_items) > SIZE:
-            _items.popitem(last=False)
+        total = sum(_nbytes(v[1]) for v in _items.values())
+        while len(_items) > 1 and (len(_items) > SIZE or total > MAX_BYTES):
+            total -= _nbytes(_items.popitem(last=False)[1][1])
     return out
 
 
