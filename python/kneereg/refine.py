@@ -559,7 +559,7 @@ def refine_pose(
 
             def coarse(v: Volume) -> Volume:
                 k = max(1, int(np.floor(0.5 * rfoot / float(v.spacing.min()))))  # voxel <= half a ray spacing
-                return derived(("block_mean", k), (v,), lambda: v.block_mean(k))
+                return v if k == 1 else derived(("block_mean", k), (v,), lambda: v.block_mean(k))
 
             lvols = [coarse(v) for v in vols]
             lbone = lvols[0] if vols[0] is bone_vol else coarse(bone_vol)

@@ -120,12 +120,12 @@ class _Features:
         self.blur = blur
         self.dtype = dtype
         self.compiled = compiled
+        self._core_args = (np.ascontiguousarray(mask, dtype=bool), self.kinds, [float(w) for w in self.weights],
+                           float(blur), float(self.local_sigma), _LOCAL_FLOOR)
 
     def __call__(self, imgs: np.ndarray, psf: float = 0.0, psf_counts: bool = True) -> tuple[np.ndarray, np.ndarray]:
         if self.compiled:
-            return _core.similarity_features(np.ascontiguousarray(imgs, dtype=np.float64), np.ascontiguousarray(self.mask), self.kinds,
-                                             [float(w) for w in self.weights], float(self.blur), float(self.local_sigma), _LOCAL_FLOOR,
-                                             float(psf), bool(psf_counts))
+            return _core.similarity_features(np.ascontiguousarray(imgs, dtype=np.float64), *self._core_args, float(psf), bool(psf_counts))
         x = imgs.astype(self.dtype)
         if psf > 0:
             x = -np.log(_gauss(np.exp(-x), psf)) if psf_counts else _gauss(x, psf)

@@ -2,14 +2,15 @@
 
 The registrar refines one prepared CT dozens of times per registration (hypotheses,
 spins, passes, other bones); each call cropped the bone, measured it, merged it into
-its soft-tissue context and block-averaged the volume pyramid again -- ~12% of a
-radiograph registration (docs/registration.md). :func:`derived` keeps those results for
+its soft-tissue context and block-averaged the volume pyramid again (measured:
+docs/registration.md). :func:`derived` keeps those results for
 the next call with the same :class:`~kneereg.volume.Volume` objects.
 
 Entries are keyed by the objects' identity, their data buffer, shape, spacing and
 origin, and hold the objects themselves (so an id is not reused while cached); the
-least recently used go beyond :data:`SIZE` entries or :data:`MAX_BYTES` of results. Changing a Volume's data *in place* is not
-seen: make a new Volume (as every kneereg function does).
+least recently used go beyond :data:`SIZE` entries or :data:`MAX_BYTES` of results.
+Changing a Volume's data *in place* is not seen: make a new Volume (as every kneereg
+function does).
 """
 
 from __future__ import annotations

@@ -9,9 +9,8 @@
 //! `g` a Gaussian of `local_sigma` px; then `weight * (m - mean) / ||m - mean||` over the
 //! mask's pixels (row-major), kinds concatenated. Gaussians are truncated at
 //! `round(4 sigma)` px with edges replicated (`cv2.GaussianBlur(BORDER_REPLICATE)`).
-//! The filters run in f32 and the z-scores in f64, like the Python float32 path; the
-//! refinement spent ~30-45% of its time in the numpy/OpenCV version of this (several
-//! passes over memory per filter), which the per-image fusion removes.
+//! The filters run in f32 and the z-scores in f64. Why fused: the numpy/OpenCV version
+//! makes several passes over memory per filter (measurements: docs/registration.md).
 
 use crate::error::{Error, Result};
 use rayon::prelude::*;
