@@ -320,6 +320,47 @@ def test_each_views_own_consensus_competes_when_another_view_outvotes_it(setup):
     both = reg._view_hypotheses(ms, [proj, proj], rels, [])
     assert [v for v, _ in both] == [0, 1]
     assert pose_errors(ct.points, both[1][1].pose, wrong).mtre < 1e-3
+    # a view's solve that repeats a joint hypothesis is kept aside for the second look
+    repeats: list = []
+    added = reg._view_hypotheses(ms, [proj, proj], rels, [joint], repeats)
+    assert [v for v, _ in added] == [0] and [v for v, _ in repeats] == [1]
+    assert pose_errors(ct.points, repeats[0][1].pose, wrong).mtre < 1e-3
+    assert repeats[0][1].inliers[1].sum() > 500 and not repeats[0][1].inliers[0].any()
+
+
+def test_an_unverified_two_view_registration_takes_a_second_look(setup, monkeypatch):
+    """View 1's own solve repeats the (wrong) joint pose, so it is not refined on its view
+    first; when nothing verifies (here: a similarity floor no image reaches) it is refined
+    as a view hypothesis after all, listed as the second look, and the first answer and
+    its reason stand because the second does not verify either."""
+    reg, _, ct = setup
+    proj = kneereg.Projector()
+    rng = np.random.default_rng(5)
+    truth = kneereg.sample_training_pose(rng)
+    lateral = kneereg.Pose(truth.R @ kneereg.geometry.rotation_matrix([0, 0, np.pi / 2]), truth.t)
+    rel = (lateral @ truth.inverse()).matrix
+    wrong = truth @ kneereg.Pose.from_axis_angle(np.radians([0.0, 0.0, 40.0]), [8.0, -5.0, 0.0])
+
+    def matches(pose: kneereg.Pose, view_rel: np.ndarray, n: int) -> dict:
+        x = ct.points[rng.choice(len(ct.points), n, replace=False)].astype(np.float64)
+        T = view_rel @ pose.matrix
+        xc = x @ T[:3, :3].T + T[:3, 3]
+        uv = xc[:, :2] / xc[:, 2:] * proj.K[0, 0] + proj.K[0, 2]
+        return {"uv": uv, "points": x, "weights": np.ones(n), "point_index": np.arange(n)}
+
+    images = [im + rng.normal(0.0, 0.05 * im.max(), im.shape) for im in kneereg.render_drr(ct.bone.volume, [truth, lateral], proj)]
+    fixed = iter([matches(truth, np.eye(4), 300), matches(wrong, rel, 600)])
+    strict = Registrar(reg.model, refine_volume="attenuation", refine=True, hypotheses=1, spin_deg=(), min_similarity=1.0,
+                       refine_options={"max_iters": (4, 3, 2)})
+    real = strict.match
+    # the model's own match maps (foreground confidence, ...), these correspondences
+    monkeypatch.setattr(strict, "match", lambda image, projector, prepared: {**real(image, projector, prepared), **next(fixed)})
+    out = strict.register(images, [proj, proj], ct, [rel])
+    assert not out.success and "similarity" in out.reason
+    looks = [h for h in out.hypotheses if h["source"] == "view (second look)"]
+    assert [h["view"] for h in looks] == [1] and "min_similarity" in looks[0]["reason"]  # refined, then held to the floor
+    assert [h["source"] for h in out.hypotheses][:2] == ["global", "view"] and "second_look_ms" in out.timings_ms
+    assert sum(h["chosen"] for h in out.hypotheses) == 1
 
 
 def test_a_views_own_hypothesis_is_registered_on_that_view_before_the_joint_refinement(setup):

@@ -118,10 +118,12 @@ class GlobalSolve:
         pose = Pose.from_matrix(res.pose)
         return Registration(True, "ok", pose, None, res.covariance, res.std_rotation_deg, res.std_translation_mm, full(inliers), matches, timings, res)
 
-    def _view_hypotheses(self, matches: list[dict], projectors: Sequence[Projector], rel: Sequence[np.ndarray], known: list[Registration]) -> list[tuple[int, Registration]]:
+    def _view_hypotheses(self, matches: list[dict], projectors: Sequence[Projector], rel: Sequence[np.ndarray], known: list[Registration],
+                         repeats: list[tuple[int, Registration]] | None = None) -> list[tuple[int, Registration]]:
         """Each view's own best consensus (one-view RANSAC-PnP on its matches), mapped to
         the first view's camera frame; skipped when it fails or repeats a known pose
-        (5 deg and 10 mm).
+        (5 deg and 10 mm) -- those that repeat one of ``known`` go to ``repeats``, for
+        :meth:`~kneereg.register.Registrar.register`'s second look.
 
         A view whose matches are good can be outvoted in the joint solve by another
         view's wrong but self-consistent ones; its own solve then still reaches the
@@ -140,9 +142,12 @@ class GlobalSolve:
             if not one.success or one.pose is None:
                 continue
             pose = Pose.from_matrix(np.linalg.inv(rel[v]) @ one.pose.matrix)
+            inliers = [one.inliers[0] if k == v else np.zeros(len(mm["uv"]), bool) for k, mm in enumerate(matches)]
+            hyp = replace(one, pose=pose, inliers=inliers, matches=matches, covariance=None, std_rotation_deg=None, std_translation_mm=None)
             if any(_same_pose(pose, q) for q in poses):
+                if repeats is not None and any(c.pose is not None and _same_pose(pose, c.pose) for c in known):
+                    repeats.append((v, hyp))
                 continue
             poses.append(pose)
-            inliers = [one.inliers[0] if k == v else np.zeros(len(mm["uv"]), bool) for k, mm in enumerate(matches)]
-            out.append((v, replace(one, pose=pose, inliers=inliers, matches=matches, covariance=None, std_rotation_deg=None, std_translation_mm=None)))
+            out.append((v, hyp))
         return out

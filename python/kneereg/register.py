@@ -307,8 +307,9 @@ class Registrar(Matching, GlobalSolve, RefinementSchedule):
             keep = [k & ~i for k, i in zip(keep, cand.inliers)]
         views_of: list[int | None] = [None] * len(candidates)
         sources = ["global"] * len(candidates)  # where each hypothesis came from (reported with it)
+        repeats: list[tuple[int, Registration]] = []  # view solves that repeat a joint hypothesis: the second look's
         if search and use_refine and candidates and self.schedule_options.view_hypotheses and len(images) > 1:
-            for v, cand in self._view_hypotheses(matches, projectors, rel, candidates):
+            for v, cand in self._view_hypotheses(matches, projectors, rel, candidates, repeats):
                 candidates.append(cand)
                 views_of.append(v)
                 sources.append("view")
@@ -318,6 +319,7 @@ class Registrar(Matching, GlobalSolve, RefinementSchedule):
                 views_of.append(None)
                 sources.append("start" if search else "seed")
         spins: list[float] = [0.0] * len(candidates)
+        finished, screen, coarse = list(range(len(candidates))), False, None  # (the refinement sets them)
         timings["pnp_ms"] = (time.perf_counter() - t1) * 1e3
         if not candidates:
             assert first_failure is not None
@@ -370,29 +372,66 @@ class Registrar(Matching, GlobalSolve, RefinementSchedule):
                     self._refine(c, images, projectors, vol, rel, level_range=(n_levels - 1, n_levels), baseline=baselines[i], fixed=known)
                     assert c.refinement is not None
                     c.refinement["screen"] = screened
-        out = candidates[0]
-        if len(candidates) > 1:
+        # what the hypotheses compete on, before the last pass changes the winner's record
+        sims = [self._rank(c, ct.points, projectors, rel) if i in finished else float("-inf") for i, c in enumerate(candidates)]
+
+        def choose() -> Registration:
             # another hypothesis replaces the best consensus only if it is clearly more
             # similar: on a near-symmetric bone (patella) two unconverged poses score alike
-            sims = [self._rank(c, ct.points, projectors, rel) if i in finished else float("-inf") for i, c in enumerate(candidates)]
+            if len(candidates) == 1:
+                return candidates[0]
             chosen = _pick(sims, self.schedule_options.hypothesis_margin)
-            out = candidates[chosen]
-            out.hypotheses = [
+            pick = candidates[chosen]
+            pick.hypotheses = [
                 {"chosen": j == chosen, "source": sources[j], "similarity": v if np.isfinite(v) else None, "inliers": int(sum(int(i.sum()) for i in c.inliers)), "success": c.success, "reason": c.reason,
                  "spin_deg": a, "view": views_of[j], "finished": j in finished, "screen_similarity": _verified_similarity(c, screen=True) if screen else None,
                  "in_view": in_view_share(c.pose, ct.points, projectors, rel) if c.pose is not None else None,
                  "pose_ct": (c.pose.matrix @ ct.bone.ct_to_bone).tolist() if c.pose is not None else None}
                 for j, (c, v, a) in enumerate(zip(candidates, sims, spins))
             ]
-        if use_refine:
-            self._refine_linearized(out, images, projectors, vol, rel, others, seed, known)
-            timings["refine_ms"] = (time.perf_counter() - t) * 1e3
-        out.timings_ms = timings
-        if out.pose is not None:
-            out.pose_ct = Pose.from_matrix(out.pose.matrix @ ct.bone.ct_to_bone)
-        t = time.perf_counter()
+            return pick
+
         calibration = (self.placed_calibration or self.calibration) if placed else self.calibration
-        verify(out, projectors, ct, rel, self.solve_options.threshold_px, calibration, self.verify_options, bone_only=self.schedule_options.refine_volume == "attenuation")
-        timings["verify_ms"] = (time.perf_counter() - t) * 1e3
+
+        def finish(r: Registration) -> None:
+            # the last pass and the verification of the chosen hypothesis (in place)
+            if use_refine:
+                self._refine_linearized(r, images, projectors, vol, rel, others, seed, known)
+            if r.pose is not None:
+                r.pose_ct = Pose.from_matrix(r.pose.matrix @ ct.bone.ct_to_bone)
+            tv = time.perf_counter()
+            verify(r, projectors, ct, rel, self.solve_options.threshold_px, calibration, self.verify_options, bone_only=self.schedule_options.refine_volume == "attenuation")
+            timings["verify_ms"] = timings.get("verify_ms", 0.0) + (time.perf_counter() - tv) * 1e3
+
+        out = choose()
+        finish(out)
+        if use_refine:
+            timings["refine_ms"] = (time.perf_counter() - t) * 1e3 - timings["verify_ms"]
+        if not out.success and repeats and calibration is not None:
+            # Second look: a view whose own solve repeated a joint hypothesis was not
+            # refined in that view first; when the registration does not verify, those
+            # solves are refined as view hypotheses (that view, its spins, then all views)
+            # and compete with the rest. The winner replaces the first answer only if it
+            # verifies; otherwise the first answer and its reason stand.
+            t = time.perf_counter()
+            for v, cand in repeats:
+                self._refine_in_view(cand, v, ct.points, images, projectors, vol, rel, level_range=coarse, fixed=known)
+                self._refine(cand, images, projectors, vol, rel, level_range=None if screen else coarse, fixed=known)
+                candidates.append(cand)
+                views_of.append(v)
+                sources.append("view (second look)")
+                spins.append(0.0)
+                finished.append(len(candidates) - 1)
+                sims.append(self._rank(cand, ct.points, projectors, rel))
+            first_hypotheses = out.hypotheses
+            second = choose()
+            if second is not out:
+                finish(second)
+                if second.success:
+                    out = second
+                else:
+                    out.hypotheses = first_hypotheses
+            timings["second_look_ms"] = (time.perf_counter() - t) * 1e3
+        out.timings_ms = timings
         timings["total_ms"] = (time.perf_counter() - t0) * 1e3
         return out
