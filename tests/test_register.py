@@ -287,6 +287,15 @@ def test_last_pass_widens_only_the_finest_window(setup):
     assert Registrar(reg.model, last_pass_options={"local_sigma": 1.0})._last_pass_options()["local_sigma"] == 1.0
 
 
+def _exact_matches(ct, proj: kneereg.Projector, rng: np.random.Generator, T: np.ndarray, n: int) -> dict:
+    """``n`` of the CT's points and their exact projections under ``T`` (bone -> camera),
+    in the layout of :meth:`Registrar.match`."""
+    x = ct.points[rng.choice(len(ct.points), n, replace=False)].astype(np.float64)
+    xc = x @ T[:3, :3].T + T[:3, 3]
+    uv = xc[:, :2] / xc[:, 2:] * proj.K[0, 0] + proj.K[0, 2]
+    return {"uv": uv, "points": x, "weights": np.ones(n), "point_index": np.arange(n)}
+
+
 def test_each_views_own_consensus_competes_when_another_view_outvotes_it(setup):
     """View 0's matches fit the truth, view 1's (twice as many) a pose 40 deg off: the
     joint solve follows view 1, and view 0's own solve is added as a hypothesis, in the
@@ -299,11 +308,7 @@ def test_each_views_own_consensus_competes_when_another_view_outvotes_it(setup):
     wrong = truth @ kneereg.Pose.from_axis_angle(np.radians([0.0, 0.0, 40.0]), [8.0, -5.0, 0.0])
 
     def matches(pose: kneereg.Pose, view_rel: np.ndarray, n: int) -> dict:
-        x = ct.points[rng.choice(len(ct.points), n, replace=False)].astype(np.float64)
-        T = view_rel @ pose.matrix
-        xc = x @ T[:3, :3].T + T[:3, 3]
-        uv = xc[:, :2] / xc[:, 2:] * proj.K[0, 0] + proj.K[0, 2]
-        return {"uv": uv, "points": x, "weights": np.ones(n), "point_index": np.arange(n)}
+        return _exact_matches(ct, proj, rng, view_rel @ pose.matrix, n)
 
     ms = [matches(truth, np.eye(4), 300), matches(wrong, rel, 600)]
     rels = [np.eye(4), rel]
@@ -342,11 +347,7 @@ def test_an_unverified_two_view_registration_takes_a_second_look(setup, monkeypa
     wrong = truth @ kneereg.Pose.from_axis_angle(np.radians([0.0, 0.0, 40.0]), [8.0, -5.0, 0.0])
 
     def matches(pose: kneereg.Pose, view_rel: np.ndarray, n: int) -> dict:
-        x = ct.points[rng.choice(len(ct.points), n, replace=False)].astype(np.float64)
-        T = view_rel @ pose.matrix
-        xc = x @ T[:3, :3].T + T[:3, 3]
-        uv = xc[:, :2] / xc[:, 2:] * proj.K[0, 0] + proj.K[0, 2]
-        return {"uv": uv, "points": x, "weights": np.ones(n), "point_index": np.arange(n)}
+        return _exact_matches(ct, proj, rng, view_rel @ pose.matrix, n)
 
     images = [im + rng.normal(0.0, 0.05 * im.max(), im.shape) for im in kneereg.render_drr(ct.bone.volume, [truth, lateral], proj)]
     fixed = iter([matches(truth, np.eye(4), 300), matches(wrong, rel, 600)])
