@@ -92,6 +92,7 @@ def bone_rows(res, points: dict, truth: dict, kid: str, views: int, deg: float, 
                "success_raw": bool(reg.success), "reason": reg.reason, "p_success": reg.p_success,
                # which hypothesis won (global / view / start / spin): e.g. how often a flexion start decides
                "chosen_source": next((h.get("source") for h in reg.hypotheses or [] if h["chosen"]), None),
+               "second_look": "second_look_ms" in (reg.timings_ms or {}),  # the first answer did not verify
                "has_pose": r.world_to_camera is not None and reg.verification is not None}
         if row["has_pose"]:
             E, T = np.asarray(r.world_to_camera), truth[b]
