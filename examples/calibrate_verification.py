@@ -72,6 +72,7 @@ def knees(name: str, spacing: float):
 def row_of(out, truth: kneereg.Pose, ct, meta: dict) -> dict:
     r = dict(meta)
     r.update(success_raw=bool(out.success), reason=out.reason, has_pose=out.pose is not None and out.verification is not None,
+             second_look="second_look_ms" in out.timings_ms, p_success=out.p_success,
              time_ms=out.timings_ms.get("total_ms", float("nan")))
     if out.pose is None or out.verification is None:
         r.update(mtre=float("inf"), **{f: float("nan") for f in FEATURES})
@@ -90,13 +91,19 @@ def row_of(out, truth: kneereg.Pose, ct, meta: dict) -> dict:
 
 def collect(args: argparse.Namespace) -> None:
     model = CorrespondenceModel.load(args.model or default_model_path(args.bone))
-    common = dict(verification=None, threads=args.threads)
+    # --as-shipped: the shipped calibration decides, as in `kneereg register` (and the second
+    # look at repeated view solves runs on what it refuses); rows then say what it decided
+    common = dict(verification="auto" if args.as_shipped else None, threads=args.threads)
     regs = {
         ("drr", False): Registrar(model, refine=False, refine_volume="attenuation", **common),
         ("drr", True): Registrar(model, refine=True, refine_volume="attenuation", **common),
         ("radiograph", False): Registrar(model, refine=False, **common),
         ("radiograph", True): Registrar(model, refine=True, refine_volume="tissue", refine_options={"psf_px": 1.0}, **common),
     }
+    wanted = set(args.settings or ())
+
+    def runs(refined: bool, views: int) -> bool:
+        return not wanted or setting_of(refined, views) in wanted
     proj = kneereg.Projector()
     out_path = Path(args.out)
     out_path.parent.mkdir(parents=True, exist_ok=True)
@@ -104,11 +111,13 @@ def collect(args: argparse.Namespace) -> None:
     done = {r["knee"] for r in rows}
     prev = None
     t0 = time.perf_counter()
+    full = 0  # rows a full collection has written before this knee: the knee's random streams start from it
     for kid, knee in knees(args.set, args.spacing):
+        base, full = full, full + 8 * args.poses + 10 + (2 if prev is not None else 0)
         if kid in done:  # --resume: this knee's rows are in the file already
             prev = knee
             continue
-        rng = np.random.default_rng([args.seed, len(rows)])
+        rng = np.random.default_rng([args.seed, base])
         cts = {k: reg.prepare_arrays(knee.hu, knee.labels, knee.spacing, knee.origin, args.bone) for k, reg in regs.items()}
         ct0 = cts[("drr", False)]
         ct_obj = CT.from_grid(knee.hu, knee.spacing, knee.origin, knee.labels, source=kid)
@@ -124,6 +133,8 @@ def collect(args: argparse.Namespace) -> None:
             }
             for (kind, refined), reg in regs.items():
                 for views in (1, 2):
+                    if not runs(refined, views):
+                        continue
                     out = reg.register(imgs[kind][:views], [proj] * views, cts[(kind, refined)], view_poses=rel[: views - 1] or None)
                     rows.append(row_of(out, truth, cts[(kind, refined)], dict(knee=kid, pose=k, image=kind, views=views, case="normal", setting=setting_of(refined, views),
                                                                              flexion_deg=flexion if kind == "radiograph" else 0.0)))
@@ -133,13 +144,15 @@ def collect(args: argparse.Namespace) -> None:
         mirrored = {k: reg.prepare_arrays(knee.hu[::-1].copy(), knee.labels[::-1].copy(), knee.spacing, knee.origin, args.bone) for k, reg in regs.items()}
         for (kind, refined), reg in regs.items():
             for views in (1, 2):
+                if not runs(refined, views):
+                    continue
                 out = reg.register(imgs[kind][:views], [proj] * views, mirrored[(kind, refined)], view_poses=rel[: views - 1] or None)
                 r = row_of(out, truth, mirrored[(kind, refined)], dict(knee=kid, pose=-1, image=kind, views=views, case="mirrored", setting=setting_of(refined, views)))
                 r["mtre"] = float("inf")  # the other side's bone is never the right answer
                 rows.append(r)
-        noise = np.random.default_rng([args.seed, 99, len(rows)]).random(proj.shape).astype(np.float32)
+        noise = np.random.default_rng([args.seed, 99, base + 8 * args.poses + 8]).random(proj.shape).astype(np.float32)
         for (kind, refined), reg in regs.items():
-            if kind != "radiograph":
+            if kind != "radiograph" or not runs(refined, 1):
                 continue
             out = reg.register([noise], [proj], cts[(kind, refined)])
             r = row_of(out, truth, cts[(kind, refined)], dict(knee=kid, pose=-1, image="noise", views=1, case="noise", setting=setting_of(refined, 1)))
@@ -249,6 +262,9 @@ def main() -> None:
     c.add_argument("--threads", type=int, default=None, help="CPU threads per registration (default: all)")
     c.add_argument("--max-flexion", type=float, default=90.0, help="radiographs: knee flexed 0..this many deg away from the CT's posture")
     c.add_argument("--resume", action="store_true", help="keep the knees already in --out and collect the rest")
+    c.add_argument("--settings", nargs="+", default=None, help="collect only these settings (e.g. refined-2)")
+    c.add_argument("--as-shipped", action="store_true",
+                   help="register with the shipped calibration as `kneereg register` does (success_raw is then its verdict; for checking it, not for fitting)")
     for p in (c, f := sub.add_parser("fit"), r := sub.add_parser("report")):
         p.add_argument("--bone", default="femur")
         p.add_argument("--model", default=None)
