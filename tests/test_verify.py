@@ -37,10 +37,10 @@ def test_threshold_reaches_the_precision_asked_for() -> None:
 def test_interval_scale_recovers_a_known_underestimate() -> None:
     rng = np.random.default_rng(1)
     rows = []
-    for _ in range(4000):
+    for i in range(4000):
         sd = rng.uniform(0.5, 2.0, 4)
         err = rng.normal(0.0, 3.0 * sd)  # the raw SDs are 3x too small
-        rows.append({"setting": "global-2", "mtre": 1.0, **{f"err_{c}": e for c, e in zip("xyz", err[:3])},
+        rows.append({"setting": "global-2", "mtre": 1.0, "knee": f"k{i % 20}", **{f"err_{c}": e for c, e in zip("xyz", err[:3])},
                      "err_rot": abs(err[3]), **{f"sd_{c}": s for c, s in zip(("x", "y", "z", "rot"), sd)}})
     scale, default, floor = _std_tables(rows, np.ones(len(rows), bool))
     np.testing.assert_allclose(scale["global-2"], 3.0, rtol=0.08)
@@ -100,7 +100,8 @@ def test_each_image_kind_gets_its_own_interval_scale() -> None:
         bone_only = i % 2 == 0
         sd = rng.uniform(0.5, 2.0, 4)
         err = rng.normal(0.0, (1.5 if bone_only else 4.0) * sd)
-        rows.append({"setting": "refined-2", "bone_only": float(bone_only), "mtre": 1.0, **{f"err_{c}": e for c, e in zip("xyz", err[:3])},
+        rows.append({"setting": "refined-2", "bone_only": float(bone_only), "mtre": 1.0, "knee": f"k{i % 20}",  # 20 knees: out-of-fold by knee
+                     **{f"err_{c}": e for c, e in zip("xyz", err[:3])},
                      "err_rot": abs(err[3]), **{f"sd_{c}": s for c, s in zip(("x", "y", "z", "rot"), sd)}})
     scale, _, _ = _std_tables(rows, np.ones(len(rows), bool))
     np.testing.assert_allclose(scale["refined-2 drr"], 1.5, rtol=0.08)
