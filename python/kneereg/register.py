@@ -423,14 +423,11 @@ class Registrar(Matching, GlobalSolve, RefinementSchedule):
                 spins.append(0.0)
                 finished.append(len(candidates) - 1)
                 sims.append(self._rank(cand, ct.points, projectors, rel))
-            first_hypotheses = out.hypotheses
-            second = choose()
+            second = choose()  # (lists the hypotheses on the one it picks only)
             if second is not out:
                 finish(second)
                 if second.success:
                     out = second
-                else:
-                    out.hypotheses = first_hypotheses
             timings["second_look_ms"] = (time.perf_counter() - t) * 1e3
         out.timings_ms = timings
         timings["total_ms"] = (time.perf_counter() - t0) * 1e3
