@@ -153,6 +153,22 @@ def test_refuses_to_overwrite_a_run(tmp_path) -> None:
         train(cfg)
 
 
+
+def test_resumes_a_checkpoint_written_before_a_model_field_existed(tmp_path) -> None:
+    """A checkpoint whose model config lacks a field added since (``refine2d``, as the
+    shipped runs' checkpoints do) resumes as that field's neutral value; a field that
+    really differs is still refused by name."""
+    cfg = tiny_config(tmp_path / "run", tmp_path / "cache", "steps=2", "ckpt_every=2", "eval_every=0")
+    train(cfg)
+    last = tmp_path / "run" / "last.pt"
+    ckpt = torch.load(last, weights_only=False)
+    del ckpt["config"]["model"]["refine2d"]
+    torch.save(ckpt, last)
+    got = train(tiny_config(tmp_path / "run", tmp_path / "cache", "steps=3", "ckpt_every=1", "eval_every=0", "resume=true"))
+    assert got["step"] == 3
+    with pytest.raises(ValueError, match="width2d"):
+        train(tiny_config(tmp_path / "run", tmp_path / "cache", "steps=4", "eval_every=0", "resume=true", "model.width2d=4"))
+
 def test_init_fine_tunes_from_a_model_file_on_another_grid(tmp_path) -> None:
     """``init`` copies the weights (step 0 of the new run equals the source) even
     when the 3-D grid differs; another architecture is refused by name."""

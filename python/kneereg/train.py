@@ -61,7 +61,7 @@ from torch import Tensor
 
 from .data.dataset import DataConfig, DrrDataset, make_loader, prepare_patients, split_patients
 from .losses import VARIANTS, correspondence_loss, foreground_bce, gather_pixel_features, select_pixels
-from .models.model import CorrespondenceModel, ModelConfig, atomic_torch_save
+from .models.model import _NEUTRAL, CorrespondenceModel, ModelConfig, atomic_torch_save
 
 CKPT_FORMAT = "kneereg-train-v1"
 
@@ -525,7 +525,8 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
             ckpt = torch.load(cand, map_location="cpu", weights_only=False)
             if ckpt.get("format") != CKPT_FORMAT:
                 raise ValueError(f"{cand}: not a kneereg training checkpoint")
-            saved_model = ckpt["config"]["model"]
+            # fields added after the checkpoint was written mean "as before" there
+            saved_model = {**{k: v for k, v in _NEUTRAL.items() if k not in ckpt["config"]["model"]}, **ckpt["config"]["model"]}
             if saved_model != dataclasses.asdict(cfg.model):
                 diff = {k: (saved_model.get(k), v) for k, v in dataclasses.asdict(cfg.model).items() if saved_model.get(k) != v}
                 raise ValueError(f"resume: model config differs from the checkpoint's {cand}: {diff}")
