@@ -49,6 +49,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--first-level", type=int, default=None, help="tracked frames refine from this pyramid level (default TrackOptions')")
     p.add_argument("--others-every", type=int, default=None, help="tracked frames place the other bones on every n-th frame (default TrackOptions')")
     p.add_argument("--no-reuse-gamma", action="store_true", help="tracked frames estimate the display map again (the pre-Seed behaviour, with --first-level 0)")
+    p.add_argument("--no-predict", action="store_true", help="tracked frames start from the last pose, not the constant-velocity prediction")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--md", default=None, help="default benchmarks/results/track_<bone>.md")
     a = p.parse_args(argv)
@@ -102,7 +103,7 @@ def main(argv: list[str] | None = None) -> int:
             return float("inf")
         return pose_errors(prepared.points, out.pose, Pose.from_matrix(truths[i] @ to_prepared)).mtre
 
-    topts = TrackOptions(retry_every=a.retry_every, reuse_display_gamma=not a.no_reuse_gamma,
+    topts = TrackOptions(retry_every=a.retry_every, reuse_display_gamma=not a.no_reuse_gamma, predict=not a.no_predict,
                          **({} if a.first_level is None else {"first_level": a.first_level}),
                          **({} if a.others_every is None else {"others_every": a.others_every}))
     tracked = []
@@ -127,14 +128,16 @@ def main(argv: list[str] | None = None) -> int:
         f"({a.max_flexion / max(a.frames - 1, 1):.1f} deg per frame), the leg turned 0-{a.orbit_deg:.0f} deg about the femur's long axis, "
         f"{a.views} view(s), realistic radiographs (soft tissue with the femur); shipped {a.bone} model; "
         f"tracking searches on every {a.retry_every}th unverified frame in a row, tracked frames refine from level {topts.first_level} and place the other bones on every {topts.others_every}th frame "
-        f"{'reusing' if topts.reuse_display_gamma else 'estimating again'} the display map; {a.threads} thread(s); {platform.processor() or platform.machine()}, Python {sys.version.split()[0]}; "
+        f"{'reusing' if topts.reuse_display_gamma else 'estimating again'} the display map, "
+        f"{'from the constant-velocity prediction once two frames in a row verified' if topts.predict else 'from the last pose (no prediction)'}; {a.threads} thread(s); {platform.processor() or platform.machine()}, Python {sys.version.split()[0]}; "
         f"load average {load0[0]:.1f} at the start, {load1[0]:.1f} at the end (2 cores).", "",
         f"CT prepared once: {prep_s:.1f} s.", "",
         "| method | s / frame | frames / s | frames within 1 mm | verified | median mTRE (mm) |", "|---|---|---|---|---|---|",
         f"| kneereg tracking (every frame) | {track_s:.2f} | {1 / track_s:.2f} | {np.mean(err < 1):.0%} | {ok.mean():.0%} | {np.median(err):.2f} |",
         f"| init-free per frame (every {a.every}th, {len(free)} frames) | {free_s:.2f} | {1 / free_s:.2f} | {np.mean([f[2] < 1 for f in free]):.0%} | "
         f"{np.mean([f[1] for f in free]):.0%} | {np.median([f[2] for f in free]):.2f} |", "",
-        f"Tracking is **{free_s / track_s:.1f}x** the init-free frame rate. Modes: "
+        f"Tracking is **{free_s / track_s:.1f}x** the init-free frame rate; median s per tracked frame "
+        f"{np.median([x[3] for x in tracked if x[0] == 'tracked']) / 1e3 if any(x[0] == 'tracked' for x in tracked) else float('nan'):.2f}. Modes: "
         + ", ".join(f"{m} {sum(x[0] == m for x in tracked)}" for m in ("search", "tracked", "skipped")) + ".", "",
         "| frame | flexion (deg) | mode | verified | mTRE (mm) | s |", "|---|---|---|---|---|---|",
     ]

@@ -185,3 +185,58 @@ def test_the_other_bones_start_where_the_previous_frame_placed_them():
     assert all(not r["applied"] and r["reason"].startswith("carried") for r in rep.values())
     np.testing.assert_allclose(np.asarray(rep[name]["pose_from_posture"]), placed, atol=1e-9)
     assert pose_errors(prep.points, carried.pose, truth).mtre < 2.0
+
+
+def test_predict_pose_repeats_a_constant_screw_motion_and_refuses_jumps():
+    """Poses along one screw motion (a fixed step of 3 deg and ~2 mm in the bone's frame,
+    applied k times: closed form): the prediction from frames 1 and 2 is frame 3 to
+    rounding; a 30 deg or a 25 mm step is a jump."""
+    from kneereg.track import predict_pose
+
+    rng = np.random.default_rng(3)
+    axis = rng.normal(size=3)
+    step = kneereg.Pose.from_axis_angle(np.deg2rad(3.0) * axis / np.linalg.norm(axis), rng.normal(size=3))
+    T0 = kneereg.sample_training_pose(rng).matrix
+    frames = [kneereg.Pose.from_matrix(T0 @ np.linalg.matrix_power(step.matrix, k)) for k in range(4)]
+    got = predict_pose(frames[1], frames[2])
+    np.testing.assert_allclose(got.matrix, frames[3].matrix, atol=1e-9)
+    assert pose_errors(np.zeros((1, 3)), frames[2], frames[3]).rotation_deg > 2.9  # the last pose itself is not the next
+    turn = kneereg.Pose.from_axis_angle([np.deg2rad(30.0), 0.0, 0.0], [0.0, 0.0, 0.0])
+    assert predict_pose(frames[0], kneereg.Pose.from_matrix(frames[0].matrix @ turn.matrix)) is None
+    shift = kneereg.Pose.from_axis_angle([0.0, 0.0, 0.0], [0.0, 25.0, 0.0])
+    assert predict_pose(frames[0], kneereg.Pose.from_matrix(frames[0].matrix @ shift.matrix)) is None
+
+
+class _Seeds:
+    """The real registrar, recording the pose each tracked registration starts from."""
+
+    def __init__(self, reg):
+        self.reg, self.starts = reg, []
+
+    def register(self, *args, **kw):
+        if kw.get("seed") is not None:
+            self.starts.append(kw["seed"].pose)
+        return self.reg.register(*args, **kw)
+
+
+@pytest.mark.parametrize("predict", [True, False])
+def test_after_two_verified_frames_the_seed_is_the_predicted_pose(setup, predict):
+    """A femur moving 2 deg and 1.5 mm per frame (bone-only DRRs, frame 0 given): once
+    frames 0 and 1 verified, frame 2 starts at the constant-velocity prediction --
+    within half a millimetre of its truth -- instead of frame 1's pose, 1.5 mm and 2 deg
+    behind; ``predict=False`` starts every frame from the last pose."""
+    reg, _, ct = setup
+    proj = kneereg.Projector()
+    truths = _moving(kneereg.sample_training_pose(np.random.default_rng(5)), 3)
+    frames = [([kneereg.render_drr(ct.bone.volume, t, proj)], [proj]) for t in truths]
+    seeds = _Seeds(reg)
+    got = list(track(seeds, ct, frames, options=TrackOptions(predict=predict), start=truths[0]))
+    assert [m for m, _, _ in got] == ["tracked"] * 3
+    assert got[0][1].success and got[1][1].success, [o.reason for _, o, _ in got]
+    third = pose_errors(ct.points, seeds.starts[2], truths[2]).mtre
+    if predict:
+        assert third < 0.5
+    else:
+        assert third > 1.5
+        assert pose_errors(ct.points, seeds.starts[2], got[1][1].pose).mtre < 1e-9
+    assert pose_errors(ct.points, got[2][1].pose, truths[2]).mtre < 1.0

@@ -8,7 +8,11 @@ previous frame placed them (relative to this bone), the display map found on the
 verified frame is undone at once (no pass on the raw images, no new estimate), and
 the refinement may skip coarse pyramid levels (``TrackOptions.first_level``). The seed is the previous frame's
 pose, verified or not (tracking goes on through frames the verification refuses;
-their verdicts say so). A frame whose tracked pose does not verify
+their verdicts say so). After two verified frames in a row the seed is *predicted*
+(``TrackOptions.predict``): the motion between them repeated once more
+(:func:`predict_pose`), so a knee moving steadily starts where it will be, not a
+frame behind; a predicted seed that does not verify is tracked again from the
+previous pose itself. A frame whose tracked pose does not verify
 also gets the init-free search on every ``retry_every``-th such frame in a row (default 10; 1: each),
 and the search's pose replaces the tracked one only if it verifies -- so a track that
 drifted is re-found as soon as a search verifies.
@@ -29,7 +33,13 @@ import numpy as np
 from .geometry import Pose, Projector
 from .outcome import PreparedCT, Registration, Seed
 
-__all__ = ["TrackOptions", "read_sequence", "is_sequence", "is_frame_list", "track", "csv_row", "write_csv", "CSV_FIELDS"]
+__all__ = ["TrackOptions", "predict_pose", "read_sequence", "is_sequence", "is_frame_list", "track", "csv_row", "write_csv", "CSV_FIELDS"]
+
+PREDICT_MAX_DEG = 10.0
+PREDICT_MAX_MM = 20.0
+"""The largest frame-to-frame motion (rotation about, and translation of, the bone
+centroid) that :func:`predict_pose` extrapolates: a bigger step between two verified
+frames is a jump (a re-found track, a cut in the sequence), not a velocity."""
 
 CSV_FIELDS = ("frame", "radiographs", "mode", "success", "p_success", "reason",
               "rx_deg", "ry_deg", "rz_deg", "tx_mm", "ty_mm", "tz_mm", "time_ms")
@@ -51,20 +61,37 @@ class TrackOptions:
     others_every: refine the other bones' placements on every n-th tracked frame
         (1: each); in between they move with this bone, as placed before, and only this
         bone is refined. A frame after one that did not verify always places them.
+    predict: after two verified frames in a row, start from the constant-velocity
+        prediction (:func:`predict_pose`) instead of the last pose.
     """
 
     retry_every: int = 10
     first_level: int = 1
     reuse_display_gamma: bool = True
     others_every: int = 1
+    predict: bool = True
 
     def __post_init__(self) -> None:
         for name in ("retry_every", "first_level", "others_every"):
             v, low = getattr(self, name), 0 if name == "first_level" else 1
             if isinstance(v, bool) or not (isinstance(v, int) and v >= low):
                 raise ValueError(f"{name}: expected an integer >= {low}, got {v!r}")
-        if not isinstance(self.reuse_display_gamma, bool):
-            raise ValueError(f"reuse_display_gamma: expected True or False, got {self.reuse_display_gamma!r}")
+        for name in ("reuse_display_gamma", "predict"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"{name}: expected True or False, got {getattr(self, name)!r}")
+
+
+def predict_pose(previous: Pose, current: Pose, max_deg: float = PREDICT_MAX_DEG, max_mm: float = PREDICT_MAX_MM) -> Pose | None:
+    """The next frame's pose if the motion from ``previous`` to ``current`` (prepared
+    bone frame -> camera, origin at the bone centroid) repeats: ``C P^-1 C``, exact for
+    any constant screw motion. None when that motion turns the bone by more than
+    ``max_deg`` or moves its centroid by more than ``max_mm``: a jump, not a velocity."""
+    P, C = previous.matrix, current.matrix
+    step = np.linalg.inv(P) @ C  # the motion in the bone's own frame
+    cos = np.clip((np.trace(step[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)
+    if np.degrees(np.arccos(cos)) > max_deg or np.linalg.norm(step[:3, 3]) > max_mm:
+        return None
+    return Pose.from_matrix(C @ step)
 
 
 def read_sequence(spec: Sequence[str] | str, views: int = 1) -> list[list[str]]:
@@ -126,6 +153,7 @@ def track(registrar, ct: PreparedCT, frames: Sequence[tuple[Sequence[np.ndarray]
     """Register each frame ``(images, projectors)`` in turn; yields ``(mode, outcome,
     milliseconds)``. ``start``: a known pose (prepared frame -> camera) for frame 0."""
     pose: Pose | None = start
+    verified: list[Pose] = []  # the poses of the last two frames, while both verified
     others: dict[str, np.ndarray] = {}  # the other bones' placement relative to this one, carried frame to frame
     gamma: float | None = None  # the display map of the last verified frame
     failed = 0  # frames in a row whose pose did not verify
@@ -136,8 +164,15 @@ def track(registrar, ct: PreparedCT, frames: Sequence[tuple[Sequence[np.ndarray]
         mode = "search"
         if pose is not None:
             place = failed > 0 or not others or since + 1 >= options.others_every
-            seed = Seed(pose, others, gamma if options.reuse_display_gamma else None, options.first_level, place)
-            out = registrar.register(images, projectors, ct, view_poses=view_poses, refine=True, seed=seed)
+            ahead = predict_pose(*verified) if options.predict and len(verified) == 2 else None
+            g = gamma if options.reuse_display_gamma else None
+            out = registrar.register(images, projectors, ct, view_poses=view_poses, refine=True,
+                                     seed=Seed(pose if ahead is None else ahead, others, g, options.first_level, place))
+            if ahead is not None and not out.success:  # the motion changed: from where the knee was
+                again = registrar.register(images, projectors, ct, view_poses=view_poses, refine=True,
+                                           seed=Seed(pose, others, g, options.first_level, place))
+                if again.success:
+                    out = again
             mode = "tracked"
             since = 0 if place else since + 1
         if (out is None or not out.success) and failed % options.retry_every == 0:
@@ -148,6 +183,7 @@ def track(registrar, ct: PreparedCT, frames: Sequence[tuple[Sequence[np.ndarray]
             out = Registration(False, f"no pose to track from yet; the init-free search runs on every {options.retry_every}th frame", None, None, None, None, None, [], [], {})
             mode = "skipped"
         failed = 0 if out.success else failed + 1
+        verified = ([*verified, out.pose][-2:] if out.success and out.pose is not None else [])
         if out.success and (out.refinement or {}).get("display_gamma") is not None:
             gamma = float(out.refinement["display_gamma"])  # type: ignore[index]
         if out.pose is not None:
