@@ -17,7 +17,9 @@ flexion axis, the patella by 2/3; the soft tissue stays with the femur), the nor
 case in kinematics; plus per knee a radiograph of noise and the knee's image
 registered with another knee's CT (wrong patient) and with its own CT mirrored (the
 other side's femur: both views, both image kinds), which must come out failed.
-``collect`` writes one CSV row per registration (features, errors, raw SDs); ``fit``
+``collect`` writes one CSV row per registration (features, errors, raw SDs; ``--shard
+I/N`` collects every N-th knee from the I-th, the rows a full collection gives for them,
+so N processes share the cores and ``fit``/``report`` take their CSVs together); ``fit``
 writes ``python/kneereg/assets/verification/<bone>.json``; ``report`` writes
 ``results/reliability.md`` and ``results/reliability.png``.
 """
@@ -30,6 +32,7 @@ import json
 import sys
 import time
 from pathlib import Path
+from typing import Sequence
 
 import numpy as np
 
@@ -112,9 +115,10 @@ def collect(args: argparse.Namespace) -> None:
     prev = None
     t0 = time.perf_counter()
     full = 0  # rows a full collection has written before this knee: the knee's random streams start from it
-    for kid, knee in knees(args.set, args.spacing):
+    shard, shards = args.shard
+    for i, (kid, knee) in enumerate(knees(args.set, args.spacing)):
         base, full = full, full + 8 * args.poses + 10 + (2 if prev is not None else 0)
-        if kid in done:  # --resume: this knee's rows are in the file already
+        if kid in done or i % shards != shard:  # --resume: this knee's rows are in the file already
             prev = knee
             continue
         rng = np.random.default_rng([args.seed, base])
@@ -179,8 +183,9 @@ def _write(path: Path, rows: list[dict]) -> None:
     tmp.replace(path)
 
 
-def _read(path: str) -> list[dict]:
-    rows = list(csv.DictReader(open(path)))
+def _read(path: str | Sequence[str]) -> list[dict]:
+    """The rows of one CSV, or of several (e.g. the shards of one collection) in turn."""
+    rows = [r for p in ([path] if isinstance(path, str) else path) for r in csv.DictReader(open(p))]
     for r in rows:
         r["has_pose"] = r["has_pose"] == "True"
     return rows
@@ -196,7 +201,7 @@ def fit(args: argparse.Namespace) -> None:
         fit_on, oof = choose_fit_on(rows, args.precision)
         print("leave one knee out, refined registrations accepted (right, wrong): "
               + ", ".join(f"fitted on {k} rows {v}" for k, v in oof.items()) + f" -> fit on {'refined' if fit_on else 'all'} rows")
-    meta = {"model_id": reg.model_id, "bone": args.bone, "model": str(Path(model_path).name), "rows": args.csv}
+    meta = {"model_id": reg.model_id, "bone": args.bone, "model": str(Path(model_path).name), "rows": " ".join(args.csv)}
     if oof is not None:
         meta["fit_on_out_of_fold"] = {k: {"right": v[0], "wrong": v[1]} for k, v in oof.items()}
     cal = fit_calibration(rows, precision=args.precision, meta=meta, fit_on=fit_on)
@@ -205,7 +210,7 @@ def fit(args: argparse.Namespace) -> None:
     out.write_text(json.dumps(cal.to_dict(), indent=1) + "\n")
     print(f"wrote {out}: threshold {cal.threshold:.3f}, {cal.meta['n_right']}/{cal.meta['n_rows']} right")
     rel = reliability(rows, cal)
-    print(reliability_markdown(rel, f"calibration set ({args.csv}, fitted on it)"))
+    print(reliability_markdown(rel, f"calibration set ({' '.join(args.csv)}, fitted on it)"))
 
 
 def accuracy_table(rows: list[dict]) -> str:
@@ -235,7 +240,7 @@ def report(args: argparse.Namespace) -> None:
         sub = [r for r in rows if pick(r)]
         if sub:
             parts[name] = reliability(sub, cal, args.min_p)
-    md = [f"## Verification reliability: {args.csv}", "", f"threshold p >= {cal.threshold if args.min_p is None else args.min_p:.3f}; "
+    md = [f"## Verification reliability: {' '.join(args.csv)}", "", f"threshold p >= {cal.threshold if args.min_p is None else args.min_p:.3f}; "
           f"calibration {cal.meta.get('rows')} ({cal.meta.get('n_rows')} registrations"
           f"{' of ' + ', '.join(cal.meta['fitted_on']) if cal.meta.get('fitted_on') else ''}); model {cal.meta.get('model')} ({cal.meta.get('model_id')})", ""]
     md.append(reliability_markdown(rel, "all registrations"))
@@ -248,6 +253,17 @@ def report(args: argparse.Namespace) -> None:
     reliability_figure(rel, rows, cal, args.png)
     print(text)
     print(f"wrote {args.md}, {args.png}")
+
+
+def _shard(text: str) -> tuple[int, int]:
+    """``I/N`` as ``(I, N)``, with 0 <= I < N."""
+    try:
+        i, n = (int(x) for x in text.split("/"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected I/N (e.g. 0/2), got {text!r}") from None
+    if not 0 <= i < n:
+        raise argparse.ArgumentTypeError(f"expected 0 <= I < N, got {text!r}")
+    return i, n
 
 
 def main() -> None:
@@ -263,17 +279,18 @@ def main() -> None:
     c.add_argument("--max-flexion", type=float, default=90.0, help="radiographs: knee flexed 0..this many deg away from the CT's posture")
     c.add_argument("--resume", action="store_true", help="keep the knees already in --out and collect the rest")
     c.add_argument("--settings", nargs="+", default=None, help="collect only these settings (e.g. refined-2)")
+    c.add_argument("--shard", type=_shard, default=(0, 1), metavar="I/N", help="collect every N-th knee from the I-th (0-based), e.g. 0/2 and 1/2 in two processes")
     c.add_argument("--as-shipped", action="store_true",
                    help="register with the shipped calibration as `kneereg register` does (success_raw is then its verdict; for checking it, not for fitting)")
     for p in (c, f := sub.add_parser("fit"), r := sub.add_parser("report")):
         p.add_argument("--bone", default="femur")
         p.add_argument("--model", default=None)
         p.add_argument("--calibration", default=None)
-    f.add_argument("--csv", required=True)
+    f.add_argument("--csv", nargs="+", required=True, help="collected rows (several files: read together)")
     f.add_argument("--precision", type=float, default=0.99)
     f.add_argument("--fit-on", choices=("auto", "all", "refined"), default="auto",
                    help="rows the logistic model is fitted on; auto: refined-only where leave-one-knee-out says so (kneereg.calibrate.choose_fit_on)")
-    r.add_argument("--csv", required=True)
+    r.add_argument("--csv", nargs="+", required=True, help="collected rows (several files: read together)")
     r.add_argument("--min-p", type=float, default=None)
     r.add_argument("--md", default="results/reliability.md")
     r.add_argument("--png", default="results/reliability.png")
