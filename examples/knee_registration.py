@@ -4,6 +4,7 @@
     python examples/knee_registration.py report [--out ...] [--md results/knee.md]
     python examples/knee_registration.py run --set calibration --femur truth --poses 3 --views 2 --out results/knee/calibration.jsonl
     python examples/knee_registration.py fit-knee --out results/knee/calibration.jsonl
+    python examples/knee_registration.py run --set calibration --given femur tibia fibula --poses 3 --views 2 --out results/knee/calibration_patella.jsonl
 
 Knees: the held-out LLP26 subjects 4, 9, 14, 19, 22, 25 (never trained on; every other
 one mirrored to a right knee) and fresh procedural seeds 2040-2043. Each radiograph shows
@@ -21,6 +22,9 @@ errors). ``fit-knee`` fits the knee calibrations -- the verification of a bone
 registered beside a verified femur -- on the calibration knees of
 ``examples/calibrate_verification.py`` with the femur given at its true pose
 (``KneeRegistrar.register(known=)``); ``report`` checks them on the held-out rows.
+``--given femur tibia fibula`` registers the patella alone beside the true other bones:
+its knee calibration's rows when only the patella's model changed (the tibia's
+registration beside the femur does not use the patella's model).
 """
 
 from __future__ import annotations
@@ -151,6 +155,7 @@ def run(a: argparse.Namespace) -> None:
     options = KneeOptions(place_registered=not a.no_place_registered, tissue_with={} if a.no_tissue_with else KneeOptions().tissue_with)
     reg = KneeRegistrar(options=options, refine_options={"psf_px": 1.0}, **({"verification": None} if a.set == "calibration" else {}))
     proj = Projector()
+    given = set(a.given or ()) | ({"femur"} if a.femur == "truth" else set())
     for kid, knee in knees(a.set):
         todo = [k for k in range(a.poses) if (kid, k, a.views) not in done and not (a.only and kid not in a.only)]
         if not todo:
@@ -163,12 +168,12 @@ def run(a: argparse.Namespace) -> None:
         for k in todo:
             deg, images, truth, rel = knee_case(ct, frames, vols, kid, a.seed, k, a.views, proj)
             t0 = time.perf_counter()
-            known = {"femur": truth["femur"]} if a.femur == "truth" else {}
+            known = {b: truth[b] for b in given}
             res = reg.register(ct, images, [proj] * a.views, rel or None, side=side, known=known)
             sec = time.perf_counter() - t0
             placed = bool(known) or res.bones["femur"].success
             row: dict = {"knee": kid, "pose": k, "side": side, "flexion_offset_deg": deg, "views": a.views, "seconds": sec, "timings_ms": res.timings_ms,
-                         "femur_given": bool(known), "bone_rows": bone_rows(res, points, truth, kid, a.views, deg, set(known), placed)}
+                         "femur_given": "femur" in known, "given": sorted(known), "bone_rows": bone_rows(res, points, truth, kid, a.views, deg, set(known), placed)}
             for b, r in res.bones.items():
                 est = r.world_to_camera
                 row[f"{b}_success"] = r.success
@@ -304,6 +309,8 @@ def main() -> None:
                     help="held-out knees, or the verification calibration knees (registered without a calibration, for fit-knee)")
     ap.add_argument("--poses", type=int, default=1, help="poses per knee")
     ap.add_argument("--bones", nargs="+", default=["tibia", "patella"], help="fit-knee / report: the bones registered beside the femur")
+    ap.add_argument("--given", nargs="+", default=None, choices=sorted(BONES), metavar="BONE",
+                    help="run: these bones given at their true pose (KneeRegistrar.register(known=)), e.g. femur tibia fibula to register the patella alone beside them")
     ap.add_argument("--femur", choices=["registered", "truth"], default="registered",
                     help="truth: the femur given at its true pose (KneeRegistrar.register(known=)), the other bones registered beside it")
     a = ap.parse_args()
