@@ -415,7 +415,7 @@ def add_capture_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--diffdrr-patience", type=int, default=d.diffdrr_patience, help="stop DiffDRR after this many steps without NCC gain (off by default: the protocol)")
     g.add_argument("--similarity", default="gradncc", choices=list(SIMILARITIES), help="similarity of the refinement-alone rows (the global rows use the registrar's, kneereg.register.REFINE_DEFAULTS)")
     g.add_argument("--threads", type=int, default=None, help="torch threads for DiffDRR")
-    g.add_argument("--out-dir", default=d.out_dir)
+    g.add_argument("--out-dir", default=None, help=f"where the results go (default {d.out_dir}; `kneereg evaluate`: Table 1's too, over its config's out_dir)")
     g.add_argument("--quiet", action="store_true")
 
 
@@ -425,14 +425,14 @@ def config_from_args(a: argparse.Namespace) -> CaptureConfig:
         deltas_diffdrr=None if a.deltas_diffdrr is None else tuple(a.deltas_diffdrr), trials_global=a.trials_global,
         methods=tuple(a.methods), conditions=tuple(a.conditions), seed=a.seed, patient_seed=a.patient_seed,
         spacing=a.spacing, flexion_deg=a.flexion_deg, bone=a.bone, diffdrr_max_steps=a.diffdrr_max_steps, diffdrr_patience=a.diffdrr_patience,
-        refine={"similarity": a.similarity}, threads=a.threads, out_dir=a.out_dir, verbose=not a.quiet,
+        refine={"similarity": a.similarity}, threads=a.threads, out_dir=a.out_dir or CaptureConfig.out_dir, verbose=not a.quiet,
     )
 
 
 def capture_main(args: argparse.Namespace, global_solver: GlobalSolver | None = None) -> int:
     """Run the study from parsed :func:`add_capture_args` options and write the results."""
     result = run_capture_study(config_from_args(args), global_solver)
-    paths = write_capture_results(result, args.out_dir)
+    paths = write_capture_results(result, args.out_dir or CaptureConfig.out_dir)
     print(_markdown(result))
     print("wrote " + ", ".join(str(p) for p in paths.values()))
     return 0

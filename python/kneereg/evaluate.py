@@ -349,7 +349,8 @@ def _evaluate_main(a: argparse.Namespace) -> int:
         # the realistic radiographs' detector blur is known to their refinement (calibration)
         solver = registrar_global_solver(a.bone, a.patient_seed, a.spacing, psf_px=config_from_args(a).blur_px) if "global" in a.methods else None
         return capture_main(a, solver)
-    cfg = EvalConfig.from_yaml(a.config, a.overrides) if a.config else EvalConfig.from_dict({}, a.overrides)
+    overrides = [*(a.overrides or []), *([f"out_dir={a.out_dir}"] if a.out_dir else [])]  # the flag wins over the config
+    cfg = EvalConfig.from_yaml(a.config, overrides) if a.config else EvalConfig.from_dict({}, overrides)
     return _run_and_print(cfg)
 
 
