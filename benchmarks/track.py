@@ -121,6 +121,7 @@ def main(argv: list[str] | None = None) -> int:
     free_s = float(np.median([f[3] for f in free]))
     err = np.array([x[2] for x in tracked])
     ok = np.array([x[1] for x in tracked])
+    tracked_ms = [x[3] for x in tracked if x[0] == "tracked"]
     load1 = os.getloadavg()
     lines = [
         "# Sequences: tracking vs init-free registration per frame (`benchmarks/track.py`)", "",
@@ -137,7 +138,7 @@ def main(argv: list[str] | None = None) -> int:
         f"| init-free per frame (every {a.every}th, {len(free)} frames) | {free_s:.2f} | {1 / free_s:.2f} | {np.mean([f[2] < 1 for f in free]):.0%} | "
         f"{np.mean([f[1] for f in free]):.0%} | {np.median([f[2] for f in free]):.2f} |", "",
         f"Tracking is **{free_s / track_s:.1f}x** the init-free frame rate; median s per tracked frame "
-        f"{np.median([x[3] for x in tracked if x[0] == 'tracked']) / 1e3 if any(x[0] == 'tracked' for x in tracked) else float('nan'):.2f}. Modes: "
+        f"{np.median(tracked_ms) / 1e3 if tracked_ms else float('nan'):.2f}. Modes: "
         + ", ".join(f"{m} {sum(x[0] == m for x in tracked)}" for m in ("search", "tracked", "skipped")) + ".", "",
         "| frame | flexion (deg) | mode | verified | mTRE (mm) | s |", "|---|---|---|---|---|---|",
     ]

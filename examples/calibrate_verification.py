@@ -118,7 +118,7 @@ def collect(args: argparse.Namespace) -> None:
     shard, shards = args.shard
     for i, (kid, knee) in enumerate(knees(args.set, args.spacing)):
         base, full = full, full + 8 * args.poses + 10 + (2 if prev is not None else 0)
-        if kid in done or i % shards != shard:  # --resume: this knee's rows are in the file already
+        if kid in done or i % shards != shard:  # in the file already (--resume), or another shard's
             prev = knee
             continue
         rng = np.random.default_rng([args.seed, base])

@@ -112,14 +112,15 @@ def test_a_sequence_is_tracked_and_written_by_the_cli(setup, tmp_path):
     assert sum(d["success"] for d in docs) >= 2 and any(d["mode"] == "tracked" and d["success"] for d in docs)
 
 
-class _Counting:
-    """The real registrar, counting its init-free searches (register without a seed)."""
+class _Recording:
+    """The real registrar, recording where each registration starts: a tracked one's
+    seed pose, None for an init-free search (register without a seed)."""
 
     def __init__(self, reg):
-        self.reg, self.searches = reg, 0
+        self.reg, self.starts = reg, []
 
     def register(self, *args, **kw):
-        self.searches += kw.get("seed") is None
+        self.starts.append(None if kw.get("seed") is None else kw["seed"].pose)
         return self.reg.register(*args, **kw)
 
 
@@ -131,9 +132,9 @@ def test_unverified_frames_search_only_every_nth_time(setup):
     proj = kneereg.Projector()
     rng = np.random.default_rng(0)
     frames = [([rng.uniform(0, 1, proj.shape).astype(np.float32)], [proj]) for _ in range(4)]
-    counting = _Counting(reg)
+    counting = _Recording(reg)
     got = list(track(counting, ct, frames, options=TrackOptions(retry_every=2)))
-    assert counting.searches == 2
+    assert counting.starts.count(None) == 2
     assert not any(o.success for _, o, _ in got)
     assert got[0][0] == "search" and all(m in ("tracked", "skipped", "search") for m, _, _ in got)
     assert all(m == ("tracked" if got[0][1].pose is not None else "skipped") for m, _, _ in got[1:] if m != "search")
@@ -207,18 +208,6 @@ def test_predict_pose_repeats_a_constant_screw_motion_and_refuses_jumps():
     assert predict_pose(frames[0], kneereg.Pose.from_matrix(frames[0].matrix @ shift.matrix)) is None
 
 
-class _Seeds:
-    """The real registrar, recording the pose each tracked registration starts from."""
-
-    def __init__(self, reg):
-        self.reg, self.starts = reg, []
-
-    def register(self, *args, **kw):
-        if kw.get("seed") is not None:
-            self.starts.append(kw["seed"].pose)
-        return self.reg.register(*args, **kw)
-
-
 @pytest.mark.parametrize("predict", [True, False])
 def test_after_two_verified_frames_the_seed_is_the_predicted_pose(setup, predict):
     """A femur moving 2 deg and 1.5 mm per frame (bone-only DRRs, frame 0 given): once
@@ -229,7 +218,7 @@ def test_after_two_verified_frames_the_seed_is_the_predicted_pose(setup, predict
     proj = kneereg.Projector()
     truths = _moving(kneereg.sample_training_pose(np.random.default_rng(5)), 3)
     frames = [([kneereg.render_drr(ct.bone.volume, t, proj)], [proj]) for t in truths]
-    seeds = _Seeds(reg)
+    seeds = _Recording(reg)
     got = list(track(seeds, ct, frames, options=TrackOptions(predict=predict), start=truths[0]))
     assert [m for m, _, _ in got] == ["tracked"] * 3
     assert got[0][1].success and got[1][1].success, [o.reason for _, o, _ in got]

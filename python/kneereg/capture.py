@@ -431,8 +431,9 @@ def config_from_args(a: argparse.Namespace) -> CaptureConfig:
 
 def capture_main(args: argparse.Namespace, global_solver: GlobalSolver | None = None) -> int:
     """Run the study from parsed :func:`add_capture_args` options and write the results."""
-    result = run_capture_study(config_from_args(args), global_solver)
-    paths = write_capture_results(result, args.out_dir or CaptureConfig.out_dir)
+    cfg = config_from_args(args)
+    result = run_capture_study(cfg, global_solver)
+    paths = write_capture_results(result, cfg.out_dir)
     print(_markdown(result))
     print("wrote " + ", ".join(str(p) for p in paths.values()))
     return 0

@@ -86,12 +86,9 @@ def predict_pose(previous: Pose, current: Pose, max_deg: float = PREDICT_MAX_DEG
     bone frame -> camera, origin at the bone centroid) repeats: ``C P^-1 C``, exact for
     any constant screw motion. None when that motion turns the bone by more than
     ``max_deg`` or moves its centroid by more than ``max_mm``: a jump, not a velocity."""
-    P, C = previous.matrix, current.matrix
-    step = np.linalg.inv(P) @ C  # the motion in the bone's own frame
-    cos = np.clip((np.trace(step[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)
-    if np.degrees(np.arccos(cos)) > max_deg or np.linalg.norm(step[:3, 3]) > max_mm:
+    if previous.rotation_error_deg(current) > max_deg or np.linalg.norm(current.t - previous.t) > max_mm:
         return None
-    return Pose.from_matrix(C @ step)
+    return Pose.from_matrix(current.matrix @ np.linalg.inv(previous.matrix) @ current.matrix)
 
 
 def read_sequence(spec: Sequence[str] | str, views: int = 1) -> list[list[str]]:
@@ -164,13 +161,15 @@ def track(registrar, ct: PreparedCT, frames: Sequence[tuple[Sequence[np.ndarray]
         mode = "search"
         if pose is not None:
             place = failed > 0 or not others or since + 1 >= options.others_every
-            ahead = predict_pose(*verified) if options.predict and len(verified) == 2 else None
-            g = gamma if options.reuse_display_gamma else None
-            out = registrar.register(images, projectors, ct, view_poses=view_poses, refine=True,
-                                     seed=Seed(pose if ahead is None else ahead, others, g, options.first_level, place))
+            ahead = predict_pose(verified[0], verified[1]) if options.predict and len(verified) == 2 else None
+
+            def from_pose(p: Pose) -> Registration:
+                seed = Seed(p, others, gamma if options.reuse_display_gamma else None, options.first_level, place)
+                return registrar.register(images, projectors, ct, view_poses=view_poses, refine=True, seed=seed)
+
+            out = from_pose(pose if ahead is None else ahead)
             if ahead is not None and not out.success:  # the motion changed: from where the knee was
-                again = registrar.register(images, projectors, ct, view_poses=view_poses, refine=True,
-                                           seed=Seed(pose, others, g, options.first_level, place))
+                again = from_pose(pose)
                 if again.success:
                     out = again
             mode = "tracked"
