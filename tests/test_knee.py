@@ -71,6 +71,9 @@ def test_unknown_bone_and_missing_labels_are_clear_errors(knee_ct) -> None:
         only.register(ct, [np.zeros((8, 8))], [None], known={"hip": np.eye(4)})
     with pytest.raises(ValueError, match="rotation"):
         only.register(ct, [np.zeros((8, 8))], [None], known={"femur": np.diag([2.0, 1.0, 1.0, 1.0])})
+    for bad in ({"hip": 1.5}, {"patella": -1.0}, {"patella": "1.5"}):
+        with pytest.raises(ValueError, match="joint_pass_restarts_deg"):
+            KneeOptions(joint_pass_restarts_deg=bad)
 
 
 def test_a_known_bone_is_given_not_registered(knee_ct) -> None:

@@ -551,3 +551,36 @@ def test_level_range_and_baseline():
     for bad in ((2, 2), (0, 4), (-1, 1)):
         with pytest.raises(ValueError, match="level_range"):
             refine_pose(img, bone, start, PROJ, level_range=bad)
+
+
+def test_restarts_turn_about_each_camera_axis_through_the_centroid(femur, points):
+    """A start turned 3 deg about the camera's x axis through the bone centroid is undone
+    exactly by one round of +-3 deg restarts with no LM step at all (max_iters=0). Turned
+    about x, then y: one round undoes one turn; the second undoes the other up to the
+    turns' commutator (second order: 3 deg x 3 deg = 0.16 deg)."""
+    truth = _truth(femur, 20.0)
+    img = render_drr(femur, truth, PROJ)
+    c = truth.R @ _centre(femur) + truth.t
+
+    def turned(*axes: int) -> Pose:
+        R = truth.R
+        for k in axes:
+            R = rotation_matrix(np.deg2rad(-3.0) * np.eye(3)[k]) @ R
+        return Pose(R, c - R @ _centre(femur))
+
+    kw = dict(levels=(1.0,), max_iters=0, blur=0.5, restarts_deg=3.0)
+    x = refine_pose(img, femur, turned(0), PROJ, restart_rounds=1, **kw)
+    assert x.success and _mtre(points, x.pose, truth) < 1e-6
+    start = turned(0, 1)
+    assert _mtre(points, start, truth) > 1.5
+    one = refine_pose(img, femur, start, PROJ, restart_rounds=1, **kw)
+    two = refine_pose(img, femur, start, PROJ, restart_rounds=2, **kw)
+    assert 0.5 < _mtre(points, one.pose, truth) < _mtre(points, start, truth)
+    assert truth.rotation_error_deg(two.pose) < 0.2 and _mtre(points, two.pose, truth) < 0.15
+    off = refine_pose(img, femur, start, PROJ, **{**kw, "restarts_deg": 0.0})
+    assert not off.success  # no LM step, no restart: nothing moved
+    for bad in (-1.0, float("nan"), 45.0):
+        with pytest.raises(ValueError, match="restarts_deg"):
+            refine_pose(img, femur, start, PROJ, restarts_deg=bad)
+    with pytest.raises(ValueError, match="restart_rounds"):
+        refine_pose(img, femur, start, PROJ, restarts_deg=1.0, restart_rounds=-1)

@@ -60,6 +60,12 @@ class KneeOptions:
         (``Registrar.register(placed=)``), instead of placing them by its own
         refinement from the CT's posture -- which a knee flexed away from the CT puts
         far off, most harmfully for the patella, which the femur overlaps.
+    joint_pass_restarts_deg: ``{bone: angle}``: the joint pass restarts the bone's
+        finest level from its pose turned by +-angle about each axis and keeps the best
+        similarity (``refine_pose(restarts_deg=)``): LM stops on the similarity's
+        ripples up to ~2 deg short of the patella's optimum, which the patellofemoral
+        angles show. ~2 s for the patella; the femur's and tibia's restarts cost tens
+        of seconds for tenths of a degree (docs/knee.md).
     tissue_with: bones whose soft-tissue context moves with another (verified) bone
         rather than their own (``Registrar.register(tissue_with=)``): the patella sits
         inside the thigh's tissue, and a context turning with the patella as the knee
@@ -70,7 +76,13 @@ class KneeOptions:
     joint_pass: bool = True
     flexion_starts_deg: tuple[float, ...] = (-25.0, 0.0, 25.0, 50.0, 75.0)
     place_registered: bool = True
+    joint_pass_restarts_deg: Mapping[str, float] = field(default_factory=lambda: {"patella": 1.5})
     tissue_with: Mapping[str, str] = field(default_factory=lambda: {"patella": "femur"})
+
+    def __post_init__(self) -> None:
+        for bone, deg in self.joint_pass_restarts_deg.items():
+            if bone not in BONES or not (isinstance(deg, (int, float)) and 0.0 <= deg <= 30.0):
+                raise ValueError(f"joint_pass_restarts_deg[{bone!r}] = {deg!r}: expected a bone of {sorted(BONES)} and an angle in [0, 30] degrees")
 
 
 PATELLA_SHARE = 2.0 / 3.0  # the patella turns about this share of the knee's flexion (about 0.6-0.7 in vivo)
@@ -251,7 +263,8 @@ class KneeRegistrar:
             return
         carrier = results.get(self.options.tissue_with.get(bone, ""))
         tissue = carrier.registration.pose_ct if carrier is not None and carrier.success and carrier.registration is not None else None
-        reg.polish(out, images, projectors, ct, rel, fixed, report_as="joint_pass", tissue_with=tissue)
+        reg.polish(out, images, projectors, ct, rel, fixed, report_as="joint_pass", tissue_with=tissue,
+                   options={"restarts_deg": float(self.options.joint_pass_restarts_deg.get(bone, 0.0))})
         out.success = True  # the consensus stood (p_success was computed); verify decides again
         calibration = (reg.placed_calibration or reg.calibration) if beside else reg.calibration
         verify(out, projectors, ct, rel, reg.solve_options.threshold_px, calibration, reg.verify_options, bone_only=False)

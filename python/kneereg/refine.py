@@ -78,7 +78,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from typing import Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 from scipy import ndimage
@@ -431,6 +431,8 @@ def refine_pose(
     level_range: tuple[int, int] | None = None,
     baseline_pose: Pose | np.ndarray | None = None,
     fixed: Sequence[tuple[Volume, Pose | np.ndarray]] | None = None,
+    restarts_deg: float = 0.0,
+    restart_rounds: int = 1,
 ) -> RefineResult:
     """Refine a bone pose by maximising the similarity of radiograph(s) and DRRs.
 
@@ -500,6 +502,13 @@ def refine_pose(
             the radiograph shows but that does not move with the bone -- the other
             bones at their own poses; rendered once per level and added to every DRR
             (before the detector blur).
+        restarts_deg: after the last level, restart it from the pose turned by
+            +-this angle about each camera axis through the bone centroid and keep the
+            best similarity (0: off) -- the finest level's similarity is rough at the
+            scale of a small bone's last degree, and LM stops on its ripples short of
+            the optimum (measurements: docs/knee.md).
+        restart_rounds: rounds of the six restarts, each from the best pose so far
+            (a round that finds nothing better ends them).
 
     Returns:
         :class:`RefineResult`; ``result.pose`` is bone -> reference camera.
@@ -526,6 +535,10 @@ def refine_pose(
     _check_psf(psf_px)
     if any(not (np.isfinite(h) and h > 0) for h in hs):
         raise ValueError(f"diff_step: expected steps > 0 (shares of a pixel footprint), got {diff_step!r}")
+    if not (np.isfinite(restarts_deg) and 0.0 <= restarts_deg <= 30.0):
+        raise ValueError(f"restarts_deg: expected an angle in [0, 30] degrees, got {restarts_deg!r}")
+    if int(restart_rounds) != restart_rounds or restart_rounds < 0:
+        raise ValueError(f"restart_rounds: expected a whole number >= 0, got {restart_rounds!r}")
     T0 = (init_pose if isinstance(init_pose, Pose) else Pose.from_matrix(init_pose)).matrix
     init = Pose.from_matrix(T0)
     base = init if baseline_pose is None else (baseline_pose if isinstance(baseline_pose, Pose) else Pose.from_matrix(baseline_pose))
@@ -602,6 +615,12 @@ def refine_pose(
             free = np.array([True] * 5 + [not fix])
             T, n_done = _lm(obj, T, bone, n_it, h=hstep * foot, max_step=8.0 * foot, xtol=xtol * foot, ftol=ftol, history=history, reuse_gain=reuse, free=free)
             renders += obj.renders
+            if finest and restarts_deg > 0 and restart_rounds > 0:
+                T, n_more, k = _restart(level_objective(f, T, blur_px, lsig)[0], T, bone, restarts_deg, int(restart_rounds),
+                                        lambda o, T1: _lm(o, T1, bone, n_it, h=hstep * foot, max_step=8.0 * foot, xtol=xtol * foot, ftol=ftol,
+                                                          history=[], reuse_gain=reuse, free=free))
+                n_done += n_more
+                renders += k
             it_levels.append(n_done)
             t_levels.append(time.perf_counter() - t_lvl)
         # before / after on the same last-level pixels: the union of both poses' ROIs
@@ -639,6 +658,37 @@ def refine_pose(
     )
     res.time = time.perf_counter() - t_start
     return res
+
+
+def _restart(obj: _Objective, T: np.ndarray, bone: _Bone, deg: float, rounds: int,
+             lm: Callable[[_Objective, np.ndarray], tuple[np.ndarray, int]]) -> tuple[np.ndarray, int, int]:
+    """``T`` or a better pose of ``obj`` (one level, its ROI fixed at ``T``'s): ``lm`` run
+    from ``T`` turned by +-``deg`` about each camera axis through the bone centroid,
+    for up to ``rounds`` rounds from the best so far. Returns (pose, LM iterations,
+    renders)."""
+    r, ok = obj.residuals(T[None])
+    best = float(_cost(r, ok)[0])
+    iters = 0
+    w = np.deg2rad(deg) * bone.radius  # _step_pose's rotation parameters are rho * angle
+    for _ in range(rounds):
+        found = None
+        for axis in range(3):
+            for sign in (1.0, -1.0):
+                p = np.zeros(6)
+                p[axis] = sign * w
+                try:
+                    T1, n = lm(obj, _step_pose(T, p, bone))
+                except _Fail:
+                    continue
+                iters += n
+                r, ok = obj.residuals(T1[None])
+                c = float(_cost(r, ok)[0])
+                if c < best:
+                    best, found = c, T1
+        if found is None:
+            break
+        T = found
+    return T, iters, obj.renders
 
 
 def _as_fixed(fixed) -> list[tuple[Volume, np.ndarray]]:

@@ -220,11 +220,12 @@ class RefinementSchedule:
             out.reason = f"verification failed: similarity {best:.3f} < min_similarity {self.schedule_options.min_similarity:.3f} (the pose does not explain the image)"
 
     def polish(self, out: Registration, images: Sequence[np.ndarray], projectors: Sequence[Projector], ct: PreparedCT, rel: Sequence[np.ndarray],
-               fixed: list[tuple[Volume, Pose]], report_as: str = "polish", tissue_with: Pose | None = None) -> None:
+               fixed: list[tuple[Volume, Pose]], report_as: str = "polish", tissue_with: Pose | None = None, options: Mapping[str, Any] | None = None) -> None:
         """Refine a refined registration once more (in place): the finest pyramid level
         with the last pass's options, its display map undone, ``fixed`` (volume, pose)
         bones rendered where the caller puts them, the soft tissue at ``tissue_with``'s
-        pose (CT -> first camera; ``register(tissue_with=)``) if given. The report is kept as
+        pose (CT -> first camera; ``register(tissue_with=)``) if given, ``options``
+        (:func:`~kneereg.refine.refine_pose` keywords) over the last pass's. The report is kept as
         ``refinement[report_as]`` and stands in for the last pass
         (``refinement["linearized"]``) when it improved, as the verification reads it."""
         from .display import linearize_display
@@ -236,7 +237,7 @@ class RefinementSchedule:
         own, timings = dict(out.refinement), dict(out.timings_ms)
         n = _refine_levels(self.schedule_options.refine_options)
         vols, fixed = self._tissue_moved(ct, list(fixed), tissue_with)
-        self._refine(out, lin, projectors, vols, rel, level_range=(n - 1, n), fixed=fixed, options=self._last_pass_options())
+        self._refine(out, lin, projectors, vols, rel, level_range=(n - 1, n), fixed=fixed, options={**self._last_pass_options(), **(options or {})})
         mine = out.refinement or {}
         out.timings_ms = {**timings, f"{report_as}_ms": out.timings_ms.get("refine_ms", 0.0)}
         out.refinement = {**own, "linearized": mine if mine.get("applied") else own.get("linearized"), report_as: mine}
