@@ -155,7 +155,7 @@ def run(a: argparse.Namespace) -> None:
     restarts = KneeOptions().joint_pass_restarts_deg if a.joint_restarts is None else {b: float(d) for b, d in (x.split("=") for x in a.joint_restarts)}
     options = KneeOptions(place_registered=not a.no_place_registered, tissue_with={} if a.no_tissue_with else KneeOptions().tissue_with,
                           joint_pass_restarts_deg=restarts)
-    reg = KneeRegistrar(options=options, refine_options={"psf_px": 1.0}, **({"verification": None} if a.set == "calibration" else {}))
+    reg = KneeRegistrar(options=options, refine_options={"psf_px": 1.0}, **({"verification": None} if a.set == "calibration" and not a.as_shipped else {}))
     proj = Projector()
     given = set(a.given or ()) | ({"femur"} if a.femur == "truth" else set())
     for kid, knee in knees(a.set):
@@ -308,6 +308,9 @@ def main() -> None:
     ap.add_argument("--no-place-registered", action="store_true", help="each bone places the others itself (KneeOptions.place_registered=False)")
     ap.add_argument("--joint-restarts", nargs="*", default=None, metavar="BONE=DEG",
                     help="KneeOptions.joint_pass_restarts_deg (default: the shipped {'patella': 1.5}; none given: off)")
+    ap.add_argument("--as-shipped", action="store_true",
+                    help="--set calibration: register with the shipped verification (and so the joint pass) instead of none, "
+                         "to check on knees that are not the evaluation knees a choice made on them")
     ap.add_argument("--no-tissue-with", action="store_true", help="every bone's soft tissue moves with it (KneeOptions.tissue_with={})")
     ap.add_argument("--set", choices=["evaluation", "calibration"], default="evaluation",
                     help="held-out knees, or the verification calibration knees (registered without a calibration, for fit-knee)")
