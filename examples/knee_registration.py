@@ -152,7 +152,7 @@ def run(a: argparse.Namespace) -> None:
     done = set()
     if a.resume and out.exists():
         done = {(r["knee"], r.get("pose", 0), r["views"]) for r in map(json.loads, filter(str.strip, out.read_text().splitlines()))}
-    restarts = KneeOptions().joint_pass_restarts_deg if a.joint_restarts is None else {b: float(d) for b, d in (x.split("=") for x in a.joint_restarts)}
+    restarts = KneeOptions().joint_pass_restarts_deg if a.joint_restarts is None else dict(a.joint_restarts)
     options = KneeOptions(place_registered=not a.no_place_registered, tissue_with={} if a.no_tissue_with else KneeOptions().tissue_with,
                           joint_pass_restarts_deg=restarts)
     reg = KneeRegistrar(options=options, refine_options={"psf_px": 1.0}, **({"verification": None} if a.set == "calibration" and not a.as_shipped else {}))
@@ -296,6 +296,15 @@ def report(a: argparse.Namespace) -> None:
     print(text)
 
 
+def _bone_angle(text: str) -> tuple[str, float]:
+    """``BONE=DEG`` of ``--joint-restarts``."""
+    bone, _, deg = text.partition("=")
+    try:
+        return bone, float(deg)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected BONE=DEG (e.g. patella=1.5), got {text!r}") from None
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("command", choices=["run", "report", "fit-knee"])
@@ -306,7 +315,7 @@ def main() -> None:
     ap.add_argument("--only", nargs="*", default=None)
     ap.add_argument("--resume", action="store_true")
     ap.add_argument("--no-place-registered", action="store_true", help="each bone places the others itself (KneeOptions.place_registered=False)")
-    ap.add_argument("--joint-restarts", nargs="*", default=None, metavar="BONE=DEG",
+    ap.add_argument("--joint-restarts", nargs="*", default=None, metavar="BONE=DEG", type=_bone_angle,
                     help="KneeOptions.joint_pass_restarts_deg (default: the shipped {'patella': 1.5}; none given: off)")
     ap.add_argument("--as-shipped", action="store_true",
                     help="--set calibration: register with the shipped verification (and so the joint pass) instead of none, "

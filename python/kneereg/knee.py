@@ -62,10 +62,9 @@ class KneeOptions:
         far off, most harmfully for the patella, which the femur overlaps.
     joint_pass_restarts_deg: ``{bone: angle}``: the joint pass restarts the bone's
         finest level from its pose turned by +-angle about each axis and keeps the best
-        similarity (``refine_pose(restarts_deg=)``): LM stops on the similarity's
-        ripples up to ~2 deg short of the patella's optimum, which the patellofemoral
-        angles show. ~2 s for the patella; the femur's and tibia's restarts cost tens
-        of seconds for tenths of a degree (docs/knee.md).
+        similarity (``refine_pose(restarts_deg=)``): on a small bone LM stops on the
+        similarity's ripples short of its optimum, which the patellofemoral angles show;
+        for the femur the restarts cost far more time than they gain (docs/knee.md).
     tissue_with: bones whose soft-tissue context moves with another (verified) bone
         rather than their own (``Registrar.register(tissue_with=)``): the patella sits
         inside the thigh's tissue, and a context turning with the patella as the knee

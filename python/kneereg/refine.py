@@ -613,12 +613,14 @@ def refine_pose(
             # changes and renders are dearest; on coarse levels it cost capture range
             reuse = 0.5 if finest else np.inf
             free = np.array([True] * 5 + [not fix])
-            T, n_done = _lm(obj, T, bone, n_it, h=hstep * foot, max_step=8.0 * foot, xtol=xtol * foot, ftol=ftol, history=history, reuse_gain=reuse, free=free)
+
+            def run_lm(o: _Objective, T1: np.ndarray, hist: list[float]) -> tuple[np.ndarray, int]:
+                return _lm(o, T1, bone, n_it, h=hstep * foot, max_step=8.0 * foot, xtol=xtol * foot, ftol=ftol, history=hist, reuse_gain=reuse, free=free)
+
+            T, n_done = run_lm(obj, T, history)
             renders += obj.renders
             if finest and restarts_deg > 0 and restart_rounds > 0:
-                T, n_more, k = _restart(level_objective(f, T, blur_px, lsig)[0], T, bone, restarts_deg, int(restart_rounds),
-                                        lambda o, T1: _lm(o, T1, bone, n_it, h=hstep * foot, max_step=8.0 * foot, xtol=xtol * foot, ftol=ftol,
-                                                          history=[], reuse_gain=reuse, free=free))
+                T, n_more, k = _restart(level_objective(f, T, blur_px, lsig)[0], T, bone, restarts_deg, int(restart_rounds), lambda o, T1: run_lm(o, T1, []))
                 n_done += n_more
                 renders += k
             it_levels.append(n_done)
