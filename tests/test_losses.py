@@ -12,6 +12,7 @@ from kneereg.losses import (
     correspondence_loss,
     foreground_bce,
     multi_positive_infonce,
+    oracle_feature_loss,
     positive_mask,
     sample_pixels,
     select_pixels,
@@ -153,3 +154,20 @@ def test_foreground_bce_closed_form() -> None:
     assert foreground_bce(logit, mask).item() == pytest.approx(want, rel=1e-6)
     with pytest.raises(ValueError, match="shapes differ"):
         foreground_bce(logit, mask[..., :1])
+
+
+def test_oracle_feature_loss_closed_form() -> None:
+    """Pixel 0's positives are points 0 and 1 (mean direction (1, 1)/sqrt2), pixel 1's
+    point 2 only; a pixel without positives is ignored, and no gradient reaches the points."""
+    f = torch.tensor([[[1.0, 0.0], [0.0, 1.0], [0.0, 2.0]]], requires_grad=True)  # (1, 3, 2)
+    g = torch.tensor([[[1.0, 0.0], [math.cos(0.3), math.sin(0.3)], [5.0, 5.0]]], requires_grad=True)
+    pos = torch.tensor([[[True, True, False], [False, False, True], [False, False, False]]])
+    valid = torch.tensor([[True, True, True]])
+    loss = oracle_feature_loss(g, f, pos, valid)
+    expected = ((1 - math.cos(math.pi / 4)) + (1 - math.cos(math.pi / 2 - 0.3))) / 2
+    assert loss.item() == pytest.approx(expected, abs=1e-6)
+    loss.backward()
+    assert f.grad is None or float(f.grad.abs().sum()) == 0.0
+    assert float(g.grad[0, 2].abs().sum()) == 0.0  # no positives: no gradient
+    with pytest.raises(ValueError, match="positive"):
+        oracle_feature_loss(g, f, torch.zeros_like(pos), valid)

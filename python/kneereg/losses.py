@@ -1,5 +1,6 @@
 """Training losses: the transmission-aware multi-positive InfoNCE (paper eq. 1), the
-summed-feature ablation, and a foreground BCE for the confidence head.
+summed-feature ablation, an oracle-feature cosine term, and a foreground BCE for the
+confidence head.
 
 Positive sets arrive as one CSR over a batch (see :func:`kneereg.data.collate`):
 row ``b * H * W + p`` lists the points projecting to pixel ``p`` of sample ``b``;
@@ -196,6 +197,29 @@ def summed_feature_infonce(
     logits = torch.where(use[..., None], logits, torch.zeros_like(logits))  # unused rows finite
     diag = logits.diagonal(dim1=1, dim2=2)  # (B, P)
     return (logits.logsumexp(-1) - diag)[use].mean()
+
+
+def oracle_feature_loss(
+    pixel_feats: Tensor,
+    point_feats: Tensor,
+    positives: Tensor,
+    valid: Tensor,
+) -> Tensor:
+    """Mean ``1 - cos(g_u, o_u)`` over the valid pixels, ``o_u`` the normalised mean of
+    pixel u's positives' features (the "oracle" pixel feature of docs/training.md).
+
+    A dense regression target for the 2-D encoder: the oracle reaches about twice the
+    models' 3-px accuracy, and InfoNCE alone leaves the pixels' features within cos
+    ~0.88 of it. The target is detached, so the 3-D side is not pulled toward the
+    pixels. Shapes as :func:`multi_positive_infonce`.
+    """
+    _check_feats(pixel_feats, point_feats, positives, valid, 1.0)
+    use = valid & positives.any(-1)  # (B, P)
+    if not bool(use.any()):
+        raise ValueError("no sampled pixel has a non-empty positive set (is the bone in the image?)")
+    target = F.normalize(torch.bmm(positives.to(point_feats.dtype), point_feats.detach()), dim=-1)  # (B, P, d)
+    cos = F.cosine_similarity(pixel_feats, target, dim=-1)  # (B, P)
+    return (1.0 - cos)[use].mean()
 
 
 def correspondence_loss(

@@ -60,7 +60,7 @@ import torch.distributed as dist
 from torch import Tensor
 
 from .data.dataset import DataConfig, DrrDataset, make_loader, prepare_patients, split_patients
-from .losses import VARIANTS, correspondence_loss, foreground_bce, gather_pixel_features, select_pixels
+from .losses import VARIANTS, correspondence_loss, foreground_bce, gather_pixel_features, oracle_feature_loss, select_pixels
 from .models.model import _NEUTRAL, CorrespondenceModel, ModelConfig, atomic_torch_save
 
 CKPT_FORMAT = "kneereg-train-v1"
@@ -82,6 +82,7 @@ class LossConfig:
     pixels_per_image: int = 512  # P: sampled pixels with a non-empty positive set per image
     variant: str = "logsumexp"  # logsumexp (eq. 1) | summed (the ablation)
     fg_weight: float = 0.5  # weight of the foreground BCE of the confidence head
+    oracle_weight: float = 0.0  # weight of the oracle-feature cosine term (losses.oracle_feature_loss; 0: off)
 
 
 @dataclass
@@ -126,6 +127,8 @@ class TrainConfig:
             raise ValueError(f"loss.variant must be one of {VARIANTS}, got {self.loss.variant!r}")
         if not self.loss.tau > 0:
             raise ValueError(f"loss.tau must be > 0, got {self.loss.tau!r}")
+        if not self.loss.oracle_weight >= 0:
+            raise ValueError(f"loss.oracle_weight must be >= 0, got {self.loss.oracle_weight!r}")
         if self.data.image_size % 2**self.model.depth2d:
             raise ValueError(
                 f"data.image_size ({self.data.image_size}) must be divisible by 2**model.depth2d ({2**self.model.depth2d})"
@@ -638,6 +641,9 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
             corr = correspondence_loss(g, f, sel, cfg.loss.tau, cfg.loss.variant)
             fg = foreground_bce(logit, batch["mask"])
             loss = corr + cfg.loss.fg_weight * fg
+            if cfg.loss.oracle_weight > 0:
+                g_sel = gather_pixel_features(g, sel.pixels)  # (B, P, d)
+                loss = loss + cfg.loss.oracle_weight * oracle_feature_loss(g_sel, f, sel.positives, sel.valid)
             if not torch.isfinite(loss):
                 raise FloatingPointError(f"non-finite loss {loss.item()} at step {step}")
             opt.zero_grad(set_to_none=True)
