@@ -81,6 +81,10 @@ def test_config_overrides_and_errors(tmp_path) -> None:
         load_config(None, ["steps"])
     with pytest.raises(ValueError, match="multiple of data.views_per_volume"):
         load_config(None, ["batch_size=5"])
+    with pytest.raises(ValueError, match="eval_points must be >= 0"):
+        load_config(None, ["eval_points=-1"])
+    with pytest.raises(ValueError, match="loss.oracle_weight must be >= 0"):
+        load_config(None, ["loss.oracle_weight=-0.5"])
     with pytest.raises(FileNotFoundError):
         load_config(tmp_path / "missing.yaml")
     assert lr_lambda(0, 10, 100, 0.1) == pytest.approx(0.1)

@@ -98,6 +98,7 @@ class TrainConfig:
     log_every: int = 10  # steps between CSV rows / progress-bar updates
     eval_every: int = 250  # steps between held-out evaluations (0: only at the end)
     eval_views: int = 8  # fixed views per held-out patient
+    eval_points: int = 0  # points per validation view (0: data.n_points); fixed, runs with other n_points compare
     ckpt_every: int = 250  # steps between checkpoints (the last step always saves)
     keep_checkpoints: int = 0  # keep only the newest k step checkpoints (0: keep all)
     resume: bool = False  # continue from out_dir/last.pt
@@ -117,6 +118,8 @@ class TrainConfig:
         for name, cls in (("model", ModelConfig), ("data", DataConfig), ("optim", OptimConfig), ("loss", LossConfig)):
             if isinstance(getattr(self, name), dict):
                 setattr(self, name, from_dict(cls, getattr(self, name), prefix=name + "."))
+        if self.eval_points < 0:
+            raise ValueError(f"eval_points must be >= 0 (0: data.n_points), got {self.eval_points!r}")
         if self.steps < 1:
             raise ValueError(f"steps must be >= 1, got {self.steps!r}")
         if self.batch_size < 1 or self.batch_size % self.data.views_per_volume:
@@ -563,8 +566,9 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     val_loader = None
     if di.main and val_dirs:
         n_eval = len(val_dirs) * cfg.eval_views
+        val_data = dataclasses.replace(cfg.data, n_points=cfg.eval_points or cfg.data.n_points)
         val_set = DrrDataset(
-            val_dirs, cfg.data, cfg.data.views_per_volume, seed=cfg.seed + 7777, num_batches=max(1, n_eval // cfg.data.views_per_volume),
+            val_dirs, val_data, cfg.data.views_per_volume, seed=cfg.seed + 7777, num_batches=max(1, n_eval // cfg.data.views_per_volume),
             augment=False, order="cycle",
         )
         val_loader = make_loader(val_set, 0)
