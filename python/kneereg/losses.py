@@ -164,9 +164,7 @@ def multi_positive_infonce(
     """
     _check_feats(pixel_feats, point_feats, positives, valid, tau)
     logits = torch.bmm(pixel_feats, point_feats.transpose(1, 2)) / tau  # (B, P, N)
-    use = valid & positives.any(-1)  # (B, P)
-    if not bool(use.any()):
-        raise ValueError("no sampled pixel has a non-empty positive set (is the bone in the image?)")
+    use = _used(valid, positives)  # (B, P)
     keep = positives | ~use[..., None]  # rows not used keep all entries (finite, ignored)
     pos = logits.masked_fill(~keep, float("-inf")).logsumexp(-1)  # (B, P)
     every = logits.logsumexp(-1)  # (B, P)
@@ -188,9 +186,7 @@ def summed_feature_infonce(
     :func:`multi_positive_infonce`.
     """
     _check_feats(pixel_feats, point_feats, positives, valid, tau)
-    use = valid & positives.any(-1)  # (B, P)
-    if not bool(use.any()):
-        raise ValueError("no sampled pixel has a non-empty positive set (is the bone in the image?)")
+    use = _used(valid, positives)  # (B, P)
     agg = torch.bmm(positives.to(point_feats.dtype), point_feats)  # (B, P, d)
     logits = torch.bmm(pixel_feats, agg.transpose(1, 2)) / tau  # (B, P, P)
     logits = logits.masked_fill(~use[:, None, :], float("-inf"))
@@ -208,15 +204,12 @@ def oracle_feature_loss(
     """Mean ``1 - cos(g_u, o_u)`` over the valid pixels, ``o_u`` the normalised mean of
     pixel u's positives' features (the "oracle" pixel feature of docs/training.md).
 
-    A dense regression target for the 2-D encoder: the oracle reaches about twice the
-    models' 3-px accuracy, and InfoNCE alone leaves the pixels' features within cos
-    ~0.88 of it. The target is detached, so the 3-D side is not pulled toward the
-    pixels. Shapes as :func:`multi_positive_infonce`.
+    A dense regression target for the 2-D encoder (how it fared: docs/training.md). The
+    target is detached, so the 3-D side is not pulled toward the pixels. Shapes as
+    :func:`multi_positive_infonce`.
     """
     _check_feats(pixel_feats, point_feats, positives, valid, 1.0)
-    use = valid & positives.any(-1)  # (B, P)
-    if not bool(use.any()):
-        raise ValueError("no sampled pixel has a non-empty positive set (is the bone in the image?)")
+    use = _used(valid, positives)  # (B, P)
     target = F.normalize(torch.bmm(positives.to(point_feats.dtype), point_feats.detach()), dim=-1)  # (B, P, d)
     cos = F.cosine_similarity(pixel_feats, target, dim=-1)  # (B, P)
     return (1.0 - cos)[use].mean()
@@ -250,6 +243,14 @@ def foreground_bce(logit: Tensor, mask: Tensor, pos_weight: float | None = None)
         raise ValueError(f"logit {tuple(logit.shape)} and mask {tuple(mask.shape)} shapes differ")
     weight = None if pos_weight is None else torch.tensor(pos_weight, dtype=logit.dtype, device=logit.device)
     return F.binary_cross_entropy_with_logits(logit, mask.to(logit.dtype), pos_weight=weight)
+
+
+def _used(valid: Tensor, positives: Tensor) -> Tensor:
+    """``(B, P)`` the valid sampled pixels with a positive; raises when there is none."""
+    use = valid & positives.any(-1)
+    if not bool(use.any()):
+        raise ValueError("no sampled pixel has a non-empty positive set (is the bone in the image?)")
+    return use
 
 
 def _check_feats(pixel_feats: Tensor, point_feats: Tensor, positives: Tensor, valid: Tensor, tau: float) -> None:
