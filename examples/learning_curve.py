@@ -1,6 +1,6 @@
 """Learning curves of the real-anatomy trainings: ``docs/learning_curves.png``.
 
-    python examples/learning_curve.py [--runs training/femur+training/femur-refine training/patella training/tibia+training/tibia-refine training/fibula training/knee+training/knee-refine] [--heldout results/models/heldout_accuracy.json]
+    python examples/learning_curve.py [--runs training/femur+training/femur-refine+training/femur-points32k training/patella training/tibia+training/tibia-refine training/fibula training/knee+training/knee-refine] [--heldout results/models/heldout_accuracy.json]
 
 A run given as ``A+B`` is a run B that continued from A's weights (a later stage): both
 are drawn on one axis, B after A, with a line where B starts.
@@ -56,7 +56,7 @@ def chained(spec: str) -> tuple[list[Path], np.ndarray, np.ndarray, list[tuple[i
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--runs", nargs="+", default=["training/femur+training/femur-refine", "training/patella", "training/tibia+training/tibia-refine", "training/fibula", "training/knee+training/knee-refine"])
+    ap.add_argument("--runs", nargs="+", default=["training/femur+training/femur-refine+training/femur-points32k", "training/patella", "training/tibia+training/tibia-refine", "training/fibula", "training/knee+training/knee-refine"])
     ap.add_argument("--heldout", default="results/models/heldout_accuracy.json")
     ap.add_argument("--out", default="docs/learning_curves.png")
     args = ap.parse_args()
@@ -75,7 +75,9 @@ def main() -> None:
         for h in starts:  # where a later stage starts
             ax.axvline(h, color="0.7", lw=0.8)
         for cond, style in (("bone", "s--"), ("realistic", "^--")):
-            pts = sorted((int(h.get("step", 0)), h["val_acc"]) for h in held if h.get("bone") == bone and h["condition"] == cond and h["set"] == "llp26")
+            # rows past the chain's last step are other runs' (trials branched off it)
+            pts = sorted((int(h.get("step", 0)), h["val_acc"]) for h in held if h.get("bone") == bone and h["condition"] == cond
+                         and h["set"] == "llp26" and int(h.get("step", 0)) <= steps[-1])
             if pts:
                 s = np.array([p[0] for p in pts])
                 ax.plot(np.interp(s, steps, hours, left=0.0), [p[1] for p in pts], style, label=f"held-out LLP26, {'bone-only' if cond == 'bone' else 'realistic'}")
