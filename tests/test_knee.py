@@ -214,11 +214,12 @@ def test_knee_calibrations_ship_for_the_bones_registered_beside_the_femur() -> N
     assert Registrar(default_model_path("femur")).placed_calibration is None  # the femur is registered first, on its own
 
 
-def test_the_joint_pass_verifies_with_the_calibration_register_used(knee_ct) -> None:
-    """The joint pass re-verifies a bone registered beside a placed femur with its knee
-    calibration (``beside``), one registered on its own with its single-bone one: the
-    p_success it writes is that calibration's, from the same features, and the two
-    calibrations disagree on them (so the choice shows)."""
+def test_the_joint_pass_verifies_with_the_knee_calibration(knee_ct) -> None:
+    """The joint pass refines a bone beside the verified others, so it re-verifies with
+    the bone's knee calibration, whether the bone was registered beside the placed femur
+    or on its own (the femur verified only later): the p_success it writes is the knee
+    calibration's from the same features, and the single-bone calibration scores them
+    otherwise (so the choice shows)."""
     import copy
 
     from kneereg.verify import FEATURES
@@ -227,18 +228,14 @@ def test_the_joint_pass_verifies_with_the_calibration_register_used(knee_ct) -> 
     reg, prep, proj, truth, image, femur, _, _ = _flexed_case(ct, "tibia", 30.0)
     assert reg.placed_calibration is not None and reg.calibration is not None
     near = Pose(truth.R, truth.t + np.array([2.0, -1.5, 4.0]))
-    out = reg.register([image], [proj], prep, starts=[near], placed={"femur": femur})
-    assert out.p_success is not None
     knee = KneeRegistrar()
     knee._registrars["tibia"] = reg
-    ps = {}
-    for beside, cal in ((True, reg.placed_calibration), (False, reg.calibration)):
-        mine = copy.deepcopy(out)
+    for placed in ({"femur": femur}, {}):
+        mine = copy.deepcopy(reg.register([image], [proj], prep, starts=[near], placed=placed))
+        assert mine.p_success is not None
         results = {"femur": BoneResult(_ok(femur.matrix), femur.matrix), "tibia": BoneResult(mine, mine.pose_world(ct.bone_to_world))}
-        knee._joint_pass("tibia", results, {"tibia": prep}, [image], [proj], [np.eye(4)], beside=beside)
+        knee._joint_pass("tibia", results, {"tibia": prep}, [image], [proj], [np.eye(4)])
         assert "joint_pass" in mine.refinement
         x = np.array([mine.verification[f] for f in FEATURES])
-        assert mine.p_success == pytest.approx(cal.p_success(x), abs=1e-12)
-        ps[beside] = (mine.p_success, x)
-    assert np.allclose(ps[True][1], ps[False][1])  # the same pose and features ...
-    assert abs(ps[True][0] - ps[False][0]) > 1e-3  # ... scored by different calibrations
+        assert mine.p_success == pytest.approx(reg.placed_calibration.p_success(x), abs=1e-12)
+        assert abs(mine.p_success - float(reg.calibration.p_success(x))) > 1e-3

@@ -185,7 +185,6 @@ class KneeRegistrar:
         for bone, m in given.items():
             pose_ct = Pose.from_matrix(m @ ct.bone_to_world)
             results[bone] = BoneResult(Registration(True, "given: the caller's known pose", None, pose_ct, None, None, None, [], [], {}), m)
-        beside: set[str] = set()  # bones registered beside placed ones (their calibration differs)
         todo = [b for b in bones if b not in FOLLOWERS and b not in given]
         for i, bone in enumerate(todo):
             t = time.perf_counter()
@@ -199,8 +198,6 @@ class KneeRegistrar:
             out = reg.register(list(images), list(projectors), prepared[bone], view_poses=view_poses, starts=starts, placed=placed,
                                tissue_with=carrier if carrier in placed else None, progress=None if progress is None else (lambda line: say(f"  {line}")))
             results[bone] = BoneResult(out, out.pose_world(ct.bone_to_world))
-            if placed:
-                beside.add(bone)
             timings[f"{bone}_ms"] = (time.perf_counter() - t) * 1e3
             p_txt = "" if out.p_success is None else f", p_success {out.p_success:.2f}"
             say(f"[{i + 1}/{len(todo)}] {bone}: {'verified' if out.success else 'not verified'}{p_txt} ({timings[f'{bone}_ms'] / 1e3:.0f} s)")
@@ -208,7 +205,7 @@ class KneeRegistrar:
             say(f"joint pass: each of {', '.join(prepared)} refined with the others at their poses ...")
             t = time.perf_counter()
             for bone in prepared:
-                self._joint_pass(bone, results, prepared, list(images), list(projectors), rel, beside=bone in beside)
+                self._joint_pass(bone, results, prepared, list(images), list(projectors), rel)
                 r = results[bone].registration
                 assert r is not None
                 results[bone].world_to_camera = r.pose_world(ct.bone_to_world)
@@ -234,11 +231,12 @@ class KneeRegistrar:
         return [Pose.from_matrix(femur.world_to_camera @ flex(frames["femur"], share * d) @ to_ct) for d in self.options.flexion_starts_deg]
 
     def _joint_pass(self, bone: str, results: dict[str, BoneResult], prepared: dict[str, PreparedCT], images: list[np.ndarray],
-                    projectors: list[Projector], rel: list[np.ndarray], beside: bool = False) -> None:
+                    projectors: list[Projector], rel: list[np.ndarray]) -> None:
         """Refine ``bone`` once more with every other bone group at its registered pose;
-        keep it only if the similarity rises, then verify again (in place) -- with the
-        calibration ``register`` used: the placed one when the bone was registered
-        ``beside`` placed bones."""
+        keep it only if the similarity rises, then verify again (in place). It runs only
+        with verified bones placed beside it, so it verifies with the bone's knee
+        calibration (the one fitted beside a placed femur) where one ships, also for a
+        bone first registered alone (the femur verified only in its own joint pass)."""
         from .verify import verify
 
         out = results[bone].registration
@@ -265,7 +263,7 @@ class KneeRegistrar:
         reg.polish(out, images, projectors, ct, rel, fixed, report_as="joint_pass", tissue_with=tissue,
                    options={"restarts_deg": float(self.options.joint_pass_restarts_deg.get(bone, 0.0))})
         out.success = True  # the consensus stood (p_success was computed); verify decides again
-        calibration = (reg.placed_calibration or reg.calibration) if beside else reg.calibration
+        calibration = reg.placed_calibration or reg.calibration
         verify(out, projectors, ct, rel, reg.solve_options.threshold_px, calibration, reg.verify_options, bone_only=False)
 
 
