@@ -54,6 +54,14 @@ def chained(spec: str) -> tuple[list[Path], np.ndarray, np.ndarray, list[tuple[i
     return parts, np.concatenate(steps_all), np.concatenate(hours_all), evals, starts
 
 
+def on_chain(model: str, parts: list[Path]) -> bool:
+    """Whether a held-out row's model lies on this chain: a shipped model, or a checkpoint
+    of one of its runs (not of a trial branched off it)."""
+    if not model.startswith("training/"):
+        return True
+    return Path(*Path(model.split()[0]).parts[:2]) in parts
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--runs", nargs="+", default=["training/femur+training/femur-refine+training/femur-points32k", "training/patella", "training/tibia+training/tibia-refine", "training/fibula", "training/knee+training/knee-refine"])
@@ -75,9 +83,8 @@ def main() -> None:
         for h in starts:  # where a later stage starts
             ax.axvline(h, color="0.7", lw=0.8)
         for cond, style in (("bone", "s--"), ("realistic", "^--")):
-            # rows past the chain's last step are other runs' (trials branched off it)
             pts = sorted((int(h.get("step", 0)), h["val_acc"]) for h in held if h.get("bone") == bone and h["condition"] == cond
-                         and h["set"] == "llp26" and int(h.get("step", 0)) <= steps[-1])
+                         and h["set"] == "llp26" and on_chain(h["model"], parts))
             if pts:
                 s = np.array([p[0] for p in pts])
                 ax.plot(np.interp(s, steps, hours, left=0.0), [p[1] for p in pts], style, label=f"held-out LLP26, {'bone-only' if cond == 'bone' else 'realistic'}")
