@@ -17,7 +17,8 @@ import csv
 import numpy as np
 
 
-SETTINGS = {"global": ("global-1", "global-2"), "refined": ("refined-1", "refined-2")}
+SETTINGS = {"global": ("global-1", "global-2"), "refined": ("refined-1", "refined-2"),
+            "all": ("global-1", "global-2", "refined-1", "refined-2")}
 
 
 def rows(path: str, settings: tuple[str, ...]) -> dict[tuple, dict]:
@@ -31,9 +32,9 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("before")
     ap.add_argument("after")
-    ap.add_argument("--stage", choices=["global", "refined", "all"], default="global")
+    ap.add_argument("--stage", choices=sorted(SETTINGS), default="global")
     a = ap.parse_args()
-    settings = SETTINGS.get(a.stage) or SETTINGS["global"] + SETTINGS["refined"]
+    settings = SETTINGS[a.stage]
     before, after = rows(a.before, settings), rows(a.after, settings)
     keys = sorted(set(before) & set(after))
     print(f"{len(keys)} paired rows ({a.stage})")
