@@ -379,6 +379,26 @@ def test_noise_a_mirrored_femur_and_another_bone_fail_with_reasons(calibrated_ca
     assert not other_bone.success and other_bone.reason
 
 
+def test_the_side_check_refuses_the_other_knees_ct_and_keeps_the_right_one(calibrated_case) -> None:
+    """Without a calibration (the consensus verdict alone) the other side's femur
+    registers "successfully" to these images; the side check registers its mirror --
+    the right femur -- which fits better, and refuses it with the reason. The right
+    CT's registration passes, its mirror's similarity below its own."""
+    from kneereg.register import Registrar, default_model_path
+
+    _, knee, _, proj, _, imgs, _, _ = calibrated_case
+    reg = Registrar(default_model_path("femur"), refine=True, refine_volume="attenuation", verification=None, check_side=True)
+    right = reg.prepare_arrays(knee.hu, knee.labels, knee.spacing, knee.origin, "femur")
+    wrong = reg.prepare_arrays(knee.hu[::-1].copy(), knee.labels[::-1].copy(), knee.spacing, knee.origin, "femur")
+    assert right.mirror is not None and wrong.mirror is not None
+    ok = reg.register(imgs[:1], [proj], right)
+    assert ok.success and ok.verification["side_ok"] == 1.0, ok.reason
+    assert ok.verification["mirror_similarity"] < ok.verification["side_similarity"] and "side_check_ms" in ok.timings_ms
+    other = reg.register(imgs[:1], [proj], wrong)
+    assert not other.success and other.reason.startswith("side check failed") and other.verification["side_ok"] == 0.0
+    assert other.verification["mirror_similarity"] >= other.verification["side_similarity"]
+
+
 def test_a_radiograph_of_noise_refined_over_tissue_is_reported_not_raised(calibrated_case) -> None:
     # the refined pose of noise can leave the bone outside the image, where no display
     # map can be estimated: that is a failed registration, not an exception

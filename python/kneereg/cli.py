@@ -167,7 +167,7 @@ def _registrar_options(a: argparse.Namespace) -> dict:
         n_points=a.points, matching=a.matching, threshold_px=a.threshold, cache_dir=a.cache_dir, refine_volume=a.refine_volume,
         min_similarity=a.min_similarity, hypotheses=a.hypotheses, **({} if a.spin_deg is None else {"spin_deg": a.spin_deg}),
         display_gamma=_display_gamma(a.display_gamma), other_bones=None if a.other_bones == "none" else a.other_bones,
-        finish=a.finish or None, view_hypotheses=not a.no_view_hypotheses, min_p=a.min_p,
+        finish=a.finish or None, view_hypotheses=not a.no_view_hypotheses, min_p=a.min_p, check_side=a.check_side,
         refine_options={**({} if a.similarity is None else {"similarity": a.similarity}), **({} if a.psf_px is None else {"psf_px": a.psf_px})} or None,
     )
 
@@ -401,6 +401,7 @@ def _add_register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--finish", type=int, default=0, metavar="N", help="with --refine: screen every hypothesis on the coarse pyramid levels and finish only the best consensus and the N-1 most similar others at full resolution (~35%% faster, a little less precise); 0 finishes all (default %(default)s)")
     p.add_argument("--no-view-hypotheses", action="store_true", help="with --refine and two views: do not let each view's own global solve compete with the joint one")
     p.add_argument("--min-p", type=float, default=None, metavar="P", help="success=true only when the calibrated p_success (probability that the pose is within 5 mm) is >= P (default: the calibration's precision-first threshold)")
+    p.add_argument("--check-side", action="store_true", help="with --refine: also register the CT mirrored left-right and refuse the pose (success=false) where the mirror fits the radiograph as well -- a CT of the other knee; about twice the time")
     p.add_argument("--init", help="start pose JSON (world -> camera): skip the global solve, refine from it (implies --refine)")
     p.add_argument("--track-first-level", type=int, default=1, metavar="L", help="a sequence: tracked frames refine from this pyramid level on (0: all levels; default %(default)s)")
     p.add_argument("--no-track-predict", action="store_true", help="a sequence: start each tracked frame from the last pose, not from the constant-velocity prediction of the last two verified frames")

@@ -25,6 +25,7 @@ class PreparedCT:
     key: str  # content hash (CT, labels, bone, model, sampling)
     context: Volume | None = None  # soft tissue around the bone (refine_volume="tissue")
     others: list[tuple[str, Volume]] = field(default_factory=list)  # the other bones' contrast at the CT posture (other_bones)
+    mirror: "PreparedCT | None" = None  # the CT mirrored left-right, prepared alike: the side check's rival (VerifyOptions.check_side)
 
 
 @dataclass(frozen=True)

@@ -40,7 +40,7 @@ from .models.model import CorrespondenceModel
 from .outcome import PreparedCT, Registration, Seed
 from .options import LAST_PASS_FINE_SIGMA, REFINE_DEFAULTS, SPIN_DEFAULTS, MatchOptions, ScheduleOptions, SolveOptions, split_options
 from .schedule import RefinementSchedule, _refine_levels
-from .verify import verify
+from .verify import check_side, verify
 
 __all__ = ["PreparedCT", "Registration", "Registrar", "default_model_path", "shipped_models", "model_id", "embedding_id", "REFINE_DEFAULTS", "SPIN_DEFAULTS", "LAST_PASS_FINE_SIGMA"]
 
@@ -107,6 +107,11 @@ class Registrar(Matching, GlobalSolve, RefinementSchedule):
             verification: ``success`` keeps the global solve's consensus rules).
         min_p: with a calibration, ``success`` needs ``p_success >= min_p`` (None: the
             calibration's own threshold).
+        check_side: the side check (:func:`kneereg.verify.check_side`): each CT is also
+            prepared mirrored left-right and each refined registration that verifies is
+            repeated with the mirror, which must fit the images less well -- a CT of the
+            other knee is refused, at about twice the time. Registrations with bones
+            ``placed`` (the knee path's bones after the femur) are not checked.
         **options: any field of the three option classes, laid over them
             (``Registrar(path, refine=True, hypotheses=1, n_points=2048)``).
 
@@ -129,6 +134,7 @@ class Registrar(Matching, GlobalSolve, RefinementSchedule):
         threads: int | None = 1,
         verification: str | os.PathLike | None = "auto",
         min_p: float | None = None,
+        check_side: bool = False,
         **options: Any,
     ) -> None:
         self.match_options, self.solve_options, self.schedule_options = split_options(match, solve, schedule, options)
@@ -140,12 +146,13 @@ class Registrar(Matching, GlobalSolve, RefinementSchedule):
         self.seed = int(seed)
         self.threads = threads
         self._memory: dict[str, PreparedCT] = {}
+        self._preparing_mirror = False
         cfg = self.model.config
         self.model_id = model_id(self.model)
         from .verify import VerifyOptions, calibration_for
 
         # "auto" or a file: a model without a calibration never claims success
-        self.verify_options = VerifyOptions(min_p=min_p, require_calibration=verification is not None)
+        self.verify_options = VerifyOptions(min_p=min_p, require_calibration=verification is not None, check_side=bool(check_side))
         self.calibration = calibration_for(verification, cfg.bone, self.model_id)
         # registrations with other bones placed (the knee path) have their own calibration where one ships
         self.placed_calibration = calibration_for(verification, f"{cfg.bone}-knee", self.model_id) if verification == "auto" else None
@@ -176,14 +183,16 @@ class Registrar(Matching, GlobalSolve, RefinementSchedule):
         bone: str | int | None = None,
         label_values: dict[str, int] | None = None,
     ) -> PreparedCT:
-        """Prepare a CT (HU) and its label map: crop the bone, embed it once, cache."""
+        """Prepare a CT (HU) and its label map: crop the bone, embed it once, cache.
+        With the side check (``check_side``) the CT mirrored left-right (its first,
+        RAS x axis reversed) is prepared too, as ``mirror``."""
         bone = self.bone_name if bone is None else bone
         name = bone if isinstance(bone, str) else None
         if name is not None and name != self.bone_name:
             raise ValueError(f"bone: this model was trained for {self.bone_name!r}, asked to register {name!r}")
         key = _hash_arrays(np.asarray(hu), np.asarray(labels), np.asarray(spacing, float), None if origin is None else np.asarray(origin, float), bone, label_values, self.model_id, self.match_options.n_points, self.seed)
         if key in self._memory:
-            return self._memory[key]
+            return self._with_mirror(self._memory[key], hu, labels, spacing, origin, bone, label_values)
         path = None if self.cache_dir is None else self.cache_dir / f"{key}.npz"
         if path is not None and path.is_file():
             cfg = self.model.config
@@ -212,6 +221,16 @@ class Registrar(Matching, GlobalSolve, RefinementSchedule):
             if self.schedule_options.other_bones == "refine":
                 prepared.others = other_bones(hu, labels, spacing, origin, sample, label_values=label_values)
         self._memory[key] = prepared
+        return self._with_mirror(prepared, hu, labels, spacing, origin, bone, label_values)
+
+    def _with_mirror(self, prepared: PreparedCT, hu: np.ndarray, labels: np.ndarray, *grid: Any) -> PreparedCT:
+        """``prepared`` with its mirror (the same CT reversed along x) when the side check is on."""
+        if self.verify_options.check_side and prepared.mirror is None and not self._preparing_mirror:
+            self._preparing_mirror = True  # the mirror's own mirror is this CT: not prepared again
+            try:
+                prepared.mirror = self.prepare_arrays(np.ascontiguousarray(np.asarray(hu)[::-1]), np.ascontiguousarray(np.asarray(labels)[::-1]), *grid)
+            finally:
+                self._preparing_mirror = False
         return prepared
 
     # -- image side --------------------------------------------------------------
@@ -429,6 +448,11 @@ class Registrar(Matching, GlobalSolve, RefinementSchedule):
                 if second.success:
                     out = second
             timings["second_look_ms"] = (time.perf_counter() - t) * 1e3
+        if self.verify_options.check_side and search and use_refine and not placed and out.success and ct.mirror is not None:
+            # the mirror registered as any CT, init-free (without a mirror of its own: no check of the check)
+            t = time.perf_counter()
+            check_side(out, self.register(images, projectors, replace(ct.mirror, mirror=None), view_poses=view_poses, refine=True), self.bone_name)
+            timings["side_check_ms"] = (time.perf_counter() - t) * 1e3
         out.timings_ms = timings
         timings["total_ms"] = (time.perf_counter() - t0) * 1e3
         return out

@@ -48,7 +48,8 @@ from .metrics import reprojection_errors
 if TYPE_CHECKING:
     from .register import PreparedCT, Registration
 
-__all__ = ["FEATURES", "Calibration", "VerifyOptions", "calibration_for", "default_calibration", "verification_features", "verify", "setting_of", "std_groups"]
+__all__ = ["FEATURES", "Calibration", "VerifyOptions", "calibration_for", "default_calibration", "verification_features", "verify", "setting_of", "std_groups",
+           "refined_similarity", "check_side", "side_failed"]
 
 FEATURES = (
     "inlier_share",
@@ -78,6 +79,7 @@ class VerifyOptions:
     min_p: float | None = None  # None: the calibration's own threshold
     silhouette_threshold: float = 1e-3  # bone line integral above which a pixel is in the silhouette
     require_calibration: bool = False  # no calibration for the model: success=false (nothing vouches for the pose)
+    check_side: bool = False  # also register the CT mirrored left-right; success=false where the mirror fits as well (check_side)
 
     def __post_init__(self) -> None:
         if self.min_p is not None and not 0.0 <= self.min_p <= 1.0:
@@ -226,6 +228,14 @@ def _pose_distance_mm(points: np.ndarray, a: np.ndarray, b: np.ndarray) -> float
     return float(np.linalg.norm(pa - pb, axis=1).mean())
 
 
+def refined_similarity(reg: "Registration") -> float:
+    """The image similarity at ``reg``'s pose from its last refinement pass (0 when not refined)."""
+    ref = reg.refinement or {}
+    last = ref.get("linearized") or ref
+    sim = last.get("similarity_after") if last.get("applied") else last.get("similarity_before")
+    return float(sim) if sim is not None and np.isfinite(sim) else 0.0
+
+
 def verification_features(
     reg: "Registration",
     projectors: Sequence[Projector],
@@ -268,11 +278,8 @@ def verification_features(
             agree.append(float((g * feats[inside]).sum(1).mean()))
         else:
             agree.append(-1.0)
-    ref = reg.refinement or {}
-    last = ref.get("linearized") or ref
-    refined = bool(ref)
-    sim = last.get("similarity_after") if last.get("applied") else last.get("similarity_before")
-    sim = float(sim) if sim is not None and np.isfinite(sim) else 0.0
+    refined = bool(reg.refinement)
+    sim = refined_similarity(reg)
     gap, runner = _NO_GAP, _NO_RUNNER_UP_MM
     if reg.hypotheses and reg.pose_ct is not None:
         pts = np.asarray(ct.points, dtype=np.float64) @ ct.bone.bone_to_ct()[:3, :3].T + ct.bone.bone_to_ct()[:3, 3]
@@ -389,3 +396,26 @@ def verify(
         reg.success = False
         reg.reason = (f"unverified: p_success {p:.2f}, but the calibration accepted only {n} registration(s) of this setting ({setting}) -- "
                       f"too few to vouch for a pose{'; add a second view' if len(reg.matches) < 2 else ''}")
+
+
+def check_side(reg: "Registration", mirror: "Registration", bone: str) -> None:
+    """The side check (in place): ``mirror`` is the same images registered to the CT
+    mirrored left-right (the other side's bone). A right pose's similarity beats its
+    mirror's on every calibration and evaluation knee (by >= 0.06 on radiographs,
+    >= 0.4 on bone-only DRRs; docs/verification.md), while a CT of the wrong knee
+    loses to its own mirror; so ``reg`` fails where the mirror fits at least as well.
+    Records ``side_similarity`` (this CT's), ``mirror_similarity`` and ``side_ok``
+    (1 / 0) in ``reg.verification``; needs refined registrations."""
+    own = refined_similarity(reg)
+    alt = refined_similarity(mirror) if mirror.pose is not None and mirror.refinement else -1.0  # no pose: the least similarity
+    ok = own > alt
+    reg.verification = {**(reg.verification or {}), "side_similarity": own, "mirror_similarity": alt, "side_ok": float(ok)}
+    if not ok and reg.success:
+        reg.success = False
+        reg.reason = (f"side check failed: the CT mirrored left-right (the other side's {bone}) fits the radiograph as well "
+                      f"(image similarity {alt:.3f} against {own:.3f}): is the CT the other knee, or the radiograph flipped?")
+
+
+def side_failed(reg: "Registration | None") -> bool:
+    """Whether ``reg`` failed the side check (:func:`check_side`); False where none ran."""
+    return reg is not None and (reg.verification or {}).get("side_ok") == 0.0
