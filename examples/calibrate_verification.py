@@ -46,7 +46,7 @@ from kneereg.phantom.articulate import FlexedKnee
 from kneereg.metrics import pose_errors
 from kneereg.models.model import CorrespondenceModel
 from kneereg.register import Registrar, default_model_path
-from kneereg.verify import CALIBRATION_DIR, FEATURES, Calibration, setting_of
+from kneereg.verify import CALIBRATION_DIR, FEATURES, SIDE_KEYS, Calibration, setting_of
 
 SETS = {
     # 700003-700007 and 15000004-15000011 joined on 2026-12-21 (20 knees, was 7; --resume adds them to a bone's rows)
@@ -89,6 +89,7 @@ def row_of(out, truth: kneereg.Pose, ct, meta: dict) -> dict:
     sd_r = float(np.linalg.norm(out.std_rotation_deg)) if out.std_rotation_deg is not None else float("nan")
     r.update(sd_x=sd_t[0], sd_y=sd_t[1], sd_z=sd_t[2], sd_rot=sd_r)
     r.update({f: out.verification[f] for f in FEATURES})
+    r.update({k: out.verification[k] for k in SIDE_KEYS if k in out.verification})  # --check-side
     return r
 
 
@@ -96,7 +97,7 @@ def collect(args: argparse.Namespace) -> None:
     model = CorrespondenceModel.load(args.model or default_model_path(args.bone))
     # --as-shipped: the shipped calibration decides, as in `kneereg register` (and the second
     # look at repeated view solves runs on what it refuses); rows then say what it decided
-    common = dict(verification="auto" if args.as_shipped else None, threads=args.threads)
+    common = dict(verification="auto" if args.as_shipped else None, threads=args.threads, check_side=args.check_side)
     regs = {
         ("drr", False): Registrar(model, refine=False, refine_volume="attenuation", **common),
         ("drr", True): Registrar(model, refine=True, refine_volume="attenuation", **common),
@@ -193,6 +194,10 @@ def _read(path: str | Sequence[str]) -> list[dict]:
 
 def fit(args: argparse.Namespace) -> None:
     rows = _read(args.csv)
+    if args.side_checked:
+        if not any("side_ok" in r and r["side_ok"] != "" for r in rows):
+            raise SystemExit(f"--side-checked: no side check in {args.csv} (collect them with --check-side)")
+        rows = [r for r in rows if r.get("side_ok") != "0.0"]  # what the side check refuses is refused before the score
     model_path = args.model or default_model_path(args.bone)
     reg = Registrar(CorrespondenceModel.load(model_path), verification=None)
     fit_on = {"all": None, "refined": REFINED}.get(args.fit_on)
@@ -202,6 +207,8 @@ def fit(args: argparse.Namespace) -> None:
         print("leave one knee out, refined registrations accepted (right, wrong): "
               + ", ".join(f"fitted on {k} rows {v}" for k, v in oof.items()) + f" -> fit on {'refined' if fit_on else 'all'} rows")
     meta = {"model_id": reg.model_id, "bone": args.bone, "model": str(Path(model_path).name), "rows": " ".join(args.csv)}
+    if args.side_checked:
+        meta["side_checked"] = True
     if oof is not None:
         meta["fit_on_out_of_fold"] = {k: {"right": v[0], "wrong": v[1]} for k, v in oof.items()}
     cal = fit_calibration(rows, precision=args.precision, meta=meta, fit_on=fit_on)
@@ -280,6 +287,8 @@ def main() -> None:
     c.add_argument("--resume", action="store_true", help="keep the knees already in --out and collect the rest")
     c.add_argument("--settings", nargs="+", default=None, help="collect only these settings (e.g. refined-2)")
     c.add_argument("--shard", type=_shard, default=(0, 1), metavar="I/N", help="collect every N-th knee from the I-th (0-based), e.g. 0/2 and 1/2 in two processes")
+    c.add_argument("--check-side", action="store_true",
+                   help="register with the side check (Registrar(check_side=True)): rows gain side_ok, side_similarity, mirror_similarity; fit them with fit --side-checked")
     c.add_argument("--as-shipped", action="store_true",
                    help="register with the shipped calibration as `kneereg register` does (success_raw is then its verdict; for checking it, not for fitting)")
     for p in (c, f := sub.add_parser("fit"), r := sub.add_parser("report")):
@@ -288,6 +297,8 @@ def main() -> None:
         p.add_argument("--calibration", default=None)
     f.add_argument("--csv", nargs="+", required=True, help="collected rows (several files: read together)")
     f.add_argument("--precision", type=float, default=0.99)
+    f.add_argument("--side-checked", action="store_true",
+                   help="rows collected with --check-side: fit on those that pass it; the calibration then verifies only side-checked registrations")
     f.add_argument("--fit-on", choices=("auto", "all", "refined"), default="auto",
                    help="rows the logistic model is fitted on; auto: refined-only where leave-one-knee-out says so (kneereg.calibrate.choose_fit_on)")
     r.add_argument("--csv", nargs="+", required=True, help="collected rows (several files: read together)")

@@ -143,6 +143,15 @@ def test_a_setting_with_too_few_accepted_calibration_registrations_vouches_for_n
     assert cal.vouches("refined-2")
 
 
+def test_a_registration_the_side_check_refused_counts_as_reported_failed() -> None:
+    rows = _rows(60, np.random.default_rng(2))
+    cal = fit_calibration(rows)
+    said = reliability(rows, cal)["all"]["reported"]
+    accepted = [r for r in rows if cal.p_success(np.array([[float(r[f]) for f in FEATURES]]))[0] >= cal.threshold]
+    refused = [dict(r, side_ok=0.0) if r is accepted[0] else r for r in rows]
+    assert said > 0 and reliability(refused, cal)["all"]["reported"] == said - 1
+
+
 def test_a_calibration_fitted_on_refined_rows_scores_only_those(tmp_path) -> None:
     """``fit_on``: the logistic model sees only those settings' rows (its weights equal a
     fit on them alone), scores no other setting (p 0 in ``reliability``, no support), the
@@ -320,6 +329,25 @@ def test_a_setting_the_calibration_does_not_vouch_for_is_reported_unverified(cal
     verify(out, [proj] * 2, ct, [np.eye(4)] + rel, reg.solve_options.threshold_px, cal, reg.verify_options, bone_only=True)
     assert out.p_success >= cal.threshold and out.p_success == pytest.approx(good.p_success)
     assert not out.success and "vouches only for refined-1" in out.reason and "one view only, for this test" in out.reason
+
+
+def test_a_side_checked_calibration_vouches_only_for_side_checked_registrations(calibrated_case) -> None:
+    """A calibration fitted on side-checked rows (``meta["side_checked"]``) assumes the
+    other knee's CT was refused before the score: without the side check the same right
+    registration is reported unverified, with the reason."""
+    from dataclasses import replace
+
+    from kneereg.verify import VerifyOptions, verify
+
+    reg, knee, ct, proj, truth, imgs, rel, good = calibrated_case
+    cal = replace(reg.calibration, meta={**reg.calibration.meta, "side_checked": True})
+    for check, expect in ((False, False), (True, True)):
+        out = replace(good, success=True, reason="ok (refined)", p_success=None)
+        verify(out, [proj] * 2, ct, [np.eye(4)] + rel, reg.solve_options.threshold_px, cal, VerifyOptions(check_side=check), bone_only=True)
+        assert out.success == expect, out.reason
+    out = replace(good, success=True, reason="ok (refined)", p_success=None)
+    verify(out, [proj] * 2, ct, [np.eye(4)] + rel, reg.solve_options.threshold_px, cal, VerifyOptions(), bone_only=True)
+    assert "--check-side" in out.reason and out.p_success == pytest.approx(good.p_success)
 
 
 def test_a_model_without_a_calibration_never_claims_success(calibrated_case) -> None:

@@ -226,9 +226,9 @@ def calibrated_sd(row: dict[str, Any], cal: Calibration) -> np.ndarray:
 def reliability(rows: Sequence[dict[str, Any]], cal: Calibration, min_p: float | None = None) -> dict[str, dict[str, Any]]:
     """Per setting and overall: n, right (mTRE < 5 mm), reported success, precision,
     recall, and the 68% / 95% interval coverage of each component among reported
-    successes. Rows without a pose, and rows of a setting the calibration does not vouch
-    for (:meth:`Calibration.vouches`), count as reported failures (p 0 where it does not
-    score the setting)."""
+    successes. Rows without a pose, rows of a setting the calibration does not vouch
+    for (:meth:`Calibration.vouches`) and rows the side check refused (``side_ok`` 0)
+    count as reported failures (p 0 where it does not score the setting)."""
     t = cal.threshold if min_p is None else float(min_p)
     out: dict[str, dict[str, Any]] = {}
     groups = sorted({r["setting"] for r in rows}) + ["all"]
@@ -236,7 +236,7 @@ def reliability(rows: Sequence[dict[str, Any]], cal: Calibration, min_p: float |
         sel = [r for r in rows if g == "all" or r["setting"] == g]
         right = np.array([float(r["mtre"]) < SUCCESS_MM for r in sel])
         p = np.array([float(cal.p_success(_matrix([r]))[0]) if r in _usable([r]) and cal.scores(r["setting"]) else 0.0 for r in sel])
-        said = (p >= t) & np.array([cal.vouches(r["setting"]) for r in sel], dtype=bool)
+        said = (p >= t) & np.array([cal.vouches(r["setting"]) and str(r.get("side_ok", "")) not in ("0.0", "0") for r in sel], dtype=bool)  # side check refused
         cov: dict[str, list[float]] = {}
         for c, k in zip(COMPONENTS, range(4)):
             z = []

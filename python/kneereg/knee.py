@@ -237,7 +237,7 @@ class KneeRegistrar:
         with verified bones placed beside it, so it verifies with the bone's knee
         calibration (the one fitted beside a placed femur) where one ships, also for a
         bone first registered alone (the femur verified only in its own joint pass)."""
-        from .verify import side_failed, verify
+        from .verify import SIDE_KEYS, side_failed, verify
 
         out = results[bone].registration
         reg = self._registrars[bone]
@@ -246,7 +246,7 @@ class KneeRegistrar:
             return
         if side_failed(out):  # the CT's mirror fit as well: no polish makes it the right side
             return
-        side = {k: v for k, v in (out.verification or {}).items() if k in ("side_similarity", "mirror_similarity", "side_ok")}
+        side = {k: v for k, v in (out.verification or {}).items() if k in SIDE_KEYS}
         placed_by_own = (out.refinement.get("other_bones") or {})
         fixed, from_others = [], 0
         for name, vol in ct.others:

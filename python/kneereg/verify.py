@@ -49,7 +49,7 @@ if TYPE_CHECKING:
     from .register import PreparedCT, Registration
 
 __all__ = ["FEATURES", "Calibration", "VerifyOptions", "calibration_for", "default_calibration", "verification_features", "verify", "setting_of", "std_groups",
-           "refined_similarity", "check_side", "side_failed"]
+           "refined_similarity", "check_side", "side_failed", "SIDE_KEYS"]
 
 FEATURES = (
     "inlier_share",
@@ -65,6 +65,7 @@ FEATURES = (
     "bone_only",
     "similarity_bone_only",
 )
+SIDE_KEYS = ("side_similarity", "mirror_similarity", "side_ok")  # what the side check (check_side) adds to ``verification``
 CALIBRATION_DIR = Path(__file__).parent / "assets" / "verification"
 CALIBRATION_FORMAT = "kneereg-verification/1"
 DISTINCT_MM = 5.0  # hypotheses farther apart than this count as different answers
@@ -380,7 +381,11 @@ def verify(
         reg.std_source = f"calibrated ({default[0]})"
     # else: no calibration data for this setting -- the PnP spread stays, labelled "pnp"
     threshold = calibration.threshold if options.min_p is None else options.min_p
-    if not calibration.scores(setting):
+    if calibration.meta.get("side_checked") and not options.check_side:
+        reg.success = False
+        reg.reason = ("unverified: this calibration was fitted on side-checked registrations (the other knee's CT refused first), "
+                      "so it vouches only for one: register with check_side=True (--check-side)")
+    elif not calibration.scores(setting):
         reg.success = False
         reg.reason = (f"unverified: this calibration scores {', '.join(calibration.meta['fitted_on'])} registrations only, "
                       f"not {setting}{' (a global pose is often tens of mm off): use --refine' if not feat['refined'] else ''}")
@@ -409,7 +414,7 @@ def check_side(reg: "Registration", mirror: "Registration", bone: str) -> None:
     own = refined_similarity(reg)
     alt = refined_similarity(mirror) if mirror.pose is not None and mirror.refinement else -1.0  # no pose: the least similarity
     ok = own > alt
-    reg.verification = {**(reg.verification or {}), "side_similarity": own, "mirror_similarity": alt, "side_ok": float(ok)}
+    reg.verification = {**(reg.verification or {}), **dict(zip(SIDE_KEYS, (own, alt, float(ok))))}
     if not ok and reg.success:
         reg.success = False
         reg.reason = (f"side check failed: the CT mirrored left-right (the other side's {bone}) fits the radiograph as well "
