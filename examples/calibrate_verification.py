@@ -46,7 +46,7 @@ from kneereg.phantom.articulate import FlexedKnee
 from kneereg.metrics import pose_errors
 from kneereg.models.model import CorrespondenceModel
 from kneereg.register import Registrar, default_model_path
-from kneereg.verify import CALIBRATION_DIR, FEATURES, SIDE_KEYS, Calibration, setting_of
+from kneereg.verify import CALIBRATION_DIR, FEATURES, SIDE_KEYS, Calibration, setting_of, side_refused
 
 SETS = {
     # 700003-700007 and 15000004-15000011 joined on 2026-12-21 (20 knees, was 7; --resume adds them to a bone's rows)
@@ -195,9 +195,9 @@ def _read(path: str | Sequence[str]) -> list[dict]:
 def fit(args: argparse.Namespace) -> None:
     rows = _read(args.csv)
     if args.side_checked:
-        if not any("side_ok" in r and r["side_ok"] != "" for r in rows):
+        if not any(r.get("side_ok") not in (None, "") for r in rows):
             raise SystemExit(f"--side-checked: no side check in {args.csv} (collect them with --check-side)")
-        rows = [r for r in rows if r.get("side_ok") != "0.0"]  # what the side check refuses is refused before the score
+        rows = [r for r in rows if not side_refused(r)]  # what the side check refuses is refused before the score
     model_path = args.model or default_model_path(args.bone)
     reg = Registrar(CorrespondenceModel.load(model_path), verification=None)
     fit_on = {"all": None, "refined": REFINED}.get(args.fit_on)

@@ -19,7 +19,7 @@ import numpy as np
 from scipy.optimize import minimize
 
 from .metrics import SUCCESS_MM
-from .verify import FEATURES, Calibration, _lookup, std_groups
+from .verify import FEATURES, Calibration, _lookup, side_refused, std_groups
 
 Z95 = 1.959964
 Z68 = 0.994458
@@ -236,7 +236,7 @@ def reliability(rows: Sequence[dict[str, Any]], cal: Calibration, min_p: float |
         sel = [r for r in rows if g == "all" or r["setting"] == g]
         right = np.array([float(r["mtre"]) < SUCCESS_MM for r in sel])
         p = np.array([float(cal.p_success(_matrix([r]))[0]) if r in _usable([r]) and cal.scores(r["setting"]) else 0.0 for r in sel])
-        said = (p >= t) & np.array([cal.vouches(r["setting"]) and str(r.get("side_ok", "")) not in ("0.0", "0") for r in sel], dtype=bool)  # side check refused
+        said = (p >= t) & np.array([cal.vouches(r["setting"]) and not side_refused(r) for r in sel], dtype=bool)
         cov: dict[str, list[float]] = {}
         for c, k in zip(COMPONENTS, range(4)):
             z = []

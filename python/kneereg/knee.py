@@ -237,16 +237,15 @@ class KneeRegistrar:
         with verified bones placed beside it, so it verifies with the bone's knee
         calibration (the one fitted beside a placed femur) where one ships, also for a
         bone first registered alone (the femur verified only in its own joint pass)."""
-        from .verify import SIDE_KEYS, side_failed, verify
+        from .verify import side_refused, verify
 
         out = results[bone].registration
         reg = self._registrars[bone]
         ct = prepared[bone]
         if out is None or out.pose is None or out.p_success is None or not out.refinement or reg.schedule_options.refine_volume != "tissue":
             return
-        if side_failed(out):  # the CT's mirror fit as well: no polish makes it the right side
+        if side_refused(out.verification or {}):  # the CT's mirror fit as well: no polish makes it the right side
             return
-        side = {k: v for k, v in (out.verification or {}).items() if k in SIDE_KEYS}
         placed_by_own = (out.refinement.get("other_bones") or {})
         fixed, from_others = [], 0
         for name, vol in ct.others:
@@ -268,8 +267,6 @@ class KneeRegistrar:
         out.success = True  # the consensus stood (p_success was computed); verify decides again
         calibration = reg.placed_calibration or reg.calibration
         verify(out, projectors, ct, rel, reg.solve_options.threshold_px, calibration, reg.verify_options, bone_only=False)
-        if side and out.verification is not None:
-            out.verification.update(side)  # the side check stands (it ran on the bone registered alone)
 
 
 def _known_poses(known: Mapping[str, np.ndarray] | None, bones: Sequence[str]) -> dict[str, np.ndarray]:

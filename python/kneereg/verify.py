@@ -38,7 +38,7 @@ import math
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Sequence
+from typing import TYPE_CHECKING, Any, Mapping, Sequence
 
 import numpy as np
 
@@ -49,7 +49,7 @@ if TYPE_CHECKING:
     from .register import PreparedCT, Registration
 
 __all__ = ["FEATURES", "Calibration", "VerifyOptions", "calibration_for", "default_calibration", "verification_features", "verify", "setting_of", "std_groups",
-           "refined_similarity", "check_side", "side_failed", "SIDE_KEYS"]
+           "refined_similarity", "check_side", "side_refused", "SIDE_KEYS"]
 
 FEATURES = (
     "inlier_share",
@@ -350,7 +350,8 @@ def verify(
     if reg.pose is None or not reg.success:
         return
     feat = verification_features(reg, projectors, ct, rel, threshold_px, options, bone_only)
-    reg.verification = feat
+    # a side check's verdict (check_side, on the bone registered alone) stands through later passes
+    reg.verification = {**feat, **{k: v for k, v in (reg.verification or {}).items() if k in SIDE_KEYS}}
     if calibration is None:
         if options.require_calibration:
             reg.success = False
@@ -405,12 +406,10 @@ def verify(
 
 def check_side(reg: "Registration", mirror: "Registration", bone: str) -> None:
     """The side check (in place): ``mirror`` is the same images registered to the CT
-    mirrored left-right (the other side's bone). A right pose's similarity beats its
-    mirror's on every calibration and evaluation knee (by >= 0.06 on radiographs,
-    >= 0.4 on bone-only DRRs; docs/verification.md), while a CT of the wrong knee
-    loses to its own mirror; so ``reg`` fails where the mirror fits at least as well.
-    Records ``side_similarity`` (this CT's), ``mirror_similarity`` and ``side_ok``
-    (1 / 0) in ``reg.verification``; needs refined registrations."""
+    mirrored left-right (the other side's bone). A right pose fits its images better
+    than its mirror does, while a CT of the wrong knee loses to its own mirror
+    (measured: docs/verification.md), so ``reg`` fails where the mirror fits at least as
+    well. Records :data:`SIDE_KEYS` in ``reg.verification``; needs refined registrations."""
     own = refined_similarity(reg)
     alt = refined_similarity(mirror) if mirror.pose is not None and mirror.refinement else -1.0  # no pose: the least similarity
     ok = own > alt
@@ -421,6 +420,8 @@ def check_side(reg: "Registration", mirror: "Registration", bone: str) -> None:
                       f"(image similarity {alt:.3f} against {own:.3f}): is the CT the other knee, or the radiograph flipped?")
 
 
-def side_failed(reg: "Registration | None") -> bool:
-    """Whether ``reg`` failed the side check (:func:`check_side`); False where none ran."""
-    return reg is not None and (reg.verification or {}).get("side_ok") == 0.0
+def side_refused(record: Mapping[str, Any]) -> bool:
+    """Whether a ``verification`` dict or a collected row says the side check refused
+    the pose (``side_ok`` 0, as a number or CSV text); False where none ran."""
+    v = record.get("side_ok")
+    return v not in (None, "") and float(v) == 0.0
