@@ -350,6 +350,28 @@ def test_a_side_checked_calibration_vouches_only_for_side_checked_registrations(
     assert "--check-side" in out.reason and out.p_success == pytest.approx(good.p_success)
 
 
+def test_the_side_check_defaults_to_how_the_calibration_was_fitted(tmp_path) -> None:
+    """``check_side=None`` (the default, and ``kneereg register`` without the flag) turns
+    the side check on exactly when the calibration was fitted on side-checked rows --
+    the only registrations it vouches for -- and an explicit value wins."""
+    import json
+
+    from kneereg.register import Registrar, default_model_path
+    from kneereg.verify import CALIBRATION_DIR
+
+    shipped = json.loads((CALIBRATION_DIR / "femur.json").read_text())
+    checked = tmp_path / "femur_side.json"
+    checked.write_text(json.dumps({**shipped, "meta": {**shipped["meta"], "side_checked": True}}))
+    plain = tmp_path / "femur_plain.json"
+    plain.write_text(json.dumps({**shipped, "meta": {k: v for k, v in shipped["meta"].items() if k != "side_checked"}}))
+    model = default_model_path("femur")
+    assert Registrar(model, verification=checked).verify_options.check_side
+    assert not Registrar(model, verification=checked, check_side=False).verify_options.check_side
+    assert not Registrar(model, verification=plain).verify_options.check_side
+    assert Registrar(model, verification=plain, check_side=True).verify_options.check_side
+    assert not Registrar(model, verification=None).verify_options.check_side
+
+
 def test_a_model_without_a_calibration_never_claims_success(calibrated_case) -> None:
     """The same right registration by a model the calibration was not fitted for (the
     femur model's weights nudged: a fine-tuned model): unverified under "auto", with

@@ -401,7 +401,9 @@ def _add_register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--finish", type=int, default=0, metavar="N", help="with --refine: screen every hypothesis on the coarse pyramid levels and finish only the best consensus and the N-1 most similar others at full resolution (~35%% faster, a little less precise); 0 finishes all (default %(default)s)")
     p.add_argument("--no-view-hypotheses", action="store_true", help="with --refine and two views: do not let each view's own global solve compete with the joint one")
     p.add_argument("--min-p", type=float, default=None, metavar="P", help="success=true only when the calibrated p_success (probability that the pose is within 5 mm) is >= P (default: the calibration's precision-first threshold)")
-    p.add_argument("--check-side", action="store_true", help="with --refine: also register the CT mirrored left-right and refuse the pose (success=false) where the mirror fits the radiograph as well -- a CT of the other knee; about twice the time")
+    p.add_argument("--check-side", action=argparse.BooleanOptionalAction, default=None,
+                   help="with --refine: also register the CT mirrored left-right and refuse the pose (success=false) where the mirror fits the radiograph as well -- "
+                        "a CT of the other knee; about twice the time (default: on where the bone's calibration was fitted with it, off elsewhere)")
     p.add_argument("--init", help="start pose JSON (world -> camera): skip the global solve, refine from it (implies --refine)")
     p.add_argument("--track-first-level", type=int, default=1, metavar="L", help="a sequence: tracked frames refine from this pyramid level on (0: all levels; default %(default)s)")
     p.add_argument("--no-track-predict", action="store_true", help="a sequence: start each tracked frame from the last pose, not from the constant-velocity prediction of the last two verified frames")

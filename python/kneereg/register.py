@@ -111,7 +111,9 @@ class Registrar(Matching, GlobalSolve, RefinementSchedule):
             prepared mirrored left-right and each refined registration that verifies is
             repeated with the mirror, which must fit the images less well -- a CT of the
             other knee is refused, at about twice the time. Registrations with bones
-            ``placed`` (the knee path's bones after the femur) are not checked.
+            ``placed`` (the knee path's bones after the femur) are not checked. None (the
+            default): on where the calibration was fitted on side-checked registrations
+            (it vouches for no other kind), else off.
         **options: any field of the three option classes, laid over them
             (``Registrar(path, refine=True, hypotheses=1, n_points=2048)``).
 
@@ -134,7 +136,7 @@ class Registrar(Matching, GlobalSolve, RefinementSchedule):
         threads: int | None = 1,
         verification: str | os.PathLike | None = "auto",
         min_p: float | None = None,
-        check_side: bool = False,
+        check_side: bool | None = None,
         **options: Any,
     ) -> None:
         self.match_options, self.solve_options, self.schedule_options = split_options(match, solve, schedule, options)
@@ -152,8 +154,10 @@ class Registrar(Matching, GlobalSolve, RefinementSchedule):
         from .verify import VerifyOptions, calibration_for
 
         # "auto" or a file: a model without a calibration never claims success
-        self.verify_options = VerifyOptions(min_p=min_p, require_calibration=verification is not None, check_side=bool(check_side))
         self.calibration = calibration_for(verification, cfg.bone, self.model_id)
+        if check_side is None:  # as the calibration was fitted: it vouches only for registrations made like its rows
+            check_side = self.calibration is not None and bool(self.calibration.meta.get("side_checked"))
+        self.verify_options = VerifyOptions(min_p=min_p, require_calibration=verification is not None, check_side=bool(check_side))
         # registrations with other bones placed (the knee path) have their own calibration where one ships
         self.placed_calibration = calibration_for(verification, f"{cfg.bone}-knee", self.model_id) if verification == "auto" else None
 
