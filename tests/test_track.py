@@ -229,3 +229,35 @@ def test_after_two_verified_frames_the_seed_is_the_predicted_pose(setup, predict
         assert third > 1.5
         assert pose_errors(ct.points, seeds.starts[2], got[1][1].pose).mtre < 1e-9
     assert pose_errors(ct.points, got[2][1].pose, truths[2]).mtre < 1.0
+
+
+def test_holding_the_tissue_at_the_seed_refines_the_bone_alike():
+    """A tracked frame of two realistic radiographs, started 2 mm and 1.5 deg off: with
+    the soft tissue held where the seed puts it (``Seed.hold_tissue``: rendered once per
+    level, not with every probe) the bone lands within a few tenths of a millimetre of
+    the truth and of where it lands with the tissue moving with it."""
+    from kneereg.capture import degrade
+    from kneereg.geometry import rotation_matrix
+    from kneereg.io.ct import CT
+    from kneereg.phantom import make_knee
+    from kneereg.phantom.articulate import bone_volumes, render_posture
+
+    knee = make_knee(900_107, spacing=2.0)
+    ct = CT.from_grid(knee.hu, knee.spacing, knee.origin, knee.labels, source="knee")
+    reg = Registrar(default_model_path("femur"), refine=True, hypotheses=1, refine_options={"psf_px": 1.0}, verification=None)
+    prep = reg.prepare_arrays(ct.hu, ct.labels, ct.spacing, ct.origin, "femur")
+    B = ct.bone_to_world @ prep.bone.bone_to_ct()  # prepared frame -> world
+    truth = kneereg.sample_training_pose(np.random.default_rng(11))  # prepared frame -> camera
+    cam = truth.matrix @ np.linalg.inv(B)
+    V = np.eye(4)  # the second view: the first turned 90 deg about its y axis through the bone
+    V[:3, :3] = rotation_matrix([0.0, np.pi / 2, 0.0])
+    V[:3, 3] = truth.t - V[:3, :3] @ truth.t
+    vols = bone_volumes(ct, {"femur": 1, "tibia": 2, "fibula": 3, "patella": 4})
+    images = [degrade(render_posture(ct, vols, dict.fromkeys(("femur", "tibia", "fibula", "patella"), c), kneereg.Projector()), np.random.default_rng(2 + j))
+              for j, c in enumerate([cam, V @ cam])]
+    start = kneereg.Pose.from_axis_angle(truth.rotvec + np.deg2rad([1.0, -0.8, 0.6]), truth.t + np.array([1.5, -1.0, 1.0]))
+    moving, held = (reg.register(images, [kneereg.Projector()] * 2, prep, view_poses=[V], refine=True,
+                                 seed=Seed(start, display_gamma=0.6, first_level=1, hold_tissue=h)).pose for h in (False, True))
+    assert pose_errors(prep.points, held, truth).mtre < 0.3
+    assert pose_errors(prep.points, held, moving).mtre < 0.3
+    assert pose_errors(prep.points, start, truth).mtre > 1.5  # (it did move)

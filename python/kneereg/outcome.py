@@ -44,6 +44,10 @@ class Seed:
     place_others: refine the other bones' placements on this frame (False: render
         them where ``others`` puts them, relative to this bone, and refine this bone
         only -- for the femur two of a tracked frame's three refinements, about half its time).
+    hold_tissue: render the bone's soft-tissue context held at ``pose`` while the bone is
+        refined (one render per level, as the other bones are) instead of moving it with
+        every probe -- the tissue box is the dearest render, and a neighbouring frame
+        moves it by about a millimetre.
     """
 
     pose: Pose
@@ -51,6 +55,7 @@ class Seed:
     display_gamma: float | None = None
     first_level: int = 0
     place_others: bool = True
+    hold_tissue: bool = False
 
     def __post_init__(self) -> None:
         if not isinstance(self.place_others, bool):

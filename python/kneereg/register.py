@@ -354,7 +354,10 @@ class Registrar(Matching, GlobalSolve, RefinementSchedule):
                 progress(f"{self.bone_name}: global solve done in {(time.perf_counter() - t0):.1f} s; refining {len(candidates)} hypothesis(es)"
                          + (f" and {n_spin} spin(s)" if n_spin else "") + " ...")
             t = time.perf_counter()
-            vol, known = self._tissue_moved(ct, known, None if tissue_with is None else placed[tissue_with])  # type: ignore[index]
+            carrier = None if tissue_with is None else placed[tissue_with]  # type: ignore[index]
+            if carrier is None and seed is not None and seed.hold_tissue:  # the tissue held where the seed puts it
+                carrier = Pose.from_matrix(seed.pose.matrix @ ct.bone.ct_to_bone)
+            vol, known = self._tissue_moved(ct, known, carrier)
             n_hyp = len(candidates) + n_spin
             screen = self.schedule_options.finish is not None and n_levels > 1 and n_hyp > self.schedule_options.finish
             coarse = (0, n_levels - 1) if screen else None

@@ -63,6 +63,9 @@ class TrackOptions:
         bone is refined. A frame after one that did not verify always places them.
     predict: after two verified frames in a row, start from the constant-velocity
         prediction (:func:`predict_pose`) instead of the last pose.
+    hold_tissue: tracked frames render the soft tissue held at the seed's pose while the
+        bone is refined (:attr:`~kneereg.outcome.Seed.hold_tissue`; False: it moves with the
+        bone, each probe rendering the whole tissue box, about twice the time per frame).
     """
 
     retry_every: int = 10
@@ -70,13 +73,14 @@ class TrackOptions:
     reuse_display_gamma: bool = True
     others_every: int = 1
     predict: bool = True
+    hold_tissue: bool = True
 
     def __post_init__(self) -> None:
         for name in ("retry_every", "first_level", "others_every"):
             v, low = getattr(self, name), 0 if name == "first_level" else 1
             if isinstance(v, bool) or not (isinstance(v, int) and v >= low):
                 raise ValueError(f"{name}: expected an integer >= {low}, got {v!r}")
-        for name in ("reuse_display_gamma", "predict"):
+        for name in ("reuse_display_gamma", "predict", "hold_tissue"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name}: expected True or False, got {getattr(self, name)!r}")
 
@@ -164,7 +168,7 @@ def track(registrar, ct: PreparedCT, frames: Sequence[tuple[Sequence[np.ndarray]
             ahead = predict_pose(verified[0], verified[1]) if options.predict and len(verified) == 2 else None
 
             def from_pose(p: Pose) -> Registration:
-                seed = Seed(p, others, gamma if options.reuse_display_gamma else None, options.first_level, place)
+                seed = Seed(p, others, gamma if options.reuse_display_gamma else None, options.first_level, place, options.hold_tissue)
                 return registrar.register(images, projectors, ct, view_poses=view_poses, refine=True, seed=seed)
 
             out = from_pose(pose if ahead is None else ahead)
