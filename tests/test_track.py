@@ -140,6 +140,20 @@ def test_unverified_frames_search_only_every_nth_time(setup):
     assert all(m == ("tracked" if got[0][1].pose is not None else "skipped") for m, _, _ in got[1:] if m != "search")
 
 
+def _tissue_case(knee_seed: int, pose_seed: int):
+    """A 2 mm procedural knee with a tissue-rendering femur registrar (no verification):
+    the CT, the registrar, the prepared femur, its frame -> world map and a true pose."""
+    from kneereg.io.ct import CT
+    from kneereg.phantom import make_knee
+
+    knee = make_knee(knee_seed, spacing=2.0)
+    ct = CT.from_grid(knee.hu, knee.spacing, knee.origin, knee.labels, source="knee")
+    reg = Registrar(default_model_path("femur"), refine=True, hypotheses=1, refine_options={"psf_px": 1.0}, verification=None)
+    prep = reg.prepare_arrays(ct.hu, ct.labels, ct.spacing, ct.origin, "femur")
+    B = ct.bone_to_world @ prep.bone.bone_to_ct()  # prepared frame -> world
+    return ct, reg, prep, B, kneereg.sample_training_pose(np.random.default_rng(pose_seed))  # (truth: prepared frame -> camera)
+
+
 def test_the_other_bones_start_where_the_previous_frame_placed_them():
     """A radiograph whose patella sits 30 mm and 25 deg away from the CT's posture (far
     outside one refinement's reach from there): the femur registration places it only
@@ -147,16 +161,9 @@ def test_the_other_bones_start_where_the_previous_frame_placed_them():
     frame of a sequence tells it) and reports that placement for the next frame."""
     from kneereg.capture import degrade
     from kneereg.geometry import rotation_matrix
-    from kneereg.io.ct import CT
-    from kneereg.phantom import make_knee
     from kneereg.phantom.articulate import bone_volumes, render_posture
 
-    knee = make_knee(900_105, spacing=2.0)
-    ct = CT.from_grid(knee.hu, knee.spacing, knee.origin, knee.labels, source="knee")
-    reg = Registrar(default_model_path("femur"), refine=True, hypotheses=1, refine_options={"psf_px": 1.0}, verification=None)
-    prep = reg.prepare_arrays(ct.hu, ct.labels, ct.spacing, ct.origin, "femur")
-    B = ct.bone_to_world @ prep.bone.bone_to_ct()  # prepared frame -> world
-    truth = kneereg.sample_training_pose(np.random.default_rng(9))  # prepared frame -> camera
+    ct, reg, prep, B, truth = _tissue_case(900_105, 9)
     cam = truth.matrix @ np.linalg.inv(B)  # world -> camera
     centre = B[:3, 3]
     move = np.eye(4)  # world -> world: the patella turned 25 deg about the femur's centroid and moved 30 mm
@@ -238,16 +245,9 @@ def test_holding_the_tissue_at_the_seed_refines_the_bone_alike():
     the truth and of where it lands with the tissue moving with it."""
     from kneereg.capture import degrade
     from kneereg.geometry import rotation_matrix
-    from kneereg.io.ct import CT
-    from kneereg.phantom import make_knee
     from kneereg.phantom.articulate import bone_volumes, render_posture
 
-    knee = make_knee(900_107, spacing=2.0)
-    ct = CT.from_grid(knee.hu, knee.spacing, knee.origin, knee.labels, source="knee")
-    reg = Registrar(default_model_path("femur"), refine=True, hypotheses=1, refine_options={"psf_px": 1.0}, verification=None)
-    prep = reg.prepare_arrays(ct.hu, ct.labels, ct.spacing, ct.origin, "femur")
-    B = ct.bone_to_world @ prep.bone.bone_to_ct()  # prepared frame -> world
-    truth = kneereg.sample_training_pose(np.random.default_rng(11))  # prepared frame -> camera
+    ct, reg, prep, B, truth = _tissue_case(900_107, 11)
     cam = truth.matrix @ np.linalg.inv(B)
     V = np.eye(4)  # the second view: the first turned 90 deg about its y axis through the bone
     V[:3, :3] = rotation_matrix([0.0, np.pi / 2, 0.0])
