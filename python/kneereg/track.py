@@ -65,7 +65,7 @@ class TrackOptions:
         prediction (:func:`predict_pose`) instead of the last pose.
     hold_tissue: tracked frames render the soft tissue held at the seed's pose while the
         bone is refined (:attr:`~kneereg.outcome.Seed.hold_tissue`; False: it moves with the
-        bone, each probe rendering the whole tissue box, about twice the time per frame).
+        bone, and each probe renders the whole tissue box).
     """
 
     retry_every: int = 10
