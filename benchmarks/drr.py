@@ -1,4 +1,4 @@
-"""DRR rendering: kneereg (Siddon, trilinear, slices) vs DiffDRR 0.6.1 (Siddon) and nanodrr 0.1.7 (trilinear), CPU.
+"""DRR rendering: kneereg (Siddon, trilinear, slices, slabs) vs DiffDRR 0.6.1 (Siddon) and nanodrr 0.1.7 (trilinear), CPU.
 
     python benchmarks/drr.py [--threads 1 2] [--peers diffdrr nanodrr] [--repeat-diffdrr 5]
                              [--repeat-nanodrr 10] [--repeat-kneereg 30]
@@ -31,14 +31,18 @@ march the largest step of ``STEP_FACTORS`` x finest spacing within the same tole
 the same reference (each scan stops at its first miss, so a lucky coarse setting past a
 failing finer one is not taken); kneereg's slice march (the same interpolant sampled on
 every k-th voxel-centre plane of each ray's dominant axis, four gathers a sample instead
-of eight) likewise the most planes per sample of ``SLICE_PLANES``. kneereg's Siddon image is compared too and timed
+of eight) likewise the most planes per sample of ``SLICE_PLANES``, and its slab march
+(the slice march on the volume's slab stack, pre-averaged along each axis over the
+planes a sample stands for; the stack is built once per volume and step, like nanodrr's
+``Subject``, and its build time is reported beside the render times, not in them) the
+most of ``SLAB_PLANES``. kneereg's Siddon image is compared too and timed
 where it is within tolerance. ``--peers nanodrr`` runs only this part and rewrites only
 its section of the results file.
 
 Voxel steps: for Siddon, the number of voxels each ray crosses inside the box (1 + the
 voxel-plane crossings strictly inside the box), counted exactly in numpy on every 4th
 row and column of the detector and scaled to all rays; for trilinear, the number of
-samples (chord length / step); for slices, the planes crossed / k (+1 per ray). ``steps/s = steps / median time``.
+samples (chord length / step); for slices and slabs, the planes crossed / k (+1 per ray). ``steps/s = steps / median time``.
 """
 
 from __future__ import annotations
@@ -139,7 +143,7 @@ def count_steps(volume, pose, projector, method: str, step: float | None, stride
     hit = tmax > tmin
     if method == "rays":
         return float(hit.sum()) * (h * w) / u.size
-    if method == "slices":  # samples on every k-th plane of each ray's dominant axis
+    if method in ("slices", "slabs"):  # samples on every k-th plane of each ray's dominant axis
         m = np.argmax(np.abs(d[hit]), axis=1)
         k = np.maximum(1, np.round(step / volume.spacing[m]))
         planes = (tmax - tmin)[hit] * np.abs(d[hit][np.arange(len(m)), m])
@@ -257,6 +261,7 @@ NANODRR_REF_SAMPLES = 1024
 NANODRR_SAMPLES = (16, 32, 64, 128, 256, 512)
 STEP_FACTORS = (0.25, 0.5, 0.75, 1.0, 1.5, 2.0, 2.5, 3.0, 4.0, 5.0, 6.0, 8.0)  # x finest spacing, fine -> coarse
 SLICE_PLANES = (1, 2, 3, 4, 5, 6, 8)  # slices: a sample every k planes (step k x finest spacing)
+SLAB_PLANES = (1, 2, 3, 4, 6, 8, 12, 16, 24, 32)  # slabs: the same, on the slab stack
 
 
 def rel_l1(img: np.ndarray, ref: np.ndarray) -> float:
@@ -297,6 +302,18 @@ def worker_nanodrr(threads: int, repeat_nanodrr: int, repeat_kneereg: int, sizes
                 if e > MATCH_L1:
                     break
                 settings["slices"] = (k * h, e)
+            for k in SLAB_PLANES:
+                e = rel_l1(kneereg.render_drr(vol, pose, proj, method="slabs", step=k * h), ref)
+                if e > MATCH_L1:
+                    break
+                settings["slabs"] = (k * h, e)
+            t_stack = None
+            if "slabs" in settings:  # the one-off stack build, timed on a fresh copy of the volume
+                fresh = kneereg.Volume(vol.data, vol.spacing, vol.origin)
+                t0 = time.perf_counter()
+                fresh.slab_stack(settings["slabs"][0])
+                t_stack = time.perf_counter() - t0
+                del fresh
             err_s = rel_l1(kneereg.render_drr(vol, pose, proj, method="siddon"), ref)
             if err_s <= MATCH_L1:
                 settings["siddon"] = (None, err_s)
@@ -317,6 +334,7 @@ def worker_nanodrr(threads: int, repeat_nanodrr: int, repeat_kneereg: int, sizes
                         rel_l1_siddon=err_s, t_kneereg=t_k, t_nanodrr=t_nano, ratio=t_nano / t_k,
                         t_kneereg_min=t_k_min, t_nanodrr_min=t_nano_min, ratio_min=t_nano_min / t_k_min,
                         samples_nanodrr=nano_samples, steps=count_steps(vol, pose, proj, method, st),
+                        t_stack=t_stack if method == "slabs" else None,
                     )
                 )
                 what = method if st is None else f"{method} step {st:.3g} mm"
@@ -335,6 +353,8 @@ def table_nanodrr(rows: list[dict]) -> str:
     lines = ["| " + " | ".join(cols) + " |", "|" + "|".join(["---"] * len(cols)) + "|"]
     for r in rows:
         method = r["method"] if r["step"] is None else f"{r['method']}, step {r['step']:.3g} mm"
+        if r.get("t_stack") is not None:
+            method += f" (stack built once: {r['t_stack'] * 1e3:.0f} ms)"
         steps = "-" if r["method"] == "siddon" else f"{r['samples_nanodrr'] / 1e6:.2f} M / {r['steps'] / 1e6:.2f} M"
         cells = [
             f"{r['volume']} {tuple(r['shape'])}", r["image"], str(r["threads"]), str(r["n_samples"]),
@@ -439,7 +459,10 @@ def main() -> None:
             f"accuracy: the reference is nanodrr's converged image ({NANODRR_REF_SAMPLES} samples/ray); each side runs "
             f"at its fastest setting within rel. L1 {MATCH_L1:g} of it (nanodrr: fewest of "
             f"{', '.join(map(str, NANODRR_SAMPLES))} samples/ray; kneereg trilinear: largest step of "
-            f"{', '.join(f'{f:g}' for f in STEP_FACTORS)} x the finest spacing; each scan stops at its first miss). "
+            f"{', '.join(f'{f:g}' for f in STEP_FACTORS)} x the finest spacing; slices: most planes per sample of "
+            f"{', '.join(map(str, SLICE_PLANES))}; slabs: of {', '.join(map(str, SLAB_PLANES))}, on the volume's slab "
+            "stack, built once per volume and step like nanodrr's Subject (its build time is in the method column, "
+            "not in the render times); each scan stops at its first miss). "
             "kneereg's Siddon image is compared with the same reference and timed only where it is within tolerance. "
             "The rel. L1 columns are against the reference; kneereg's converged trilinear image sits ~2e-4 from it (the "
             "interpolants differ in the outer half-voxel: nanodrr zero-pads, kneereg clamps to the box face). "

@@ -38,7 +38,7 @@ def test_sphere_within_discretization(projector):
     closest = src + along[:, None] * d
     dist = np.linalg.norm(closest, axis=1)
     want = (mu * 2 * np.sqrt(np.clip(r**2 - dist**2, 0, None))).reshape(projector.shape)
-    for method in ("siddon", "trilinear", "slices"):
+    for method in ("siddon", "trilinear", "slices", "slabs"):
         img = kneereg.render_drr(vol, pose, projector, method=method)
         inner = dist.reshape(projector.shape) < r - 2  # away from the staircase rim
         err = np.abs(img - want)[inner]
@@ -180,6 +180,52 @@ def test_bad_render_arguments(projector):
         _core.render_drr(np.full((4, 4, 4), np.nan, np.float32), (1.0,) * 3, (0.0,) * 3, pose.matrix[None], *projector.core_args())
     with pytest.raises(TypeError):
         _core.render_drr(np.ones((4, 4, 4), np.float64), (1.0,) * 3, (0.0,) * 3, pose.matrix[None], *projector.core_args())
+    # the slab march needs its stack, of the volume's shape, and a step; no stack elsewhere
+    args = (*vol.core_args(), pose.matrix[None], *projector.core_args())
+    stack = vol.slab_stack(2.0)
+    with pytest.raises(ValueError, match="slabs"):
+        _core.render_drr(*args, method="slabs", step=2.0)
+    with pytest.raises(ValueError, match="slabs"):
+        _core.render_drr(*args, method="slabs", step=2.0, slabs=stack[:, :3])
+    with pytest.raises(ValueError, match="step"):
+        _core.render_drr(*args, method="slabs", slabs=stack)
+    with pytest.raises(ValueError, match="slabs"):
+        _core.render_drr(*args, method="siddon", slabs=stack)
+    for bad in (0.0, -1.0, float("nan"), True, "2"):
+        with pytest.raises(ValueError, match="step"):
+            kneereg.render_drr(vol, pose, projector, method="slabs", step=bad)
+
+
+def test_the_slab_stack_is_built_once_and_is_the_exact_slab_mean():
+    rng = np.random.default_rng(2)
+    vol = kneereg.Volume(rng.random((6, 7, 9), dtype=np.float32), spacing=(1.0, 2.0, 0.5))
+    stack = vol.slab_stack(2.0)  # planes per sample: 2, 1, 4
+    assert stack.shape == (3, 6, 7, 9) and not stack.flags.writeable
+    assert vol.slab_stack(2.1) is stack  # the same planes per sample: the cached stack
+    assert vol.slab_stack() is stack  # default: 4 of the finest spacing, 2 mm here
+    assert vol.slab_stack(4.0) is not stack  # 4, 2, 8 planes
+    # independent check, on the planes the march samples (the multiples of k, and the
+    # last plane standing for the multiple just past it): the mean over
+    # [c - k/2, c + k/2], cut to the box [-0.5, n - 0.5], of the edge-clamped linear
+    # interpolant along each axis, by a fine midpoint sum in numpy
+    for axis, k in enumerate((2, 1, 4)):
+        d = np.moveaxis(vol.data.astype(np.float64), axis, 0)
+        got = np.moveaxis(stack[axis], axis, 0)
+        n = d.shape[0]
+        checked = 0
+        for p in range(n):
+            c = p if p % k == 0 else -(-p // k) * k if p == n - 1 else None
+            if c is None or c - k / 2 >= n - 0.5:
+                continue
+            lo, hi = max(c - k / 2, -0.5), min(c + k / 2, n - 0.5)
+            x = np.clip(lo + (np.arange(4000) + 0.5) / 4000 * (hi - lo), 0, n - 1)
+            i0 = np.minimum(np.floor(x).astype(int), n - 2)
+            f = (x - i0)[:, None, None]
+            want = ((1 - f) * d[i0] + f * d[i0 + 1]).mean(0)
+            np.testing.assert_allclose(got[p], want, rtol=1e-4, atol=1e-6, err_msg=f"axis {axis}, plane {p}")
+            checked += 1
+        assert checked >= n // k
+
 
 
 def test_zero_padding_changes_nothing(projector, oblique_pose):
@@ -189,8 +235,9 @@ def test_zero_padding_changes_nothing(projector, oblique_pose):
     data = np.pad(np.random.default_rng(5).random((10, 12, 14), dtype=np.float32) * 0.03, 1)
     vol = kneereg.Volume(data, spacing=(1.5, 1.0, 2.0))
     padded = kneereg.Volume(np.pad(data, ((7, 3), (0, 9), (4, 4))), vol.spacing, vol.origin - np.array([7, 0, 4]) * vol.spacing)
-    for method in ("siddon", "trilinear", "slices"):
-        step = 0.3 if method == "trilinear" else None  # slices: every plane, the same lattice padded or not
+    for method in ("siddon", "trilinear", "slices", "slabs"):
+        # slices and slabs: every plane, the same lattice padded or not
+        step = {"trilinear": 0.3, "slabs": 1.0}.get(method)
         a = kneereg.render_drr(vol, oblique_pose, projector, method=method, step=step)
         b = kneereg.render_drr(padded, oblique_pose, projector, method=method, step=step)
         tol = 2e-3 * a.max() if method == "trilinear" else 1e-5  # trilinear: sample positions shift

@@ -30,6 +30,7 @@ REL_L2 = 2e-4  # measured 3.4e-5 at (1024 samples/ray, step 0.1 mm); converged f
 CORR = 0.99999
 N_SAMPLES = 1024
 STEP = 0.1  # mm
+SLABS_REL_L2 = 1e-2  # slab march, AP / lateral views, 4 and 8 planes a sample (measured <= 7.3e-3; slices 0.09-0.16)
 SLICES_REL_L2 = 1e-2  # one sample per voxel plane (measured 5.9e-3; trilinear at a 1 mm step 3.3e-3): the midpoint rule, not the float floor
 
 
@@ -67,6 +68,30 @@ def test_slices_match_nanodrr(projector):
     assert rel_l2(ours, ref) < SLICES_REL_L2
     mirrored = kneereg.Volume(vol.data[::-1].copy(), vol.spacing, vol.origin)
     assert rel_l2(kneereg.render_drr(mirrored, OBLIQUE, projector, method="slices"), ref) > 0.05
+
+
+@pytest.mark.parametrize("view", ["AP", "lateral", "oblique"])
+def test_slabs_match_nanodrr_where_slices_drift(view):
+    """The slab march (the slice march on the slab stack, pre-averaged over the planes a
+    sample stands for) stays near nanodrr's converged image at steps where the plain
+    slice march has drifted off: exact for rays along an axis, so the gain is largest
+    for the near-axial views of a CT and smaller (error second order in the ray's tilt
+    within a slab) for an oblique one."""
+    vol = _volume()
+    projector = AGREEMENT_PROJECTORS["off-centre"]
+    pose = {"AP": kneereg.Pose.canonical_view(0.0, 700.0), "lateral": kneereg.Pose.canonical_view(90.0, 700.0), "oblique": OBLIQUE}[view]
+    subject, drr, rt_inv = to_nanodrr(vol, pose, projector)
+    ref = render(subject, drr, rt_inv, n_samples=N_SAMPLES)[0]
+    h = float(vol.spacing.min())
+    err = {(m, k): rel_l2(kneereg.render_drr(vol, pose, projector, method=m, step=k * h), ref) for m in ("slabs", "slices") for k in (1, 4, 8)}
+    assert err["slabs", 1] < SLICES_REL_L2
+    if view == "oblique":
+        assert err["slabs", 4] < err["slices", 4] / 2, err
+    else:
+        assert max(err["slabs", 4], err["slabs", 8]) < SLABS_REL_L2, err
+        assert err["slabs", 8] < err["slices", 8] / 10, err
+    mirrored = kneereg.Volume(vol.data[::-1].copy(), vol.spacing, vol.origin)
+    assert rel_l2(kneereg.render_drr(mirrored, pose, projector, method="slabs", step=4 * h), ref) > 0.05
 
 
 def test_batch_of_canonical_and_sampled_views_matches_nanodrr():

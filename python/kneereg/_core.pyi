@@ -45,8 +45,19 @@ def render_drr(
     principal_point: tuple[float, float],
     method: str = "siddon",
     step: float | None = None,
+    slabs: npt.NDArray[np.float32] | None = None,
 ) -> npt.NDArray[np.float32]:
-    """``(B, H, W)`` line integrals; ``method`` is ``"siddon"`` or ``"trilinear"``."""
+    """``(B, H, W)`` line integrals; ``method`` is ``"siddon"``, ``"trilinear"``,
+    ``"slices"`` or ``"slabs"`` (which needs ``slabs``, the :func:`slab_stack` for ``step``)."""
+
+def slab_stack(
+    volume: npt.NDArray[np.float32],
+    spacing: tuple[float, float, float],
+    origin: tuple[float, float, float],
+    step: float,
+) -> npt.NDArray[np.float32]:
+    """``(3, I, J, K)``: copy ``a`` averaged along axis ``a`` over the planes a slab-march
+    sample at ``step`` mm stands for."""
 
 def render_drr_labels(
     volume: npt.NDArray[np.float32],

@@ -1,5 +1,5 @@
-"""DRR rendering through the compiled core (Siddon exact path, trilinear ray-march and
-its slice-aligned form).
+"""DRR rendering through the compiled core (Siddon exact path, trilinear ray-march, its
+slice-aligned form, and that form on the volume's slab stack).
 
 A pixel ``img[v, u]`` is the line integral of attenuation along the ray from the source
 to pixel centre ``(u, v)`` inside the volume box. Rendering releases the GIL and runs
@@ -34,7 +34,7 @@ def render_drr(
     volume: Volume,
     pose: Pose | np.ndarray | Sequence[Pose],
     projector: Projector,
-    method: Literal["siddon", "trilinear", "slices"] = "siddon",
+    method: Literal["siddon", "trilinear", "slices", "slabs"] = "siddon",
     step: float | None = None,
 ) -> np.ndarray:
     """Render DRRs of ``volume`` seen under ``pose`` by ``projector``.
@@ -48,7 +48,11 @@ def render_drr(
             the trilinear interpolant every ``step`` mm; default half the finest spacing)
             or ``"slices"`` (the same interpolant sampled where each ray crosses every
             k-th voxel-centre plane of its dominant axis, k = ``step`` / that axis's
-            spacing rounded, default 1: bilinear there, half the gathers).
+            spacing rounded, default 1: bilinear there, half the gathers) or ``"slabs"``
+            (that march on :meth:`Volume.slab_stack`, pre-averaged over the k planes
+            each sample stands for: exact for axis-parallel rays, so far larger steps
+            keep the accuracy; default step :meth:`Volume.slab_step`; the stack is
+            built on first use and kept on the volume).
 
     Returns:
         ``(H, W)`` float32 for one pose, ``(B, H, W)`` for a batch.
@@ -61,7 +65,11 @@ def render_drr(
     """
     _check(volume, projector)
     poses, batched = as_pose_array(pose)
-    out = _core.render_drr(*volume.core_args(), poses, *projector.core_args(), method=method, step=step)
+    slabs = None
+    if method == "slabs":
+        step = volume.slab_step(step)
+        slabs = volume.slab_stack(step)
+    out = _core.render_drr(*volume.core_args(), poses, *projector.core_args(), method=method, step=step, slabs=slabs)
     return out if batched else out[0]
 
 

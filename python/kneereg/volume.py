@@ -6,7 +6,10 @@ from typing import Sequence
 
 import numpy as np
 
-__all__ = ["Volume"]
+__all__ = ["Volume", "SLAB_PLANES"]
+
+SLAB_PLANES = 4
+"""The ``"slabs"`` DRR method's default planes per sample along the finest axis."""
 
 
 class Volume:
@@ -28,7 +31,7 @@ class Volume:
         array([-3., -3., -3.])
     """
 
-    __slots__ = ("data", "spacing", "origin")
+    __slots__ = ("data", "spacing", "origin", "_slabs")
 
     def __init__(self, data: np.ndarray, spacing: float | Sequence[float] = 1.0, origin: Sequence[float] | np.ndarray | None = None):
         arr = np.asarray(data)
@@ -53,6 +56,7 @@ class Volume:
         self.data = arr
         self.spacing = sp
         self.origin = org
+        self._slabs: dict[tuple[int, ...], np.ndarray] = {}
 
     @property
     def shape(self) -> tuple[int, int, int]:
@@ -76,6 +80,29 @@ class Volume:
 
     def core_args(self) -> tuple[np.ndarray, tuple[float, float, float], tuple[float, float, float]]:
         return self.data, tuple(self.spacing), tuple(self.origin)  # type: ignore[return-value]
+
+    def slab_step(self, step: float | None = None) -> float:
+        """The ``"slabs"`` method's sample spacing (mm): ``step``, checked, or by default
+        :data:`SLAB_PLANES` of the finest voxel spacing."""
+        step = SLAB_PLANES * float(self.spacing.min()) if step is None else step
+        if isinstance(step, bool) or not (isinstance(step, (int, float, np.floating, np.integer)) and np.isfinite(step) and step > 0):
+            raise ValueError(f"step: expected a finite step > 0 mm, got {step!r}")
+        return float(step)
+
+    def slab_stack(self, step: float | None = None) -> np.ndarray:
+        """The ``(3, I, J, K)`` slab stack the ``"slabs"`` DRR method samples for ``step``
+        mm (:meth:`slab_step`): copy ``a`` averaged along axis ``a`` over the planes a
+        sample stands for. Built once per planes-per-sample and kept (read-only, three
+        times the volume's memory), so ``data`` is taken as immutable."""
+        from . import _core
+
+        step = self.slab_step(step)
+        key = tuple(max(1, int(step / s + 0.5)) for s in self.spacing)
+        if key not in self._slabs:
+            stack = _core.slab_stack(*self.core_args(), step=step)
+            stack.flags.writeable = False
+            self._slabs[key] = stack
+        return self._slabs[key]
 
     def block_mean(self, k: int) -> "Volume":
         """The mean over ``k^3`` voxel blocks (zero-padded at the far edges): voxels ``k``

@@ -1,7 +1,8 @@
 //! Digitally reconstructed radiographs: Siddon's exact radiological path (Jacobs'
 //! incremental form, [`siddon`]), a trilinear ray-march and its slice-aligned form
 //! ([`slices`]: the same interpolant sampled on the dominant axis's voxel planes,
-//! half the gathers).
+//! half the gathers) and that march on a slab stack ([`slabs`]: copies pre-averaged
+//! along each axis over the planes a sample stands for, far fewer samples).
 //!
 //! A DRR pixel `img[v, u]` is the line integral of the volume along the segment of
 //! the ray from the source (camera origin) to the detector point of pixel centre
@@ -15,10 +16,11 @@ use crate::volume::VolumeView;
 use nalgebra::Vector3;
 use rayon::prelude::*;
 use siddon::{Walk, LANES};
-use slices::Slices;
+use slices::{Plan, Slices};
 use trilinear::March;
 
 mod siddon;
+pub mod slabs;
 mod slices;
 #[cfg(target_arch = "x86_64")]
 mod sums;
@@ -51,6 +53,9 @@ pub enum Method {
     /// Samples of the trilinear interpolant on every k-th voxel-centre plane of each
     /// ray's dominant axis, k = `step` / that axis's spacing rounded (>= 1).
     Slices { step: f64 },
+    /// The slice march on a slab stack built for the same `step`
+    /// ([`slabs::stack`], rendered by [`render_slabs`]).
+    Slabs { step: f64 },
 }
 
 /// One ray in shifted voxel-index space, clipped to the box.
@@ -181,8 +186,11 @@ impl Clip {
         // Axis 2 along the remaining rows: each row is only searched below the
         // lowest first non-zero and above the highest last non-zero found so far.
         let (mut k_lo, mut k_hi) = (n[2], 0);
-        for i in lo[0]..hi[0] {
+        'rows: for i in lo[0]..hi[0] {
             for j in lo[1]..hi[1] {
+                if k_lo == 0 && k_hi == n[2] {
+                    break 'rows; // the whole axis is occupied: no row can widen it
+                }
                 let r = row(i, j);
                 if let Some(p) = r[..k_lo].iter().position(|&v| v != 0.0) {
                     k_lo = p;
@@ -209,7 +217,7 @@ impl Clip {
 }
 
 fn check_method(method: Method, vol: &VolumeView) -> Result<()> {
-    if let Method::Trilinear { step } | Method::Slices { step } = method {
+    if let Method::Trilinear { step } | Method::Slices { step } | Method::Slabs { step } = method {
         if !(step.is_finite() && step > 0.0) {
             return Err(Error::Invalid {
                 name: "step",
@@ -244,6 +252,48 @@ pub fn render(
     method: Method,
     out: &mut [f32],
 ) -> Result<()> {
+    if let Method::Slabs { .. } = method {
+        return Err(Error::Invalid {
+            name: "method",
+            expected: "siddon, trilinear or slices here (slabs need their stack: render_slabs)"
+                .into(),
+            actual: "slabs".into(),
+        });
+    }
+    render_on(vol, vol.data, poses, proj, method, out)
+}
+
+/// [`render`] with [`Method::Slabs`]: `stack` is [`slabs::stack`] of `vol` built for
+/// `step` (`3 x` the volume's voxels).
+pub fn render_slabs(
+    vol: &VolumeView,
+    stack: &[f32],
+    poses: &[Pose],
+    proj: &Projector,
+    step: f64,
+    out: &mut [f32],
+) -> Result<()> {
+    let voxels = vol.data.len();
+    if stack.len() != 3 * voxels {
+        return Err(Error::Shape {
+            name: "slabs",
+            expected: format!("3 x the volume's {voxels} voxels"),
+            actual: format!("{} values", stack.len()),
+        });
+    }
+    render_on(vol, stack, poses, proj, Method::Slabs { step }, out)
+}
+
+/// The renderers' shared body: rays clipped to `vol`'s occupied box, gathers from
+/// `data` (the volume itself, or its slab stack for [`Method::Slabs`]).
+fn render_on(
+    vol: &VolumeView,
+    data: &[f32],
+    poses: &[Pose],
+    proj: &Projector,
+    method: Method,
+    out: &mut [f32],
+) -> Result<()> {
     check_method(method, vol)?;
     let (h, w) = (proj.height, proj.width);
     if out.len() != poses.len() * h * w {
@@ -253,14 +303,30 @@ pub fn render(
             actual: format!("{}", out.len()),
         });
     }
+    // the reach of each interpolant beyond the non-zero voxels; for slabs, enough
+    // that an end sample's whole slab lies in the zeros when a ray starts or stops
+    // at the clip box rather than at the grid's face (its slab covers only that part)
     let margin = match method {
         Method::Siddon => 0,
         Method::Trilinear { .. } | Method::Slices { .. } => 1,
+        Method::Slabs { step } => {
+            slabs::planes_per_sample(step, &vol.spacing)
+                .into_iter()
+                .max()
+                .unwrap_or(1)
+                + 2
+        }
     };
     let Some(clip) = Clip::occupied(vol, margin) else {
         out.iter_mut().for_each(|x| *x = 0.0);
         return Ok(());
     };
+    let src = VolumeView { data, ..*vol };
+    let plan = match method {
+        Method::Slices { step } | Method::Slabs { step } => Plan::new(step, &vol.spacing),
+        _ => Plan::new(1.0, &vol.spacing),
+    };
+    let voxels = vol.data.len();
     let frames: Vec<RayFrame> = poses.iter().map(|p| RayFrame::new(p, vol, proj)).collect();
     let column = |b: usize, u: usize, v0: usize, out: &mut [f32]| {
         let ray = |v: usize| frames[b].ray(&clip, u as f64, (v0 + v) as f64);
@@ -279,11 +345,17 @@ pub fn render(
                 |r| March::new(r, step),
                 |ms, sums| trilinear::integrate(vol, ms, sums),
             ),
-            Method::Slices { step } => packet_column::<Slices, { slices::LANES }>(
+            Method::Slices { .. } => packet_column::<Slices, { slices::LANES }>(
                 out,
                 ray,
-                |r| Slices::new(r, step, &vol.spacing),
+                |r| Slices::new(r, &plan),
                 |rs, sums| slices::integrate(vol, rs, sums),
+            ),
+            Method::Slabs { .. } => packet_column::<Slices, { slices::LANES }>(
+                out,
+                ray,
+                |r| Slices::new(r, &plan).on_stack(voxels),
+                |rs, sums| slices::integrate(&src, rs, sums),
             ),
         }
     };
@@ -334,7 +406,8 @@ const TILE_V: usize = LANES;
 
 /// Fill `out` (`(B, H, W)` row-major) by calling `column(b, u, v0, seg)` for the
 /// column segments `seg` = pixels `(v0.., u)` of each tile, in parallel over tiles.
-/// Tiles are computed into a tile-major, column-major scratch buffer, then copied.
+/// A tile is computed column-major on the stack, then written to its own pixels of
+/// `out` (no image-sized scratch buffer to allocate and copy per render).
 fn for_each_column_tiled(
     batch: usize,
     h: usize,
@@ -343,26 +416,40 @@ fn for_each_column_tiled(
     column: impl Fn(usize, usize, usize, &mut [f32]) + Sync,
 ) {
     let (tv, tu) = (h.div_ceil(TILE_V), w.div_ceil(TILE_U));
-    const TILE: usize = TILE_U * TILE_V;
-    let mut scratch = vec![0f32; batch * tv * tu * TILE];
-    scratch
-        .par_chunks_mut(TILE)
-        .enumerate()
-        .for_each(|(t, tile)| {
-            let (b, r) = (t / (tv * tu), t % (tv * tu));
-            let (v0, u0) = (r % tv * TILE_V, r / tv * TILE_U);
-            let rows = TILE_V.min(h - v0);
-            for du in 0..TILE_U.min(w - u0) {
-                column(b, u0 + du, v0, &mut tile[du * TILE_V..][..rows]);
+    assert_eq!(out.len(), batch * h * w, "out holds (B, H, W) pixels");
+    let dst = Pixels(out.as_mut_ptr());
+    (0..batch * tv * tu).into_par_iter().for_each(|t| {
+        let (b, r) = (t / (tv * tu), t % (tv * tu));
+        let (v0, u0) = (r % tv * TILE_V, r / tv * TILE_U);
+        let rows = TILE_V.min(h - v0);
+        let mut tile = [0f32; TILE_U * TILE_V];
+        for du in 0..TILE_U.min(w - u0) {
+            let seg = &mut tile[du * TILE_V..][..rows];
+            column(b, u0 + du, v0, seg);
+            for (dv, &x) in seg.iter().enumerate() {
+                // SAFETY: pixel (b, v0 + dv, u0 + du) is inside `out` (dv < rows,
+                // du < the tile's width) and belongs to this tile alone.
+                unsafe { dst.write((b * h + v0 + dv) * w + u0 + du, x) };
             }
-        });
-    out.par_chunks_mut(w).enumerate().for_each(|(row, line)| {
-        let (b, v) = (row / h, row % h);
-        let base = (b * tu * tv + v / TILE_V) * TILE + v % TILE_V;
-        for (u, px) in line.iter_mut().enumerate() {
-            *px = scratch[base + (u / TILE_U) * tv * TILE + (u % TILE_U) * TILE_V];
         }
     });
+}
+
+/// The output image shared by the tile tasks, each writing only its own pixels.
+#[derive(Clone, Copy)]
+struct Pixels(*mut f32);
+
+// SAFETY: tasks write disjoint pixels of one live buffer (see for_each_column_tiled).
+unsafe impl Send for Pixels {}
+unsafe impl Sync for Pixels {}
+
+impl Pixels {
+    /// # Safety
+    /// `i` must be in bounds of the buffer and written by no other task.
+    unsafe fn write(self, i: usize, x: f32) {
+        // SAFETY: the caller's contract.
+        unsafe { *self.0.add(i) = x };
+    }
 }
 
 /// Volume values are not scanned up front (that alone would read the whole grid per
@@ -604,6 +691,56 @@ mod tests {
     }
 
     #[test]
+    fn slabs_keep_the_accuracy_the_slice_march_loses_at_large_steps() {
+        // random voxels (the midpoint rule's worst case), near-axis-parallel rays: at
+        // k = 4 planes a sample the slab march is several times closer to a fine
+        // trilinear march than the plain slice march (measured ~10x; what is left is
+        // mostly the end samples, whose slab reaches past the ray's ends)
+        let shape = [30, 26, 22];
+        let mut rng = crate::rng::Rng::new(11);
+        let data: Vec<f32> = (0..30 * 26 * 22).map(|_| rng.uniform() as f32).collect();
+        let vol = VolumeView::new(&data, shape, [1.0; 3], [-15.0, -12.0, -10.0]).unwrap();
+        let proj = projector(24);
+        let k = 4.0;
+        let mut stack = vec![0f32; 3 * data.len()];
+        slabs::stack(&vol, slabs::planes_per_sample(k, &vol.spacing), &mut stack).unwrap();
+        let rel = |a: &[f32], b: &[f32]| {
+            let l1: f64 = b.iter().map(|x| x.abs() as f64).sum();
+            a.iter()
+                .zip(b)
+                .map(|(x, y)| (x - y).abs() as f64)
+                .sum::<f64>()
+                / l1
+        };
+        for azimuth in [0.0, std::f64::consts::FRAC_PI_2] {
+            let pose = Pose::canonical_view(azimuth, 700.0);
+            let mut fine = vec![0f32; 24 * 24];
+            render(
+                &vol,
+                &[pose],
+                &proj,
+                Method::Trilinear { step: 0.05 },
+                &mut fine,
+            )
+            .unwrap();
+            let mut sl = vec![0f32; 24 * 24];
+            render(&vol, &[pose], &proj, Method::Slices { step: k }, &mut sl).unwrap();
+            let mut sb = vec![0f32; 24 * 24];
+            render_slabs(&vol, &stack, &[pose], &proj, k, &mut sb).unwrap();
+            let (e_sl, e_sb) = (rel(&sl, &fine), rel(&sb, &fine));
+            assert!(
+                e_sb < 1.5e-2 && e_sb * 5.0 < e_sl,
+                "azimuth {azimuth}: slabs {e_sb}, slices {e_sl}"
+            );
+        }
+        // a stack of the wrong size, and slabs through `render`, are errors
+        let mut img = vec![0f32; 24 * 24];
+        let pose = Pose::canonical_view(0.0, 700.0);
+        assert!(render_slabs(&vol, &stack[1..], &[pose], &proj, k, &mut img).is_err());
+        assert!(render(&vol, &[pose], &proj, Method::Slabs { step: k }, &mut img).is_err());
+    }
+
+    #[test]
     fn rays_missing_the_volume_are_zero_and_batches_match() {
         let data = vec![1.0f32; 8];
         let vol = VolumeView::new(&data, [2, 2, 2], [1.0; 3], [-0.5; 3]).unwrap();
@@ -699,7 +836,7 @@ mod tests {
             }
             let sl: Vec<Slices> = rays
                 .iter()
-                .map(|r| Slices::new(r, 1.0 + (i % 3) as f64, &vol.spacing))
+                .map(|r| Slices::new(r, &Plan::new(1.0 + (i % 3) as f64, &vol.spacing)))
                 .collect();
             for chunk in sl.chunks(1 + i % slices::LANES) {
                 let mut got = [0f64; slices::LANES];
@@ -707,6 +844,37 @@ mod tests {
                 for (r, g) in chunk.iter().zip(got) {
                     // f32 positions in the packets: a grazing ray's small integral differs most
                     assert_relative_eq!(g, r.scalar(&vol), epsilon = 1e-8, max_relative = 1e-4);
+                    checked += 1;
+                }
+            }
+            // the same march on a slab stack: each lane gathers from its own axis's copy
+            let step = 1.0 + (i % 4) as f64;
+            let mut stack = vec![0f32; 3 * data.len()];
+            slabs::stack(
+                &vol,
+                slabs::planes_per_sample(step, &vol.spacing),
+                &mut stack,
+            )
+            .unwrap();
+            let on_stack = VolumeView {
+                data: &stack,
+                ..vol
+            };
+            let plan = Plan::new(step, &vol.spacing);
+            let sl: Vec<Slices> = rays
+                .iter()
+                .map(|r| Slices::new(r, &plan).on_stack(data.len()))
+                .collect();
+            for chunk in sl.chunks(1 + (i + 3) % slices::LANES) {
+                let mut got = [0f64; slices::LANES];
+                slices::integrate(&on_stack, chunk, &mut got);
+                for (r, g) in chunk.iter().zip(got) {
+                    assert_relative_eq!(
+                        g,
+                        r.scalar(&on_stack),
+                        epsilon = 1e-8,
+                        max_relative = 1e-4
+                    );
                     checked += 1;
                 }
             }

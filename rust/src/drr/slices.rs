@@ -6,6 +6,8 @@
 //! lattice aligned to the planes); the first and last stand for the part of theirs
 //! inside the ray's clipped segment, so a uniform box integrates to its exact chord.
 //! A scalar loop and an AVX2 loop over eight rays per packet, as in the trilinear march.
+//! On a slab stack ([`super::slabs`]) a ray samples the copy of its dominant axis:
+//! [`Slices::on_stack`] offsets its gathers into that copy.
 
 use super::Ray;
 use crate::volume::VolumeView;
@@ -39,12 +41,33 @@ pub(super) struct Slices {
     w_last: f64,
     /// Ray parameter per plane (times the ray's mm per unit parameter by the caller).
     per_plane: f64,
+    /// Offset of the gathers into the data (0, or the slab copy of axis `m`).
+    slab: usize,
+}
+
+/// Planes per sample on each axis, and their reciprocals, for one render (so a ray's
+/// set-up needs no division).
+#[derive(Clone, Copy, Debug)]
+pub(super) struct Plan {
+    k: [f64; 3],
+    inv_k: [f64; 3],
+}
+
+impl Plan {
+    /// `step_mm`: the wanted sample spacing; samples fall on every
+    /// `k = max(1, round(step_mm / spacing[m]))`-th plane of a ray's dominant axis `m`.
+    pub(super) fn new(step_mm: f64, spacing: &[f64; 3]) -> Plan {
+        let k = std::array::from_fn(|a| ((step_mm / spacing[a] + 0.5) as i64).max(1) as f64);
+        Plan {
+            k,
+            inv_k: k.map(|x| 1.0 / x),
+        }
+    }
 }
 
 impl Slices {
-    /// `step_mm`: the wanted sample spacing; samples fall on every
-    /// `k = max(1, round(step_mm / spacing[m]))`-th plane of the dominant axis `m`.
-    pub(super) fn new(ray: &Ray, step_mm: f64, spacing: &[f64; 3]) -> Slices {
+    /// The ray's samples on every `plan.k[m]`-th plane of its dominant axis `m`.
+    pub(super) fn new(ray: &Ray, plan: &Plan) -> Slices {
         let d = ray.dir;
         let m = if d.x.abs() >= d.y.abs() && d.x.abs() >= d.z.abs() {
             0
@@ -58,23 +81,22 @@ impl Slices {
             1 => (0, 2),
             _ => (0, 1),
         };
-        let k = ((step_mm / spacing[m] + 0.5) as i64).max(1);
-        let kf = k as f64;
+        let (kf, inv_k) = (plan.k[m], plan.inv_k[m]);
         let s = if d[m] >= 0.0 { 1.0 } else { -1.0 };
         // the clipped segment along m, unshifted, as u = s * m (increasing along the ray)
         let m_at = |t: f64| ray.p0[m] + t * d[m] - 0.5;
         let (u_in, u_out) = (s * m_at(ray.a_min), s * m_at(ray.a_max));
-        let u0 = kf * floor_i(u_in / kf + 0.5) as f64;
-        let ul = kf * floor_i(u_out / kf + 0.5) as f64;
-        let count = (((ul - u0) / kf + 0.5) as usize) + 1;
+        let u0 = kf * floor_i(u_in * inv_k + 0.5) as f64;
+        let ul = kf * floor_i(u_out * inv_k + 0.5) as f64;
+        let count = (((ul - u0) * inv_k + 0.5) as usize) + 1;
         let (w_first, w_last) = if count == 1 {
             (u_out - u_in, 0.0)
         } else {
             ((u0 + 0.5 * kf).min(u_out) - u_in, u_out - (ul - 0.5 * kf))
         };
         // the ray parameter at the first sample's plane, and per sample
-        let t0 = (s * u0 + 0.5 - ray.p0[m]) / d[m];
-        let dt = s * kf / d[m];
+        let t0 = (s * u0 + 0.5 - ray.p0[m]) * ray.inv[m];
+        let dt = s * kf * ray.inv[m];
         let at = |ax: usize| ray.p0[ax] + t0 * d[ax] - 0.5;
         Slices {
             axes: [m, a, b],
@@ -86,8 +108,16 @@ impl Slices {
             w_first,
             w_mid: kf,
             w_last,
-            per_plane: 1.0 / d[m].abs(),
+            per_plane: ray.inv[m].abs(),
+            slab: 0,
         }
+    }
+
+    /// The same ray sampling a slab stack of `voxels`-voxel copies: it reads the copy
+    /// averaged along its dominant axis.
+    pub(super) fn on_stack(mut self, voxels: usize) -> Slices {
+        self.slab = self.axes[0] * voxels;
+        self
     }
 
     /// The interpolant at sample `j` (clamped to the grid like [`VolumeView::trilinear`]).
@@ -96,7 +126,7 @@ impl Slices {
         let [m, a, b] = self.axes;
         let stride = [n[1] * n[2], n[2], 1];
         let mi = (self.m0 + j as i64 * self.dm).clamp(0, n[m] as i64 - 1) as usize;
-        let mut base = mi * stride[m];
+        let mut base = self.slab + mi * stride[m];
         let mut fr = [0f32; 2];
         let mut step = [0usize; 2];
         for (q, ax) in [a, b].into_iter().enumerate() {
@@ -140,7 +170,7 @@ pub(super) fn integrate(vol: &VolumeView, rays: &[Slices], out: &mut [f64]) {
         // SAFETY: the CPU supports AVX2 and FMA (checked above).
         unsafe { avx2::integrate(vol, rays, out) };
         for (o, r) in out.iter_mut().zip(rays) {
-            *o = (*o * r.w_mid + r.end_correction(vol)) * r.per_plane;
+            *o *= r.w_mid * r.per_plane;
         }
         return;
     }
@@ -167,20 +197,30 @@ mod avx2 {
         top_i: [__m256i; 3],
         top_f: [__m256; 2],
         count: __m256i,
+        slab: __m256i,
+        /// The end samples' weights relative to an interior one's, less one.
+        first: __m256,
+        last: __m256,
         sums: Sums,
     }
 
     #[target_feature(enable = "avx2,fma")]
     fn pack(rs: &[Slices], n: [usize; 3]) -> Packet {
         let stride_of = [n[1] * n[2], n[2], 1];
-        let mut fl = [[0f32; 8]; 6];
-        let mut it = [[0i32; 8]; 9];
+        let mut fl = [[0f32; 8]; 8];
+        let mut it = [[0i32; 8]; 10];
         for (j, r) in rs.iter().enumerate() {
             for q in 0..2 {
                 fl[q][j] = r.pa[q] as f32;
                 fl[2 + q][j] = r.da[q] as f32;
                 fl[4 + q][j] = (n[r.axes[1 + q]] - 1) as f32;
             }
+            fl[6][j] = (r.w_first / r.w_mid - 1.0) as f32;
+            fl[7][j] = if r.count == 1 {
+                0.0
+            } else {
+                (r.w_last / r.w_mid - 1.0) as f32
+            };
             it[0][j] = r.m0 as i32;
             it[1][j] = r.dm as i32;
             for q in 0..3 {
@@ -188,6 +228,7 @@ mod avx2 {
                 it[5 + q][j] = (n[r.axes[q]] - 1) as i32;
             }
             it[8][j] = r.count as i32;
+            it[9][j] = r.slab as i32;
         }
         // SAFETY: each row holds eight values.
         let f = |r: &[f32; 8]| unsafe { _mm256_loadu_ps(r.as_ptr()) };
@@ -201,25 +242,26 @@ mod avx2 {
             top_i: [i(&it[5]), i(&it[6]), i(&it[7])],
             top_f: [f(&fl[4]), f(&fl[5])],
             count: i(&it[8]),
+            slab: i(&it[9]),
+            first: f(&fl[6]),
+            last: f(&fl[7]),
             sums: Sums::new(),
         }
     }
 
-    /// Sample `s` of every lane (lanes past their count add nothing); every index is
-    /// clamped into the grid, which keeps each gather in bounds.
+    /// The interpolant at sample `s[lane]` of every lane; every index is clamped into
+    /// the grid, which keeps each gather in bounds (lanes past their count included).
     #[inline]
     #[target_feature(enable = "avx2,fma")]
-    fn sample(p: &mut Packet, data: &[f32], s: i32) {
-        let si = _mm256_set1_epi32(s);
-        let active = _mm256_castsi256_ps(_mm256_cmpgt_epi32(p.count, si));
+    fn value(p: &Packet, data: &[f32], si: __m256i) -> __m256 {
         let zero = _mm256_setzero_si256();
         let one = _mm256_set1_epi32(1);
         let m = _mm256_min_epi32(
             _mm256_max_epi32(_mm256_add_epi32(p.m0, _mm256_mullo_epi32(si, p.dm)), zero),
             p.top_i[0],
         );
-        let mut base = _mm256_mullo_epi32(m, p.stride[0]);
-        let fs = _mm256_set1_ps(s as f32);
+        let mut base = _mm256_add_epi32(p.slab, _mm256_mullo_epi32(m, p.stride[0]));
+        let fs = _mm256_cvtepi32_ps(si);
         let mut fr = [_mm256_setzero_ps(); 2];
         let mut step = [zero; 2];
         for q in 0..2 {
@@ -240,7 +282,30 @@ mod avx2 {
         let ba = _mm256_add_epi32(base, step[0]);
         let c0 = lerp(at(base), at(_mm256_add_epi32(base, step[1])), fr[1]);
         let c1 = lerp(at(ba), at(_mm256_add_epi32(ba, step[1])), fr[1]);
-        p.sums.add(_mm256_and_ps(lerp(c0, c1, fr[0]), active));
+        lerp(c0, c1, fr[0])
+    }
+
+    /// Add sample `s` of every lane (lanes past their count add nothing).
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    fn sample(p: &mut Packet, data: &[f32], s: i32) {
+        let si = _mm256_set1_epi32(s);
+        let active = _mm256_castsi256_ps(_mm256_cmpgt_epi32(p.count, si));
+        let v = value(p, data, si);
+        p.sums.add(_mm256_and_ps(v, active));
+    }
+
+    /// Add the end samples' corrections (their weights less an interior one's).
+    #[target_feature(enable = "avx2,fma")]
+    fn ends(p: &mut Packet, data: &[f32]) {
+        let first = value(p, data, _mm256_setzero_si256());
+        let last_i = _mm256_max_epi32(
+            _mm256_sub_epi32(p.count, _mm256_set1_epi32(1)),
+            _mm256_setzero_si256(),
+        );
+        let last = value(p, data, last_i);
+        p.sums
+            .add(_mm256_fmadd_ps(first, p.first, _mm256_mul_ps(last, p.last)));
     }
 
     /// Unweighted sums of every lane's samples into `out` (the caller weighs them).
@@ -266,6 +331,8 @@ mod avx2 {
         }
         let mut lanes = [0f64; LANES];
         for (p, dst) in packets.iter_mut().zip(lanes.chunks_mut(8)) {
+            p.sums.flush();
+            ends(p, vol.data);
             p.sums.store(dst);
         }
         out[..rs.len()].copy_from_slice(&lanes[..rs.len()]);

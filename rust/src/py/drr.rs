@@ -5,7 +5,9 @@ use crate::drr::{self, Method};
 use crate::error::Error;
 use crate::volume::VolumeView;
 use numpy::ndarray::{ArrayD, IxDyn};
-use numpy::{IntoPyArray, PyArrayDyn, PyReadonlyArrayDyn, PyUntypedArrayMethods};
+use numpy::{
+    IntoPyArray, PyArray4, PyArrayDyn, PyArrayMethods, PyReadonlyArrayDyn, PyUntypedArrayMethods,
+};
 use pyo3::prelude::*;
 
 /// Borrow a `(I, J, K)` float32 volume with its grid, validated (values included).
@@ -79,18 +81,27 @@ fn method(name: &str, step: Option<f64>, spacing: (f64, f64, f64)) -> PyResult<M
         ("slices", s) => Ok(Method::Slices {
             step: s.unwrap_or(spacing.0.min(spacing.1).min(spacing.2)),
         }),
+        // No default: the stack and the render must agree on it (Volume.slab_step).
+        ("slabs", Some(step)) => Ok(Method::Slabs { step }),
+        ("slabs", None) => Err(Error::Invalid {
+            name: "step",
+            expected: "a step (mm) for method='slabs', the one its stack was built for".into(),
+            actual: "None".into(),
+        }
+        .into()),
         (other, _) => Err(Error::Invalid {
             name: "method",
-            expected: "'siddon', 'trilinear' or 'slices'".into(),
+            expected: "'siddon', 'trilinear', 'slices' or 'slabs'".into(),
             actual: format!("'{other}'"),
         }
         .into()),
     }
 }
 
-/// DRRs of `volume` under each pose: `(B, H, W)` float32.
+/// DRRs of `volume` under each pose: `(B, H, W)` float32. `method="slabs"` reads
+/// `slabs`, the volume's `slab_stack` for the same step.
 #[pyfunction]
-#[pyo3(signature = (volume, spacing, origin, poses, sdd, pixel_spacing, shape, principal_point, method="siddon", step=None))]
+#[pyo3(signature = (volume, spacing, origin, poses, sdd, pixel_spacing, shape, principal_point, method="siddon", step=None, slabs=None))]
 #[allow(clippy::too_many_arguments)]
 fn render_drr<'py>(
     py: Python<'py>,
@@ -104,16 +115,81 @@ fn render_drr<'py>(
     principal_point: (f64, f64),
     method: &str,
     step: Option<f64>,
+    slabs: Option<PyReadonlyArrayDyn<'py, f32>>,
 ) -> PyResult<Bound<'py, PyArrayDyn<f32>>> {
     let vol = grid_view(&volume, spacing, origin)?;
     let (poses, _) = poses_from_array(&poses)?;
     let proj = projector(sdd, pixel_spacing, shape, principal_point)?;
     let m = self::method(method, step, spacing)?;
     let mut out = vec![0f32; poses.len() * proj.n_pixels()];
-    py.detach(|| drr::render(&vol, &poses, &proj, m, &mut out))?;
+    match (m, &slabs) {
+        (Method::Slabs { step }, Some(stack)) => {
+            let want = [3, volume.shape()[0], volume.shape()[1], volume.shape()[2]];
+            if stack.shape() != want {
+                return Err(Error::Shape {
+                    name: "slabs",
+                    expected: format!("{want:?} (the volume's slab_stack)"),
+                    actual: format!("{:?}", stack.shape()),
+                }
+                .into());
+            }
+            let stack = contiguous("slabs", stack)?;
+            py.detach(|| drr::render_slabs(&vol, stack, &poses, &proj, step, &mut out))?
+        }
+        (Method::Slabs { .. }, None) => {
+            return Err(Error::Invalid {
+                name: "slabs",
+                expected: "the volume's slab_stack for method='slabs'".into(),
+                actual: "None".into(),
+            }
+            .into())
+        }
+        (_, Some(_)) => {
+            return Err(Error::Invalid {
+                name: "slabs",
+                expected: "None unless method='slabs'".into(),
+                actual: format!("a stack with method='{method}'"),
+            }
+            .into())
+        }
+        (_, None) => py.detach(|| drr::render(&vol, &poses, &proj, m, &mut out))?,
+    }
     let arr = ArrayD::from_shape_vec(IxDyn(&[poses.len(), shape.0, shape.1]), out)
         .map_err(|e| pyo3::exceptions::PyRuntimeError::new_err(e.to_string()))?;
     Ok(arr.into_pyarray(py))
+}
+
+/// The slab stack `(3, I, J, K)` of `volume` for the slab march at `step` mm: copy `a` averaged along axis `a` over the planes a sample of a
+/// ray dominant along `a` stands for.
+#[pyfunction]
+#[pyo3(signature = (volume, spacing, origin, step))]
+fn slab_stack<'py>(
+    py: Python<'py>,
+    volume: PyReadonlyArrayDyn<'py, f32>,
+    spacing: (f64, f64, f64),
+    origin: (f64, f64, f64),
+    step: f64,
+) -> PyResult<Bound<'py, PyArray4<f32>>> {
+    let vol = grid_view(&volume, spacing, origin)?;
+    if !(step.is_finite() && step > 0.0) {
+        return Err(Error::Invalid {
+            name: "step",
+            expected: "a finite step > 0 mm".into(),
+            actual: format!("{step}"),
+        }
+        .into());
+    }
+    let k = drr::slabs::planes_per_sample(step, &vol.spacing);
+    let [a, b, c] = vol.shape;
+    // numpy's allocator, not a Vec: it asks for transparent huge pages on large
+    // buffers, and the march's gathers jump a page per sample on a large CT
+    let arr = PyArray4::<f32>::zeros(py, [3, a, b, c], false);
+    {
+        let mut rw = arr.readwrite();
+        let out = rw.as_slice_mut()?;
+        py.detach(|| drr::slabs::stack(&vol, k, out))?;
+    }
+    Ok(arr)
 }
 
 /// One Siddon DRR per label: `(B, L, H, W)` float32.
@@ -147,5 +223,6 @@ fn render_drr_labels<'py>(
 pub(crate) fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(render_drr, m)?)?;
     m.add_function(wrap_pyfunction!(render_drr_labels, m)?)?;
+    m.add_function(wrap_pyfunction!(slab_stack, m)?)?;
     Ok(())
 }
