@@ -37,7 +37,9 @@ planes a sample stands for; the stack is built once per volume and step, like na
 ``Subject``, and its build time is reported beside the render times, not in them) the
 most of ``SLAB_PLANES``. kneereg's Siddon image is compared too and timed
 where it is within tolerance. ``--peers nanodrr`` runs only this part and rewrites only
-its section of the results file.
+its section of the results file; ``--azimuth A`` turns its view A degrees about the
+volume's axis 2 (its own section): the slab march's error grows with the rays' tilt
+from the volume's axes, so its lead is smallest at 45 degrees.
 
 Voxel steps: for Siddon, the number of voxels each ray crosses inside the box (1 + the
 voxel-plane crossings strictly inside the box), counted exactly in numpy on every 4th
@@ -201,7 +203,7 @@ def cases():
 
 
 def worker(threads: int, repeat_diffdrr: int, repeat_nanodrr: int, repeat_kneereg: int, sizes: list[int],
-           peers: list[str]) -> list[dict]:
+           peers: list[str], azimuth: float = 0.0) -> list[dict]:
     import torch
 
     torch.set_num_threads(threads)
@@ -210,7 +212,7 @@ def worker(threads: int, repeat_diffdrr: int, repeat_nanodrr: int, repeat_kneere
     if "diffdrr" in peers:
         rows += worker_diffdrr(threads, repeat_diffdrr, repeat_kneereg, sizes, all_cases)
     if "nanodrr" in peers:
-        rows += worker_nanodrr(threads, repeat_nanodrr, repeat_kneereg, sizes, all_cases)
+        rows += worker_nanodrr(threads, repeat_nanodrr, repeat_kneereg, sizes, all_cases, azimuth)
     return rows
 
 
@@ -268,13 +270,14 @@ def rel_l1(img: np.ndarray, ref: np.ndarray) -> float:
     return float(np.abs(img - ref).sum() / np.abs(ref).sum())
 
 
-def worker_nanodrr(threads: int, repeat_nanodrr: int, repeat_kneereg: int, sizes: list[int], cases: list) -> list[dict]:
+def worker_nanodrr(threads: int, repeat_nanodrr: int, repeat_kneereg: int, sizes: list[int], cases: list,
+                   azimuth: float = 0.0) -> list[dict]:
     import kneereg
     from kneereg.baselines.nanodrr import render, to_nanodrr
 
     rows = []
     for name, vol, src, base in cases:
-        pose = centred_view(vol, 0.0, 700.0)
+        pose = centred_view(vol, azimuth, 700.0)
         h = float(np.min(vol.spacing))
         for size in sizes:
             proj = base.scaled(size / base.shape[0])
@@ -399,13 +402,15 @@ def main() -> None:
     ap.add_argument("--repeat-nanodrr", type=int, default=10)
     ap.add_argument("--repeat-kneereg", type=int, default=30)
     ap.add_argument("--sizes", type=int, nargs="+", default=[128, 256])
+    ap.add_argument("--azimuth", type=float, default=0.0,
+                    help="nanodrr part: the view's azimuth about the volume's axis 2 (deg; 0 = AP); off 0 it gets its own section")
     ap.add_argument("--out", type=Path, default=HERE / "results" / "drr.md")
     ap.add_argument("--note", default="", help="a sentence on the machine's state, added to the results text")
     ap.add_argument("--worker", type=int, default=None, help=argparse.SUPPRESS)
     args = ap.parse_args()
 
     if args.worker is not None:
-        rows = worker(args.worker, args.repeat_diffdrr, args.repeat_nanodrr, args.repeat_kneereg, args.sizes, args.peers)
+        rows = worker(args.worker, args.repeat_diffdrr, args.repeat_nanodrr, args.repeat_kneereg, args.sizes, args.peers, args.azimuth)
         print(json.dumps(rows))
         return
 
@@ -417,7 +422,7 @@ def main() -> None:
                    OPENBLAS_NUM_THREADS=str(n))
         cmd = [sys.executable, __file__, "--worker", str(n), "--repeat-diffdrr", str(args.repeat_diffdrr),
                "--repeat-nanodrr", str(args.repeat_nanodrr), "--repeat-kneereg", str(args.repeat_kneereg),
-               "--sizes", *map(str, args.sizes), "--peers", *args.peers]
+               "--sizes", *map(str, args.sizes), "--peers", *args.peers, "--azimuth", str(args.azimuth)]
         out = subprocess.run(cmd, env=env, check=True, stdout=subprocess.PIPE, text=True).stdout
         rows += json.loads(out.strip().splitlines()[-1])
 
@@ -452,8 +457,10 @@ def main() -> None:
         import nanodrr  # noqa: F401
         from importlib.metadata import version
 
-        sections["kneereg vs nanodrr"] = "\n".join([
-            f"`python benchmarks/drr.py --peers nanodrr --threads {' '.join(map(str, args.threads))}` on {machine}, "
+        title = "kneereg vs nanodrr" + (f", a view {args.azimuth:g} deg off AP" if args.azimuth else "")
+        sections[title] = "\n".join([
+            f"`python benchmarks/drr.py --peers nanodrr --threads {' '.join(map(str, args.threads))}"
+            + (f" --azimuth {args.azimuth:g}" if args.azimuth else "") + f"` on {machine}, "
             f"kneereg {kneereg.__version__}, nanodrr {version('nanodrr')} (its `grid_sample` path, the only one on CPU), "
             f"torch {torch.__version__} (CPU); same volumes, poses and worker process protocol as above. Matched "
             f"accuracy: the reference is nanodrr's converged image ({NANODRR_REF_SAMPLES} samples/ray); each side runs "
