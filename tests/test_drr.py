@@ -186,7 +186,11 @@ def test_bad_render_arguments(projector):
     with pytest.raises(ValueError, match="slabs"):
         _core.render_drr(*args, method="slabs", step=2.0)
     with pytest.raises(ValueError, match="slabs"):
-        _core.render_drr(*args, method="slabs", step=2.0, slabs=stack[:, :3])
+        _core.render_drr(*args, method="slabs", step=2.0, slabs=stack[:-1])  # not this volume's
+    with pytest.raises(ValueError, match="slabs"):
+        _core.render_drr(*args, method="slabs", step=3.0, slabs=stack)  # built for another step
+    with pytest.raises(ValueError, match="slabs"):
+        _core.render_drr(*args, method="slabs", step=2.0, slabs=stack.reshape(1, -1))
     with pytest.raises(ValueError, match="step"):
         _core.render_drr(*args, method="slabs", slabs=stack)
     with pytest.raises(ValueError, match="slabs"):
@@ -200,33 +204,34 @@ def test_the_slab_stack_is_built_once_and_is_the_exact_slab_mean():
     rng = np.random.default_rng(2)
     vol = kneereg.Volume(rng.random((6, 7, 9), dtype=np.float32), spacing=(1.0, 2.0, 0.5))
     stack = vol.slab_stack(2.0)  # planes per sample: 2, 1, 4
-    assert stack.shape == (3, 6, 7, 9) and not stack.flags.writeable
+    assert stack.ndim == 1 and not stack.flags.writeable
     assert vol.slab_stack(2.1) is stack  # the same planes per sample: the cached stack
     assert vol.slab_stack() is stack  # default: 4 of the finest spacing, 2 mm here
     assert vol.slab_stack(4.0) is not stack  # 4, 2, 8 planes
-    # independent check, on the planes the march samples (the multiples of k, and the
-    # last plane standing for the multiple just past it): the mean over
+    # independent check of the layout (per axis a copy of the planes 0, k, 2k, ... up to
+    # the first at or past the last plane) and of each value: the mean over
     # [c - k/2, c + k/2], cut to the box [-0.5, n - 0.5], of the edge-clamped linear
-    # interpolant along each axis, by a fine midpoint sum in numpy
+    # interpolant along the axis, by a fine midpoint sum in numpy
+    at = 0
     for axis, k in enumerate((2, 1, 4)):
         d = np.moveaxis(vol.data.astype(np.float64), axis, 0)
-        got = np.moveaxis(stack[axis], axis, 0)
         n = d.shape[0]
-        checked = 0
-        for p in range(n):
-            c = p if p % k == 0 else -(-p // k) * k if p == n - 1 else None
-            if c is None or c - k / 2 >= n - 0.5:
-                continue
+        centres = np.arange(0, -(-(n - 1) // k) * k + 1, k)
+        size = len(centres) * d[0].size
+        shape = list(vol.shape)
+        shape[axis] = len(centres)
+        got = np.moveaxis(stack[at : at + size].reshape(shape), axis, 0)
+        at += size
+        for q, c in enumerate(centres):
             lo, hi = max(c - k / 2, -0.5), min(c + k / 2, n - 0.5)
+            if hi <= lo:
+                continue  # a plane no ray samples
             x = np.clip(lo + (np.arange(4000) + 0.5) / 4000 * (hi - lo), 0, n - 1)
             i0 = np.minimum(np.floor(x).astype(int), n - 2)
             f = (x - i0)[:, None, None]
             want = ((1 - f) * d[i0] + f * d[i0 + 1]).mean(0)
-            np.testing.assert_allclose(got[p], want, rtol=1e-4, atol=1e-6, err_msg=f"axis {axis}, plane {p}")
-            checked += 1
-        assert checked >= n // k
-
-
+            np.testing.assert_allclose(got[q], want, rtol=1e-4, atol=1e-6, err_msg=f"axis {axis}, plane {c}")
+    assert at == stack.size
 
 def test_zero_padding_changes_nothing(projector, oblique_pose):
     # rays are clipped to the non-zero voxels' box: padding with air must not matter

@@ -56,8 +56,8 @@ def slab_stack(
     origin: tuple[float, float, float],
     step: float,
 ) -> npt.NDArray[np.float32]:
-    """``(3, I, J, K)``: copy ``a`` averaged along axis ``a`` over the planes a slab-march
-    sample at ``step`` mm stands for."""
+    """Flat: per axis ``a``, the planes ``0, k_a, 2 k_a, ...`` along it, each averaged
+    over the planes a slab-march sample at ``step`` mm stands for."""
 
 def render_drr_labels(
     volume: npt.NDArray[np.float32],

@@ -90,10 +90,12 @@ class Volume:
         return float(step)
 
     def slab_stack(self, step: float | None = None) -> np.ndarray:
-        """The ``(3, I, J, K)`` slab stack the ``"slabs"`` DRR method samples for ``step``
-        mm (:meth:`slab_step`): copy ``a`` averaged along axis ``a`` over the planes a
-        sample stands for. Built once per planes-per-sample and kept (read-only, three
-        times the volume's memory), so ``data`` is taken as immutable."""
+        """The slab stack the ``"slabs"`` DRR method samples for ``step`` mm
+        (:meth:`slab_step`), flat: per axis ``a`` a copy of the planes ``0, k, 2k, ...``
+        along it (``k = round(step / spacing[a])``, up to the first at or past the last
+        plane), each the mean over the ``k`` planes a sample stands for. Built once per
+        planes-per-sample and kept (read-only, about ``3 / k`` of the volume's memory),
+        so ``data`` is taken as immutable."""
         from . import _core
 
         step = self.slab_step(step)

@@ -260,11 +260,11 @@ pub fn render(
             actual: "slabs".into(),
         });
     }
-    render_on(vol, vol.data, poses, proj, method, out)
+    render_on(vol, None, poses, proj, method, out)
 }
 
 /// [`render`] with [`Method::Slabs`]: `stack` is [`slabs::stack`] of `vol` built for
-/// `step` (`3 x` the volume's voxels).
+/// the planes per sample of `step` ([`slabs::planes_per_sample`]).
 pub fn render_slabs(
     vol: &VolumeView,
     stack: &[f32],
@@ -273,22 +273,33 @@ pub fn render_slabs(
     step: f64,
     out: &mut [f32],
 ) -> Result<()> {
-    let voxels = vol.data.len();
-    if stack.len() != 3 * voxels {
+    check_method(Method::Slabs { step }, vol)?;
+    let layout = slabs::Layout::new(vol.shape, slabs::planes_per_sample(step, &vol.spacing))?;
+    if stack.len() != layout.len {
         return Err(Error::Shape {
             name: "slabs",
-            expected: format!("3 x the volume's {voxels} voxels"),
+            expected: format!(
+                "{} values (the stack of this volume for step {step} mm)",
+                layout.len
+            ),
             actual: format!("{} values", stack.len()),
         });
     }
-    render_on(vol, stack, poses, proj, Method::Slabs { step }, out)
+    render_on(
+        vol,
+        Some((stack, layout)),
+        poses,
+        proj,
+        Method::Slabs { step },
+        out,
+    )
 }
 
-/// The renderers' shared body: rays clipped to `vol`'s occupied box, gathers from
-/// `data` (the volume itself, or its slab stack for [`Method::Slabs`]).
+/// The renderers' shared body: rays clipped to `vol`'s occupied box, gathers from the
+/// volume itself, or from its slab stack for [`Method::Slabs`].
 fn render_on(
     vol: &VolumeView,
-    data: &[f32],
+    stack: Option<(&[f32], slabs::Layout)>,
     poses: &[Pose],
     proj: &Projector,
     method: Method,
@@ -321,12 +332,15 @@ fn render_on(
         out.iter_mut().for_each(|x| *x = 0.0);
         return Ok(());
     };
+    let (data, layout) = match stack {
+        Some((d, l)) => (d, Some(l)),
+        None => (vol.data, None),
+    };
     let src = VolumeView { data, ..*vol };
     let plan = match method {
         Method::Slices { step } | Method::Slabs { step } => Plan::new(step, &vol.spacing),
         _ => Plan::new(1.0, &vol.spacing),
     };
-    let voxels = vol.data.len();
     let frames: Vec<RayFrame> = poses.iter().map(|p| RayFrame::new(p, vol, proj)).collect();
     let column = |b: usize, u: usize, v0: usize, out: &mut [f32]| {
         let ray = |v: usize| frames[b].ray(&clip, u as f64, (v0 + v) as f64);
@@ -348,13 +362,16 @@ fn render_on(
             Method::Slices { .. } => packet_column::<Slices, { slices::LANES }>(
                 out,
                 ray,
-                |r| Slices::new(r, &plan),
+                |r| Slices::new(r, &plan, vol.shape),
                 |rs, sums| slices::integrate(vol, rs, sums),
             ),
             Method::Slabs { .. } => packet_column::<Slices, { slices::LANES }>(
                 out,
                 ray,
-                |r| Slices::new(r, &plan).on_stack(voxels),
+                |r| {
+                    let sl = Slices::new(r, &plan, vol.shape);
+                    layout.as_ref().map_or(sl, |l| sl.on_stack(l))
+                },
                 |rs, sums| slices::integrate(&src, rs, sums),
             ),
         }
@@ -702,8 +719,9 @@ mod tests {
         let vol = VolumeView::new(&data, shape, [1.0; 3], [-15.0, -12.0, -10.0]).unwrap();
         let proj = projector(24);
         let k = 4.0;
-        let mut stack = vec![0f32; 3 * data.len()];
-        slabs::stack(&vol, slabs::planes_per_sample(k, &vol.spacing), &mut stack).unwrap();
+        let planes = slabs::planes_per_sample(k, &vol.spacing);
+        let mut stack = vec![0f32; slabs::Layout::new(shape, planes).unwrap().len];
+        slabs::stack(&vol, planes, &mut stack).unwrap();
         let rel = |a: &[f32], b: &[f32]| {
             let l1: f64 = b.iter().map(|x| x.abs() as f64).sum();
             a.iter()
@@ -836,7 +854,7 @@ mod tests {
             }
             let sl: Vec<Slices> = rays
                 .iter()
-                .map(|r| Slices::new(r, &Plan::new(1.0 + (i % 3) as f64, &vol.spacing)))
+                .map(|r| Slices::new(r, &Plan::new(1.0 + (i % 3) as f64, &vol.spacing), vol.shape))
                 .collect();
             for chunk in sl.chunks(1 + i % slices::LANES) {
                 let mut got = [0f64; slices::LANES];
@@ -849,13 +867,10 @@ mod tests {
             }
             // the same march on a slab stack: each lane gathers from its own axis's copy
             let step = 1.0 + (i % 4) as f64;
-            let mut stack = vec![0f32; 3 * data.len()];
-            slabs::stack(
-                &vol,
-                slabs::planes_per_sample(step, &vol.spacing),
-                &mut stack,
-            )
-            .unwrap();
+            let k = slabs::planes_per_sample(step, &vol.spacing);
+            let layout = slabs::Layout::new(vol.shape, k).unwrap();
+            let mut stack = vec![0f32; layout.len];
+            slabs::stack(&vol, k, &mut stack).unwrap();
             let on_stack = VolumeView {
                 data: &stack,
                 ..vol
@@ -863,7 +878,7 @@ mod tests {
             let plan = Plan::new(step, &vol.spacing);
             let sl: Vec<Slices> = rays
                 .iter()
-                .map(|r| Slices::new(r, &plan).on_stack(data.len()))
+                .map(|r| Slices::new(r, &plan, vol.shape).on_stack(&layout))
                 .collect();
             for chunk in sl.chunks(1 + (i + 3) % slices::LANES) {
                 let mut got = [0f64; slices::LANES];

@@ -7,8 +7,9 @@
 //! inside the ray's clipped segment, so a uniform box integrates to its exact chord.
 //! A scalar loop and an AVX2 loop over eight rays per packet, as in the trilinear march.
 //! On a slab stack ([`super::slabs`]) a ray samples the copy of its dominant axis:
-//! [`Slices::on_stack`] offsets its gathers into that copy.
+//! [`Slices::on_stack`] moves its gathers into that copy's grid.
 
+use super::slabs::Layout;
 use super::Ray;
 use crate::volume::VolumeView;
 
@@ -41,7 +42,9 @@ pub(super) struct Slices {
     w_last: f64,
     /// Ray parameter per plane (times the ray's mm per unit parameter by the caller).
     per_plane: f64,
-    /// Offset of the gathers into the data (0, or the slab copy of axis `m`).
+    /// The grid the gathers index, and its offset in the data: the volume (at 0), or
+    /// the slab copy of axis `m`.
+    grid: [usize; 3],
     slab: usize,
 }
 
@@ -66,8 +69,9 @@ impl Plan {
 }
 
 impl Slices {
-    /// The ray's samples on every `plan.k[m]`-th plane of its dominant axis `m`.
-    pub(super) fn new(ray: &Ray, plan: &Plan) -> Slices {
+    /// The ray's samples on every `plan.k[m]`-th plane of its dominant axis `m` of a
+    /// volume of `shape`.
+    pub(super) fn new(ray: &Ray, plan: &Plan, shape: [usize; 3]) -> Slices {
         let d = ray.dir;
         let m = if d.x.abs() >= d.y.abs() && d.x.abs() >= d.z.abs() {
             0
@@ -109,20 +113,31 @@ impl Slices {
             w_mid: kf,
             w_last,
             per_plane: ray.inv[m].abs(),
+            grid: shape,
             slab: 0,
         }
     }
 
-    /// The same ray sampling a slab stack of `voxels`-voxel copies: it reads the copy
-    /// averaged along its dominant axis.
-    pub(super) fn on_stack(mut self, voxels: usize) -> Slices {
-        self.slab = self.axes[0] * voxels;
+    /// The same ray sampling the slab stack laid out as `layout` (built for the same
+    /// planes per sample): its copy of axis `m` keeps only the multiples of `k`, the
+    /// planes this ray samples, so its plane index and step divide by `k`.
+    pub(super) fn on_stack(mut self, layout: &Layout) -> Slices {
+        let m = self.axes[0];
+        let k = layout.k[m] as i64;
+        debug_assert!(
+            self.m0 % k == 0 && self.dm.abs() == k,
+            "a lattice of another k"
+        );
+        self.m0 /= k;
+        self.dm /= k;
+        self.grid = layout.copy_shape(m);
+        self.slab = layout.offset[m];
         self
     }
 
     /// The interpolant at sample `j` (clamped to the grid like [`VolumeView::trilinear`]).
     fn sample(&self, vol: &VolumeView, j: usize) -> f32 {
-        let n = vol.shape;
+        let n = self.grid;
         let [m, a, b] = self.axes;
         let stride = [n[1] * n[2], n[2], 1];
         let mi = (self.m0 + j as i64 * self.dm).clamp(0, n[m] as i64 - 1) as usize;
@@ -205,11 +220,12 @@ mod avx2 {
     }
 
     #[target_feature(enable = "avx2,fma")]
-    fn pack(rs: &[Slices], n: [usize; 3]) -> Packet {
-        let stride_of = [n[1] * n[2], n[2], 1];
+    fn pack(rs: &[Slices]) -> Packet {
         let mut fl = [[0f32; 8]; 8];
         let mut it = [[0i32; 8]; 10];
         for (j, r) in rs.iter().enumerate() {
+            let n = r.grid;
+            let stride_of = [n[1] * n[2], n[2], 1];
             for q in 0..2 {
                 fl[q][j] = r.pa[q] as f32;
                 fl[2 + q][j] = r.da[q] as f32;
@@ -313,12 +329,8 @@ mod avx2 {
     pub(super) fn integrate(vol: &VolumeView, rs: &[Slices], out: &mut [f64]) {
         const P: usize = LANES / 8;
         let used = rs.len().div_ceil(8);
-        let mut packets: [Packet; P] = std::array::from_fn(|q| {
-            pack(
-                &rs[(q * 8).min(rs.len())..((q + 1) * 8).min(rs.len())],
-                vol.shape,
-            )
-        });
+        let mut packets: [Packet; P] =
+            std::array::from_fn(|q| pack(&rs[(q * 8).min(rs.len())..((q + 1) * 8).min(rs.len())]));
         let packets = &mut packets[..used];
         let samples = rs.iter().map(|r| r.count).max().unwrap_or(0);
         for s in 0..samples {

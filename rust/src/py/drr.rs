@@ -6,7 +6,7 @@ use crate::error::Error;
 use crate::volume::VolumeView;
 use numpy::ndarray::{ArrayD, IxDyn};
 use numpy::{
-    IntoPyArray, PyArray4, PyArrayDyn, PyArrayMethods, PyReadonlyArrayDyn, PyUntypedArrayMethods,
+    IntoPyArray, PyArray1, PyArrayDyn, PyArrayMethods, PyReadonlyArrayDyn, PyUntypedArrayMethods,
 };
 use pyo3::prelude::*;
 
@@ -124,12 +124,11 @@ fn render_drr<'py>(
     let mut out = vec![0f32; poses.len() * proj.n_pixels()];
     match (m, &slabs) {
         (Method::Slabs { step }, Some(stack)) => {
-            let want = [3, volume.shape()[0], volume.shape()[1], volume.shape()[2]];
-            if stack.shape() != want {
+            if stack.ndim() != 1 {
                 return Err(Error::Shape {
                     name: "slabs",
-                    expected: format!("{want:?} (the volume's slab_stack)"),
-                    actual: format!("{:?}", stack.shape()),
+                    expected: "the volume's 1-D slab_stack".into(),
+                    actual: format!("shape {:?}", stack.shape()),
                 }
                 .into());
             }
@@ -159,8 +158,9 @@ fn render_drr<'py>(
     Ok(arr.into_pyarray(py))
 }
 
-/// The slab stack `(3, I, J, K)` of `volume` for the slab march at `step` mm: copy `a` averaged along axis `a` over the planes a sample of a
-/// ray dominant along `a` stands for.
+/// The slab stack of `volume` for the slab march at `step` mm, flat: copy `a` holds the
+/// multiples of `k_a` planes along axis `a`, each averaged over the planes a sample of
+/// a ray dominant along `a` stands for (`drr::slabs::Layout`).
 #[pyfunction]
 #[pyo3(signature = (volume, spacing, origin, step))]
 fn slab_stack<'py>(
@@ -169,7 +169,7 @@ fn slab_stack<'py>(
     spacing: (f64, f64, f64),
     origin: (f64, f64, f64),
     step: f64,
-) -> PyResult<Bound<'py, PyArray4<f32>>> {
+) -> PyResult<Bound<'py, PyArray1<f32>>> {
     let vol = grid_view(&volume, spacing, origin)?;
     if !(step.is_finite() && step > 0.0) {
         return Err(Error::Invalid {
@@ -180,10 +180,9 @@ fn slab_stack<'py>(
         .into());
     }
     let k = drr::slabs::planes_per_sample(step, &vol.spacing);
-    let [a, b, c] = vol.shape;
-    // numpy's allocator, not a Vec: it asks for transparent huge pages on large
-    // buffers, and the march's gathers jump a page per sample on a large CT
-    let arr = PyArray4::<f32>::zeros(py, [3, a, b, c], false);
+    let layout = drr::slabs::Layout::new(vol.shape, k)?;
+    // numpy's allocator, not a Vec: it asks for transparent huge pages on large buffers
+    let arr = PyArray1::<f32>::zeros(py, layout.len, false);
     {
         let mut rw = arr.readwrite();
         let out = rw.as_slice_mut()?;
