@@ -21,6 +21,7 @@ __all__ = [
     "__version__",
     "render_drr",
     "render_drr_labels",
+    "slab_stack",
     "similarity_features",
     "sample_points",
     "project_points",
