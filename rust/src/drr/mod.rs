@@ -590,6 +590,23 @@ mod tests {
         Projector::new(1000.0, (1.6, 1.6), (n, n), None).unwrap()
     }
 
+    /// One `n x n` DRR of `vol` under `pose` by `method`.
+    fn render_one(vol: &VolumeView, pose: Pose, n: usize, method: Method) -> Vec<f32> {
+        let mut img = vec![0f32; n * n];
+        render(vol, &[pose], &projector(n), method, &mut img).unwrap();
+        img
+    }
+
+    /// Relative L1 distance of `a` from `b`.
+    fn rel_l1(a: &[f32], b: &[f32]) -> f64 {
+        let l1: f64 = b.iter().map(|x| x.abs() as f64).sum();
+        a.iter()
+            .zip(b)
+            .map(|(x, y)| (x - y).abs() as f64)
+            .sum::<f64>()
+            / l1
+    }
+
     /// Chord length of the ray source->det through the axis-aligned box [lo, hi].
     fn box_chord(src: Vector3<f64>, det: Vector3<f64>, lo: Vector3<f64>, hi: Vector3<f64>) -> f64 {
         let d = det - src;
@@ -680,30 +697,15 @@ mod tests {
             }
         }
         let vol = VolumeView::new(&data, shape, spacing, [-20.0, -21.0, -22.0]).unwrap();
-        let proj = projector(32);
         for pose in [
             Pose::from_axis_angle(Vector3::new(0.4, -0.7, 0.2), Vector3::new(1.0, -2.0, 700.0)),
             Pose::canonical_view(0.0, 700.0),
             Pose::canonical_view(45.0, 700.0),
         ] {
-            let mut fine = vec![0f32; 32 * 32];
-            render(
-                &vol,
-                &[pose],
-                &proj,
-                Method::Trilinear { step: 0.05 },
-                &mut fine,
-            )
-            .unwrap();
-            let mut sl = vec![0f32; 32 * 32];
-            render(&vol, &[pose], &proj, Method::Slices { step: 1.0 }, &mut sl).unwrap();
-            let l1: f64 = fine.iter().map(|x| x.abs() as f64).sum();
-            let err: f64 = sl
-                .iter()
-                .zip(&fine)
-                .map(|(a, b)| (a - b).abs() as f64)
-                .sum();
-            assert!(l1 > 0.0 && err / l1 < 2e-3, "rel. L1 {}", err / l1);
+            let fine = render_one(&vol, pose, 32, Method::Trilinear { step: 0.05 });
+            let sl = render_one(&vol, pose, 32, Method::Slices { step: 1.0 });
+            let err = rel_l1(&sl, &fine);
+            assert!(err < 2e-3, "rel. L1 {err}");
         }
     }
 
@@ -722,30 +724,13 @@ mod tests {
         let planes = slabs::planes_per_sample(k, &vol.spacing);
         let mut stack = vec![0f32; slabs::Layout::new(shape, planes).unwrap().len];
         slabs::stack(&vol, planes, &mut stack).unwrap();
-        let rel = |a: &[f32], b: &[f32]| {
-            let l1: f64 = b.iter().map(|x| x.abs() as f64).sum();
-            a.iter()
-                .zip(b)
-                .map(|(x, y)| (x - y).abs() as f64)
-                .sum::<f64>()
-                / l1
-        };
         for azimuth in [0.0, std::f64::consts::FRAC_PI_2] {
             let pose = Pose::canonical_view(azimuth, 700.0);
-            let mut fine = vec![0f32; 24 * 24];
-            render(
-                &vol,
-                &[pose],
-                &proj,
-                Method::Trilinear { step: 0.05 },
-                &mut fine,
-            )
-            .unwrap();
-            let mut sl = vec![0f32; 24 * 24];
-            render(&vol, &[pose], &proj, Method::Slices { step: k }, &mut sl).unwrap();
+            let fine = render_one(&vol, pose, 24, Method::Trilinear { step: 0.05 });
+            let sl = render_one(&vol, pose, 24, Method::Slices { step: k });
             let mut sb = vec![0f32; 24 * 24];
             render_slabs(&vol, &stack, &[pose], &proj, k, &mut sb).unwrap();
-            let (e_sl, e_sb) = (rel(&sl, &fine), rel(&sb, &fine));
+            let (e_sl, e_sb) = (rel_l1(&sl, &fine), rel_l1(&sb, &fine));
             assert!(
                 e_sb < 1.5e-2 && e_sb * 5.0 < e_sl,
                 "azimuth {azimuth}: slabs {e_sb}, slices {e_sl}"
