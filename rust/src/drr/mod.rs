@@ -216,7 +216,7 @@ impl Clip {
     }
 }
 
-fn check_method(method: Method, vol: &VolumeView) -> Result<()> {
+pub(crate) fn check_method(method: Method, vol: &VolumeView) -> Result<()> {
     if let Method::Trilinear { step } | Method::Slices { step } | Method::Slabs { step } = method {
         if !(step.is_finite() && step > 0.0) {
             return Err(Error::Invalid {
@@ -260,6 +260,7 @@ pub fn render(
             actual: "slabs".into(),
         });
     }
+    check_method(method, vol)?;
     render_on(vol, None, poses, proj, method, out)
 }
 
@@ -295,8 +296,9 @@ pub fn render_slabs(
     )
 }
 
-/// The renderers' shared body: rays clipped to `vol`'s occupied box, gathers from the
-/// volume itself, or from its slab stack for [`Method::Slabs`].
+/// The renderers' shared body (its caller checked `method`): rays clipped to `vol`'s
+/// occupied box, gathers from the volume itself, or from its slab stack for
+/// [`Method::Slabs`].
 fn render_on(
     vol: &VolumeView,
     stack: Option<(&[f32], slabs::Layout)>,
@@ -305,7 +307,6 @@ fn render_on(
     method: Method,
     out: &mut [f32],
 ) -> Result<()> {
-    check_method(method, vol)?;
     let (h, w) = (proj.height, proj.width);
     if out.len() != poses.len() * h * w {
         return Err(Error::Shape {

@@ -171,14 +171,7 @@ fn slab_stack<'py>(
     step: f64,
 ) -> PyResult<Bound<'py, PyArray1<f32>>> {
     let vol = grid_view(&volume, spacing, origin)?;
-    if !(step.is_finite() && step > 0.0) {
-        return Err(Error::Invalid {
-            name: "step",
-            expected: "a finite step > 0 mm".into(),
-            actual: format!("{step}"),
-        }
-        .into());
-    }
+    drr::check_method(Method::Slabs { step }, &vol)?;
     let k = drr::slabs::planes_per_sample(step, &vol.spacing);
     let layout = drr::slabs::Layout::new(vol.shape, k)?;
     // numpy's allocator, not a Vec: it asks for transparent huge pages on large buffers
