@@ -20,6 +20,7 @@ __version__: str
 __all__ = [
     "__version__",
     "render_drr",
+    "render_drr_jacobian",
     "render_drr_labels",
     "slab_stack",
     "similarity_features",
@@ -50,6 +51,20 @@ def render_drr(
 ) -> npt.NDArray[np.float32]:
     """``(B, H, W)`` line integrals; ``method`` is ``"siddon"``, ``"trilinear"``,
     ``"slices"`` or ``"slabs"`` (which needs ``slabs``, the :func:`slab_stack` for ``step``)."""
+
+def render_drr_jacobian(
+    volume: npt.NDArray[np.float32],
+    spacing: tuple[float, float, float],
+    origin: tuple[float, float, float],
+    poses: npt.NDArray[np.float64],
+    sdd: float,
+    pixel_spacing: tuple[float, float],
+    shape: tuple[int, int],
+    principal_point: tuple[float, float],
+    centre: tuple[float, float, float],
+) -> npt.NDArray[np.float32]:
+    """``(B, 6, H, W)``: the slice-march DRR's derivative per radian of rotation about
+    ``centre`` (volume frame, mm; camera axes) and per mm of translation (camera axes)."""
 
 def slab_stack(
     volume: npt.NDArray[np.float32],

@@ -20,7 +20,7 @@ from . import _core
 from .geometry import Pose, Projector, as_pose_array
 from .volume import Volume
 
-__all__ = ["render_drr", "render_drr_labels"]
+__all__ = ["render_drr", "render_drr_jacobian", "render_drr_labels"]
 
 
 def _check(volume: Volume, projector: Projector) -> None:
@@ -70,6 +70,31 @@ def render_drr(
         step = volume.slab_step(step)
         slabs = volume.slab_stack(step)
     out = _core.render_drr(*volume.core_args(), poses, *projector.core_args(), method=method, step=step, slabs=slabs)
+    return out if batched else out[0]
+
+
+def render_drr_jacobian(
+    volume: Volume,
+    pose: Pose | np.ndarray | Sequence[Pose],
+    projector: Projector,
+    centre: Sequence[float] | np.ndarray,
+) -> np.ndarray:
+    """How each pixel of the slice-march DRR (``method="slices"``, every plane) changes
+    under a small rigid motion of ``volume``: points ``y`` (camera frame) moving to
+    ``c + exp(w) (y - c) + d``, ``c`` the camera position of ``centre`` (mm, volume
+    frame). One pass instead of twelve probe renders; the volume must vanish where the
+    rays enter and leave it (a zero border, as a cropped bone has).
+
+    Returns:
+        ``(6, H, W)`` float32 for one pose, ``(B, 6, H, W)`` for a batch: the
+        derivatives per radian of ``w`` (camera x, y, z), then per mm of ``d``.
+    """
+    _check(volume, projector)
+    c = np.asarray(centre, dtype=np.float64)
+    if c.shape != (3,) or not np.isfinite(c).all():
+        raise ValueError(f"centre: expected three finite coordinates (mm), got {centre!r}")
+    poses, batched = as_pose_array(pose)
+    out = _core.render_drr_jacobian(*volume.core_args(), poses, *projector.core_args(), tuple(float(x) for x in c))
     return out if batched else out[0]
 
 

@@ -76,20 +76,26 @@ Example:
 
 from __future__ import annotations
 
+import threading
 import time
 from dataclasses import dataclass, field
+from collections import OrderedDict
 from typing import Callable, Sequence
 
 import numpy as np
 from scipy import ndimage
 
-from .drr import render_drr
+from .drr import render_drr, render_drr_jacobian
 from .geometry import Pose, Projector, rotation_matrix
 from .similarity import _EPS_STD, SIMILARITIES, Similarity, _check_local_sigma, _Features, _gauss, _resample, similarity
 from .volume import Volume
+from .volume_cache import _key as _cache_key
 from .volume_cache import derived
 
-__all__ = ["RefineResult", "refine_pose", "SIMILARITIES", "similarity", "bone_contrast"]
+__all__ = ["RefineResult", "refine_pose", "SIMILARITIES", "JACOBIANS", "similarity", "bone_contrast"]
+
+JACOBIANS = ("central", "analytic")
+"""How :func:`refine_pose` differentiates the similarity (its ``jacobian``)."""
 
 
 _MIN_VISIBLE = 0.5  # share of bone points that must project into the image
@@ -315,13 +321,14 @@ class _LevelView:
         out = _drr(volumes, self.view @ poses, proj, self.psf, self.psf_counts, self.background)  # blurred on the render grid, like the detector
         return out if self.render_projector is None else _resample(out, self.projector.shape)
 
-    def drr_features(self, volumes: list[Volume], poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The features of :meth:`drr`'s images and their validity; on the level's own
-        grid the detector blur is left to the features' fused kernel."""
+    def drr_features(self, volumes: list[Volume], poses: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """The features of :meth:`drr`'s images, their validity and, on the level's own
+        grid, the unblurred DRRs they came from (the detector blur is left to the
+        features' fused kernel there; None otherwise)."""
         if self.render_projector is not None:
-            return self.features(self.drr(volumes, poses))
+            return (*self.features(self.drr(volumes, poses)), None)
         raw = _drr(volumes, self.view @ poses, self.projector, 0.0, background=self.background)
-        return self.features(raw, psf=self.psf, psf_counts=self.psf_counts)
+        return (*self.features(raw, psf=self.psf, psf_counts=self.psf_counts), raw)
 
 
 def _drr(volumes: list[Volume], poses: np.ndarray, projector: Projector, psf: float = 0.0, counts: bool = True, background: np.ndarray | None = None) -> np.ndarray:
@@ -346,16 +353,64 @@ class _Objective:
         self.volumes = volumes
         self.views = views
         self.renders = 0
+        self._last: tuple[np.ndarray, list] = (np.empty((0, 4, 4)), [])  # the last batch's poses and DRRs per view
 
     def residuals(self, poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``(B, M_total)`` residuals and ``(B,)`` validity (DRR not flat on the mask)."""
-        res, ok = [], np.ones(len(poses), dtype=bool)
+        res, ok, raws = [], np.ones(len(poses), dtype=bool), []
         for lv in self.views:
-            f, good = lv.drr_features(self.volumes, poses)
+            f, good, raw = lv.drr_features(self.volumes, poses)
             self.renders += len(poses)
+            res.append(f - lv.target)
+            raws.append(raw)
+            ok &= good
+        self._last = (np.array(poses, copy=True), raws)
+        return np.concatenate(res, axis=1), ok
+
+    def _raw_at(self, T: np.ndarray, j: int) -> np.ndarray:
+        """View ``j``'s unblurred DRR at ``T``: from the last batch if it held ``T``."""
+        poses, raws = self._last
+        for b in range(len(poses)):
+            if raws and raws[j] is not None and np.array_equal(poses[b], T):
+                return raws[j][b]
+        lv = self.views[j]
+        self.renders += 1
+        return _drr(self.volumes, (lv.view @ T)[None], lv.projector, 0.0, background=lv.background)[0]
+
+
+    def linearizable(self) -> bool:
+        """Whether :meth:`linearized` applies: every view rendered on its own grid."""
+        return all(lv.render_projector is None for lv in self.views)
+
+    def linearized(self, T: np.ndarray, steps: np.ndarray, bone: _Bone) -> tuple[np.ndarray, np.ndarray]:
+        """Residuals of the DRRs at ``T`` moved to first order by each of ``steps`` (``(B,
+        6)``, :func:`_step_pose`'s parameters): one render and one derivative render
+        (:func:`~kneereg.drr.render_drr_jacobian`) per view instead of ``B`` renders."""
+        res, ok = [], np.ones(len(steps), dtype=bool)
+        for j, lv in enumerate(self.views):
+            P = lv.view @ T
+            raw = self._raw_at(T, j)
+            J = sum(np.asarray(render_drr_jacobian(_zero_border(v), P, lv.projector, bone.centroid), dtype=np.float64) for v in self.volumes)
+            Rv = lv.view[:3, :3]
+            A = np.zeros((6, 6))
+            A[:3, :3], A[3:, 3:] = Rv / bone.radius, Rv  # reference-camera (rho w, d) -> this view's (w, d)
+            Jp = np.einsum("jhw,jk->khw", J, A)
+            f, good = lv.features(raw[None] + np.einsum("bk,khw->bhw", steps, Jp), psf=lv.psf, psf_counts=lv.psf_counts)
+            self.renders += 1  # the derivative pass
             res.append(f - lv.target)
             ok &= good
         return np.concatenate(res, axis=1), ok
+
+
+def _zero_border(v: Volume) -> Volume:
+    """``v`` with a border of zero voxels (cached): the renderers treat the world outside
+    the box as empty, and the derivative pass assumes rays enter and leave through
+    zeros, so a volume cut at its faces (a soft-tissue box, a shaft cut by the CT) gets
+    the step at its faces in its derivative too."""
+    def pad() -> Volume:
+        return Volume(np.pad(v.data, 1), tuple(v.spacing), v.origin - v.spacing)
+
+    return derived("zero_border", (v,), pad)
 
 
 def _cost(r: np.ndarray, ok: np.ndarray) -> np.ndarray:
@@ -433,6 +488,7 @@ def refine_pose(
     fixed: Sequence[tuple[Volume, Pose | np.ndarray]] | None = None,
     restarts_deg: float = 0.0,
     restart_rounds: int = 1,
+    jacobian: str = "central",
 ) -> RefineResult:
     """Refine a bone pose by maximising the similarity of radiograph(s) and DRRs.
 
@@ -509,6 +565,10 @@ def refine_pose(
             the optimum (measurements: docs/knee.md).
         restart_rounds: rounds of the six restarts, each from the best pose so far
             (a round that finds nothing better ends them).
+        jacobian: ``"central"`` renders the 12 probe poses; ``"analytic"`` renders the
+            DRR's derivative in one pass (:func:`~kneereg.drr.render_drr_jacobian`) and
+            differences only the similarity features along it, on levels rendered on
+            their own grid (``area_drr`` levels keep the probes).
 
     Returns:
         :class:`RefineResult`; ``result.pose`` is bone -> reference camera.
@@ -539,6 +599,8 @@ def refine_pose(
         raise ValueError(f"restarts_deg: expected an angle in [0, 30] degrees, got {restarts_deg!r}")
     if int(restart_rounds) != restart_rounds or restart_rounds < 0:
         raise ValueError(f"restart_rounds: expected a whole number >= 0, got {restart_rounds!r}")
+    if jacobian not in JACOBIANS:
+        raise ValueError(f"jacobian: expected one of {JACOBIANS}, got {jacobian!r}")
     T0 = (init_pose if isinstance(init_pose, Pose) else Pose.from_matrix(init_pose)).matrix
     init = Pose.from_matrix(T0)
     base = init if baseline_pose is None else (baseline_pose if isinstance(baseline_pose, Pose) else Pose.from_matrix(baseline_pose))
@@ -615,7 +677,8 @@ def refine_pose(
             free = np.array([True] * 5 + [not fix])
 
             def run_lm(o: _Objective, T1: np.ndarray, hist: list[float]) -> tuple[np.ndarray, int]:
-                return _lm(o, T1, bone, n_it, h=hstep * foot, max_step=8.0 * foot, xtol=xtol * foot, ftol=ftol, history=hist, reuse_gain=reuse, free=free)
+                return _lm(o, T1, bone, n_it, h=hstep * foot, max_step=8.0 * foot, xtol=xtol * foot, ftol=ftol, history=hist, reuse_gain=reuse, free=free,
+                           analytic=jacobian == "analytic")
 
             T, n_done = run_lm(obj, T, history)
             renders += obj.renders
@@ -723,10 +786,37 @@ def _volumes(volume: Volume, context: Volume | None) -> tuple[_Bone, Volume, lis
 
 
 def _static_drr(statics: list[tuple[Volume, np.ndarray]], view: np.ndarray, projector: Projector) -> np.ndarray | None:
-    """Line integrals of the static volumes (reference-camera poses) in one view."""
+    """Line integrals of the static volumes (reference-camera poses) in one view; each
+    volume's image comes from :data:`_STATIC_CACHE` when the same volume, pose and grid
+    were rendered before (the levels' before / after checks and the other bones' passes
+    of one registration render the same held bones again)."""
     if not statics:
         return None
-    return sum(np.asarray(render_drr(v, Pose.from_matrix(view @ P), projector), dtype=np.float64) for v, P in statics)
+    return sum(_static_one(v, view @ P, projector) for v, P in statics)
+
+
+_STATIC_CACHE: OrderedDict[tuple, tuple[Volume, np.ndarray]] = OrderedDict()
+_STATIC_SIZE = 64  # images (a 128^2 float64 image is 128 kB)
+_STATIC_LOCK = threading.Lock()
+
+
+def _static_one(v: Volume, P: np.ndarray, projector: Projector) -> np.ndarray:
+    """One static volume's DRR under camera pose ``P``, cached by the volume's identity
+    (the entry holds the Volume, so its id is not reused while cached), the pose's
+    exact values and the detector grid. Read-only: callers add it, never write to it."""
+    key = (*_cache_key(v), np.ascontiguousarray(P, dtype=np.float64).tobytes(), projector.core_args())
+    with _STATIC_LOCK:
+        hit = _STATIC_CACHE.get(key)
+        if hit is not None:
+            _STATIC_CACHE.move_to_end(key)
+            return hit[1]
+    img = np.asarray(render_drr(v, Pose.from_matrix(P), projector), dtype=np.float64)
+    img.setflags(write=False)
+    with _STATIC_LOCK:
+        _STATIC_CACHE[key] = (v, img)
+        while len(_STATIC_CACHE) > _STATIC_SIZE:
+            _STATIC_CACHE.popitem(last=False)
+    return img
 
 
 def _with_context(bone: Volume, context: Volume) -> list[Volume]:
@@ -769,6 +859,7 @@ def _lm(
     lam0: float = 1e-3,
     reuse_gain: float = 0.5,
     free: np.ndarray | None = None,
+    analytic: bool = False,
 ) -> tuple[np.ndarray, int]:
     """Levenberg-Marquardt on one level; returns the pose and the iterations run.
 
@@ -779,6 +870,8 @@ def _lm(
     ``reuse_gain``: the model was good, and near the optimum J barely changes, so the
     fine levels mostly cost 3 renders per iteration instead of 15. ``free`` (bool (6,))
     restricts the step to those parameters (the others are neither probed nor moved).
+    ``analytic``: the probes are the DRR moved to first order (:meth:`_Objective.linearized`),
+    not rendered, where the objective allows it.
     """
     r0, ok0 = obj.residuals(T[None])
     if not ok0[0]:
@@ -798,8 +891,11 @@ def _lm(
         if J is None:
             # central differences: forward ones are biased by O(h r'') which near the
             # optimum (small r) swamps J^T r -- measured to stall LM at ~2 mm mTRE
-            probes = np.stack([_step_pose(T, sg * hc * e, bone) for sg in (1.0, -1.0) for e in eye])  # (2k, 4, 4)
-            rp, okp = obj.residuals(probes)
+            if analytic and obj.linearizable():
+                rp, okp = obj.linearized(T, np.concatenate([hc * eye, -hc * eye]), bone)
+            else:
+                probes = np.stack([_step_pose(T, sg * hc * e, bone) for sg in (1.0, -1.0) for e in eye])  # (2k, 4, 4)
+                rp, okp = obj.residuals(probes)
             if not okp.all():
                 raise _Fail("the bone leaves the region of interest under a small perturbation")
             J = ((rp[:k] - rp[k:]) / (2 * hc)).T  # (M, k)

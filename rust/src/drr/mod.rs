@@ -2,7 +2,8 @@
 //! incremental form, [`siddon`]), a trilinear ray-march and its slice-aligned form
 //! ([`slices`]: the same interpolant sampled on the dominant axis's voxel planes,
 //! half the gathers) and that march on a slab stack ([`slabs`]: copies pre-averaged
-//! along each axis over the planes a sample stands for, far fewer samples).
+//! along each axis over the planes a sample stands for, far fewer samples); the slice
+//! march's derivative with respect to a rigid motion ([`jacobian`]).
 //!
 //! A DRR pixel `img[v, u]` is the line integral of the volume along the segment of
 //! the ray from the source (camera origin) to the detector point of pixel centre
@@ -19,6 +20,7 @@ use siddon::{Walk, LANES};
 use slices::{Plan, Slices};
 use trilinear::March;
 
+pub mod jacobian;
 mod siddon;
 pub mod slabs;
 mod slices;

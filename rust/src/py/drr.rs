@@ -212,8 +212,39 @@ fn render_drr_labels<'py>(
     Ok(arr.into_pyarray(py))
 }
 
+/// The slice-march DRR's derivative with respect to a rigid motion of `volume` under
+/// each pose: `(B, 6, H, W)` float32, per radian of rotation about `centre` (volume
+/// frame, mm; camera axes) and per mm of translation (camera axes).
+#[pyfunction]
+#[pyo3(signature = (volume, spacing, origin, poses, sdd, pixel_spacing, shape, principal_point, centre))]
+#[allow(clippy::too_many_arguments)]
+fn render_drr_jacobian<'py>(
+    py: Python<'py>,
+    volume: PyReadonlyArrayDyn<'py, f32>,
+    spacing: (f64, f64, f64),
+    origin: (f64, f64, f64),
+    poses: PyReadonlyArrayDyn<'py, f64>,
+    sdd: f64,
+    pixel_spacing: (f64, f64),
+    shape: (usize, usize),
+    principal_point: (f64, f64),
+    centre: (f64, f64, f64),
+) -> PyResult<Bound<'py, PyArrayDyn<f32>>> {
+    let vol = grid_view(&volume, spacing, origin)?;
+    let (poses, _) = poses_from_array(&poses)?;
+    let proj = projector(sdd, pixel_spacing, shape, principal_point)?;
+    let dof = drr::jacobian::DOF;
+    let mut out = vec![0f32; poses.len() * dof * proj.n_pixels()];
+    let c = [centre.0, centre.1, centre.2];
+    py.detach(|| drr::jacobian::jacobian(&vol, &poses, &proj, c, &mut out))?;
+    let arr = ArrayD::from_shape_vec(IxDyn(&[poses.len(), dof, shape.0, shape.1]), out)
+        .map_err(|e| pyo3::exceptions::PyRuntimeError::new_err(e.to_string()))?;
+    Ok(arr.into_pyarray(py))
+}
+
 pub(crate) fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(render_drr, m)?)?;
+    m.add_function(wrap_pyfunction!(render_drr_jacobian, m)?)?;
     m.add_function(wrap_pyfunction!(render_drr_labels, m)?)?;
     m.add_function(wrap_pyfunction!(slab_stack, m)?)?;
     Ok(())
