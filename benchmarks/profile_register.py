@@ -107,6 +107,7 @@ def main() -> None:
     ap.add_argument("--subject", type=int, default=4)
     ap.add_argument("--poses", type=int, default=2)
     ap.add_argument("--seed", type=int, default=21)
+    ap.add_argument("--jacobian", default="central", choices=["central", "analytic"], help="the refinement's Jacobian (refine_pose's jacobian)")
     ap.add_argument("--md", default=str(Path(__file__).parent / "results" / "register_profile.md"))
     a = ap.parse_args()
     import torch
@@ -115,8 +116,9 @@ def main() -> None:
     load = os.getloadavg()
     knee = make_llp26_knee(a.subject, spacing=1.0, seed=a.subject)
     whole = kneereg.Volume(hu_to_mu(knee.hu), knee.spacing, knee.origin)
-    regs = {"bone-only DRR": Registrar(default_model_path(a.bone), refine=True, refine_volume="attenuation"),
-            "realistic radiograph": Registrar(default_model_path(a.bone), refine=True, refine_options={"psf_px": 1.0})}
+    jac = {"jacobian": a.jacobian}
+    regs = {"bone-only DRR": Registrar(default_model_path(a.bone), refine=True, refine_volume="attenuation", refine_options=jac),
+            "realistic radiograph": Registrar(default_model_path(a.bone), refine=True, refine_options={"psf_px": 1.0, **jac})}
     cts = {k: r.prepare_arrays(knee.hu, knee.labels, knee.spacing, knee.origin, a.bone) for k, r in regs.items()}
     proj = kneereg.Projector()
     rng = np.random.default_rng(a.seed)

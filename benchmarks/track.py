@@ -52,6 +52,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--no-predict", action="store_true", help="tracked frames start from the last pose, not the constant-velocity prediction")
     p.add_argument("--hold-tissue", action=argparse.BooleanOptionalAction, default=None,
                    help="tracked frames hold the soft tissue at the seed's pose while the bone is refined (default TrackOptions')")
+    p.add_argument("--jacobian", choices=["analytic", "central"], default=None, help="tracked frames' refinement Jacobian (default TrackOptions')")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--md", default=None, help="default benchmarks/results/track_<bone>.md")
     a = p.parse_args(argv)
@@ -108,7 +109,8 @@ def main(argv: list[str] | None = None) -> int:
     topts = TrackOptions(retry_every=a.retry_every, reuse_display_gamma=not a.no_reuse_gamma, predict=not a.no_predict,
                          **({} if a.hold_tissue is None else {"hold_tissue": a.hold_tissue}),
                          **({} if a.first_level is None else {"first_level": a.first_level}),
-                         **({} if a.others_every is None else {"others_every": a.others_every}))
+                         **({} if a.others_every is None else {"others_every": a.others_every}),
+                         **({} if a.jacobian is None else {"jacobian": a.jacobian}))
     tracked = []
     t = time.perf_counter()
     for i, (mode, out, ms) in enumerate(track(reg, prepared, seq, rel, topts)):
@@ -134,7 +136,7 @@ def main(argv: list[str] | None = None) -> int:
         f"tracking searches on every {a.retry_every}th unverified frame in a row, tracked frames refine from level {topts.first_level} and place the other bones on every {topts.others_every}th frame "
         f"{'reusing' if topts.reuse_display_gamma else 'estimating again'} the display map, "
         f"{'from the constant-velocity prediction once two frames in a row verified' if topts.predict else 'from the last pose (no prediction)'}, "
-        f"{'the soft tissue held at the seed pose' if topts.hold_tissue else 'the soft tissue moving with the bone'}; {a.threads} thread(s); {platform.processor() or platform.machine()}, Python {sys.version.split()[0]}; "
+        f"{'the soft tissue held at the seed pose' if topts.hold_tissue else 'the soft tissue moving with the bone'}, the {topts.jacobian} Jacobian; {a.threads} thread(s); {platform.processor() or platform.machine()}, Python {sys.version.split()[0]}; "
         f"load average {load0[0]:.1f} at the start, {load1[0]:.1f} at the end (2 cores).", "",
         f"CT prepared once: {prep_s:.1f} s.", "",
         "| method | s / frame | frames / s | frames within 1 mm | verified | median mTRE (mm) |", "|---|---|---|---|---|---|",

@@ -48,6 +48,8 @@ class Seed:
         refined (one render per level, as the other bones are) instead of moving it with
         every probe -- the tissue box is the dearest render, and a neighbouring frame
         moves it by about a millimetre.
+    jacobian: the refinement's Jacobian on this frame (``refine_pose``'s ``jacobian``;
+        None: the registrar's).
     """
 
     pose: Pose
@@ -56,6 +58,7 @@ class Seed:
     first_level: int = 0
     place_others: bool = True
     hold_tissue: bool = False
+    jacobian: str | None = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.place_others, bool):
@@ -66,6 +69,10 @@ class Seed:
             raise ValueError(f"display_gamma: expected a number > 0 or None, got {self.display_gamma!r}")
         if isinstance(self.first_level, bool) or not (isinstance(self.first_level, int) and self.first_level >= 0):
             raise ValueError(f"first_level: expected an integer >= 0, got {self.first_level!r}")
+        from .refine import JACOBIANS
+
+        if self.jacobian is not None and self.jacobian not in JACOBIANS:
+            raise ValueError(f"jacobian: expected one of {JACOBIANS} or None, got {self.jacobian!r}")
 
 
 @dataclass

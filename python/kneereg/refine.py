@@ -839,6 +839,7 @@ def _with_context(bone: Volume, context: Volume) -> list[Volume]:
     return [bone, context]
 
 
+_LINEAR_STEP = 0.1  # the analytic Jacobian's feature difference, a share of the probe step
 _SMALL_STEP_GAIN = 2.0  # gain ratio below which a step under xtol means converged
 
 
@@ -892,13 +893,17 @@ def _lm(
             # central differences: forward ones are biased by O(h r'') which near the
             # optimum (small r) swamps J^T r -- measured to stall LM at ~2 mm mTRE
             if analytic and obj.linearizable():
-                rp, okp = obj.linearized(T, np.concatenate([hc * eye, -hc * eye]), bone)
+                # the DRR moved to first order is smooth in the step: forward differences
+                # of the features alone, over a tenth of the probe step
+                eps = _LINEAR_STEP * hc
+                rp, okp = obj.linearized(T, eps * eye, bone)
+                J = ((rp - r0[None]) / eps).T
             else:
                 probes = np.stack([_step_pose(T, sg * hc * e, bone) for sg in (1.0, -1.0) for e in eye])  # (2k, 4, 4)
                 rp, okp = obj.residuals(probes)
+                J = ((rp[:k] - rp[k:]) / (2 * hc)).T  # (M, k)
             if not okp.all():
                 raise _Fail("the bone leaves the region of interest under a small perturbation")
-            J = ((rp[:k] - rp[k:]) / (2 * hc)).T  # (M, k)
             fresh = True
         g = J.T @ r0
         H = J.T @ J

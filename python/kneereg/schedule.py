@@ -116,9 +116,10 @@ class RefinementSchedule:
         first = out.refinement or {}
         lin = [linearize_display(a, 1.0 if g is None else float(g)) for a in images]  # gamma 1 only rescales
         levels = (seed.first_level, _refine_levels(self.schedule_options.refine_options)) if seed is not None and seed.first_level else None
+        extra = {"jacobian": seed.jacobian} if seed is not None and seed.jacobian is not None else {}
         placed, report = self._refine_others(out.pose, others, lin, projectors, vols, rel, seed.others if seed is not None else None, levels, known,
-                                             refine=seed is None or seed.place_others)
-        self._refine(out, lin, projectors, vols, rel, level_range=levels, fixed=known + placed, options=self._last_pass_options())
+                                             refine=seed is None or seed.place_others, options=extra)
+        self._refine(out, lin, projectors, vols, rel, level_range=levels, fixed=known + placed, options={**self._last_pass_options(), **extra})
         second = out.refinement or {}
         # the report keeps the first pass and nests the second (on the linearised images);
         # ``hypotheses`` keep the poses they were chosen among, before this pass
@@ -171,14 +172,16 @@ class RefinementSchedule:
     def _refine_others(self, pose: Pose, others: list[tuple[str, Volume]], images: Sequence[np.ndarray], projectors: Sequence[Projector],
                        vols: tuple[Volume, Volume | None], rel: Sequence[np.ndarray],
                        others_from: Mapping[str, np.ndarray] | None = None, level_range: tuple[int, int] | None = None,
-                       known: list[tuple[Volume, Pose]] | None = None, refine: bool = True) -> tuple[list[tuple[Volume, Pose]], dict]:
+                       known: list[tuple[Volume, Pose]] | None = None, refine: bool = True,
+                       options: Mapping[str, Any] | None = None) -> tuple[list[tuple[Volume, Pose]], dict]:
         """Place the other bones: each group refined in turn from the CT posture (relative
         to ``pose``) -- or from ``others_from[name]``, its placement relative to this
         bone found before (the previous frame of a sequence) -- with this bone, its
         context and the other groups held where they are; a group stays at its start
         when its refinement does not improve. ``level_range``: part of the pyramid;
         ``known``: (volume, pose) bones held where they are; ``refine=False`` keeps
-        every group at its start (a tracked frame carrying the previous placements)."""
+        every group at its start (a tracked frame carrying the previous placements);
+        ``options``: refinement keywords over the registrar's."""
         from .refine import refine_pose
 
         starts = others_from or {}
@@ -190,7 +193,7 @@ class RefinementSchedule:
                 report[name] = {"applied": False, "reason": "carried: placed on an earlier frame", "pose_from_posture": (np.linalg.inv(pose.matrix) @ placed[i][1].matrix).tolist()}
                 continue
             rr = refine_pose(list(images), v, placed[i][1], list(projectors), view_poses=list(rel) if len(images) > 1 else None,
-                             fixed=me + placed[:i] + placed[i + 1 :], **{"level_range": level_range, **self.schedule_options.refine_options})
+                             fixed=me + placed[:i] + placed[i + 1 :], **{"level_range": level_range, **self.schedule_options.refine_options, **(options or {})})
             kept = bool(rr.success and rr.improved)
             if kept:
                 placed[i] = (v, rr.pose)

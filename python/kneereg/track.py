@@ -66,6 +66,9 @@ class TrackOptions:
     hold_tissue: tracked frames render the soft tissue held at the seed's pose while the
         bone is refined (:attr:`~kneereg.outcome.Seed.hold_tissue`; False: it moves with the
         bone, and each probe renders the whole tissue box).
+    jacobian: the tracked frames' refinement Jacobian (``refine_pose``'s ``jacobian``):
+        ``"analytic"`` (default) renders the DRR's derivative in one pass instead of
+        twelve probe DRRs; ``"central"`` the probes. Measurements: docs/registration.md.
     """
 
     retry_every: int = 10
@@ -74,6 +77,7 @@ class TrackOptions:
     others_every: int = 1
     predict: bool = True
     hold_tissue: bool = True
+    jacobian: str = "analytic"
 
     def __post_init__(self) -> None:
         for name in ("retry_every", "first_level", "others_every"):
@@ -83,6 +87,10 @@ class TrackOptions:
         for name in ("reuse_display_gamma", "predict", "hold_tissue"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name}: expected True or False, got {getattr(self, name)!r}")
+        from .refine import JACOBIANS
+
+        if self.jacobian not in JACOBIANS:
+            raise ValueError(f"jacobian: expected one of {JACOBIANS}, got {self.jacobian!r}")
 
 
 def predict_pose(previous: Pose, current: Pose, max_deg: float = PREDICT_MAX_DEG, max_mm: float = PREDICT_MAX_MM) -> Pose | None:
@@ -168,7 +176,7 @@ def track(registrar, ct: PreparedCT, frames: Sequence[tuple[Sequence[np.ndarray]
             ahead = predict_pose(verified[0], verified[1]) if options.predict and len(verified) == 2 else None
 
             def from_pose(p: Pose) -> Registration:
-                seed = Seed(p, others, gamma if options.reuse_display_gamma else None, options.first_level, place, options.hold_tissue)
+                seed = Seed(p, others, gamma if options.reuse_display_gamma else None, options.first_level, place, options.hold_tissue, options.jacobian)
                 return registrar.register(images, projectors, ct, view_poses=view_poses, refine=True, seed=seed)
 
             out = from_pose(pose if ahead is None else ahead)
