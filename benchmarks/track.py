@@ -52,7 +52,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--no-predict", action="store_true", help="tracked frames start from the last pose, not the constant-velocity prediction")
     p.add_argument("--hold-tissue", action=argparse.BooleanOptionalAction, default=None,
                    help="tracked frames hold the soft tissue at the seed's pose while the bone is refined (default TrackOptions')")
-    p.add_argument("--jacobian", choices=["analytic", "central"], default=None, help="tracked frames' refinement Jacobian (default TrackOptions')")
+    p.add_argument("--jacobian", choices=["analytic", "central"], default="analytic",
+                   help="tracked frames: analytic (TrackOptions' default refine_options) or central (refined as an init-free registration)")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--md", default=None, help="default benchmarks/results/track_<bone>.md")
     a = p.parse_args(argv)
@@ -110,7 +111,7 @@ def main(argv: list[str] | None = None) -> int:
                          **({} if a.hold_tissue is None else {"hold_tissue": a.hold_tissue}),
                          **({} if a.first_level is None else {"first_level": a.first_level}),
                          **({} if a.others_every is None else {"others_every": a.others_every}),
-                         **({} if a.jacobian is None else {"jacobian": a.jacobian}))
+                         **({"refine_options": {}} if a.jacobian == "central" else {}))
     tracked = []
     t = time.perf_counter()
     for i, (mode, out, ms) in enumerate(track(reg, prepared, seq, rel, topts)):
@@ -128,6 +129,7 @@ def main(argv: list[str] | None = None) -> int:
     ok = np.array([x[1] for x in tracked])
     tracked_ms = [x[3] for x in tracked if x[0] == "tracked"]
     load1 = os.getloadavg()
+    how = dict(topts.refine_options) or "the registrar's options (central Jacobian, three damped steps)"
     lines = [
         "# Sequences: tracking vs init-free registration per frame (`benchmarks/track.py`)", "",
         f"Held-out LLP26 subject {a.subject} ({side} knee), the {a.bone}, {a.frames} frames flexing 0-{a.max_flexion:.0f} deg "
@@ -136,7 +138,7 @@ def main(argv: list[str] | None = None) -> int:
         f"tracking searches on every {a.retry_every}th unverified frame in a row, tracked frames refine from level {topts.first_level} and place the other bones on every {topts.others_every}th frame "
         f"{'reusing' if topts.reuse_display_gamma else 'estimating again'} the display map, "
         f"{'from the constant-velocity prediction once two frames in a row verified' if topts.predict else 'from the last pose (no prediction)'}, "
-        f"{'the soft tissue held at the seed pose' if topts.hold_tissue else 'the soft tissue moving with the bone'}, the {topts.jacobian} Jacobian; {a.threads} thread(s); {platform.processor() or platform.machine()}, Python {sys.version.split()[0]}; "
+        f"{'the soft tissue held at the seed pose' if topts.hold_tissue else 'the soft tissue moving with the bone'}, tracked frames refined with {how}; {a.threads} thread(s); {platform.processor() or platform.machine()}, Python {sys.version.split()[0]}; "
         f"load average {load0[0]:.1f} at the start, {load1[0]:.1f} at the end (2 cores).", "",
         f"CT prepared once: {prep_s:.1f} s.", "",
         "| method | s / frame | frames / s | frames within 1 mm | verified | median mTRE (mm) |", "|---|---|---|---|---|---|",

@@ -106,5 +106,11 @@ def test_the_analytic_jacobian_refines_like_the_probes():
         if method == "analytic":
             assert two.renders < 0.6 * central_renders  # measured 102 / 256
         central_renders = two.renders
+    # one damped step per iteration (a tracked frame's refinement) from a closer start
+    near = Pose.from_matrix(_moved(truth.matrix, np.array([0.02, -0.01, 0.02, 1.0, -1.0, 1.5])))
+    fast = refine_pose(imgs, vol, near, [proj, proj], [np.eye(4), view], jacobian="analytic", candidates=1)
+    assert fast.success and err(fast.pose) < 0.05, err(fast.pose)
     with pytest.raises(ValueError, match="jacobian"):
         refine_pose(imgs[0], vol, start, proj, jacobian="forward")
+    with pytest.raises(ValueError, match="candidates"):
+        refine_pose(imgs[0], vol, start, proj, candidates=2)

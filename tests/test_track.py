@@ -37,10 +37,10 @@ def test_read_sequence_globs_pairs_and_frame_lists(tmp_path):
         read_sequence([ap, str(tmp_path / "lat_*.png")], views=2)
     with pytest.raises(ValueError, match="retry_every"):
         TrackOptions(retry_every=0)
-    with pytest.raises(ValueError, match="jacobian"):
-        TrackOptions(jacobian="forward")
-    with pytest.raises(ValueError, match="jacobian"):
-        Seed(kneereg.Pose.canonical_view(0.0), jacobian="exact")
+    with pytest.raises(ValueError, match="refine_options: unknown"):
+        TrackOptions(refine_options={"jacobain": "analytic"})
+    with pytest.raises(ValueError, match="set by the registrar"):
+        Seed(kneereg.Pose.canonical_view(0.0), refine_options={"volume": None})
 
 
 @pytest.fixture(scope="module")

@@ -357,7 +357,7 @@ def _register_sequence(a: argparse.Namespace, ct: object, view_poses: list[np.nd
     rows = []
     opts = TrackOptions(retry_every=a.retry_every, first_level=a.track_first_level, others_every=a.track_others_every, predict=not a.no_track_predict,
                         **({} if a.track_hold_tissue is None else {"hold_tissue": a.track_hold_tissue}),
-                        **({} if a.track_jacobian is None else {"jacobian": a.track_jacobian}))
+                        **({"refine_options": {}} if a.track_jacobian == "central" else {}))
     for i, (mode, out, ms) in enumerate(track(reg, prepared, stream(), view_poses, opts)):
         doc = {**_pose_document(a, reg, ct, out, frames[i], current), "frame": i, "mode": mode}
         name = out_dir / f"frame_{i:05d}.json"
@@ -409,8 +409,8 @@ def _add_register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--init", help="start pose JSON (world -> camera): skip the global solve, refine from it (implies --refine)")
     p.add_argument("--track-first-level", type=int, default=1, metavar="L", help="a sequence: tracked frames refine from this pyramid level on (0: all levels; default %(default)s)")
     p.add_argument("--no-track-predict", action="store_true", help="a sequence: start each tracked frame from the last pose, not from the constant-velocity prediction of the last two verified frames")
-    p.add_argument("--track-jacobian", choices=["analytic", "central"], default=None,
-                   help="a sequence: how tracked frames' refinement differentiates the DRR (TrackOptions.jacobian; analytic by default: one derivative pass instead of twelve probe renders)")
+    p.add_argument("--track-jacobian", choices=["analytic", "central"], default="analytic",
+                   help="a sequence: how tracked frames are refined: analytic (default, TRACK_REFINE_OPTIONS: the DRR's derivative in one pass, one damped step per iteration) or central (twelve probe renders and three damped steps, as an init-free registration)")
     p.add_argument("--track-hold-tissue", action=argparse.BooleanOptionalAction, default=None,
                    help="a sequence: tracked frames hold the soft tissue where the frame starts while the bone is refined (TrackOptions.hold_tissue, on by default; off: it moves with the bone, about twice the time)")
     p.add_argument("--track-others-every", type=int, default=1, metavar="N", help="a sequence: tracked frames place the other bones on every N-th frame, carrying them with this bone in between (default %(default)s)")

@@ -15,7 +15,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
-__all__ = ["MatchOptions", "SolveOptions", "ScheduleOptions", "split_options", "SPIN_DEFAULTS", "REFINE_DEFAULTS", "LAST_PASS_FINE_SIGMA"]
+__all__ = ["MatchOptions", "SolveOptions", "ScheduleOptions", "split_options", "check_refine_keywords", "SPIN_DEFAULTS", "REFINE_DEFAULTS", "LAST_PASS_FINE_SIGMA"]
 
 SPIN_DEFAULTS: tuple[float, ...] = (-40.0, -20.0, 20.0, 40.0)
 """The default ``spin_deg``: the global poses err mostly by a turn about the shaft."""
@@ -29,6 +29,21 @@ the wide coarse windows keep capture range, and the fine level needs 12 iteratio
 
 LAST_PASS_FINE_SIGMA = 3.0
 """The local window (pixels) of the last pass's finest level (``last_pass_options``)."""
+
+
+def check_refine_keywords(name: str, options: Mapping[str, Any]) -> None:
+    """Raise ValueError unless ``options`` are :func:`~kneereg.refine.refine_pose`
+    keywords a caller may set (not the ones the registrar passes itself)."""
+    from .refine import refine_pose
+
+    if not isinstance(options, Mapping):
+        raise ValueError(f"{name}: expected a mapping of refine_pose keywords, got {type(options).__name__}")
+    bad = {"images", "volume", "init_pose", "projectors", "view_poses", "context"} & set(options)
+    if bad:
+        raise ValueError(f"{name}: {sorted(bad)} are set by the registrar, not options")
+    unknown = set(options) - set(inspect.signature(refine_pose).parameters)
+    if unknown:
+        raise ValueError(f"{name}: unknown {sorted(unknown)}; expected keyword arguments of kneereg.refine.refine_pose")
 
 
 @dataclass(frozen=True)
@@ -152,18 +167,12 @@ class ScheduleOptions:
     min_in_view: float = 0.2
 
     def __post_init__(self) -> None:
-        from .refine import _check_psf, refine_pose
+        from .refine import _check_psf
 
         if self.refine_volume not in ("contrast", "attenuation", "tissue"):
             raise ValueError(f"refine_volume: expected 'contrast', 'attenuation' or 'tissue', got {self.refine_volume!r}")
         merged = {**REFINE_DEFAULTS, **dict(self.refine_options or {})}
-        own = {"images", "volume", "init_pose", "projectors", "view_poses", "context"}
-        bad = own & set(merged)
-        if bad:
-            raise ValueError(f"refine_options: {sorted(bad)} are set by the registrar, not options")
-        unknown = set(merged) - set(inspect.signature(refine_pose).parameters)
-        if unknown:
-            raise ValueError(f"refine_options: unknown {sorted(unknown)}; expected keyword arguments of kneereg.refine.refine_pose")
+        check_refine_keywords("refine_options", merged)
         _check_psf(merged.get("psf_px", 0.0))  # fail before any CT work, with refine_pose's message
         if self.min_similarity is not None and not -1.0 <= float(self.min_similarity) <= 1.0:
             raise ValueError(f"min_similarity: expected None or a similarity in [-1, 1], got {self.min_similarity}")

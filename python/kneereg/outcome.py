@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Mapping
+from typing import Any, Mapping
 
 import numpy as np
 
@@ -48,8 +48,9 @@ class Seed:
         refined (one render per level, as the other bones are) instead of moving it with
         every probe -- the tissue box is the dearest render, and a neighbouring frame
         moves it by about a millimetre.
-    jacobian: the refinement's Jacobian on this frame (``refine_pose``'s ``jacobian``;
-        None: the registrar's).
+    refine_options: :func:`~kneereg.refine.refine_pose` keywords laid over the
+        registrar's for this frame's refinements (e.g. the analytic Jacobian and one
+        damped step per iteration, :data:`kneereg.track.TRACK_REFINE_OPTIONS`).
     """
 
     pose: Pose
@@ -58,7 +59,7 @@ class Seed:
     first_level: int = 0
     place_others: bool = True
     hold_tissue: bool = False
-    jacobian: str | None = None
+    refine_options: Mapping[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if not isinstance(self.place_others, bool):
@@ -69,10 +70,9 @@ class Seed:
             raise ValueError(f"display_gamma: expected a number > 0 or None, got {self.display_gamma!r}")
         if isinstance(self.first_level, bool) or not (isinstance(self.first_level, int) and self.first_level >= 0):
             raise ValueError(f"first_level: expected an integer >= 0, got {self.first_level!r}")
-        from .refine import JACOBIANS
+        from .options import check_refine_keywords
 
-        if self.jacobian is not None and self.jacobian not in JACOBIANS:
-            raise ValueError(f"jacobian: expected one of {JACOBIANS} or None, got {self.jacobian!r}")
+        check_refine_keywords("refine_options", self.refine_options)
 
 
 @dataclass

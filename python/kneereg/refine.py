@@ -489,6 +489,7 @@ def refine_pose(
     restarts_deg: float = 0.0,
     restart_rounds: int = 1,
     jacobian: str = "central",
+    candidates: int = 3,
 ) -> RefineResult:
     """Refine a bone pose by maximising the similarity of radiograph(s) and DRRs.
 
@@ -569,6 +570,11 @@ def refine_pose(
             DRR's derivative in one pass (:func:`~kneereg.drr.render_drr_jacobian`) and
             differences only the similarity features along it, on levels rendered on
             their own grid (``area_drr`` levels keep the probes).
+        candidates: damped steps tried per LM iteration: 3 renders damping ``lam *
+            {0.1, 1, 10}`` in one batch and keeps the best (capture range from far
+            starts); 1 renders the step at ``lam``, damping less after a success and
+            more after a failure (a third of the renders, for starts already close,
+            such as a tracked frame's).
 
     Returns:
         :class:`RefineResult`; ``result.pose`` is bone -> reference camera.
@@ -601,6 +607,8 @@ def refine_pose(
         raise ValueError(f"restart_rounds: expected a whole number >= 0, got {restart_rounds!r}")
     if jacobian not in JACOBIANS:
         raise ValueError(f"jacobian: expected one of {JACOBIANS}, got {jacobian!r}")
+    if candidates not in (1, 3) or isinstance(candidates, bool):
+        raise ValueError(f"candidates: expected 1 or 3 damped steps per iteration, got {candidates!r}")
     T0 = (init_pose if isinstance(init_pose, Pose) else Pose.from_matrix(init_pose)).matrix
     init = Pose.from_matrix(T0)
     base = init if baseline_pose is None else (baseline_pose if isinstance(baseline_pose, Pose) else Pose.from_matrix(baseline_pose))
@@ -678,7 +686,7 @@ def refine_pose(
 
             def run_lm(o: _Objective, T1: np.ndarray, hist: list[float]) -> tuple[np.ndarray, int]:
                 return _lm(o, T1, bone, n_it, h=hstep * foot, max_step=8.0 * foot, xtol=xtol * foot, ftol=ftol, history=hist, reuse_gain=reuse, free=free,
-                           analytic=jacobian == "analytic")
+                           analytic=jacobian == "analytic", candidates=candidates)
 
             T, n_done = run_lm(obj, T, history)
             renders += obj.renders
@@ -840,6 +848,8 @@ def _with_context(bone: Volume, context: Volume) -> list[Volume]:
 
 
 _LINEAR_STEP = 0.1  # the analytic Jacobian's feature difference, a share of the probe step
+_DAMPINGS = np.array([0.1, 1.0, 10.0])  # the three candidates' damping, times lam
+_SUCCESS_DAMPING = 0.3  # one candidate: lam after an accepted step
 _SMALL_STEP_GAIN = 2.0  # gain ratio below which a step under xtol means converged
 
 
@@ -861,6 +871,7 @@ def _lm(
     reuse_gain: float = 0.5,
     free: np.ndarray | None = None,
     analytic: bool = False,
+    candidates: int = 3,
 ) -> tuple[np.ndarray, int]:
     """Levenberg-Marquardt on one level; returns the pose and the iterations run.
 
@@ -872,7 +883,8 @@ def _lm(
     fine levels mostly cost 3 renders per iteration instead of 15. ``free`` (bool (6,))
     restricts the step to those parameters (the others are neither probed nor moved).
     ``analytic``: the probes are the DRR moved to first order (:meth:`_Objective.linearized`),
-    not rendered, where the objective allows it.
+    not rendered, where the objective allows it. ``candidates=1``: one damped step per
+    iteration, ``lam`` divided by ~3 after a success and multiplied by 10 after a failure.
     """
     r0, ok0 = obj.residuals(T[None])
     if not ok0[0]:
@@ -908,7 +920,7 @@ def _lm(
         g = J.T @ r0
         H = J.T @ J
         d = np.diag(H) + 1e-12 * np.trace(H)
-        lams = lam * np.array([0.1, 1.0, 10.0])
+        lams = lam * (_DAMPINGS if candidates == 3 else np.ones(1))
         steps = []
         for lm in lams:
             try:
@@ -927,7 +939,7 @@ def _lm(
             gain = (c0 - costs[b]) / predicted if predicted > 0 else 0.0
             dec = (c0 - costs[b]) / max(c0, 1e-12)
             T, r0, c0 = cand[b], rc[b], float(costs[b])
-            lam = float(max(lams[b], 1e-7))
+            lam = float(max(lams[b] * (1.0 if candidates == 3 else _SUCCESS_DAMPING), 1e-7))
             history.append(1.0 - c0)
             # a small step ends the level only where the quadratic model predicted its
             # decrease: a tiny step that removes far more (gain ratio >> 1) is the secant

@@ -116,7 +116,7 @@ class RefinementSchedule:
         first = out.refinement or {}
         lin = [linearize_display(a, 1.0 if g is None else float(g)) for a in images]  # gamma 1 only rescales
         levels = (seed.first_level, _refine_levels(self.schedule_options.refine_options)) if seed is not None and seed.first_level else None
-        extra = {"jacobian": seed.jacobian} if seed is not None and seed.jacobian is not None else {}
+        extra = dict(seed.refine_options) if seed is not None else {}
         placed, report = self._refine_others(out.pose, others, lin, projectors, vols, rel, seed.others if seed is not None else None, levels, known,
                                              refine=seed is None or seed.place_others, options=extra)
         self._refine(out, lin, projectors, vols, rel, level_range=levels, fixed=known + placed, options={**self._last_pass_options(), **extra})

@@ -24,22 +24,27 @@ import csv
 import glob
 import os
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterator, Sequence
+from typing import Any, Iterator, Mapping, Sequence
 
 import numpy as np
 
 from .geometry import Pose, Projector
 from .outcome import PreparedCT, Registration, Seed
 
-__all__ = ["TrackOptions", "predict_pose", "read_sequence", "is_sequence", "is_frame_list", "track", "csv_row", "write_csv", "CSV_FIELDS"]
+__all__ = ["TrackOptions", "TRACK_REFINE_OPTIONS", "predict_pose", "read_sequence", "is_sequence", "is_frame_list", "track", "csv_row", "write_csv", "CSV_FIELDS"]
 
 PREDICT_MAX_DEG = 10.0
 PREDICT_MAX_MM = 20.0
 """The largest frame-to-frame motion (rotation about, and translation of, the bone
 centroid) that :func:`predict_pose` extrapolates: a bigger step between two verified
 frames is a jump (a re-found track, a cut in the sequence), not a velocity."""
+
+TRACK_REFINE_OPTIONS: dict = {"jacobian": "analytic", "candidates": 1}
+"""A tracked frame's refinement: the DRR's derivative in one pass instead of twelve probe
+renders, and one damped step per iteration instead of three -- a neighbouring frame
+starts close, where the capture range the probes and the extra steps buy is not needed."""
 
 CSV_FIELDS = ("frame", "radiographs", "mode", "success", "p_success", "reason",
               "rx_deg", "ry_deg", "rz_deg", "tx_mm", "ty_mm", "tz_mm", "time_ms")
@@ -66,9 +71,9 @@ class TrackOptions:
     hold_tissue: tracked frames render the soft tissue held at the seed's pose while the
         bone is refined (:attr:`~kneereg.outcome.Seed.hold_tissue`; False: it moves with the
         bone, and each probe renders the whole tissue box).
-    jacobian: the tracked frames' refinement Jacobian (``refine_pose``'s ``jacobian``):
-        ``"analytic"`` (default) renders the DRR's derivative in one pass instead of
-        twelve probe DRRs; ``"central"`` the probes. Measurements: docs/registration.md.
+    refine_options: :func:`~kneereg.refine.refine_pose` keywords for the tracked frames'
+        refinements, over the registrar's (default :data:`TRACK_REFINE_OPTIONS`; ``{}``
+        refines them as an init-free registration does). Measurements: docs/registration.md.
     """
 
     retry_every: int = 10
@@ -77,7 +82,7 @@ class TrackOptions:
     others_every: int = 1
     predict: bool = True
     hold_tissue: bool = True
-    jacobian: str = "analytic"
+    refine_options: Mapping[str, Any] = field(default_factory=lambda: dict(TRACK_REFINE_OPTIONS))
 
     def __post_init__(self) -> None:
         for name in ("retry_every", "first_level", "others_every"):
@@ -87,10 +92,9 @@ class TrackOptions:
         for name in ("reuse_display_gamma", "predict", "hold_tissue"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name}: expected True or False, got {getattr(self, name)!r}")
-        from .refine import JACOBIANS
+        from .options import check_refine_keywords
 
-        if self.jacobian not in JACOBIANS:
-            raise ValueError(f"jacobian: expected one of {JACOBIANS}, got {self.jacobian!r}")
+        check_refine_keywords("refine_options", self.refine_options)
 
 
 def predict_pose(previous: Pose, current: Pose, max_deg: float = PREDICT_MAX_DEG, max_mm: float = PREDICT_MAX_MM) -> Pose | None:
@@ -176,7 +180,7 @@ def track(registrar, ct: PreparedCT, frames: Sequence[tuple[Sequence[np.ndarray]
             ahead = predict_pose(verified[0], verified[1]) if options.predict and len(verified) == 2 else None
 
             def from_pose(p: Pose) -> Registration:
-                seed = Seed(p, others, gamma if options.reuse_display_gamma else None, options.first_level, place, options.hold_tissue, options.jacobian)
+                seed = Seed(p, others, gamma if options.reuse_display_gamma else None, options.first_level, place, options.hold_tissue, options.refine_options)
                 return registrar.register(images, projectors, ct, view_poses=view_poses, refine=True, seed=seed)
 
             out = from_pose(pose if ahead is None else ahead)
