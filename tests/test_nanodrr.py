@@ -115,3 +115,30 @@ def test_pose_round_trip():
     back = pose_from_nanodrr(pose_to_nanodrr(poses, dtype=torch.float64))
     for p, q in zip(poses, back):
         np.testing.assert_allclose(q.matrix, p.matrix, atol=1e-9)
+
+
+def test_the_derivative_pass_matches_nanodrrs_autograd_jacobian():
+    """kneereg's closed-form DRR derivative (slice march) against nanodrr's forward-mode
+    autograd through its trilinear renderer, same motion, on a smooth volume (the two
+    interpolants' derivatives differ most on voxel noise). Measured 0.3-1.2% rel. L1."""
+    from scipy.ndimage import gaussian_filter
+
+    from kneereg.baselines.nanodrr import pose_jacobian
+    from kneereg.drr import render_drr_jacobian
+
+    rng = np.random.default_rng(1)
+    d = np.zeros((40, 48, 56), np.float32)
+    d[6:34, 6:42, 6:50] = gaussian_filter(rng.random((28, 36, 44)), 2.0) * 0.05
+    vol = kneereg.Volume(gaussian_filter(d, 1.0).astype(np.float32), (1.0, 0.9, 1.1), origin=(-20.0, -21.0, -30.0))
+    proj = kneereg.Projector(shape=(48, 40), pixel_spacing=(2.0, 2.0), principal_point=(19.5, 23.5))
+    pose = kneereg.Pose.canonical_view(17.0)
+    centre = [3.0, -2.0, 5.0]
+    ours = render_drr_jacobian(vol, pose, proj, centre)
+    subject, drr, _ = to_nanodrr(vol, pose, proj)
+    ref = pose_jacobian(subject, drr, pose, centre)
+    for k in range(6):
+        err = np.abs(ours[k] - ref[k]).sum() / np.abs(ref[k]).sum()
+        assert err < 0.03, (k, err)
+    # it can fail: the motion's rotation taken about another centre
+    off = render_drr_jacobian(vol, pose, proj, [30.0, -2.0, 5.0])
+    assert np.abs(off[0] - ref[0]).sum() / np.abs(ref[0]).sum() > 0.2

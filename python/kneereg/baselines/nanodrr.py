@@ -61,6 +61,7 @@ __all__ = [
     "camera_args",
     "drr_from_projector",
     "pose_from_nanodrr",
+    "pose_jacobian",
     "pose_to_nanodrr",
     "render",
     "subject_from_volume",
@@ -139,3 +140,29 @@ def render(subject: Subject, drr: DRR, rt_inv: torch.Tensor, n_samples: int = 50
     with torch.no_grad():
         img = drr(subject, rt_inv, n_samples=n_samples, backend=backend)  # (B, 1, H, W)
     return img[:, 0].cpu().numpy().astype(np.float32, copy=False)
+
+
+def _hat(w: torch.Tensor) -> torch.Tensor:
+    z = torch.zeros((), dtype=w.dtype)
+    return torch.stack([torch.stack([z, -w[2], w[1]]), torch.stack([w[2], z, -w[0]]), torch.stack([-w[1], w[0], z])])
+
+
+def pose_jacobian(subject: Subject, drr: DRR, pose: Pose | np.ndarray, centre: Sequence[float], n_samples: int = 256) -> np.ndarray:
+    """nanodrr's DRR differentiated by torch's forward-mode autograd (``torch.func.jacfwd``)
+    with respect to the motion :func:`kneereg.drr.render_drr_jacobian` uses -- camera
+    points ``y -> c + exp(w) (y - c) + d``, ``c`` the camera position of ``centre``
+    (bone frame, mm) -- at ``pose`` (bone -> camera): ``(6, H, W)`` float32 numpy, per
+    radian of ``w`` then per mm of ``d``."""
+    T = torch.as_tensor(as_pose_array(pose)[0][0], dtype=torch.float32)
+    c = torch.as_tensor(np.asarray(centre, dtype=np.float64), dtype=torch.float32)
+    R, t = T[:3, :3], T[:3, 3]
+    bottom = torch.tensor([[0.0, 0.0, 0.0, 1.0]])
+
+    def image(delta: torch.Tensor) -> torch.Tensor:
+        R2 = torch.linalg.matrix_exp(_hat(delta[:3])) @ R
+        t2 = R @ c + t + delta[3:] - R2 @ c
+        moved = torch.cat([torch.cat([R2, t2[:, None]], 1), bottom], 0)
+        return drr(subject, torch.linalg.inv(moved)[None], n_samples=n_samples)[0, 0]
+
+    jac = torch.func.jacfwd(image)(torch.zeros(6))  # (H, W, 6)
+    return jac.permute(2, 0, 1).detach().numpy().astype(np.float32)
