@@ -208,16 +208,19 @@ pub fn jacobian(
         .map(|p| Frame::new(p, vol, proj, &centre))
         .collect();
     let dst = Pixels(out.as_mut_ptr());
-    // one task per (pose, image row), writing that row of each channel
-    let finite = (0..poses.len() * h).into_par_iter().all(|t| {
-        let (b, y) = (t / h, t % h);
+    // one task per (pose, image column), writing that column of each channel: down a
+    // column the rays step along the detector's v axis, which the canonical views map
+    // to the volume's contiguous axis, so neighbouring rays share cache lines (along a
+    // row they are a whole plane apart)
+    let finite = (0..poses.len() * w).into_par_iter().all(|t| {
+        let (b, x) = (t / w, t % w);
         let mut ok = true;
-        for x in 0..w {
+        for y in 0..h {
             let j = pixel(vol, &clip, &frames[b], proj, x as f64, y as f64);
             for (c, &val) in j.iter().enumerate() {
                 ok &= val.is_finite();
                 // SAFETY: (b, c, y, x) is inside `out` (checked length) and only this
-                // task writes row y of pose b.
+                // task writes column x of pose b.
                 unsafe { dst.write(((b * DOF + c) * h + y) * w + x, val as f32) };
             }
         }
