@@ -45,10 +45,13 @@ camera frame, and moves that centroid by ``d`` mm in the camera frame;
 ``rho`` is the bone's RMS radius, so a unit of either kind moves bone points by about
 1 mm. Rotation and translation then decouple and the damping is isotropic.
 
-**Jacobian: central differences of batched renders.** The 12 probes render in one
-batch; an analytic Jacobian would need a second (trilinear) renderer at about the same
-cost, and forward differences' bias stalled LM near the optimum. The difference step (a
-level's pixel footprint at the bone) smooths the cost like the pyramid does. On the
+**Jacobian: central differences of batched renders** (default). The 12 probes render
+in one batch; forward differences' bias stalled LM near the optimum. The difference step
+(a level's pixel footprint at the bone) smooths the cost like the pyramid does.
+``jacobian="analytic"`` renders the DRR's derivative in one pass instead
+(:func:`~kneereg.drr.render_drr_jacobian`) and differences only the features along it:
+fewer renders, slightly less precise two-view optima, so it is what tracked frames use,
+not the default. On the
 finest level the Jacobian is reused while the LM gain ratio stays > 0.5, so most fine
 iterations cost 3 renders (the damped candidates) instead of 15. A step below ``xtol``
 ends a level only when its gain ratio is below 2: the secant Jacobian underestimates
@@ -78,8 +81,8 @@ from __future__ import annotations
 
 import threading
 import time
-from dataclasses import dataclass, field
 from collections import OrderedDict
+from dataclasses import dataclass, field
 from typing import Callable, Sequence
 
 import numpy as np
@@ -376,7 +379,6 @@ class _Objective:
         lv = self.views[j]
         self.renders += 1
         return _drr(self.volumes, (lv.view @ T)[None], lv.projector, 0.0, background=lv.background)[0]
-
 
     def linearizable(self) -> bool:
         """Whether :meth:`linearized` applies: every view rendered on its own grid."""

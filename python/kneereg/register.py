@@ -369,7 +369,7 @@ class Registrar(Matching, GlobalSolve, RefinementSchedule):
                 if v is not None:
                     self._refine_in_view(c, v, ct.points, images, projectors, vol, rel, level_range=coarse, fixed=known)
                 if seed is None or seed.display_gamma is None or not self._last_pass_runs(others):  # a known display map: straight to the last pass
-                    self._refine(c, images, projectors, vol, rel, level_range=coarse, fixed=known)
+                    self._refine(c, images, projectors, vol, rel, level_range=coarse, fixed=known, options=dict(seed.refine_options) if seed is not None else None)
             if self.schedule_options.spin_deg and search:
                 base = candidates[0]
                 assert base.pose is not None
