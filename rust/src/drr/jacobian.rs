@@ -103,39 +103,40 @@ fn march(vol: &VolumeView, p0: &Vector3<f64>, dir: &Vector3<f64>, a_min: f64, a_
         h: [0.0; 2],
     };
     let d = vol.data;
-    let top = [(n[q[0]] - 1) as f64, (n[q[1]] - 1) as f64];
-    let below = [n[q[0]].saturating_sub(2), n[q[1]].saturating_sub(2)];
+    // per-ray constants of the two in-plane axes, hoisted out of the plane loop
+    let (sa, sb, sm) = (stride[q[0]], stride[q[1]], stride[m]);
+    let (na, nb) = (n[q[0]], n[q[1]]);
+    let (top_a, top_b) = ((na - 1) as f64, (nb - 1) as f64);
+    let (below_a, below_b) = (na.saturating_sub(2), nb.saturating_sub(2));
     let (mut f, mut g0, mut g1, mut h0, mut h1) = (0f64, 0f64, 0f64, 0f64, 0f64);
     for i in first..=last {
-        let mut base = i as usize * stride[m];
-        let mut fr = [0f32; 2];
-        let mut step = [0usize; 2];
-        for k in 0..2 {
-            let x = (pi[k] + i as f64 * sigma[k]).clamp(0.0, top[k]);
-            let i0 = (x as usize).min(below[k]);
-            fr[k] = (x - i0 as f64) as f32;
-            base += i0 * stride[q[k]];
-            step[k] = if i0 + 1 < n[q[k]] { stride[q[k]] } else { 0 };
-        }
-        debug_assert!(base + step[0] + step[1] < d.len());
-        // SAFETY: each index is clamped into its axis (i in 0..n[m], i0 + step within
-        // n[q]), so base + step[0] + step[1] indexes the grid.
+        let fi = i as f64;
+        let xa = (pi[0] + fi * sigma[0]).clamp(0.0, top_a);
+        let xb = (pi[1] + fi * sigma[1]).clamp(0.0, top_b);
+        let (ia, ib) = ((xa as usize).min(below_a), (xb as usize).min(below_b));
+        let (fa, fb) = ((xa - ia as f64) as f32, (xb - ib as f64) as f32);
+        let step_a = if ia + 1 < na { sa } else { 0 };
+        let step_b = if ib + 1 < nb { sb } else { 0 };
+        let base = i as usize * sm + ia * sa + ib * sb;
+        debug_assert!(base + step_a + step_b < d.len());
+        // SAFETY: each index is clamped into its axis (i in 0..n[m], ia / ib and their
+        // steps within n[q]), so base + step_a + step_b indexes the grid.
         let (c00, c01, c10, c11) = unsafe {
             (
                 *d.get_unchecked(base),
-                *d.get_unchecked(base + step[1]),
-                *d.get_unchecked(base + step[0]),
-                *d.get_unchecked(base + step[0] + step[1]),
+                *d.get_unchecked(base + step_b),
+                *d.get_unchecked(base + step_a),
+                *d.get_unchecked(base + step_a + step_b),
             )
         };
-        let (a0, a1) = (c00 + fr[1] * (c01 - c00), c10 + fr[1] * (c11 - c10));
+        let (a0, a1) = (c00 + fb * (c01 - c00), c10 + fb * (c11 - c10));
         let ga = a1 - a0;
-        let gb = (1.0 - fr[0]) * (c01 - c00) + fr[0] * (c11 - c10);
-        f += (a0 + fr[0] * ga) as f64;
+        let gb = (1.0 - fa) * (c01 - c00) + fa * (c11 - c10);
+        f += (a0 + fa * ga) as f64;
         g0 += ga as f64;
         g1 += gb as f64;
-        h0 += i as f64 * ga as f64;
-        h1 += i as f64 * gb as f64;
+        h0 += fi * ga as f64;
+        h1 += fi * gb as f64;
     }
     out.f = f;
     out.g = [g0, g1];
