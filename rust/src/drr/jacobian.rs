@@ -15,7 +15,8 @@
 //! `c + exp(w) (y - c) + d`, `c` the camera position of a centre given in the volume's
 //! frame; derivatives are per radian of `w` and per mm of `d`.
 
-use super::{Clip, Pixels, RayFrame};
+use super::slices::dominant_axes;
+use super::{check_output, Clip, Pixels, RayFrame};
 use crate::error::{Error, Result};
 use crate::geometry::{Pose, Projector};
 use crate::volume::VolumeView;
@@ -79,14 +80,8 @@ struct March {
 /// planes of its dominant axis between `a_min` and `a_max`, bilinear in each plane
 /// (clamped to the grid like the renderers' interpolant).
 fn march(vol: &VolumeView, p0: &Vector3<f64>, dir: &Vector3<f64>, a_min: f64, a_max: f64) -> March {
-    let m = (0..3)
-        .max_by(|&a, &b| dir[a].abs().total_cmp(&dir[b].abs()))
-        .unwrap_or(2);
-    let q = match m {
-        0 => [1, 2],
-        1 => [0, 2],
-        _ => [0, 1],
-    };
+    let [m, qa, qb] = dominant_axes(dir); // the renderer's planes, ties included
+    let q = [qa, qb];
     let n = vol.shape;
     let stride = [n[1] * n[2], n[2], 1];
     let (e0, e1) = (p0[m] + a_min * dir[m], p0[m] + a_max * dir[m]);
@@ -213,27 +208,19 @@ pub fn jacobian(
     // column the rays step along the detector's v axis, which the canonical views map
     // to the volume's contiguous axis, so neighbouring rays share cache lines (along a
     // row they are a whole plane apart)
-    let finite = (0..poses.len() * w).into_par_iter().all(|t| {
+    (0..poses.len() * w).into_par_iter().for_each(|t| {
         let (b, x) = (t / w, t % w);
-        let mut ok = true;
         for y in 0..h {
             let j = pixel(vol, &clip, &frames[b], proj, x as f64, y as f64);
             for (c, &val) in j.iter().enumerate() {
-                ok &= val.is_finite();
                 // SAFETY: (b, c, y, x) is inside `out` (checked length) and only this
                 // task writes column x of pose b.
                 unsafe { dst.write(((b * DOF + c) * h + y) * w + x, val as f32) };
             }
         }
-        ok
     });
-    if !finite {
-        return Err(Error::Invalid {
-            name: "volume",
-            expected: "finite voxels where the rays pass".into(),
-            actual: "a NaN or inf voxel (or an overflowing derivative) on a ray".into(),
-        });
-    }
+    // a NaN or inf voxel on a ray (or an overflowing derivative), as the renderers report it
+    check_output(out)?;
     Ok(())
 }
 

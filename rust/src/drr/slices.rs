@@ -12,6 +12,7 @@
 use super::slabs::Layout;
 use super::Ray;
 use crate::volume::VolumeView;
+use nalgebra::Vector3;
 
 /// `floor(x)` for a finite `x` without libm (see [`super::ceil_nonneg`]).
 fn floor_i(x: f64) -> i64 {
@@ -20,6 +21,18 @@ fn floor_i(x: f64) -> i64 {
         t - 1
     } else {
         t
+    }
+}
+
+/// `[m, a, b]`: the axis a ray along `d` moves fastest on (ties to the lower axis) and
+/// the two others, in order -- the planes the slice march samples and their in-plane axes.
+pub(super) fn dominant_axes(d: &Vector3<f64>) -> [usize; 3] {
+    if d.x.abs() >= d.y.abs() && d.x.abs() >= d.z.abs() {
+        [0, 1, 2]
+    } else if d.y.abs() >= d.z.abs() {
+        [1, 0, 2]
+    } else {
+        [2, 0, 1]
     }
 }
 
@@ -73,18 +86,7 @@ impl Slices {
     /// volume of `shape`.
     pub(super) fn new(ray: &Ray, plan: &Plan, shape: [usize; 3]) -> Slices {
         let d = ray.dir;
-        let m = if d.x.abs() >= d.y.abs() && d.x.abs() >= d.z.abs() {
-            0
-        } else if d.y.abs() >= d.z.abs() {
-            1
-        } else {
-            2
-        };
-        let (a, b) = match m {
-            0 => (1, 2),
-            1 => (0, 2),
-            _ => (0, 1),
-        };
+        let [m, a, b] = dominant_axes(&d);
         let (kf, inv_k) = (plan.k[m], plan.inv_k[m]);
         let s = if d[m] >= 0.0 { 1.0 } else { -1.0 };
         // the clipped segment along m, unshifted, as u = s * m (increasing along the ray)
