@@ -201,6 +201,36 @@ def test_full_ct_rendering_adds_tissue_but_keeps_the_bone_mask(tmp_path) -> None
     assert bool((b["drr"] >= a["drr"] - 1e-4).all()) and float((b["drr"] - a["drr"]).max()) > 0.5  # soft tissue
 
 
+def test_bone_only_views_of_a_full_render_are_the_bone_render(tmp_path) -> None:
+    """``p_bone_only``: a training view drawn bone-only is the bone's own line integral,
+    the same image ``render="bone"`` gives (the same labelled traversal, other tissue
+    left out); a share between 0 and 1 mixes both kinds; validation streams never."""
+    bone_cfg = small_cfg(cache_dir=str(tmp_path), render="bone", views_per_volume=4)
+    bone_dirs = prepare_patients(bone_cfg, ["3"], "femur", 16, 3.0, workers=1, progress=False)
+    a = DrrDataset(bone_dirs, bone_cfg, 4, seed=9, augment=False).batch_samples(0)
+    kinds = {}
+    for p in (1.0, 0.5):
+        # (the training stream with the image augmentation itself switched off)
+        cfg = small_cfg(cache_dir=str(tmp_path), render="full", views_per_volume=4, p_bone_only=p, augment={"enabled": False})
+        dirs = prepare_patients(cfg, ["3"], "femur", 16, 3.0, workers=1, progress=False)
+        b = DrrDataset(dirs, cfg, 4, seed=9, augment=True).batch_samples(0)
+        kinds[p] = []
+        for x, y in zip(a, b):
+            assert torch.equal(x["pose"], y["pose"]) and torch.equal(x["mask"], y["mask"])
+            scale = float(x["drr"].abs().max())
+            same = float((x["drr"] - y["drr"]).abs().max()) <= 1e-4 * scale
+            assert same or float((y["drr"] - x["drr"]).max()) > 0.5  # bone-only, or with its tissue
+            kinds[p].append(same)
+    assert all(kinds[1.0])
+    assert 0 < sum(kinds[0.5]) < 4  # a draw per view (seeded: these four views mix both)
+    val = DrrDataset(dirs, cfg, 4, seed=9, augment=False).batch_samples(0)
+    assert all(float((y["drr"] - x["drr"]).max()) > 0.5 for x, y in zip(a, val))  # whole knee
+    with pytest.raises(ValueError, match="p_bone_only"):
+        small_cfg(render="full", p_bone_only=1.5)
+    with pytest.raises(ValueError, match="render='full'"):
+        small_cfg(render="bone", p_bone_only=0.5)
+
+
 def test_dataset_bad_inputs(patients) -> None:
     dirs, cfg = patients
     with pytest.raises(ValueError, match="multiple of views_per_volume"):

@@ -83,6 +83,10 @@ class DataConfig:
     shift_mm: float = 20.0  # in-plane translation
     depth_jitter_mm: float = 50.0  # sod +- this
     render: str = "bone"  # bone: masked bone only | full: the whole CT (all tissue)
+    # render=full, training stream: the share of views given as the bone's own line
+    # integral instead (the bone-only DRR, from the same labelled traversal), so one
+    # model serves both inputs
+    p_bone_only: float = 0.0
     method: str = "siddon"  # siddon | trilinear
     views_per_volume: int = 2  # consecutive samples sharing one patient (batch_size % this == 0)
     num_workers: int = 2  # data-loader processes (0: in the training process)
@@ -94,6 +98,10 @@ class DataConfig:
             self.augment = AugmentConfig(**self.augment)
         if self.render not in RENDERS:
             raise ValueError(f"data.render must be one of {RENDERS}, got {self.render!r}")
+        if not 0.0 <= self.p_bone_only <= 1.0:
+            raise ValueError(f"data.p_bone_only must be a probability in [0, 1], got {self.p_bone_only!r}")
+        if self.p_bone_only > 0 and self.render != "full":
+            raise ValueError(f"data.p_bone_only needs render='full' (bone-only views are drawn from its traversal), got render={self.render!r}")
         if self.source not in ("phantom", "cohort", "synthetic"):
             raise ValueError(f"data.source must be 'phantom', 'cohort' or 'synthetic', got {self.source!r}")
         if self.n_points <= 0:
@@ -287,7 +295,10 @@ class DrrDataset(IterableDataset):
             uv, _, pixel = project_points(points, mats[v], proj)
             indptr, indices = positive_sets(points, mats[v], proj)
             tb = time.perf_counter()
-            drr = augment_image(clean[v], vr, cfg.augment) if self.augment else clean[v]
+            # bone-only views are augmentation (training only; validation stays whole-knee);
+            # drawn only where they can be, so other configs keep their random streams
+            shown = bone_path[v] if self.augment and cfg.p_bone_only > 0 and vr.random() < cfg.p_bone_only else clean[v]
+            drr = augment_image(shown, vr, cfg.augment) if self.augment else shown
             t_labels += tb - ta
             t_aug += time.perf_counter() - tb
             out.append(
