@@ -42,7 +42,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--frames", type=int, default=60)
     p.add_argument("--orbit-deg", type=float, default=0.0, help="the whole leg turned this far about the femur's long axis over the sequence")
     p.add_argument("--views", type=int, default=2, choices=[1, 2])
-    p.add_argument("--every", type=int, default=20, help="init-free registration of every n-th frame (the comparison)")
+    p.add_argument("--every", type=int, default=20, help="init-free registration of every n-th frame (the comparison; 0: none)")
     p.add_argument("--retry-every", type=int, default=30, help="tracking: the init-free search on every n-th unverified frame in a row")
     p.add_argument("--subject", type=int, default=4, help="held-out LLP26 subject")
     p.add_argument("--max-flexion", type=float, default=90.0)
@@ -54,6 +54,8 @@ def main(argv: list[str] | None = None) -> int:
                    help="tracked frames hold the soft tissue at the seed's pose while the bone is refined (default TrackOptions')")
     p.add_argument("--jacobian", choices=["analytic", "central"], default="analytic",
                    help="tracked frames: analytic (TrackOptions' default refine_options) or central (refined as an init-free registration)")
+    p.add_argument("--start-truth", action="store_true", help="frame 0 tracked from its true pose (no init-free search: profiles the tracked frames alone)")
+    p.add_argument("--workers", type=int, default=None, help="threads for a tracked frame's independent stages (default TrackOptions')")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--md", default=None, help="default benchmarks/results/track_<bone>.md")
     a = p.parse_args(argv)
@@ -111,20 +113,22 @@ def main(argv: list[str] | None = None) -> int:
                          **({} if a.hold_tissue is None else {"hold_tissue": a.hold_tissue}),
                          **({} if a.first_level is None else {"first_level": a.first_level}),
                          **({} if a.others_every is None else {"others_every": a.others_every}),
+                         **({} if a.workers is None else {"workers": a.workers}),
                          **({"refine_options": {}} if a.jacobian == "central" else {}))
     tracked = []
     t = time.perf_counter()
-    for i, (mode, out, ms) in enumerate(track(reg, prepared, seq, rel, topts)):
+    start = Pose.from_matrix(truths[0] @ to_prepared) if a.start_truth else None
+    for i, (mode, out, ms) in enumerate(track(reg, prepared, seq, rel, topts, start=start)):
         tracked.append((mode, out.success, mtre(out, i), ms))
         print(f"frame {i:3d} flex {degs[i]:5.1f} deg: {mode:8s} {'verified' if out.success else 'NOT verified':12s} mTRE {tracked[-1][2]:7.2f} mm  {ms / 1e3:6.1f} s", flush=True)
     track_s = (time.perf_counter() - t) / a.frames
     free = []
-    for i in range(0, a.frames, a.every):
+    for i in range(0, a.frames, a.every) if a.every else ():
         t = time.perf_counter()
         out = reg.register(*seq[i], prepared, view_poses=rel)
         free.append((i, out.success, mtre(out, i), time.perf_counter() - t))
         print(f"init-free frame {i:3d}: {'verified' if out.success else 'NOT verified':12s} mTRE {free[-1][2]:7.2f} mm  {free[-1][3]:6.1f} s", flush=True)
-    free_s = float(np.median([f[3] for f in free]))
+    free_s = float(np.median([f[3] for f in free])) if free else float("nan")
     err = np.array([x[2] for x in tracked])
     ok = np.array([x[1] for x in tracked])
     tracked_ms = [x[3] for x in tracked if x[0] == "tracked"]
@@ -138,7 +142,7 @@ def main(argv: list[str] | None = None) -> int:
         f"tracking searches on every {a.retry_every}th unverified frame in a row, tracked frames refine from level {topts.first_level} and place the other bones on every {topts.others_every}th frame "
         f"{'reusing' if topts.reuse_display_gamma else 'estimating again'} the display map, "
         f"{'from the constant-velocity prediction once two frames in a row verified' if topts.predict else 'from the last pose (no prediction)'}, "
-        f"{'the soft tissue held at the seed pose' if topts.hold_tissue else 'the soft tissue moving with the bone'}, tracked frames refined with {how}; {a.threads} thread(s); {platform.processor() or platform.machine()}, Python {sys.version.split()[0]}; "
+        f"{'the soft tissue held at the seed pose' if topts.hold_tissue else 'the soft tissue moving with the bone'}, tracked frames refined with {how}, their independent stages on {topts.workers} thread(s); {a.threads} thread(s) per render and network; {platform.processor() or platform.machine()}, Python {sys.version.split()[0]}; "
         f"load average {load0[0]:.1f} at the start, {load1[0]:.1f} at the end (2 cores).", "",
         f"CT prepared once: {prep_s:.1f} s.", "",
         "| method | s / frame | frames / s | frames within 1 mm | verified | median mTRE (mm) |", "|---|---|---|---|---|---|",
