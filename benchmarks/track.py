@@ -55,7 +55,6 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--jacobian", choices=["analytic", "central"], default="analytic",
                    help="tracked frames: analytic (TrackOptions' default refine_options) or central (refined as an init-free registration)")
     p.add_argument("--start-truth", action="store_true", help="frame 0 tracked from its true pose (no init-free search: profiles the tracked frames alone)")
-    p.add_argument("--workers", type=int, default=None, help="threads for a tracked frame's independent stages (default TrackOptions')")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--md", default=None, help="default benchmarks/results/track_<bone>.md")
     a = p.parse_args(argv)
@@ -113,7 +112,6 @@ def main(argv: list[str] | None = None) -> int:
                          **({} if a.hold_tissue is None else {"hold_tissue": a.hold_tissue}),
                          **({} if a.first_level is None else {"first_level": a.first_level}),
                          **({} if a.others_every is None else {"others_every": a.others_every}),
-                         **({} if a.workers is None else {"workers": a.workers}),
                          **({"refine_options": {}} if a.jacobian == "central" else {}))
     tracked = []
     t = time.perf_counter()
@@ -142,7 +140,7 @@ def main(argv: list[str] | None = None) -> int:
         f"tracking searches on every {a.retry_every}th unverified frame in a row, tracked frames refine from level {topts.first_level} and place the other bones on every {topts.others_every}th frame "
         f"{'reusing' if topts.reuse_display_gamma else 'estimating again'} the display map, "
         f"{'from the constant-velocity prediction once two frames in a row verified' if topts.predict else 'from the last pose (no prediction)'}, "
-        f"{'the soft tissue held at the seed pose' if topts.hold_tissue else 'the soft tissue moving with the bone'}, tracked frames refined with {how}, their independent stages on {topts.workers} thread(s); {a.threads} thread(s) per render and network; {platform.processor() or platform.machine()}, Python {sys.version.split()[0]}; "
+        f"{'the soft tissue held at the seed pose' if topts.hold_tissue else 'the soft tissue moving with the bone'}, tracked frames refined with {how}; {a.threads} thread(s); {platform.processor() or platform.machine()}, Python {sys.version.split()[0]}; "
         f"load average {load0[0]:.1f} at the start, {load1[0]:.1f} at the end (2 cores).", "",
         f"CT prepared once: {prep_s:.1f} s.", "",
         "| method | s / frame | frames / s | frames within 1 mm | verified | median mTRE (mm) |", "|---|---|---|---|---|---|",

@@ -265,24 +265,3 @@ def test_holding_the_tissue_at_the_seed_refines_the_bone_alike():
     assert pose_errors(prep.points, held, truth).mtre < 0.3
     assert pose_errors(prep.points, held, moving).mtre < 0.3
     assert pose_errors(prep.points, start, truth).mtre > 1.5  # (it did move)
-    # two workers (Seed.workers: the matching beside the refinement, the other groups at
-    # once): the same matches for the verification, the bone where one worker puts it
-    one, two = (reg.register(images, [kneereg.Projector()] * 2, prep, view_poses=[V], refine=True,
-                             seed=Seed(start, display_gamma=0.6, first_level=1, hold_tissue=True, workers=w)) for w in (1, 2))
-    assert one.pose is not None and two.pose is not None and "match_wait_ms" in two.timings_ms
-    for a, b in zip(one.matches, two.matches):
-        np.testing.assert_array_equal(a["uv"], b["uv"])
-        np.testing.assert_array_equal(a["point_index"], b["point_index"])
-    assert [len(i) for i in two.inliers] == [len(m["uv"]) for m in two.matches]
-    assert pose_errors(prep.points, two.pose, truth).mtre < 0.3
-    assert pose_errors(prep.points, two.pose, one.pose).mtre < 0.3
-    with pytest.raises(ValueError, match="shape"):  # bad input fails before any refinement
-        reg.register([images[0][:-1], images[1]], [kneereg.Projector()] * 2, prep, view_poses=[V], refine=True, seed=Seed(start, workers=2))
-
-
-@pytest.mark.parametrize("bad", [0, -1, 1.5, True])
-def test_workers_must_be_a_positive_integer(bad):
-    with pytest.raises(ValueError, match="workers"):
-        Seed(kneereg.Pose.from_matrix(np.eye(4)), workers=bad)
-    with pytest.raises(ValueError, match="workers"):
-        TrackOptions(workers=bad)

@@ -355,7 +355,7 @@ def _register_sequence(a: argparse.Namespace, ct: object, view_poses: list[np.nd
             yield [r.image for r in current], [r.projector for r in current]
 
     rows = []
-    opts = TrackOptions(retry_every=a.retry_every, first_level=a.track_first_level, others_every=a.track_others_every, predict=not a.no_track_predict, workers=a.track_workers,
+    opts = TrackOptions(retry_every=a.retry_every, first_level=a.track_first_level, others_every=a.track_others_every, predict=not a.no_track_predict,
                         **({} if a.track_hold_tissue is None else {"hold_tissue": a.track_hold_tissue}),
                         **({"refine_options": {}} if a.track_jacobian == "central" else {}))
     for i, (mode, out, ms) in enumerate(track(reg, prepared, stream(), view_poses, opts)):
@@ -414,7 +414,6 @@ def _add_register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--track-hold-tissue", action=argparse.BooleanOptionalAction, default=None,
                    help="a sequence: tracked frames hold the soft tissue where the frame starts while the bone is refined (TrackOptions.hold_tissue, on by default; off: it moves with the bone, about twice the time)")
     p.add_argument("--track-others-every", type=int, default=1, metavar="N", help="a sequence: tracked frames place the other bones on every N-th frame, carrying them with this bone in between (default %(default)s)")
-    p.add_argument("--track-workers", type=int, default=2, metavar="N", help="a sequence: threads for a tracked frame's independent stages (the matching for the verification beside the refinement, the other bones' groups at once; default %(default)s, 1: one after another)")
     p.add_argument("--retry-every", type=int, default=10, metavar="N", help="a sequence: of the frames in a row whose tracked pose does not verify, search init-free on every N-th only (default %(default)s; 1: each, a search of a minute or two per refused frame)")
     p.add_argument("--out", required=True, help="pose JSON (a sequence: a directory)")
     p.add_argument("--overlay", help="PNG of the projected bone silhouette over the first radiograph")

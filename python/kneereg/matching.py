@@ -27,21 +27,15 @@ class Matching:
         (foreground probability x match softness), ``point_index`` ``(M,)`` and
         ``pixel_features`` ``(d, H, W)``, ``confidence`` ``(H, W)``.
         """
-        img = self._checked_image(image, projector)
-        with torch.no_grad(), self._torch_threads():
-            return self._match(img, projector, ct,
-                               self.match_options.min_confidence if min_confidence is None else float(min_confidence),
-                               self.match_options.max_pixels if max_pixels is None else int(max_pixels))
-
-    @staticmethod
-    def _checked_image(image: np.ndarray, projector: Projector) -> np.ndarray:
-        """``image`` as float32, or a ValueError saying why it cannot be matched."""
         img = np.asarray(image, dtype=np.float32)
         if img.shape != projector.shape:
             raise ValueError(f"image: shape {img.shape} differs from the projector's {projector.shape}")
         if not np.isfinite(img).all():
             raise ValueError("image: contains NaN or inf")
-        return img
+        with torch.no_grad(), self._torch_threads():
+            return self._match(img, projector, ct,
+                               self.match_options.min_confidence if min_confidence is None else float(min_confidence),
+                               self.match_options.max_pixels if max_pixels is None else int(max_pixels))
 
     def _match(self, img: np.ndarray, projector: Projector, ct: PreparedCT, min_confidence: float, max_pixels: int) -> dict:
         g, logit = self.model.encode_image(torch.from_numpy(img)[None, None].to(self.device))  # (1, d, H, W), (1, 1, H, W)

@@ -51,9 +51,6 @@ class Seed:
     refine_options: :func:`~kneereg.refine.refine_pose` keywords laid over the
         registrar's for this frame's refinements (e.g. the analytic Jacobian and one
         damped step per iteration, :data:`kneereg.track.TRACK_REFINE_OPTIONS`).
-    workers: threads for the frame's independent stages (1: one after another). With
-        more, the 2-D matching for the verification runs beside the refinement and the
-        other bones' groups are refined at once, each holding the others at their starts.
     """
 
     pose: Pose
@@ -63,11 +60,8 @@ class Seed:
     place_others: bool = True
     hold_tissue: bool = False
     refine_options: Mapping[str, Any] = field(default_factory=dict)
-    workers: int = 1
 
     def __post_init__(self) -> None:
-        if isinstance(self.workers, bool) or not (isinstance(self.workers, int) and self.workers >= 1):
-            raise ValueError(f"workers: expected an integer >= 1, got {self.workers!r}")
         if not isinstance(self.place_others, bool):
             raise ValueError(f"place_others: expected True or False, got {self.place_others!r}")
         if not isinstance(self.pose, Pose):

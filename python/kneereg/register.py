@@ -311,24 +311,12 @@ class Registrar(Matching, GlobalSolve, RefinementSchedule):
             if a.size and a.std() <= 1e-6 * (np.abs(a).mean() + 1e-12):
                 return Registration(False, f"image {i} is flat (no contrast): nothing to match", None, None, None, None, None, [], [], {})
         t0 = time.perf_counter()
-        pending = None  # a tracked frame's matching on its own thread: only the verification reads it
-        if seed is not None and seed.workers > 1:
-            from concurrent.futures import ThreadPoolExecutor
-
-            for img, pr in zip(images, projectors):
-                self._checked_image(img, pr)  # bad input fails now, not after the refinement
-            pool = ThreadPoolExecutor(1, thread_name_prefix="kneereg-match")
-            pending = pool.submit(lambda: [self.match(img, pr, ct) for img, pr in zip(images, projectors)])
-            pool.shutdown(wait=False)
-            matches, n = [], [0] * len(images)
-        else:
-            matches = [self.match(img, pr, ct) for img, pr in zip(images, projectors)]
-            n = [len(m["uv"]) for m in matches]
+        matches = [self.match(img, pr, ct) for img, pr in zip(images, projectors)]
         t1 = time.perf_counter()
         timings = {"embed_match_ms": (t1 - t0) * 1e3}
-        too_few = (lambda: Registration(False, f"too few confident matches ({sum(n)}; need >= 6)", None, None, None, None, None, [np.zeros(k, bool) for k in n], matches, timings))
-        if pending is None and sum(n) < 6:
-            return too_few()
+        n = [len(m["uv"]) for m in matches]
+        if sum(n) < 6:
+            return Registration(False, f"too few confident matches ({sum(n)}; need >= 6)", None, None, None, None, None, [np.zeros(k, bool) for k in n], matches, timings)
         keep = [np.ones(k, bool) for k in n]
         candidates: list[Registration] = []
         first_failure: Registration | None = None
@@ -431,29 +419,18 @@ class Registrar(Matching, GlobalSolve, RefinementSchedule):
 
         calibration = (self.placed_calibration or self.calibration) if placed else self.calibration
 
-        def finish(r: Registration) -> bool:
-            # the last pass and the verification of the chosen hypothesis (in place);
-            # False: the matching beside it found too few matches to verify with
+        def finish(r: Registration) -> None:
+            # the last pass and the verification of the chosen hypothesis (in place)
             if use_refine:
                 self._refine_linearized(r, images, projectors, vol, rel, others, seed, known)
-            if pending is not None:
-                tj = time.perf_counter()
-                matches[:] = pending.result()
-                n[:] = [len(m["uv"]) for m in matches]
-                timings["match_wait_ms"] = (time.perf_counter() - tj) * 1e3
-                r.inliers, r.matches = [np.zeros(k, bool) for k in n], matches
-                if sum(n) < 6:
-                    return False
             if r.pose is not None:
                 r.pose_ct = Pose.from_matrix(r.pose.matrix @ ct.bone.ct_to_bone)
             tv = time.perf_counter()
             verify(r, projectors, ct, rel, self.solve_options.threshold_px, calibration, self.verify_options, bone_only=self.schedule_options.refine_volume == "attenuation")
             timings["verify_ms"] = timings.get("verify_ms", 0.0) + (time.perf_counter() - tv) * 1e3
-            return True
 
         out = choose()
-        if not finish(out):
-            return too_few()
+        finish(out)
         if use_refine:
             timings["refine_ms"] = (time.perf_counter() - t) * 1e3 - timings["verify_ms"]
         if not out.success and repeats and calibration is not None:

@@ -118,7 +118,7 @@ class RefinementSchedule:
         levels = (seed.first_level, _refine_levels(self.schedule_options.refine_options)) if seed is not None and seed.first_level else None
         extra = dict(seed.refine_options) if seed is not None else {}
         placed, report = self._refine_others(out.pose, others, lin, projectors, vols, rel, seed.others if seed is not None else None, levels, known,
-                                             refine=seed is None or seed.place_others, options=extra, workers=seed.workers if seed is not None else 1)
+                                             refine=seed is None or seed.place_others, options=extra)
         self._refine(out, lin, projectors, vols, rel, level_range=levels, fixed=known + placed, options={**self._last_pass_options(), **extra})
         second = out.refinement or {}
         # the report keeps the first pass and nests the second (on the linearised images);
@@ -173,7 +173,7 @@ class RefinementSchedule:
                        vols: tuple[Volume, Volume | None], rel: Sequence[np.ndarray],
                        others_from: Mapping[str, np.ndarray] | None = None, level_range: tuple[int, int] | None = None,
                        known: list[tuple[Volume, Pose]] | None = None, refine: bool = True,
-                       options: Mapping[str, Any] | None = None, workers: int = 1) -> tuple[list[tuple[Volume, Pose]], dict]:
+                       options: Mapping[str, Any] | None = None) -> tuple[list[tuple[Volume, Pose]], dict]:
         """Place the other bones: each group refined in turn from the CT posture (relative
         to ``pose``) -- or from ``others_from[name]``, its placement relative to this
         bone found before (the previous frame of a sequence) -- with this bone, its
@@ -181,31 +181,19 @@ class RefinementSchedule:
         when its refinement does not improve. ``level_range``: part of the pyramid;
         ``known``: (volume, pose) bones held where they are; ``refine=False`` keeps
         every group at its start (a tracked frame carrying the previous placements);
-        ``options``: refinement keywords over the registrar's; ``workers > 1``: the
-        groups refined at once on that many threads, each with the others held at
-        their starts (in turn, each sees the groups placed before it)."""
+        ``options``: refinement keywords over the registrar's."""
         from .refine import refine_pose
 
-        placed = _start_placements(pose, others, others_from)
+        starts = others_from or {}
+        placed = [(v, Pose.from_matrix(pose.matrix @ np.asarray(starts[name])) if name in starts else pose) for name, v in others]
         report: dict[str, dict] = {}
         me = [(vols[0], pose)] + ([(vols[1], pose)] if vols[1] is not None else []) + list(known or ())
-
-        def place(i: int, held: list[tuple[Volume, Pose]]):
-            return refine_pose(list(images), others[i][1], held[i][1], list(projectors), view_poses=list(rel) if len(images) > 1 else None,
-                               fixed=me + held[:i] + held[i + 1 :], **{"level_range": level_range, **self.schedule_options.refine_options, **(options or {})})
-
-        together = refine and workers > 1 and len(others) > 1
-        if together:
-            from concurrent.futures import ThreadPoolExecutor
-
-            held = list(placed)
-            with ThreadPoolExecutor(min(workers, len(others))) as pool:
-                found = list(pool.map(lambda i: place(i, held), range(len(others))))
         for i, (name, v) in enumerate(others):
             if not refine:
                 report[name] = {"applied": False, "reason": "carried: placed on an earlier frame", "pose_from_posture": (np.linalg.inv(pose.matrix) @ placed[i][1].matrix).tolist()}
                 continue
-            rr = found[i] if together else place(i, placed)
+            rr = refine_pose(list(images), v, placed[i][1], list(projectors), view_poses=list(rel) if len(images) > 1 else None,
+                             fixed=me + placed[:i] + placed[i + 1 :], **{"level_range": level_range, **self.schedule_options.refine_options, **(options or {})})
             kept = bool(rr.success and rr.improved)
             if kept:
                 placed[i] = (v, rr.pose)
@@ -271,10 +259,3 @@ class RefinementSchedule:
             out.reason = f"refinement did not improve the initial pose: {out.refinement['reason'] if out.refinement else ''}"
         out.pose_ct = Pose.from_matrix(out.pose.matrix @ ct.bone.ct_to_bone)  # type: ignore[union-attr]
         return out
-
-
-def _start_placements(pose: Pose, others: Sequence[tuple[str, Volume]], others_from: Mapping[str, np.ndarray] | None) -> list[tuple[Volume, Pose]]:
-    """Where the other groups start, as (volume, prepared frame -> first camera): at
-    ``others_from[name]`` relative to ``pose`` (found before), else at the CT's posture."""
-    starts = others_from or {}
-    return [(v, Pose.from_matrix(pose.matrix @ np.asarray(starts[name])) if name in starts else pose) for name, v in others]

@@ -75,9 +75,6 @@ class TrackOptions:
     refine_options: :func:`~kneereg.refine.refine_pose` keywords for the tracked frames'
         refinements, over the registrar's (default :data:`TRACK_REFINE_OPTIONS`; ``{}``
         refines them as an init-free registration does). Measurements: docs/registration.md.
-    workers: threads for a tracked frame's independent stages (:attr:`~kneereg.outcome.Seed.workers`:
-        the matching beside the refinement, the other bones' groups at once; default 2,
-        a tracked frame's renders being too small to split well; 1: one after another).
     """
 
     retry_every: int = 10
@@ -87,10 +84,9 @@ class TrackOptions:
     predict: bool = True
     hold_tissue: bool = True
     refine_options: Mapping[str, Any] = field(default_factory=lambda: dict(TRACK_REFINE_OPTIONS))
-    workers: int = 2
 
     def __post_init__(self) -> None:
-        for name in ("retry_every", "first_level", "others_every", "workers"):
+        for name in ("retry_every", "first_level", "others_every"):
             v, low = getattr(self, name), 0 if name == "first_level" else 1
             if isinstance(v, bool) or not (isinstance(v, int) and v >= low):
                 raise ValueError(f"{name}: expected an integer >= {low}, got {v!r}")
@@ -185,7 +181,7 @@ def track(registrar, ct: PreparedCT, frames: Sequence[tuple[Sequence[np.ndarray]
             ahead = predict_pose(verified[0], verified[1]) if options.predict and len(verified) == 2 else None
 
             def from_pose(p: Pose) -> Registration:
-                seed = Seed(p, others, gamma if options.reuse_display_gamma else None, options.first_level, place, options.hold_tissue, options.refine_options, options.workers)
+                seed = Seed(p, others, gamma if options.reuse_display_gamma else None, options.first_level, place, options.hold_tissue, options.refine_options)
                 return registrar.register(images, projectors, ct, view_poses=view_poses, refine=True, seed=seed)
 
             out = from_pose(pose if ahead is None else ahead)
