@@ -69,16 +69,16 @@ def main() -> None:
     ap.add_argument("--variants", nargs="+", default=["base", "beyond10", "amb0.05", "l2=0.1", "l2=10"])
     a = ap.parse_args()
     rows = read_rows(a.csv)
-    fit, matrix = calibrate.fit_calibration, calibrate._matrix
+    fit = calibrate.fit_calibration
     print("| variant | fitted on all rows: right, wrong | fitted on refined rows: right, wrong |\n|---|---|---|")
     for name in a.variants:
         vrows, feats, l2 = variant(rows, name)
-        calibrate.FEATURES = feats  # _matrix/_usable read the module's feature list
+        calibrate.FEATURES = feats  # calibrate's _matrix and _usable read its module-level feature list
         calibrate.fit_calibration = functools.partial(fit, l2=l2)
         try:
             counts = [calibrate.out_of_fold(vrows, on) for on in (None, calibrate.REFINED)]
         finally:
-            calibrate.FEATURES, calibrate.fit_calibration, calibrate._matrix = FEATURES, fit, matrix
+            calibrate.FEATURES, calibrate.fit_calibration = FEATURES, fit
         print(f"| {name} | {counts[0][0]}, {counts[0][1]} | {counts[1][0]}, {counts[1][1]} |", flush=True)
 
 

@@ -3,6 +3,8 @@ real registration (a pose off by a known amount, noise, an empty image)."""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -485,3 +487,35 @@ def test_every_shipped_calibration_and_atlas_fits_its_shipped_model() -> None:
     for path in atlases:
         model = CorrespondenceModel.load(default_model_path(path.stem))
         assert LandmarkAtlas.load(path).embedding_id == embedding_id(model), path.name
+
+
+def _variants_module():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("verification_variants", Path(__file__).resolve().parents[1] / "examples" / "verification_variants.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_verification_variants_rewrite_only_what_they_name() -> None:
+    """examples/verification_variants.py: ``beyondD`` drops runner-ups within D mm and
+    keeps the rest; ``ambT`` is log1p(runner_up * exp(-gap / T)) in place of both; a
+    bad name is refused; the calibration module's feature list is left as it was."""
+    import kneereg.calibrate as calibrate
+
+    mod = _variants_module()
+    rows = [{"has_pose": True, "hypothesis_gap": "0.01", "runner_up_mm": "6.0"},
+            {"has_pose": True, "hypothesis_gap": "0.1", "runner_up_mm": "30.0"},
+            {"has_pose": False, "hypothesis_gap": "", "runner_up_mm": ""}]
+    near, far, none = mod.variant(rows, "beyond10")[0]
+    assert (near["hypothesis_gap"], near["runner_up_mm"]) == (0.2, 0.0)
+    assert (far["hypothesis_gap"], far["runner_up_mm"]) == ("0.1", "30.0") and none["runner_up_mm"] == ""
+    amb_rows, feats, l2 = mod.variant(rows, "amb0.05")
+    assert "ambiguity" in feats and "hypothesis_gap" not in feats and "runner_up_mm" not in feats and l2 == 1.0
+    assert amb_rows[1]["ambiguity"] == pytest.approx(np.log1p(30.0 * np.exp(-0.1 / 0.05)))
+    assert rows[0]["runner_up_mm"] == "6.0"  # the caller's rows are not rewritten
+    assert mod.variant(rows, "l2=0.1")[2] == pytest.approx(0.1)
+    with pytest.raises(ValueError, match="variant 'nope'"):
+        mod.variant(rows, "nope")
+    assert calibrate.FEATURES == FEATURES
