@@ -14,6 +14,8 @@ chooses between. Variants only re-read what the rows hold (no registration is re
   runner-up is nearer get "no runner-up" (an upper bound on what a recollection gives);
 * ``ambT``: ``hypothesis_gap`` and ``runner_up_mm`` replaced by one ambiguity,
   ``log1p(runner_up_mm * exp(-gap / T))``;
+* ``gapxsim``: adds ``hypothesis_gap * similarity``, so the gap can count where the
+  similarity is low (a mirrored or another patient's CT) and not where it is high;
 * ``l2=X``: the logistic model's L2 weight (1 when shipped).
 
 Only calibration knees are read: variants are compared here before any held-out row is.
@@ -60,7 +62,12 @@ def variant(rows: list[dict[str, Any]], name: str) -> tuple[list[dict[str, Any]]
                 r["ambiguity"] = float(np.log1p(float(r["runner_up_mm"]) * np.exp(-max(float(r["hypothesis_gap"]), 0.0) / tau)))
         feats = tuple(f for f in FEATURES if f not in ("hypothesis_gap", "runner_up_mm")) + ("ambiguity",)
         return rows, feats, 1.0
-    raise ValueError(f"variant {name!r}: expected base, beyondD, ambT or l2=X (module docstring)")
+    if name == "gapxsim":
+        for r in rows:
+            if r["has_pose"]:
+                r["gap_x_similarity"] = float(r["hypothesis_gap"]) * float(r["similarity"])
+        return rows, FEATURES + ("gap_x_similarity",), 1.0
+    raise ValueError(f"variant {name!r}: expected base, beyondD, ambT, gapxsim or l2=X (module docstring)")
 
 
 def main() -> None:
