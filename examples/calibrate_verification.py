@@ -38,7 +38,7 @@ import numpy as np
 
 import kneereg
 import kneereg.phantom
-from kneereg.calibrate import REFINED, choose_fit_on, fit_calibration, reliability, reliability_figure, reliability_markdown
+from kneereg.calibrate import REFINED, choose_fit_on, fit_calibration, read_rows, reliability, reliability_figure, reliability_markdown
 from kneereg.capture import degrade
 from kneereg.geometry import rotation_matrix
 from kneereg.io.ct import CT
@@ -111,7 +111,7 @@ def collect(args: argparse.Namespace) -> None:
     proj = kneereg.Projector()
     out_path = Path(args.out)
     out_path.parent.mkdir(parents=True, exist_ok=True)
-    rows: list[dict] = _read(str(out_path)) if args.resume and out_path.exists() else []
+    rows: list[dict] = read_rows(str(out_path)) if args.resume and out_path.exists() else []
     done = {r["knee"] for r in rows}
     prev = None
     t0 = time.perf_counter()
@@ -184,16 +184,8 @@ def _write(path: Path, rows: list[dict]) -> None:
     tmp.replace(path)
 
 
-def _read(path: str | Sequence[str]) -> list[dict]:
-    """The rows of one CSV, or of several (e.g. the shards of one collection) in turn."""
-    rows = [r for p in ([path] if isinstance(path, str) else path) for r in csv.DictReader(open(p))]
-    for r in rows:
-        r["has_pose"] = r["has_pose"] == "True"
-    return rows
-
-
 def fit(args: argparse.Namespace) -> None:
-    rows = _read(args.csv)
+    rows = read_rows(args.csv)
     if args.side_checked:
         if not any(r.get("side_ok") not in (None, "") for r in rows):
             raise SystemExit(f"--side-checked: no side check in {args.csv} (collect them with --check-side)")
@@ -238,7 +230,7 @@ def accuracy_table(rows: list[dict]) -> str:
 
 
 def report(args: argparse.Namespace) -> None:
-    rows = _read(args.csv)
+    rows = read_rows(args.csv)
     cal = Calibration.load(args.calibration or CALIBRATION_DIR / f"{args.bone}.json")
     rel = reliability(rows, cal, args.min_p)
     parts = {}

@@ -24,22 +24,12 @@ Only calibration knees are read: variants are compared here before any held-out 
 from __future__ import annotations
 
 import argparse
-import csv
-import functools
 from typing import Any
 
 import numpy as np
 
-import kneereg.calibrate as calibrate
+from kneereg.calibrate import REFINED, out_of_fold, read_rows
 from kneereg.verify import FEATURES
-
-
-def read_rows(paths: list[str]) -> list[dict[str, Any]]:
-    """Collected rows with ``has_pose`` as a bool (the CSV holds it as text)."""
-    rows = [dict(r) for p in paths for r in csv.DictReader(open(p, newline=""))]
-    for r in rows:
-        r["has_pose"] = str(r["has_pose"]).strip().lower() in ("1", "1.0", "true")
-    return rows
 
 
 def variant(rows: list[dict[str, Any]], name: str) -> tuple[list[dict[str, Any]], tuple[str, ...], float]:
@@ -76,16 +66,10 @@ def main() -> None:
     ap.add_argument("--variants", nargs="+", default=["base", "beyond10", "amb0.05", "l2=0.1", "l2=10"])
     a = ap.parse_args()
     rows = read_rows(a.csv)
-    fit = calibrate.fit_calibration
     print("| variant | fitted on all rows: right, wrong | fitted on refined rows: right, wrong |\n|---|---|---|")
     for name in a.variants:
         vrows, feats, l2 = variant(rows, name)
-        calibrate.FEATURES = feats  # calibrate's _matrix and _usable read its module-level feature list
-        calibrate.fit_calibration = functools.partial(fit, l2=l2)
-        try:
-            counts = [calibrate.out_of_fold(vrows, on) for on in (None, calibrate.REFINED)]
-        finally:
-            calibrate.FEATURES, calibrate.fit_calibration = FEATURES, fit
+        counts = [out_of_fold(vrows, on, l2=l2, features=feats) for on in (None, REFINED)]
         print(f"| {name} | {counts[0][0]}, {counts[0][1]} | {counts[1][0]}, {counts[1][1]} |", flush=True)
 
 

@@ -519,3 +519,29 @@ def test_verification_variants_rewrite_only_what_they_name() -> None:
     with pytest.raises(ValueError, match="variant 'nope'"):
         mod.variant(rows, "nope")
     assert calibrate.FEATURES == FEATURES
+
+
+def test_a_calibration_fitted_on_other_features_scores_them_and_cannot_be_saved(tmp_path) -> None:
+    """``fit_calibration(features=)``: fitted on a single separating column the rows of
+    which the shipped features know nothing, it scores that column's matrix and refuses
+    to be written as a calibration file; ``read_rows`` gives ``has_pose`` as a bool."""
+    import csv
+
+    from kneereg.calibrate import _matrix, read_rows
+
+    rows = _rows(60, np.random.default_rng(3))
+    for i, r in enumerate(rows):
+        r["extra"] = 1.0 if i % 2 == 0 else -1.0  # right rows are the even ones
+    cal = fit_calibration(rows, features=("extra",))
+    p = cal.p_success(_matrix(rows, ("extra",)))
+    assert cal.meta["features"] == ["extra"] and p.shape == (60,)
+    assert p[0::2].min() > 0.9 and p[1::2].max() < 0.1
+    with pytest.raises(ValueError, match="other features"):
+        cal.to_dict()
+    path = tmp_path / "rows.csv"
+    with open(path, "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=["knee", "has_pose"])
+        w.writeheader()
+        w.writerows([{"knee": "a", "has_pose": True}, {"knee": "b", "has_pose": False}])
+    assert [r["has_pose"] for r in read_rows(path)] == [True, False]
+    assert [r["has_pose"] for r in read_rows([path, str(path)])] == [True, False, True, False]

@@ -12,7 +12,9 @@ interval coverage on other rows.
 
 from __future__ import annotations
 
+import csv
 import math
+from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
@@ -27,13 +29,22 @@ COMPONENTS = ("x", "y", "z", "rot")
 MIN_SD = 0.05  # mm / deg: no interval claims finer (rendering and interpolation noise; docs/verification.md)
 
 
-def _matrix(rows: Sequence[dict[str, Any]]) -> np.ndarray:
-    return np.array([[float(r[f]) for f in FEATURES] for r in rows], dtype=np.float64)
+def read_rows(paths: str | Path | Sequence[str | Path]) -> list[dict[str, Any]]:
+    """The rows of one collected CSV, or of several (e.g. the shards of one collection) in
+    turn, with ``has_pose`` as a bool (the CSV holds it as text)."""
+    rows = [dict(r) for p in ([paths] if isinstance(paths, (str, Path)) else paths) for r in csv.DictReader(open(p, newline=""))]
+    for r in rows:
+        r["has_pose"] = str(r["has_pose"]).strip().lower() in ("1", "1.0", "true")
+    return rows
 
 
-def _usable(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+def _matrix(rows: Sequence[dict[str, Any]], features: Sequence[str] = FEATURES) -> np.ndarray:
+    return np.array([[float(r[f]) for f in features] for r in rows], dtype=np.float64)
+
+
+def _usable(rows: Sequence[dict[str, Any]], features: Sequence[str] = FEATURES) -> list[dict[str, Any]]:
     """Rows with a pose and features (a registration refused before verification has none)."""
-    return [r for r in rows if r.get("has_pose") and all(np.isfinite(float(r[f])) for f in FEATURES)]
+    return [r for r in rows if r.get("has_pose") and all(np.isfinite(float(r[f])) for f in features)]
 
 
 def fit_logistic(x: np.ndarray, y: np.ndarray, l2: float = 1.0) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
@@ -150,21 +161,23 @@ REFINED = ("refined-1", "refined-2")
 
 
 def fit_calibration(rows: Sequence[dict[str, Any]], precision: float = 0.99, l2: float = 1.0, meta: dict[str, Any] | None = None,
-                    fit_on: Sequence[str] | None = None) -> Calibration:
+                    fit_on: Sequence[str] | None = None, features: Sequence[str] = FEATURES) -> Calibration:
     """Fit the verification model on calibration rows (module docstring).
 
     ``precision``: the default threshold is the lowest p (>= 0.5) at which the
     calibration rows it accepts are this share right. ``fit_on``: the settings whose
     rows the logistic model is fitted on (all when None); the calibration then scores
     only those (``meta["fitted_on"]``). The interval tables use every row either way.
+    ``features``: other row keys than :data:`~kneereg.verify.FEATURES`, for experiments
+    (``meta["features"]``; such a calibration scores matrices of them and cannot be saved).
     """
-    use = _usable(rows)
+    use = _usable(rows, features)
     if fit_on is not None and not set(fit_on) & {r["setting"] for r in use}:
         raise ValueError(f"fit_on {list(fit_on)} names no setting of the calibration rows ({sorted({r['setting'] for r in use})})")
     on = np.array([fit_on is None or r["setting"] in fit_on for r in use], dtype=bool)
     if on.sum() < 10:
         raise ValueError(f"need >= 10 calibration registrations with a pose{'' if fit_on is None else f' in {list(fit_on)}'}, got {int(on.sum())}")
-    x = _matrix(use)
+    x = _matrix(use, features)
     y = np.array([float(r["mtre"]) < SUCCESS_MM for r in use], dtype=np.float64)
     if y[on].min() == y[on].max():
         raise ValueError("calibration rows are all right or all wrong: the score cannot be fitted")
@@ -172,6 +185,8 @@ def fit_calibration(rows: Sequence[dict[str, Any]], precision: float = 0.99, l2:
     cal = Calibration(mean, scale, coef, b, 0.5, meta=dict(meta or {}))
     if fit_on is not None:
         cal.meta["fitted_on"] = sorted(fit_on)
+    if tuple(features) != tuple(FEATURES):
+        cal.meta["features"] = list(features)
     p = np.where(on, cal.p_success(x), 0.0)
     cal.threshold = _threshold_for_precision(p[on], y[on], precision)
     cal.std_scale, cal.std_default, cal.std_floor = _std_tables(use, p >= cal.threshold)
@@ -180,19 +195,20 @@ def fit_calibration(rows: Sequence[dict[str, Any]], precision: float = 0.99, l2:
     return cal
 
 
-def out_of_fold(rows: Sequence[dict[str, Any]], fit_on: Sequence[str] | None, precision: float = 0.99) -> tuple[int, int]:
+def out_of_fold(rows: Sequence[dict[str, Any]], fit_on: Sequence[str] | None, precision: float = 0.99, l2: float = 1.0,
+                features: Sequence[str] = FEATURES) -> tuple[int, int]:
     """(right, wrong) refined registrations accepted when each knee's rows (``row["knee"]``:
     its mirrored and other-patient cases too) are scored by a calibration fitted on the
-    other knees' rows."""
+    other knees' rows (``l2``, ``features``: as :func:`fit_calibration`'s)."""
     right = wrong = 0
-    use = _usable(rows)
+    use = _usable(rows, features)
     for knee in sorted({r["knee"] for r in use}):
-        cal = fit_calibration([r for r in use if r["knee"] != knee], precision, fit_on=fit_on)
+        cal = fit_calibration([r for r in use if r["knee"] != knee], precision, l2, fit_on=fit_on, features=features)
         mine = [r for r in use if r["knee"] == knee and r["setting"] in REFINED and cal.vouches(r["setting"])]
         if not mine:
             continue
         ok = np.array([float(r["mtre"]) < SUCCESS_MM for r in mine])
-        said = cal.p_success(_matrix(mine)) >= cal.threshold
+        said = cal.p_success(_matrix(mine, features)) >= cal.threshold
         right += int(np.sum(said & ok))
         wrong += int(np.sum(said & ~ok))
     return int(right), int(wrong)

@@ -165,6 +165,8 @@ class Calibration:
         return {f: float(c) for f, c in zip(FEATURES, z * self.coef)}
 
     def to_dict(self) -> dict[str, Any]:
+        if self.meta.get("features", list(FEATURES)) != list(FEATURES):
+            raise ValueError(f"this calibration was fitted on other features ({self.meta['features']}) than kneereg's {list(FEATURES)}: an experiment, not a file to load")
         return {
             "format": CALIBRATION_FORMAT,
             "features": list(FEATURES),
