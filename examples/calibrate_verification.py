@@ -100,9 +100,9 @@ def collect(args: argparse.Namespace) -> None:
     common = dict(verification="auto" if args.as_shipped else None, threads=args.threads, check_side=args.check_side)
     regs = {
         ("drr", False): Registrar(model, refine=False, refine_volume="attenuation", **common),
-        ("drr", True): Registrar(model, refine=True, refine_volume="attenuation", refine_options={"jacobian": args.jacobian}, **common),
+        ("drr", True): Registrar(model, refine=True, refine_volume="attenuation", refine_options={"jacobian": args.jacobian}, merge_mm=args.merge_mm, **common),
         ("radiograph", False): Registrar(model, refine=False, **common),
-        ("radiograph", True): Registrar(model, refine=True, refine_volume="tissue", refine_options={"psf_px": 1.0, "jacobian": args.jacobian}, **common),
+        ("radiograph", True): Registrar(model, refine=True, refine_volume="tissue", refine_options={"psf_px": 1.0, "jacobian": args.jacobian}, merge_mm=args.merge_mm, **common),
     }
     wanted = set(args.settings or ())
 
@@ -281,6 +281,8 @@ def main() -> None:
     c.add_argument("--shard", type=_shard, default=(0, 1), metavar="I/N", help="collect every N-th knee from the I-th (0-based), e.g. 0/2 and 1/2 in two processes")
     c.add_argument("--check-side", action="store_true",
                    help="register with the side check (Registrar(check_side=True)): rows gain side_ok, side_similarity, mirror_similarity; fit them with fit --side-checked")
+    c.add_argument("--merge-mm", type=float, default=None, metavar="MM",
+                   help="the refined registrars' merge_mm (ScheduleOptions: finish one hypothesis per group the coarse screen brought within MM)")
     c.add_argument("--jacobian", choices=["central", "analytic"], default="central",
                    help="the refined registrations' Jacobian (refine_pose's jacobian; central: the registrar's default)")
     c.add_argument("--as-shipped", action="store_true",

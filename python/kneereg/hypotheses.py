@@ -65,6 +65,29 @@ def _pick(sims: Sequence[float], margin: float) -> int:
     return k if sims[k] > sims[0] + margin else 0
 
 
+def _to_finish(candidates: Sequence[Registration], screened: Sequence[float], points: np.ndarray, finish: int | None,
+               merge_mm: float | None) -> tuple[list[int], dict[int, int]]:
+    """Which screened hypotheses to finish: the best consensus (0) first, then the rest by
+    ``screened`` similarity, at most ``finish`` of them; with ``merge_mm``, one whose pose
+    lies within that mean distance over ``points`` of one already chosen is left out and
+    recorded as merged into it. Returns ``(finished, {merged: finished it joined})``."""
+    order = [0] + sorted(range(1, len(candidates)), key=lambda i: -screened[i])
+    pts = np.asarray(points, dtype=np.float64)
+    at = {i: None if c.pose is None else c.pose.apply(pts) for i, c in enumerate(candidates)}
+    finished: list[int] = []
+    merged: dict[int, int] = {}
+    for i in order:
+        if finish is not None and len(finished) >= finish:
+            break
+        if merge_mm is not None and at[i] is not None:
+            near = next((j for j in finished if at[j] is not None and float(np.linalg.norm(at[i] - at[j], axis=1).mean()) <= merge_mm), None)
+            if near is not None:
+                merged[i] = near
+                continue
+        finished.append(i)
+    return finished, merged
+
+
 def _same_pose(a: Pose, b: Pose, deg: float = 5.0, mm: float = 10.0) -> bool:
     """Whether two poses differ by less than ``deg`` of rotation and ``mm`` of translation."""
     cos = (np.trace(a.R.T @ b.R) - 1.0) / 2.0

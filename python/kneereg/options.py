@@ -130,6 +130,11 @@ class ScheduleOptions:
         when the CT is finer; None keeps the CT's.
     finish: screen every hypothesis on the coarse pyramid levels and finish only the
         best consensus and the ``finish - 1`` most similar others; None finishes all.
+    merge_mm: screen every hypothesis on the coarse pyramid levels and finish one of
+        each group that the screen brought together: a hypothesis within this mean
+        point distance (mm) of one already to be finished (the best consensus first,
+        then by screened similarity) is not finished again -- from one basin the finest
+        level reaches one answer. None: off (every hypothesis finished on its own).
     other_bones: radiographs show the CT's other bones too. ``"refine"``: each group
         (tibia + fibula, the patella, the femur) placed by its own refinement before the
         last pass; ``"posture"``: they move with this bone at the CT's posture; None:
@@ -160,6 +165,7 @@ class ScheduleOptions:
     display_gamma: float | str | None = "auto"
     context_voxel_mm: float | None = 1.5
     finish: int | None = None
+    merge_mm: float | None = None
     other_bones: str | None = "refine"
     group_mates: bool = True
     last_pass_options: Mapping[str, Any] = field(default_factory=dict)
@@ -190,6 +196,9 @@ class ScheduleOptions:
         f = self.finish
         if f is not None and not (isinstance(f, (int, np.integer)) and not isinstance(f, bool) and f >= 1):
             raise ValueError(f"finish: expected None or a number of hypotheses >= 1, got {f!r}")
+        m = self.merge_mm
+        if m is not None and not (isinstance(m, (int, float)) and not isinstance(m, bool) and np.isfinite(m) and m > 0):
+            raise ValueError(f"merge_mm: expected None or a distance > 0 (mm), got {m!r}")
         if not (isinstance(self.min_in_view, (int, float)) and 0.0 <= float(self.min_in_view) <= 1.0):
             raise ValueError(f"min_in_view: expected a share in [0, 1], got {self.min_in_view!r}")
         if self.other_bones not in (None, "refine", "posture"):

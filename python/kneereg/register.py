@@ -33,7 +33,7 @@ import torch
 
 from .data.bone import prepare_bone
 from .geometry import Pose, Projector
-from .hypotheses import GlobalSolve, _long_axis, _pick, _spun, _verified_similarity, in_view_share
+from .hypotheses import GlobalSolve, _long_axis, _pick, _spun, _to_finish, _verified_similarity, in_view_share
 from .labels import sample_points
 from .matching import Matching
 from .models.model import CorrespondenceModel
@@ -343,6 +343,7 @@ class Registrar(Matching, GlobalSolve, RefinementSchedule):
                 sources.append("start" if search else "seed")
         spins: list[float] = [0.0] * len(candidates)
         finished, screen, coarse = list(range(len(candidates))), False, None  # (the refinement sets them)
+        merged_into: dict[int, int] = {}
         timings["pnp_ms"] = (time.perf_counter() - t1) * 1e3
         if not candidates:
             assert first_failure is not None
@@ -359,7 +360,8 @@ class Registrar(Matching, GlobalSolve, RefinementSchedule):
                 carrier = Pose.from_matrix(seed.pose.matrix @ ct.bone.ct_to_bone)
             vol, known = self._tissue_moved(ct, known, carrier)
             n_hyp = len(candidates) + n_spin
-            screen = self.schedule_options.finish is not None and n_levels > 1 and n_hyp > self.schedule_options.finish
+            so = self.schedule_options
+            screen = n_levels > 1 and ((so.finish is not None and n_hyp > so.finish) or (so.merge_mm is not None and n_hyp > 1))
             coarse = (0, n_levels - 1) if screen else None
             baselines = [c.pose for c in candidates]  # what each hypothesis's refinement must beat
             axis = _long_axis(ct.points)
@@ -387,12 +389,11 @@ class Registrar(Matching, GlobalSolve, RefinementSchedule):
                     sources.append("spin")
             finished = list(range(len(candidates)))
             if screen:
-                # finish the best consensus and the most similar others at full resolution,
-                # each compared with (and falling back to) its own start
-                assert self.schedule_options.finish is not None
+                # finish the best consensus and the most similar others at full resolution
+                # (one of each group the screen merged), each compared with (and falling
+                # back to) its own start
                 coarse_sims = [self._rank(c, ct.points, projectors, rel) for c in candidates]
-                rest = sorted(range(1, len(candidates)), key=lambda i: -coarse_sims[i])
-                finished = [0] + rest[: self.schedule_options.finish - 1]
+                finished, merged_into = _to_finish(candidates, coarse_sims, ct.points, so.finish, so.merge_mm)
                 for i in finished:
                     c, screened = candidates[i], candidates[i].refinement
                     self._refine(c, images, projectors, vol, rel, level_range=(n_levels - 1, n_levels), baseline=baselines[i], fixed=known)
@@ -410,7 +411,7 @@ class Registrar(Matching, GlobalSolve, RefinementSchedule):
             pick = candidates[chosen]
             pick.hypotheses = [
                 {"chosen": j == chosen, "source": sources[j], "similarity": v if np.isfinite(v) else None, "inliers": int(sum(int(i.sum()) for i in c.inliers)), "success": c.success, "reason": c.reason,
-                 "spin_deg": a, "view": views_of[j], "finished": j in finished, "screen_similarity": _verified_similarity(c, screen=True) if screen else None,
+                 "spin_deg": a, "view": views_of[j], "finished": j in finished, "merged_into": merged_into.get(j), "screen_similarity": _verified_similarity(c, screen=True) if screen else None,
                  "in_view": in_view_share(c.pose, ct.points, projectors, rel) if c.pose is not None else None,
                  "pose_ct": (c.pose.matrix @ ct.bone.ct_to_bone).tolist() if c.pose is not None else None}
                 for j, (c, v, a) in enumerate(zip(candidates, sims, spins))
