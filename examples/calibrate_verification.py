@@ -201,6 +201,8 @@ def fit(args: argparse.Namespace) -> None:
     meta = {"model_id": reg.model_id, "bone": args.bone, "model": str(Path(model_path).name), "rows": " ".join(args.csv)}
     if args.side_checked:
         meta["side_checked"] = True
+    if args.merge_mm is not None:
+        meta["merge_mm"] = float(args.merge_mm)  # the registrar then finishes hypotheses as the rows' registrations did
     if oof is not None:
         meta["fit_on_out_of_fold"] = {k: {"right": v[0], "wrong": v[1]} for k, v in oof.items()}
     cal = fit_calibration(rows, precision=args.precision, meta=meta, fit_on=fit_on)
@@ -293,6 +295,7 @@ def main() -> None:
         p.add_argument("--calibration", default=None)
     f.add_argument("--csv", nargs="+", required=True, help="collected rows (several files: read together)")
     f.add_argument("--precision", type=float, default=0.99)
+    f.add_argument("--merge-mm", type=float, default=None, metavar="MM", help="the rows were collected with --merge-mm MM: recorded in the calibration, which registrars then follow")
     f.add_argument("--side-checked", action="store_true",
                    help="rows collected with --check-side: fit on those that pass it; the calibration then verifies only side-checked registrations")
     f.add_argument("--fit-on", choices=("auto", "all", "refined"), default="auto",

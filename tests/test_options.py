@@ -37,6 +37,8 @@ def test_an_unknown_keyword_names_the_valid_ones(kw, match) -> None:
     (ScheduleOptions, {"refine_volume": "bone"}, "refine_volume"),
     (ScheduleOptions, {"hypotheses": 0}, "hypotheses"),
     (ScheduleOptions, {"finish": True}, "finish"),
+    (ScheduleOptions, {"merge_mm": 0.0}, "merge_mm"),
+    (ScheduleOptions, {"merge_mm": float("nan")}, "merge_mm"),
     (ScheduleOptions, {"display_gamma": -1.0}, "display_gamma"),
     (ScheduleOptions, {"other_bones": "all"}, "other_bones"),
     (ScheduleOptions, {"context_voxel_mm": 0.0}, "context_voxel_mm"),

@@ -267,6 +267,61 @@ def test_screening_finishes_only_the_best_hypotheses(setup):
     assert out.success and pose_errors(ct.points, out.pose, truth).in_plane < 5.0
 
 
+def test_hypotheses_to_finish_merge_those_the_screen_brought_together():
+    """Closed form: poses shifted by known distances; the best consensus first, then by
+    screened similarity, a pose within ``merge_mm`` of one already chosen is merged into it."""
+    from kneereg.hypotheses import _to_finish
+    from kneereg.outcome import Registration
+
+    pts = np.random.default_rng(0).normal(size=(50, 3)) * 20.0
+    shifts = [0.0, 1.5, 6.0, 7.0, 30.0]  # mm along x: every point moves by exactly this much
+    cands = [Registration(True, "ok", kneereg.Pose(np.eye(3), np.array([d, 0.0, 700.0])), None, None, None, None, [], [], {}) for d in shifts]
+    sims = [0.1, 0.9, 0.5, 0.8, 0.2]
+    finished, merged = _to_finish(cands, sims, pts, None, 2.0)
+    # order 0, 1, 3, 2, 4: 1 is 1.5 mm from 0, 2 is 1 mm from 3 (chosen before it, more similar)
+    assert finished == [0, 3, 4] and merged == {1: 0, 2: 3}
+    assert _to_finish(cands, sims, pts, None, None) == ([0, 1, 3, 2, 4], {})
+    assert _to_finish(cands, sims, pts, 2, 2.0) == ([0, 3], {1: 0})
+
+
+def test_merging_finishes_one_hypothesis_per_screened_group(setup):
+    """``merge_mm``: every hypothesis is screened on the coarse levels, the merged ones are
+    not finished (no similarity: they cannot be chosen or be the runner-up), each finished
+    one is more than ``merge_mm`` from every other at the screen; the pose is still found."""
+    reg, _, ct = setup
+    merging = Registrar(reg.model, refine_volume="attenuation", refine=True, merge_mm=2.0)
+    proj = kneereg.Projector()
+    truth = kneereg.sample_training_pose(np.random.default_rng(7))
+    out = merging.register([kneereg.render_drr(ct.bone.volume, truth, proj)], [proj], merging.prepare_arrays(*_knee_arrays(setup)))
+    hyp = out.hypotheses
+    assert hyp is not None and len(hyp) > 2 and hyp[0]["finished"]
+    assert all(h["screen_similarity"] is not None for h in hyp)
+    for h in hyp:
+        if h["merged_into"] is not None:
+            assert not h["finished"] and h["similarity"] is None and hyp[h["merged_into"]]["finished"]
+        else:
+            assert h["finished"]
+    assert out.success and pose_errors(ct.points, out.pose, truth).mtre < 5.0
+
+
+def test_a_calibration_fitted_with_merging_sets_the_registrars_merge(setup, tmp_path):
+    """The calibration's ``meta["merge_mm"]`` is the registrar's default (its features were
+    measured so); an explicit ``merge_mm`` wins."""
+    from kneereg.verify import CALIBRATION_DIR
+
+    reg, _, _ = setup
+    src = CALIBRATION_DIR / "femur.json"
+    d = json.loads(src.read_text())
+    d["meta"]["merge_mm"] = 2.0
+    f = tmp_path / "femur.json"
+    f.write_text(json.dumps(d))
+    assert Registrar(reg.model, verification=f).schedule_options.merge_mm == 2.0
+    assert Registrar(reg.model, verification=f, merge_mm=None).schedule_options.merge_mm is None
+    del d["meta"]["merge_mm"]
+    f.write_text(json.dumps(d))
+    assert Registrar(reg.model, verification=f).schedule_options.merge_mm is None
+
+
 def _knee_arrays(setup):
     _, knee, _ = setup
     return knee.hu, knee.labels, knee.spacing, knee.origin, "femur"

@@ -167,7 +167,7 @@ def _registrar_options(a: argparse.Namespace) -> dict:
         n_points=a.points, matching=a.matching, threshold_px=a.threshold, cache_dir=a.cache_dir, refine_volume=a.refine_volume,
         min_similarity=a.min_similarity, hypotheses=a.hypotheses, **({} if a.spin_deg is None else {"spin_deg": a.spin_deg}),
         display_gamma=_display_gamma(a.display_gamma), other_bones=None if a.other_bones == "none" else a.other_bones,
-        finish=a.finish or None, view_hypotheses=not a.no_view_hypotheses, min_p=a.min_p, check_side=a.check_side,
+        finish=a.finish or None, **({} if a.merge_mm is None else {"merge_mm": a.merge_mm or None}), view_hypotheses=not a.no_view_hypotheses, min_p=a.min_p, check_side=a.check_side,
         refine_options={**({} if a.similarity is None else {"similarity": a.similarity}), **({} if a.psf_px is None else {"psf_px": a.psf_px})} or None,
     )
 
@@ -401,6 +401,7 @@ def _add_register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--display-gamma", default="auto", metavar="auto|none|GAMMA", help="with --refine: the radiograph's display map (image ~ attenuation ** GAMMA), undone before a second refinement pass; auto estimates it (radiographs only) (default %(default)s)")
     p.add_argument("--other-bones", default="refine", choices=["refine", "posture", "none"], help="with --refine on radiographs: the CT's other bones in the DRRs -- each placed by its own refinement from the CT's posture (default), moving with this bone at the CT's posture (a rigid knee), or left out")
     p.add_argument("--finish", type=int, default=0, metavar="N", help="with --refine: screen every hypothesis on the coarse pyramid levels and finish only the best consensus and the N-1 most similar others at full resolution (~35%% faster, a little less precise); 0 finishes all (default %(default)s)")
+    p.add_argument("--merge-mm", type=float, default=None, metavar="MM", help="with --refine: screen every hypothesis on the coarse levels and finish one of each group within MM (mean point distance); 0 finishes every hypothesis; default: as the bone's shipped calibration was fitted")
     p.add_argument("--no-view-hypotheses", action="store_true", help="with --refine and two views: do not let each view's own global solve compete with the joint one")
     p.add_argument("--min-p", type=float, default=None, metavar="P", help="success=true only when the calibrated p_success (probability that the pose is within 5 mm) is >= P (default: the calibration's precision-first threshold)")
     p.add_argument("--check-side", action=argparse.BooleanOptionalAction, default=None,

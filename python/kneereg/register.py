@@ -114,6 +114,9 @@ class Registrar(Matching, GlobalSolve, RefinementSchedule):
             ``placed`` (the knee path's bones after the femur) are not checked. None (the
             default): on where the calibration was fitted on side-checked registrations
             (it vouches for no other kind), else off.
+            Likewise ``merge_mm`` (:class:`~kneereg.options.ScheduleOptions`) is the
+            calibration's (``meta["merge_mm"]``) unless given: its hypothesis features
+            were measured with it.
         **options: any field of the three option classes, laid over them
             (``Registrar(path, refine=True, hypotheses=1, n_points=2048)``).
 
@@ -158,6 +161,9 @@ class Registrar(Matching, GlobalSolve, RefinementSchedule):
         if check_side is None:  # as the calibration was fitted: it vouches only for registrations made like its rows
             check_side = self.calibration is not None and bool(self.calibration.meta.get("side_checked"))
         self.verify_options = VerifyOptions(min_p=min_p, require_calibration=verification is not None, check_side=bool(check_side))
+        merge = None if self.calibration is None else self.calibration.meta.get("merge_mm")
+        if merge is not None and "merge_mm" not in options and schedule is None:  # hypotheses finished as for its rows
+            self.schedule_options = replace(self.schedule_options, merge_mm=float(merge))
         # registrations with other bones placed (the knee path) have their own calibration where one ships
         self.placed_calibration = calibration_for(verification, f"{cfg.bone}-knee", self.model_id) if verification == "auto" else None
 
