@@ -1,6 +1,10 @@
 """Where a registration with refinement spends its seconds (issue 21, item 2).
 
     python benchmarks/profile_register.py [--bone femur] [--subject 4] [--poses 2] [--md benchmarks/results/register_profile.md]
+    python benchmarks/profile_register.py --merge-mm 0 2 --md benchmarks/results/register_profile_merge.md
+
+``--merge-mm``: arms of ``Registrar(merge_mm=)`` run case by case in one process, so
+their times compare (this machine's speed drifts within the hour).
 
 One held-out LLP26 knee (``make_llp26_knee(subject)``, 1 mm), ``--poses`` training-range
 poses, each registered from one and two views, as a bone-only DRR and as a realistic
@@ -108,6 +112,8 @@ def main() -> None:
     ap.add_argument("--poses", type=int, default=2)
     ap.add_argument("--seed", type=int, default=21)
     ap.add_argument("--jacobian", default="central", choices=["central", "analytic"], help="the refinement's Jacobian (refine_pose's jacobian)")
+    ap.add_argument("--merge-mm", nargs="+", type=float, default=[0.0], metavar="MM",
+                    help="arms, interleaved case by case: the registrars' merge_mm (0: every hypothesis finished)")
     ap.add_argument("--md", default=str(Path(__file__).parent / "results" / "register_profile.md"))
     a = ap.parse_args()
     import torch
@@ -117,9 +123,10 @@ def main() -> None:
     knee = make_llp26_knee(a.subject, spacing=1.0, seed=a.subject)
     whole = kneereg.Volume(hu_to_mu(knee.hu), knee.spacing, knee.origin)
     jac = {"jacobian": a.jacobian}
-    regs = {"bone-only DRR": Registrar(default_model_path(a.bone), refine=True, refine_volume="attenuation", refine_options=jac),
-            "realistic radiograph": Registrar(default_model_path(a.bone), refine=True, refine_options={"psf_px": 1.0, **jac})}
-    cts = {k: r.prepare_arrays(knee.hu, knee.labels, knee.spacing, knee.origin, a.bone) for k, r in regs.items()}
+    arms = [m or None for m in a.merge_mm]
+    kinds = {"bone-only DRR": dict(refine_volume="attenuation", refine_options=jac), "realistic radiograph": dict(refine_options={"psf_px": 1.0, **jac})}
+    regs = {(kind, m): Registrar(default_model_path(a.bone), refine=True, merge_mm=m, **kw) for kind, kw in kinds.items() for m in arms}
+    cts = {k: regs[(k, arms[0])].prepare_arrays(knee.hu, knee.labels, knee.spacing, knee.origin, a.bone) for k in kinds}
     proj = kneereg.Projector()
     rng = np.random.default_rng(a.seed)
     rows = []
@@ -130,7 +137,7 @@ def main() -> None:
         ct0 = cts["bone-only DRR"]
         imgs = {"bone-only DRR": [kneereg.render_drr(ct0.bone.volume, p, proj) for p in poses],
                 "realistic radiograph": [realistic_radiograph(whole, kneereg.Pose.from_matrix(p.matrix @ ct0.bone.ct_to_bone), proj, np.random.default_rng([a.seed, k, j])) for j, p in enumerate(poses)]}
-        for kind, reg in regs.items():
+        for (kind, merge), reg in regs.items():
             for views in (1, 2):
                 box: dict = {}
 
@@ -140,22 +147,22 @@ def main() -> None:
                 wall, stages, renders, refines = profile(call)
                 out = box["out"]
                 err = float("nan") if out.pose is None else float(np.linalg.norm((out.pose.apply(ct0.points[:500]) - truth.apply(ct0.points[:500])), axis=1).mean())
-                rows.append({"kind": kind, "views": views, "wall": wall, "stages": stages, "renders": renders, "refines": refines,
-                             "hyp": len(out.hypotheses or [1]), "mtre": err, "ok": out.success})
-                print(f"pose {k} {kind} {views}v: {wall:.1f} s, {renders} renders, {refines} refinements, mTRE {err:.2f} mm, "
+                rows.append({"kind": kind, "merge": merge, "views": views, "wall": wall, "stages": stages, "renders": renders, "refines": refines,
+                             "hyp": len(out.hypotheses or [1]), "fin": sum(bool(h["finished"]) for h in out.hypotheses) if out.hypotheses else 1, "mtre": err, "ok": out.success})
+                print(f"pose {k} {kind} merge {merge} {views}v: {wall:.1f} s, {renders} renders, {refines} refinements, mTRE {err:.2f} mm, "
                       + ", ".join(f"{s} {v:.2f}" for s, v in stages.items()), flush=True)
     md = [f"# Where a registration's seconds go (`benchmarks/profile_register.py`, {a.bone})", "",
           f"Held-out LLP26 subject {a.subject}, {a.poses} poses, `--refine` as the CLI runs it; cProfile, one torch thread; "
           f"1-min load average {load[0]:.1f} at the start, {os.getloadavg()[0]:.1f} at the end (2 cores; above 1, other work shared them: the shares matter more than the seconds).", "",
-          "| image | views | median s | " + " | ".join(STAGES) + " | renders | refine_pose calls | hypotheses | median mTRE (mm) |",
-          "|---|---|---|" + "---|" * len(STAGES) + "---|---|---|---|"]
-    for kind in regs:
+          "| image | merge_mm | views | median s | " + " | ".join(STAGES) + " | renders | refine_pose calls | hypotheses (finished) | median mTRE (mm) |",
+          "|---|---|---|---|" + "---|" * len(STAGES) + "---|---|---|---|"]
+    for kind, merge in regs:
         for views in (1, 2):
-            sub = [r for r in rows if r["kind"] == kind and r["views"] == views]
+            sub = [r for r in rows if r["kind"] == kind and r["merge"] == merge and r["views"] == views]
             wall = float(np.median([r["wall"] for r in sub]))
             shares = [np.median([r["stages"][s] / r["wall"] for r in sub]) for s in STAGES]
-            md.append(f"| {kind} | {views} | {wall:.1f} | " + " | ".join(f"{x:.0%}" for x in shares)
-                      + f" | {int(np.median([r['renders'] for r in sub]))} | {int(np.median([r['refines'] for r in sub]))} | {int(np.median([r['hyp'] for r in sub]))} | {np.median([r['mtre'] for r in sub]):.2f} |")
+            md.append(f"| {kind} | {merge or '-'} | {views} | {wall:.1f} | " + " | ".join(f"{x:.0%}" for x in shares)
+                      + f" | {int(np.median([r['renders'] for r in sub]))} | {int(np.median([r['refines'] for r in sub]))} | {int(np.median([r['hyp'] for r in sub]))} ({int(np.median([r['fin'] for r in sub]))}) | {np.median([r['mtre'] for r in sub]):.2f} |")
     Path(a.md).write_text("\n".join(md) + "\n")
     print("\n".join(md))
 
