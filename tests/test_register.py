@@ -286,8 +286,8 @@ def test_hypotheses_to_finish_merge_those_the_screen_brought_together():
 
 def test_merging_finishes_one_hypothesis_per_screened_group(setup):
     """``merge_mm``: every hypothesis is screened on the coarse levels, the merged ones are
-    not finished (no similarity: they cannot be chosen or be the runner-up), each finished
-    one is more than ``merge_mm`` from every other at the screen; the pose is still found."""
+    not finished (no similarity: they cannot be chosen or be the runner-up); the pose is
+    still found, and the shipped calibration, fitted without merging, does not vouch for it."""
     reg, _, ct = setup
     merging = Registrar(reg.model, refine_volume="attenuation", refine=True, merge_mm=2.0)
     proj = kneereg.Projector()
@@ -301,7 +301,8 @@ def test_merging_finishes_one_hypothesis_per_screened_group(setup):
             assert not h["finished"] and h["similarity"] is None and hyp[h["merged_into"]]["finished"]
         else:
             assert h["finished"]
-    assert out.success and pose_errors(ct.points, out.pose, truth).mtre < 5.0
+    assert pose_errors(ct.points, out.pose, truth).mtre < 5.0
+    assert not out.success and "merge_mm" in out.reason and out.p_success is not None
 
 
 def test_a_calibration_fitted_with_merging_sets_the_registrars_merge(setup, tmp_path):

@@ -164,6 +164,7 @@ class Registrar(Matching, GlobalSolve, RefinementSchedule):
         merge = None if self.calibration is None else self.calibration.meta.get("merge_mm")
         if merge is not None and "merge_mm" not in options and schedule is None:  # hypotheses finished as for its rows
             self.schedule_options = replace(self.schedule_options, merge_mm=float(merge))
+        self.verify_options = replace(self.verify_options, merge_mm=self.schedule_options.merge_mm)
         # registrations with other bones placed (the knee path) have their own calibration where one ships
         self.placed_calibration = calibration_for(verification, f"{cfg.bone}-knee", self.model_id) if verification == "auto" else None
 

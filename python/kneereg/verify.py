@@ -81,6 +81,7 @@ class VerifyOptions:
     silhouette_threshold: float = 1e-3  # bone line integral above which a pixel is in the silhouette
     require_calibration: bool = False  # no calibration for the model: success=false (nothing vouches for the pose)
     check_side: bool = False  # also register the CT mirrored left-right; success=false where the mirror fits as well (check_side)
+    merge_mm: float | None = None  # the registrar's ScheduleOptions.merge_mm: a calibration vouches only for hypotheses finished as its rows'
 
     def __post_init__(self) -> None:
         if self.min_p is not None and not 0.0 <= self.min_p <= 1.0:
@@ -388,6 +389,10 @@ def verify(
         reg.success = False
         reg.reason = ("unverified: this calibration was fitted on side-checked registrations (the other knee's CT refused first), "
                       "so it vouches only for one: register with check_side=True (--check-side)")
+    elif len(reg.hypotheses or ()) > 1 and calibration.meta.get("merge_mm") != options.merge_mm:
+        reg.success = False
+        reg.reason = (f"unverified: this calibration was fitted on registrations with merge_mm={calibration.meta.get('merge_mm')}, this one used "
+                      f"merge_mm={options.merge_mm}: its hypothesis gap and runner-up are not those the calibration saw (leave merge_mm at the calibration's)")
     elif not calibration.scores(setting):
         reg.success = False
         reg.reason = (f"unverified: this calibration scores {', '.join(calibration.meta['fitted_on'])} registrations only, "
