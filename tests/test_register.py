@@ -251,11 +251,8 @@ def test_radiograph_display_map_is_estimated_and_undone(setup):
 def test_screening_finishes_only_the_best_hypotheses(setup):
     """``finish=2``: every hypothesis is refined on the coarse levels, only the best
     consensus and the most similar other at full resolution; only finished ones compete."""
-    reg, _, ct = setup
-    screen = Registrar(reg.model, refine_volume="attenuation", refine=True, finish=2)
-    proj = kneereg.Projector()
-    truth = kneereg.sample_training_pose(np.random.default_rng(7))
-    out = screen.register([kneereg.render_drr(ct.bone.volume, truth, proj)], [proj], screen.prepare_arrays(*_knee_arrays(setup)))
+    _, _, ct = setup
+    out, truth = _refined_with(setup, finish=2)
     hyp = out.hypotheses
     assert hyp is not None and len(hyp) > 2
     done = [h for h in hyp if h["finished"]]
@@ -288,11 +285,8 @@ def test_merging_finishes_one_hypothesis_per_screened_group(setup):
     """``merge_mm``: every hypothesis is screened on the coarse levels, the merged ones are
     not finished (no similarity: they cannot be chosen or be the runner-up); the pose is
     still found, and the shipped calibration, fitted without merging, does not vouch for it."""
-    reg, _, ct = setup
-    merging = Registrar(reg.model, refine_volume="attenuation", refine=True, merge_mm=2.0)
-    proj = kneereg.Projector()
-    truth = kneereg.sample_training_pose(np.random.default_rng(7))
-    out = merging.register([kneereg.render_drr(ct.bone.volume, truth, proj)], [proj], merging.prepare_arrays(*_knee_arrays(setup)))
+    _, _, ct = setup
+    out, truth = _refined_with(setup, merge_mm=2.0)
     hyp = out.hypotheses
     assert hyp is not None and len(hyp) > 2 and hyp[0]["finished"]
     assert all(h["screen_similarity"] is not None for h in hyp)
@@ -321,6 +315,16 @@ def test_a_calibration_fitted_with_merging_sets_the_registrars_merge(setup, tmp_
     del d["meta"]["merge_mm"]
     f.write_text(json.dumps(d))
     assert Registrar(reg.model, verification=f).schedule_options.merge_mm is None
+
+
+def _refined_with(setup, **options):
+    """The registration of one bone-only DRR (a fixed training-range pose) by a refining
+    registrar with ``options``, and the true pose."""
+    reg, _, ct = setup
+    registrar = Registrar(reg.model, refine_volume="attenuation", refine=True, **options)
+    proj = kneereg.Projector()
+    truth = kneereg.sample_training_pose(np.random.default_rng(7))
+    return registrar.register([kneereg.render_drr(ct.bone.volume, truth, proj)], [proj], registrar.prepare_arrays(*_knee_arrays(setup))), truth
 
 
 def _knee_arrays(setup):
