@@ -112,6 +112,8 @@ def collect(args: argparse.Namespace) -> None:
     out_path = Path(args.out)
     out_path.parent.mkdir(parents=True, exist_ok=True)
     rows: list[dict] = read_rows(str(out_path)) if args.resume and out_path.exists() else []
+    if rows and _rows_merge(rows, str(out_path)) != args.merge_mm:
+        raise SystemExit(f"--resume: {out_path}'s rows were registered with merge_mm={_rows_merge(rows, str(out_path))}, not --merge-mm {args.merge_mm}")
     done = {r["knee"] for r in rows}
     prev = None
     t0 = time.perf_counter()
@@ -170,8 +172,20 @@ def collect(args: argparse.Namespace) -> None:
                 r["mtre"] = float("inf")  # no pose of another patient's bone is right
                 rows.append(r)
         prev = knee
+        for r in rows:  # how the hypotheses were finished: fit records it in the calibration
+            r.setdefault("merge_mm", "" if args.merge_mm is None else args.merge_mm)
         _write(out_path, rows)
     print(f"wrote {len(rows)} rows to {out_path} in {time.perf_counter() - t0:.0f} s")
+
+
+def _rows_merge(rows: list[dict], what: str) -> float | None:
+    """The ``merge_mm`` the rows were registered with (their column; None when off, or
+    for rows collected before the column existed); several values are an error."""
+    values = {str(r.get("merge_mm", "")) for r in rows}
+    if len(values) > 1:
+        raise SystemExit(f"{what}: rows registered with different merge_mm ({sorted(values)}): fit them apart")
+    v = values.pop() if values else ""
+    return None if v in ("", "None", "nan") else float(v)
 
 
 def _write(path: Path, rows: list[dict]) -> None:
@@ -201,8 +215,12 @@ def fit(args: argparse.Namespace) -> None:
     meta = {"model_id": reg.model_id, "bone": args.bone, "model": str(Path(model_path).name), "rows": " ".join(args.csv)}
     if args.side_checked:
         meta["side_checked"] = True
-    if args.merge_mm is not None:
-        meta["merge_mm"] = float(args.merge_mm)  # the registrar then finishes hypotheses as the rows' registrations did
+    merge = _rows_merge(rows, " ".join(args.csv))
+    if merge is not None and args.merge_mm is not None and merge != args.merge_mm:
+        raise SystemExit(f"--merge-mm {args.merge_mm}: the rows were registered with merge_mm={merge}")
+    merge = args.merge_mm if merge is None else merge  # rows from before the column: as given
+    if merge is not None:
+        meta["merge_mm"] = float(merge)  # the registrar then finishes hypotheses as the rows' registrations did
     if oof is not None:
         meta["fit_on_out_of_fold"] = {k: {"right": v[0], "wrong": v[1]} for k, v in oof.items()}
     cal = fit_calibration(rows, precision=args.precision, meta=meta, fit_on=fit_on)
@@ -295,7 +313,8 @@ def main() -> None:
         p.add_argument("--calibration", default=None)
     f.add_argument("--csv", nargs="+", required=True, help="collected rows (several files: read together)")
     f.add_argument("--precision", type=float, default=0.99)
-    f.add_argument("--merge-mm", type=float, default=None, metavar="MM", help="the rows were collected with --merge-mm MM: recorded in the calibration, which registrars then follow")
+    f.add_argument("--merge-mm", type=float, default=None, metavar="MM",
+                   help="the rows' merge_mm when they do not record it (collected before the column): recorded in the calibration, which registrars then follow")
     f.add_argument("--side-checked", action="store_true",
                    help="rows collected with --check-side: fit on those that pass it; the calibration then verifies only side-checked registrations")
     f.add_argument("--fit-on", choices=("auto", "all", "refined"), default="auto",
