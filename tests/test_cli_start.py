@@ -67,3 +67,15 @@ def test_render_of_a_nifti_keeps_pydicom_out_yet_importable(tmp_path) -> None:
     out = subprocess.run([sys.executable, "-c", run], check=True, capture_output=True, text=True).stdout
     assert "PYDICOM False" in out and "IMPORTED pydicom" in out, out
     assert (tmp_path / "drr.png").stat().st_size > 0
+
+
+def test_register_merge_mm_flag_is_the_registrars_option() -> None:
+    """``--merge-mm MM`` sets ``merge_mm``, 0 turns it off explicitly (None), and no flag
+    leaves it to the calibration (the keyword is not passed)."""
+    from kneereg.cli import _registrar_options
+
+    p = build_parser("register")
+    base = ["register", "--ct", "ct.nii.gz", "--labels", "labels.nii.gz", "--xray", "x.png", "--out", "pose.json"]
+    assert _registrar_options(p.parse_args(base + ["--merge-mm", "2"]))["merge_mm"] == 2.0
+    assert _registrar_options(p.parse_args(base + ["--merge-mm", "0"]))["merge_mm"] is None
+    assert "merge_mm" not in _registrar_options(p.parse_args(base))
