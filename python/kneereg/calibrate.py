@@ -32,7 +32,10 @@ MIN_SD = 0.05  # mm / deg: no interval claims finer (rendering and interpolation
 def read_rows(paths: str | Path | Sequence[str | Path]) -> list[dict[str, Any]]:
     """The rows of one collected CSV, or of several (e.g. the shards of one collection) in
     turn, with ``has_pose`` as a bool (the CSV holds it as text)."""
-    rows = [dict(r) for p in ([paths] if isinstance(paths, (str, Path)) else paths) for r in csv.DictReader(open(p, newline=""))]
+    rows: list[dict[str, Any]] = []
+    for p in [paths] if isinstance(paths, (str, Path)) else paths:
+        with open(p, newline="") as fh:
+            rows += [dict(r) for r in csv.DictReader(fh)]
     for r in rows:
         r["has_pose"] = str(r["has_pose"]).strip().lower() in ("1", "1.0", "true")
     return rows

@@ -12,6 +12,7 @@ import numpy as np
 from .geometry import Pose, Projector, rotation_matrix
 from .outcome import Registration
 from .pnp import solve_pnp, solve_pnp_multiview
+from .verify import _pose_distance_mm
 
 __all__ = ["GlobalSolve", "in_view_share"]
 
@@ -73,14 +74,14 @@ def _to_finish(candidates: Sequence[Registration], screened: Sequence[float], po
     recorded as merged into it. Returns ``(finished, {merged: finished it joined})``."""
     order = [0] + sorted(range(1, len(candidates)), key=lambda i: -screened[i])
     pts = np.asarray(points, dtype=np.float64)
-    at = {i: None if c.pose is None else c.pose.apply(pts) for i, c in enumerate(candidates)}
+    pose = [None if c.pose is None else c.pose.matrix for c in candidates]
     finished: list[int] = []
     merged: dict[int, int] = {}
     for i in order:
         if finish is not None and len(finished) >= finish:
             break
-        if merge_mm is not None and at[i] is not None:
-            near = next((j for j in finished if at[j] is not None and float(np.linalg.norm(at[i] - at[j], axis=1).mean()) <= merge_mm), None)
+        if merge_mm is not None and pose[i] is not None:
+            near = next((j for j in finished if pose[j] is not None and _pose_distance_mm(pts, pose[i], pose[j]) <= merge_mm), None)
             if near is not None:
                 merged[i] = near
                 continue
