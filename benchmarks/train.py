@@ -10,7 +10,14 @@ At the default ``TrainConfig`` (= configs/train-femur.yaml: femur, 32^3 grid,
   process (the training loop overlaps them with loader workers),
 * peak memory (CPU max RSS; GPU max allocated).
 
-Usage: ``python benchmarks/train.py [--steps 6] [--threads N] [--device cpu|cuda] [key=value ...]``
+Usage: ``python benchmarks/train.py [--steps 6] [--threads N] [--device cpu|cuda] [--config configs/X.yaml] [--loss both] [key=value ...]``
+
+``--config``: a training recipe (its model, data, loss and ``freeze``) instead of the
+defaults. ``--loss both``: the model step with kneereg's correspondence loss (the
+all-points logsumexp chunked, the positives' from their own logits:
+:func:`kneereg.losses.multi_positive_infonce`) and with the plain dense formulation
+(``bmm`` of all (B, P, N) logits, masked ``logsumexp``), interleaved step by step on
+the same batches, and their ratio.
 
 On a CPU shared with other jobs, ``--threads 1`` is often faster than 2: OpenMP
 threads spin-wait on a core that another process holds.
@@ -25,10 +32,18 @@ import time
 
 import torch
 
-from kneereg.data.dataset import DrrDataset, collate, prepare_patients
-from kneereg.losses import correspondence_loss, foreground_bce, select_pixels
+from kneereg.data.dataset import DrrDataset, collate, prepare_patients, split_patients
+from kneereg.losses import correspondence_loss, foreground_bce, gather_pixel_features, select_pixels
 from kneereg.models.model import CorrespondenceModel
-from kneereg.train import TrainConfig, apply_overrides, from_dict
+from kneereg.train import TrainConfig, _freeze, apply_overrides, from_dict, load_config
+
+
+def dense_loss(pixel_map: torch.Tensor, point_feats: torch.Tensor, sel, tau: float) -> torch.Tensor:
+    """Eq. (1) written plainly: every (B, P, N) logit held, the positives masked."""
+    logits = torch.bmm(gather_pixel_features(pixel_map, sel.pixels), point_feats.transpose(1, 2)) / tau
+    use = sel.valid & sel.positives.any(-1)
+    keep = sel.positives | ~use[..., None]
+    return (logits.logsumexp(-1) - logits.masked_fill(~keep, float("-inf")).logsumexp(-1))[use].mean()
 
 
 def main() -> None:
@@ -37,45 +52,58 @@ def main() -> None:
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     ap.add_argument("--patients", type=int, default=3)
     ap.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch default)")
+    ap.add_argument("--config", default=None, help="a training recipe (YAML) instead of the defaults")
+    ap.add_argument("--loss", choices=["kneereg", "dense", "both"], default="kneereg")
     ap.add_argument("overrides", nargs="*")
     args = ap.parse_args()
     if args.threads > 0:
         torch.set_num_threads(args.threads)
-    cfg = from_dict(TrainConfig, apply_overrides(TrainConfig().to_dict(), args.overrides))
+    if args.config:
+        cfg = load_config(args.config, args.overrides)
+    else:
+        cfg = from_dict(TrainConfig, apply_overrides(TrainConfig().to_dict(), args.overrides))
     d, mc = cfg.data, cfg.model
     dev = torch.device(args.device)
-    dirs = prepare_patients(d, [str(d.first_seed + i) for i in range(args.patients)], cfg.bone, mc.grid_size, mc.grid_spacing)
+    names = split_patients(d)["train"][: args.patients] if args.config else [str(d.first_seed + i) for i in range(args.patients)]
+    dirs = prepare_patients(d, names, cfg.bone, mc.grid_size, mc.grid_spacing)
     ds = DrrDataset(dirs, d, cfg.batch_size, seed=0)
     t = time.perf_counter()
     batches = [collate(ds.batch_samples(b)) for b in range(args.steps + 1)]
     t_data = (time.perf_counter() - t) / len(batches)
     model = CorrespondenceModel(mc).to(dev)
-    opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
+    _freeze(model, cfg.freeze)
+    opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-3)
     hw = d.image_size**2
     amp = dev.type == "cuda" and cfg.amp
     if dev.type == "cuda":
         torch.cuda.reset_peak_memory_stats()
 
-    def step(batch: dict[str, torch.Tensor], i: int) -> None:
+    def step(batch: dict[str, torch.Tensor], i: int, loss_fn=correspondence_loss) -> None:
         batch = {k: v.to(dev) for k, v in batch.items()}
         b, n = batch["drr"].shape[0], batch["points"].shape[1]
         sel = select_pixels(batch["indptr"], batch["indices"], b, hw, n, cfg.loss.pixels_per_image, torch.Generator().manual_seed(i))
         with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=amp):
             g, logit, f = model(batch["volume"], batch["points"], batch["volume_index"], batch["drr"])
-        loss = correspondence_loss(g.float(), f.float(), sel, cfg.loss.tau) + cfg.loss.fg_weight * foreground_bce(logit.float(), batch["mask"])
+        loss = loss_fn(g.float(), f.float(), sel, cfg.loss.tau) + cfg.loss.fg_weight * foreground_bce(logit.float(), batch["mask"])
         opt.zero_grad()
         loss.backward()
         opt.step()
 
-    step(batches[0], 0)  # warm-up
-    if dev.type == "cuda":
-        torch.cuda.synchronize()
-    t = time.perf_counter()
+    arms = {"kneereg": correspondence_loss, "dense": dense_loss}
+    names = ["kneereg", "dense"] if args.loss == "both" else [args.loss]
+    for name in names:
+        step(batches[0], 0, arms[name])  # warm-up
+    spent = dict.fromkeys(names, 0.0)
     for i, batch in enumerate(batches[1:], 1):
-        step(batch, i)
-    if dev.type == "cuda":
-        torch.cuda.synchronize()
-    t_model = (time.perf_counter() - t) / args.steps
+        for name in names if i % 2 else names[::-1]:  # alternate which arm goes first
+            if dev.type == "cuda":
+                torch.cuda.synchronize()
+            t = time.perf_counter()
+            step(batch, i, arms[name])
+            if dev.type == "cuda":
+                torch.cuda.synchronize()
+            spent[name] += time.perf_counter() - t
+    t_model = spent[names[0]] / args.steps
     bs = cfg.batch_size
     out = {
         "device": torch.cuda.get_device_name(dev) if dev.type == "cuda" else f"cpu x {torch.get_num_threads()} threads",
@@ -86,7 +114,12 @@ def main() -> None:
         "serial_step_share": {"data": round(t_data / (t_data + t_model), 3), "model": round(t_model / (t_data + t_model), 3)},
         "peak_cpu_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
         "params": sum(p.numel() for p in model.parameters()),
+        "trained_params": sum(p.numel() for p in model.parameters() if p.requires_grad),
+        "loss": names[0],
     }
+    if len(names) == 2:
+        out["dense_loss_model_samples_per_s"] = round(bs * args.steps / spent["dense"], 2)
+        out["kneereg_vs_dense_loss"] = f"{spent['dense'] / spent['kneereg']:.2f}x"
     if dev.type == "cuda":
         out["peak_gpu_mb"] = round(torch.cuda.max_memory_allocated() / 2**20, 1)
     print(json.dumps(out, indent=1))

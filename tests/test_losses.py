@@ -171,3 +171,42 @@ def test_oracle_feature_loss_closed_form() -> None:
     assert float(g.grad[0, 2].abs().sum()) == 0.0  # no positives: no gradient
     with pytest.raises(ValueError, match="positive"):
         oracle_feature_loss(g, f, torch.zeros_like(pos), valid)
+
+
+def test_chunked_logsumexp_matches_the_dense_one(monkeypatch) -> None:
+    """The loss's all-points logsumexp, chunked forward and backward (chunks of 4 over
+    N = 11: a ragged last chunk), equals ``bmm(...).logsumexp(-1)`` and its gradient."""
+    from kneereg.losses import _BmmLogSumExp
+
+    monkeypatch.setattr(_BmmLogSumExp, "CHUNK", 4)
+    gen = torch.Generator().manual_seed(5)
+    g = torch.randn(2, 3, 5, dtype=torch.float64, generator=gen, requires_grad=True)
+    f = torch.randn(2, 11, 5, dtype=torch.float64, generator=gen, requires_grad=True)
+    w = torch.randn(2, 3, dtype=torch.float64, generator=gen)
+    (got_g, got_f) = torch.autograd.grad((_BmmLogSumExp.apply(g, f) * w).sum(), (g, f))
+    (want_g, want_f) = torch.autograd.grad((torch.bmm(g, f.transpose(1, 2)).logsumexp(-1) * w).sum(), (g, f))
+    assert torch.allclose(_BmmLogSumExp.apply(g, f), torch.bmm(g, f.transpose(1, 2)).logsumexp(-1), rtol=0, atol=1e-12)
+    assert torch.allclose(got_g, want_g, rtol=0, atol=1e-12) and torch.allclose(got_f, want_f, rtol=0, atol=1e-12)
+    assert torch.autograd.gradcheck(lambda a, c: _BmmLogSumExp.apply(a, c), (g, f))
+
+
+def test_sparse_positive_logsumexp_matches_the_masked_dense_one() -> None:
+    """The positives' logsumexp from their logits alone equals the dense masked one;
+    rows without a positive or not valid are ignored, as the dense form ignores them."""
+    gen = torch.Generator().manual_seed(6)
+    g = torch.randn(2, 4, 3, dtype=torch.float64, generator=gen, requires_grad=True)
+    f = torch.randn(2, 9, 3, dtype=torch.float64, generator=gen, requires_grad=True)
+    positives = torch.rand(2, 4, 9, generator=gen) < 0.3
+    positives[0, 1] = False  # no positive: unused
+    positives[1, 2, 0] = True
+    valid = torch.ones(2, 4, dtype=torch.bool)
+    valid[1, 2] = False
+    tau = 0.3
+    logits = torch.bmm(g, f.transpose(1, 2)) / tau
+    use = valid & positives.any(-1)
+    keep = positives | ~use[..., None]
+    dense = (logits.logsumexp(-1) - logits.masked_fill(~keep, float("-inf")).logsumexp(-1))[use].mean()
+    got = multi_positive_infonce(g, f, positives, valid, tau)
+    assert got.item() == pytest.approx(dense.item(), rel=1e-12)
+    for a, b in zip(torch.autograd.grad(got, (g, f)), torch.autograd.grad(dense, (g, f))):
+        assert torch.allclose(a, b, rtol=0, atol=1e-12)

@@ -23,6 +23,7 @@ Example::
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 from torch import Tensor
@@ -163,12 +164,63 @@ def multi_positive_infonce(
         tau: temperature (> 0).
     """
     _check_feats(pixel_feats, point_feats, positives, valid, tau)
-    logits = torch.bmm(pixel_feats, point_feats.transpose(1, 2)) / tau  # (B, P, N)
     use = _used(valid, positives)  # (B, P)
-    keep = positives | ~use[..., None]  # rows not used keep all entries (finite, ignored)
-    pos = logits.masked_fill(~keep, float("-inf")).logsumexp(-1)  # (B, P)
-    every = logits.logsumexp(-1)  # (B, P)
-    return (every - pos)[use].mean()
+    g = pixel_feats / tau
+    every = _BmmLogSumExp.apply(g, point_feats)  # (B, P)
+    return (every - _positive_logsumexp(g, point_feats, positives, use))[use].mean()
+
+
+class _BmmLogSumExp(torch.autograd.Function):
+    """``(B, P, d), (B, N, d) -> (B, P)``: ``logsumexp_j <g_u, f_j>`` over all N points,
+    in chunks of :attr:`CHUNK` points, forward and backward (which recomputes each
+    chunk's softmax): the (B, P, N) logits -- 67 MB at 16 x 32 x 32768 -- are never held
+    and the chunks stay in cache, which on a CPU makes the step's loss several times
+    cheaper than ``bmm(...).logsumexp(-1)`` (the same values to float rounding; timings:
+    ``benchmarks/train.py --loss both``)."""
+
+    CHUNK = 512
+
+    @staticmethod
+    def forward(ctx: Any, g: Tensor, f: Tensor) -> Tensor:
+        b, p, _ = g.shape
+        top = torch.full((b, p), float("-inf"), dtype=g.dtype, device=g.device)
+        acc = torch.zeros(b, p, dtype=g.dtype, device=g.device)
+        for a in range(0, f.shape[1], _BmmLogSumExp.CHUNK):
+            logits = torch.bmm(g, f[:, a : a + _BmmLogSumExp.CHUNK].transpose(1, 2))
+            new = torch.maximum(top, logits.amax(-1))
+            acc = acc * (top - new).exp() + (logits - new[..., None]).exp().sum(-1)
+            top = new
+        lse = top + acc.log()
+        ctx.save_for_backward(g, f, lse)
+        return lse
+
+    @staticmethod
+    def backward(ctx: Any, grad: Tensor) -> tuple[Tensor, Tensor]:
+        g, f, lse = ctx.saved_tensors
+        gg = torch.zeros_like(g)
+        gf = torch.empty_like(f)
+        for a in range(0, f.shape[1], _BmmLogSumExp.CHUNK):
+            fc = f[:, a : a + _BmmLogSumExp.CHUNK]
+            w = (torch.bmm(g, fc.transpose(1, 2)) - lse[..., None]).exp_().mul_(grad[..., None])  # softmax x upstream
+            gg += torch.bmm(w, fc)
+            gf[:, a : a + _BmmLogSumExp.CHUNK] = torch.bmm(w.transpose(1, 2), g)
+        return gg, gf
+
+
+def _positive_logsumexp(g: Tensor, point_feats: Tensor, positives: Tensor, use: Tensor) -> Tensor:
+    """``(B, P)`` logsumexp of ``<g_u, f_i>`` over pixel u's positives i (0 where ``use``
+    is False), from the few logits of the positives only: a pixel's ray holds tens of
+    the N points, so the dense masked (B, P, N) pass and its gradient are not needed."""
+    b, p = use.shape
+    bi, pi, ni = positives.nonzero(as_tuple=True)  # row-major: grouped by (b, p)
+    vals = (g[bi, pi] * point_feats[bi, ni]).sum(-1)  # (K,) the positives' logits
+    group = bi * p + pi
+    top = torch.full((b * p,), float("-inf"), dtype=vals.dtype, device=vals.device)
+    top = top.scatter_reduce(0, group, vals.detach(), "amax", include_self=True)  # a constant shift: exact for any value
+    top = torch.where(torch.isfinite(top), top, torch.zeros_like(top))
+    sums = torch.zeros(b * p, dtype=vals.dtype, device=vals.device).index_add(0, group, (vals - top[group]).exp())
+    sums = sums + (~use).flatten().to(vals.dtype)  # rows without positives: log 1 = 0 (ignored, finite gradient)
+    return (top + sums.log()).view(b, p)
 
 
 def summed_feature_infonce(
