@@ -375,7 +375,7 @@ def evaluate(model: CorrespondenceModel, loader: Any, device: torch.device, thre
     inter = union = 0.0
     for batch in loader:
         batch = _to(batch, device)
-        g, logit, f = model(batch["volume"], batch["points"], batch["volume_index"], batch["drr"])
+        g, logit, f = model(batch["volume"], batch["points"], batch["volume_index"], batch["drr"].contiguous(memory_format=torch.channels_last))
         g, f = g.float(), f.float()
         b, d, h, w = g.shape
         uv = batch["uv"]  # (B, N, 2)
@@ -576,6 +576,9 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     # -- model and optimizer --
     torch.manual_seed(cfg.seed)
     model = CorrespondenceModel(mc).to(device)
+    # the 2-D encoder's convolutions run channels-last (as the 3-D encoder's do): on the
+    # CPU its forward + backward take about half the time (benchmarks/results/train.md)
+    model.encoder2d.to(memory_format=torch.channels_last)
     _freeze(model, cfg.freeze)
     opt = torch.optim.AdamW(_param_groups(model, cfg.optim.weight_decay), lr=cfg.optim.lr, betas=cfg.optim.betas)
     sched = torch.optim.lr_scheduler.LambdaLR(
@@ -633,6 +636,7 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
         for step in range(start, cfg.steps):
             t0 = time.perf_counter()
             batch = _to(next(it), device)
+            batch["drr"] = batch["drr"].contiguous(memory_format=torch.channels_last)
             t_data += time.perf_counter() - t0
             b = batch["drr"].shape[0]
             n = batch["points"].shape[1]
@@ -704,6 +708,7 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     if di.world > 1:
         dist.barrier()
     run_time = time.perf_counter() - t_run
+    model.encoder2d.to(memory_format=torch.contiguous_format)  # handed back as any loaded model is laid out
     return {
         "step": cfg.steps,
         "loss": logged.get("loss"),
