@@ -210,3 +210,17 @@ def test_sparse_positive_logsumexp_matches_the_masked_dense_one() -> None:
     assert got.item() == pytest.approx(dense.item(), rel=1e-12)
     for a, b in zip(torch.autograd.grad(got, (g, f)), torch.autograd.grad(dense, (g, f))):
         assert torch.allclose(a, b, rtol=0, atol=1e-12)
+
+
+def test_chunked_logsumexp_without_point_gradients() -> None:
+    """Points that need no gradient (a frozen 3-D encoder's) get none; the pixels'
+    gradient is the same as when both are differentiated."""
+    from kneereg.losses import _BmmLogSumExp
+
+    gen = torch.Generator().manual_seed(8)
+    g = torch.randn(2, 3, 4, dtype=torch.float64, generator=gen, requires_grad=True)
+    f = torch.randn(2, 700, 4, dtype=torch.float64, generator=gen)
+    (only,) = torch.autograd.grad(_BmmLogSumExp.apply(g, f).sum(), (g,))
+    fg = f.clone().requires_grad_(True)
+    both, of_f = torch.autograd.grad(_BmmLogSumExp.apply(g, fg).sum(), (g, fg))
+    assert torch.allclose(only, both, rtol=0, atol=1e-12) and of_f.shape == f.shape

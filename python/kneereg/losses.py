@@ -195,15 +195,18 @@ class _BmmLogSumExp(torch.autograd.Function):
         return lse
 
     @staticmethod
-    def backward(ctx: Any, grad: Tensor) -> tuple[Tensor, Tensor]:
+    def backward(ctx: Any, grad: Tensor) -> tuple[Tensor | None, Tensor | None]:
         g, f, lse = ctx.saved_tensors
-        gg = torch.zeros_like(g)
-        gf = torch.empty_like(f)
+        need_g, need_f = ctx.needs_input_grad
+        gg = torch.zeros_like(g) if need_g else None
+        gf = torch.empty_like(f) if need_f else None  # no gradient for a frozen 3-D encoder's points
         for a in range(0, f.shape[1], _BmmLogSumExp.CHUNK):
             fc = f[:, a : a + _BmmLogSumExp.CHUNK]
             w = (torch.bmm(g, fc.transpose(1, 2)) - lse[..., None]).exp_().mul_(grad[..., None])  # softmax x upstream
-            gg += torch.bmm(w, fc)
-            gf[:, a : a + _BmmLogSumExp.CHUNK] = torch.bmm(w.transpose(1, 2), g)
+            if gg is not None:
+                gg += torch.bmm(w, fc)
+            if gf is not None:
+                gf[:, a : a + _BmmLogSumExp.CHUNK] = torch.bmm(w.transpose(1, 2), g)
         return gg, gf
 
 

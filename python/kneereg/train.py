@@ -375,7 +375,7 @@ def evaluate(model: CorrespondenceModel, loader: Any, device: torch.device, thre
     inter = union = 0.0
     for batch in loader:
         batch = _to(batch, device)
-        g, logit, f = model(batch["volume"], batch["points"], batch["volume_index"], batch["drr"].contiguous(memory_format=torch.channels_last))
+        g, logit, f = model(batch["volume"], batch["points"], batch["volume_index"], batch["drr"])
         g, f = g.float(), f.float()
         b, d, h, w = g.shape
         uv = batch["uv"]  # (B, N, 2)
