@@ -1,6 +1,6 @@
 """Learning curves of the real-anatomy trainings: ``docs/learning_curves.png``.
 
-    python examples/learning_curve.py [--runs training/femur+training/femur-refine+training/femur-points32k+training/femur-mixed training/patella training/tibia+training/tibia-refine+training/tibia-points+training/tibia-points32k+training/tibia-mixed training/fibula training/knee+training/knee-refine] [--heldout results/models/heldout_accuracy.json]
+    python examples/learning_curve.py [--runs training/femur+training/femur-refine+training/femur-points32k+training/femur-mixed+training/femur-unet training/patella training/tibia+training/tibia-refine+training/tibia-points+training/tibia-points32k+training/tibia-mixed+training/tibia-unet training/fibula training/knee+training/knee-refine] [--heldout results/models/heldout_accuracy.json]
 
 A run given as ``A+B`` is a run B that continued from A's weights (a later stage): both
 are drawn on one axis, B after A, with a line where B starts.
@@ -64,7 +64,7 @@ def on_chain(model: str, parts: list[Path]) -> bool:
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--runs", nargs="+", default=["training/femur+training/femur-refine+training/femur-points32k+training/femur-mixed", "training/patella", "training/tibia+training/tibia-refine+training/tibia-points+training/tibia-points32k+training/tibia-mixed", "training/fibula", "training/knee+training/knee-refine"])
+    ap.add_argument("--runs", nargs="+", default=["training/femur+training/femur-refine+training/femur-points32k+training/femur-mixed+training/femur-unet", "training/patella", "training/tibia+training/tibia-refine+training/tibia-points+training/tibia-points32k+training/tibia-mixed+training/tibia-unet", "training/fibula", "training/knee+training/knee-refine"])
     ap.add_argument("--heldout", default="results/models/heldout_accuracy.json")
     ap.add_argument("--out", default="docs/learning_curves.png")
     args = ap.parse_args()
