@@ -12,8 +12,8 @@ At the default ``TrainConfig`` (= configs/train-femur.yaml: femur, 32^3 grid,
 
 Usage: ``python benchmarks/train.py [--steps 6] [--threads N] [--device cpu|cuda] [--config configs/X.yaml] [--loss both] [key=value ...]``
 
-``--config``: a training recipe (its model, data, loss and ``freeze``) instead of the
-defaults. ``--loss both``: the model step with kneereg's correspondence loss (the
+``--config``: a training recipe (its model, data, loss and ``freeze``; weights random,
+its ``init`` is not loaded: only the step's cost is measured) instead of the defaults. ``--loss both``: the model step with kneereg's correspondence loss (the
 all-points logsumexp chunked, the positives' from their own logits:
 :func:`kneereg.losses.multi_positive_infonce`) and with the plain dense formulation
 (``bmm`` of all (B, P, N) logits, masked ``logsumexp``); ``--memory-format both``: the
