@@ -112,8 +112,9 @@ def collect(args: argparse.Namespace) -> None:
     out_path = Path(args.out)
     out_path.parent.mkdir(parents=True, exist_ok=True)
     rows: list[dict] = read_rows(str(out_path)) if args.resume and out_path.exists() else []
-    if rows and _rows_merge(rows, str(out_path)) != args.merge_mm:
-        raise SystemExit(f"--resume: {out_path}'s rows were registered with merge_mm={_rows_merge(rows, str(out_path))}, not --merge-mm {args.merge_mm}")
+    was = _rows_merge(rows, str(out_path)) if rows else args.merge_mm
+    if was != args.merge_mm:
+        raise SystemExit(f"--resume: {out_path}'s rows were registered with merge_mm={was}, not --merge-mm {args.merge_mm}")
     done = {r["knee"] for r in rows}
     prev = None
     t0 = time.perf_counter()

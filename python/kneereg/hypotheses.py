@@ -10,9 +10,9 @@ from typing import Sequence
 import numpy as np
 
 from .geometry import Pose, Projector, rotation_matrix
+from .metrics import mean_point_distance_mm
 from .outcome import Registration
 from .pnp import solve_pnp, solve_pnp_multiview
-from .verify import _pose_distance_mm
 
 __all__ = ["GlobalSolve", "in_view_share"]
 
@@ -81,7 +81,7 @@ def _to_finish(candidates: Sequence[Registration], screened: Sequence[float], po
         if finish is not None and len(finished) >= finish:
             break
         if merge_mm is not None and pose[i] is not None:
-            near = next((j for j in finished if pose[j] is not None and _pose_distance_mm(pts, pose[i], pose[j]) <= merge_mm), None)
+            near = next((j for j in finished if pose[j] is not None and mean_point_distance_mm(pts, pose[i], pose[j]) <= merge_mm), None)
             if near is not None:
                 merged[i] = near
                 continue

@@ -18,7 +18,7 @@ import numpy as np
 
 from .geometry import Pose, Projector
 
-__all__ = ["PoseErrors", "pose_errors", "correspondence_accuracy", "summarize", "SUCCESS_MM"]
+__all__ = ["PoseErrors", "pose_errors", "mean_point_distance_mm", "correspondence_accuracy", "summarize", "SUCCESS_MM"]
 
 SUCCESS_MM = 5.0  # mTRE threshold of a successful registration (paper, section 4.2)
 
@@ -59,6 +59,14 @@ def pose_errors(points: np.ndarray, estimate: Pose, truth: Pose) -> PoseErrors:
         rotation_deg=truth.rotation_error_deg(estimate),
         translation_mm=float(np.linalg.norm(estimate.apply(c) - truth.apply(c))),
     )
+
+
+def mean_point_distance_mm(points: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
+    """Mean distance (mm) between ``points`` ``(N, 3)`` mapped by two ``(4, 4)`` rigid
+    transforms: how far apart two poses of one bone are (the mTRE of one against the other)."""
+    pa = points @ a[:3, :3].T + a[:3, 3]
+    pb = points @ b[:3, :3].T + b[:3, 3]
+    return float(np.linalg.norm(pa - pb, axis=1).mean())
 
 
 def reprojection_errors(pixels_uv: np.ndarray, points: np.ndarray, pose: Pose, projector: Projector) -> np.ndarray:

@@ -43,7 +43,7 @@ from typing import TYPE_CHECKING, Any, Mapping, Sequence
 import numpy as np
 
 from .geometry import Pose, Projector
-from .metrics import reprojection_errors
+from .metrics import mean_point_distance_mm, reprojection_errors
 
 if TYPE_CHECKING:
     from .register import PreparedCT, Registration
@@ -226,12 +226,6 @@ def calibration_for(spec: str | Path | None, bone: str, model_id: str) -> Calibr
     return cal
 
 
-def _pose_distance_mm(points: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
-    pa = points @ a[:3, :3].T + a[:3, 3]
-    pb = points @ b[:3, :3].T + b[:3, 3]
-    return float(np.linalg.norm(pa - pb, axis=1).mean())
-
-
 def refined_similarity(reg: "Registration") -> float:
     """The image similarity at ``reg``'s pose from its last refinement pass (0 when not refined)."""
     ref = reg.refinement or {}
@@ -291,12 +285,12 @@ def verification_features(
         others = [
             h for h in reg.hypotheses
             if not h.get("chosen") and h["pose_ct"] is not None and h["similarity"] is not None
-            and _pose_distance_mm(pts, np.asarray(h["pose_ct"]), reg.pose_ct.matrix) > DISTINCT_MM
+            and mean_point_distance_mm(pts, np.asarray(h["pose_ct"]), reg.pose_ct.matrix) > DISTINCT_MM
         ]
         if others and best_sim is not None:
             top = max(others, key=lambda h: h["similarity"])
             gap = float(best_sim - top["similarity"])
-            runner = _pose_distance_mm(pts, np.asarray(top["pose_ct"]), reg.pose_ct.matrix)
+            runner = mean_point_distance_mm(pts, np.asarray(top["pose_ct"]), reg.pose_ct.matrix)
     sd = reg.std_translation_mm
     depth_sd = float(sd[2]) if sd is not None and np.isfinite(sd[2]) else 0.0
     return {
