@@ -77,7 +77,9 @@ def main() -> None:
     subjects = a.subjects or list(LLP26_HELD_OUT)
     if any(s not in LLP26_HELD_OUT for s in subjects):
         raise SystemExit(f"--subjects: expected held-out LLP26 subjects {LLP26_HELD_OUT}, got {subjects}")
-    regs = [Registrar(default_model_path(a.bone), refine=True, threads=a.threads, refine_options={"psf_px": 1.0}, **s) for s in settings]
+    # a setting's refine_options go over the CLI's psf
+    regs = [Registrar(default_model_path(a.bone), refine=True, threads=a.threads, **{**s, "refine_options": {"psf_px": 1.0, **s.get("refine_options", {})}})
+            for s in settings]
     proj = kneereg.Projector()
     load0 = os.getloadavg()
     rows = []  # (subject, views, flexion, [(mtre, success, seconds) per setting])

@@ -404,6 +404,36 @@ def test_context_refinement_recovers_the_pose():
         refine_pose(img, bone, start, PROJ, context=Volume(np.full((4, 4, 4), np.nan, np.float32), 2.0))
 
 
+def test_coarser_pyramid_voxels_keep_the_pose():
+    """``pyramid_voxel=1``: the coarse levels render voxels up to one ray spacing at the
+    bone (here the 32^2 level's 4.5 mm rays get 4 mm blocks of the 2 mm volume, where
+    the default's half-spacing rule keeps 2 mm), and the finest level, whose rays are
+    under 2 mm apart, keeps the CT's voxels: the same pose is recovered."""
+    from kneereg import volume_cache
+
+    bone, ctx = _bone_in_tissue()
+    pts = kneereg.sample_points(bone, 500, seed=0).astype(np.float64)
+    truth = _truth(bone, 30.0)
+    img = render_drr(Volume(bone.data + ctx.data, 2.0), truth, PROJ)
+    start = _perturb(truth, _centre(bone), 3.0, 3.0, seed=5)
+    kw = dict(context=ctx, similarity="lgradncc", local_sigma=(6.0, 3.0, 1.5), max_iters=(20, 12, 12))
+
+    def blocks() -> set:
+        return {k[0][1] for k in volume_cache._items if isinstance(k[0], tuple) and k[0][0] == "block_mean"}
+
+    volume_cache.clear()
+    default = refine_pose(img, bone, start, PROJ, **kw)
+    assert blocks() == set()
+    volume_cache.clear()
+    coarse = refine_pose(img, bone, start, PROJ, pyramid_voxel=1.0, **kw)
+    assert blocks() == {2}
+    assert default.success and coarse.success, (default.reason, coarse.reason)
+    assert _mtre(pts, coarse.pose, truth) < 0.5 and _mtre(pts, default.pose, truth) < 0.5
+    for bad in (0.0, -1.0, 3.0, True, "1"):
+        with pytest.raises(ValueError, match="pyramid_voxel"):
+            refine_pose(img, bone, start, PROJ, pyramid_voxel=bad, **kw)
+
+
 def _detector_blur(L: np.ndarray, sigma: float) -> np.ndarray:
     """The detector's blur of an attenuation image: blur the counts, take the log again."""
     from scipy import ndimage

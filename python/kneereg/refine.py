@@ -477,6 +477,7 @@ def refine_pose(
     roi_margin_mm: float | None = 30.0,
     min_similarity: float | None = None,
     volume_pyramid: bool = True,
+    pyramid_voxel: float = 0.5,
     fix_depth: bool | Sequence[bool] = False,
     area_drr: bool = False,
     context: Volume | None = None,
@@ -520,6 +521,10 @@ def refine_pose(
         min_similarity: if given, a refined pose scoring below it is rejected.
         volume_pyramid: render coarse levels from a block-averaged volume whose voxels
             match the level's pixel footprint at the bone (faster, same image).
+        pyramid_voxel: those voxels are at most this share of the rays' spacing at the
+            bone (0.5: half a ray spacing; 1: one, a quarter of the voxels, so cheaper
+            coarse renders of a large soft-tissue box). The finest level stays on the
+            CT's voxels while its rays are under twice the voxel size apart.
         fix_depth: per level (or one value), keep the bone centroid's depth (camera z)
             fixed on that level and refine the other five parameters -- for starts
             whose depth is already good (a previous frame, a second modality): the
@@ -607,6 +612,8 @@ def refine_pose(
         raise ValueError(f"restarts_deg: expected an angle in [0, 30] degrees, got {restarts_deg!r}")
     if int(restart_rounds) != restart_rounds or restart_rounds < 0:
         raise ValueError(f"restart_rounds: expected a whole number >= 0, got {restart_rounds!r}")
+    if not (isinstance(pyramid_voxel, (int, float)) and not isinstance(pyramid_voxel, bool) and 0.0 < pyramid_voxel <= 2.0):
+        raise ValueError(f"pyramid_voxel: expected a share of the rays' spacing in (0, 2], got {pyramid_voxel!r}")
     if jacobian not in JACOBIANS:
         raise ValueError(f"jacobian: expected one of {JACOBIANS}, got {jacobian!r}")
     if candidates not in (1, 3) or isinstance(candidates, bool):
@@ -643,7 +650,7 @@ def refine_pose(
             rfoot = foot * f if area else foot  # the rays' spacing at the bone
 
             def coarse(v: Volume) -> Volume:
-                k = max(1, int(np.floor(0.5 * rfoot / float(v.spacing.min()))))  # voxel <= half a ray spacing
+                k = max(1, int(np.floor(pyramid_voxel * rfoot / float(v.spacing.min()))))  # voxel <= that share of a ray spacing
                 return v if k == 1 else derived(("block_mean", k), (v,), lambda: v.block_mean(k))
 
             lvols = [coarse(v) for v in vols]
