@@ -79,6 +79,7 @@ Example:
 
 from __future__ import annotations
 
+import numbers
 import threading
 import time
 from collections import OrderedDict
@@ -523,8 +524,8 @@ def refine_pose(
             match the level's pixel footprint at the bone (faster, same image).
         pyramid_voxel: those voxels are at most this share of the rays' spacing at the
             bone (0.5: half a ray spacing; 1: one, a quarter of the voxels, so cheaper
-            coarse renders of a large soft-tissue box). The finest level stays on the
-            CT's voxels while its rays are under twice the voxel size apart.
+            coarse renders of a large soft-tissue box). A level, the finest too, keeps
+            the CT's voxels while that share of its ray spacing is under two voxels.
         fix_depth: per level (or one value), keep the bone centroid's depth (camera z)
             fixed on that level and refine the other five parameters -- for starts
             whose depth is already good (a previous frame, a second modality): the
@@ -612,7 +613,7 @@ def refine_pose(
         raise ValueError(f"restarts_deg: expected an angle in [0, 30] degrees, got {restarts_deg!r}")
     if int(restart_rounds) != restart_rounds or restart_rounds < 0:
         raise ValueError(f"restart_rounds: expected a whole number >= 0, got {restart_rounds!r}")
-    if not (isinstance(pyramid_voxel, (int, float)) and not isinstance(pyramid_voxel, bool) and 0.0 < pyramid_voxel <= 2.0):
+    if not (isinstance(pyramid_voxel, numbers.Real) and not isinstance(pyramid_voxel, bool) and 0.0 < pyramid_voxel <= 2.0):
         raise ValueError(f"pyramid_voxel: expected a share of the rays' spacing in (0, 2], got {pyramid_voxel!r}")
     if jacobian not in JACOBIANS:
         raise ValueError(f"jacobian: expected one of {JACOBIANS}, got {jacobian!r}")
