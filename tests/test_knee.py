@@ -239,3 +239,37 @@ def test_the_joint_pass_verifies_with_the_knee_calibration(knee_ct) -> None:
         x = np.array([mine.verification[f] for f in FEATURES])
         assert mine.p_success == pytest.approx(reg.placed_calibration.p_success(x), abs=1e-12)
         assert abs(mine.p_success - float(reg.calibration.p_success(x))) > 1e-3
+
+
+def test_the_femurs_last_pass_places_the_others_from_flexion_starts(knee_ct) -> None:
+    """``KneeOptions.others_flexion_starts``: the other groups' starts relative to the
+    femur are the CT's posture flexed about the femur's axis (closed form: the group
+    moves in CT world as ``flex`` moves it; the patella by ``PATELLA_SHARE``), and in a
+    radiograph flexed 50 deg away from the CT the femur's last pass, given them, places
+    the tibia + fibula near their flexion and explains the image better than from the
+    posture alone. Bad starts are clear errors."""
+    from kneereg.knee import PATELLA_SHARE
+
+    ct, _ = knee_ct
+    reg, prep, proj, truth, image, *_ = _flexed_case(ct, "femur", 50.0)
+    frames = anatomical_frames(ct.labels, ct.affine, BONES, knee_side(ct.labels, ct.affine, BONES))
+    kr = KneeRegistrar(options=KneeOptions(others_flexion_starts=True, flexion_starts_deg=(0.0, 25.0, 50.0)))
+    starts = kr._others_flexion_starts("femur", frames, ct, prep)
+    assert starts is not None and set(starts) == {n for n, _ in prep.others}
+    assert kr._others_flexion_starts("tibia", frames, ct, prep) is None
+    to_world = ct.bone_to_world @ prep.bone.bone_to_ct()
+    x = np.array([10.0, -20.0, 30.0, 1.0])
+    for name, m in starts.items():
+        share = PATELLA_SHARE if "patella" in name else 1.0
+        assert m.shape == (3, 4, 4) and np.allclose(m[0], np.eye(4))
+        assert np.allclose(to_world @ m[2] @ x, flex(frames["femur"], share * 50.0) @ to_world @ x)
+    outs = [reg.register([image], [proj], prep, starts=[truth], others_starts=s) for s in (None, starts)]
+    turned = [Pose.from_matrix(np.asarray(o.refinement["other_bones"]["tibia+fibula"]["pose_from_posture"])).rotation_error_deg(Pose.from_matrix(np.eye(4)))
+              for o in outs]
+    assert abs(turned[1] - 50.0) < 5.0 and abs(turned[0] - 50.0) > abs(turned[1] - 50.0), turned
+    sims = [o.refinement["linearized"]["similarity_after"] if o.refinement["linearized"]["applied"] else o.refinement["linearized"]["similarity_before"] for o in outs]
+    assert sims[1] > sims[0], sims
+    with pytest.raises(ValueError, match="others_starts"):
+        reg.register([image], [proj], prep, others_starts={"tibia": starts["tibia+fibula"]})
+    with pytest.raises(ValueError, match="others_starts"):
+        reg.register([image], [proj], prep, others_starts={"patella": np.eye(3)})

@@ -65,6 +65,12 @@ class KneeOptions:
         similarity (``refine_pose(restarts_deg=)``): on a small bone LM stops on the
         similarity's ripples short of its optimum, which the patellofemoral angles show;
         for the femur the restarts cost far more time than they gain (docs/knee.md).
+    others_flexion_starts: the femur's last pass places the tibia + fibula and the
+        patella from the CT's posture flexed by ``flexion_starts_deg`` (the patella by
+        ``PATELLA_SHARE``), the most similar refined, instead of from the posture alone:
+        on a knee flexed far from its CT the posture start can leave them off, and the
+        femur's verification reads the similarity with them in the image (docs/knee.md).
+        Off by default: the calibrations were fitted without it.
     tissue_with: bones whose soft-tissue context moves with another (verified) bone
         rather than their own (``Registrar.register(tissue_with=)``): the patella sits
         inside the thigh's tissue, and a context turning with the patella as the knee
@@ -77,6 +83,7 @@ class KneeOptions:
     place_registered: bool = True
     joint_pass_restarts_deg: Mapping[str, float] = field(default_factory=lambda: {"patella": 1.5})
     tissue_with: Mapping[str, str] = field(default_factory=lambda: {"patella": "femur"})
+    others_flexion_starts: bool = False
 
     def __post_init__(self) -> None:
         for bone, deg in self.joint_pass_restarts_deg.items():
@@ -195,8 +202,10 @@ class KneeRegistrar:
                       if self.options.place_registered and r.success and r.registration is not None and r.registration.pose_ct is not None}
             say(f"[{i + 1}/{len(todo)}] {bone}: registering" + (f" beside the {', '.join(placed)}" if placed else "") + " ...")
             carrier = self.options.tissue_with.get(bone)
+            others_starts = self._others_flexion_starts(bone, frames, ct, prepared[bone]) if self.options.others_flexion_starts else None
             out = reg.register(list(images), list(projectors), prepared[bone], view_poses=view_poses, starts=starts, placed=placed,
-                               tissue_with=carrier if carrier in placed else None, progress=None if progress is None else (lambda line: say(f"  {line}")))
+                               tissue_with=carrier if carrier in placed else None, others_starts=others_starts,
+                               progress=None if progress is None else (lambda line: say(f"  {line}")))
             results[bone] = BoneResult(out, out.pose_world(ct.bone_to_world))
             timings[f"{bone}_ms"] = (time.perf_counter() - t) * 1e3
             p_txt = "" if out.p_success is None else f", p_success {out.p_success:.2f}"
@@ -229,6 +238,18 @@ class KneeRegistrar:
         share = PATELLA_SHARE if bone == "patella" else 1.0
         to_ct = ct.bone_to_world @ prepared.bone.bone_to_ct()
         return [Pose.from_matrix(femur.world_to_camera @ flex(frames["femur"], share * d) @ to_ct) for d in self.options.flexion_starts_deg]
+
+    def _others_flexion_starts(self, bone: str, frames: Mapping[str, np.ndarray], ct: CT, prepared: PreparedCT) -> dict[str, np.ndarray] | None:
+        """For the femur: ``{group: (k, 4, 4)}`` placements of the other groups relative to
+        its pose (its prepared frame), the CT's posture flexed by ``flexion_starts_deg``
+        about its flexion axis (a group with the patella by ``PATELLA_SHARE``)."""
+        if bone != "femur" or "femur" not in frames or not self.options.flexion_starts_deg:
+            return None
+        to_world = ct.bone_to_world @ prepared.bone.bone_to_ct()  # prepared femur frame -> CT world
+        back = np.linalg.inv(to_world)
+        return {name: np.stack([back @ flex(frames["femur"], (PATELLA_SHARE if "patella" in name.split("+") else 1.0) * d) @ to_world
+                                for d in self.options.flexion_starts_deg])
+                for name, _ in prepared.others}
 
     def _joint_pass(self, bone: str, results: dict[str, BoneResult], prepared: dict[str, PreparedCT], images: list[np.ndarray],
                     projectors: list[Projector], rel: list[np.ndarray]) -> None:

@@ -256,6 +256,7 @@ class Registrar(Matching, GlobalSolve, RefinementSchedule):
         seed: Seed | None = None,
         placed: Mapping[str, Pose] | None = None,
         tissue_with: str | None = None,
+        others_starts: Mapping[str, np.ndarray] | None = None,
         progress: Callable[[str], None] | None = None,
     ) -> Registration:
         """Register ``ct`` to one or more radiographs.
@@ -287,6 +288,12 @@ class Registrar(Matching, GlobalSolve, RefinementSchedule):
                 instead of this bone's: the patella is a small bone inside the thigh's
                 tissue, which a context moving with the patella misplaces as the knee
                 flexes (:class:`kneereg.knee.KneeOptions`).
+            others_starts: ``{group: (k, 4, 4)}``, starts of the other bone groups
+                (``ct.others`` names) the last pass places, relative to this bone's pose
+                in its prepared frame (as ``refinement["other_bones"][group]
+                ["pose_from_posture"]``): the most similar at its start is refined,
+                instead of the CT's posture -- e.g. the posture flexed about the femur's
+                axis (``KneeOptions.others_flexion_starts``). Not with ``seed``.
             progress: called with a line of text when the global solve is done and
                 the refinement starts (a refined registration takes seconds to a minute).
         """
@@ -302,8 +309,8 @@ class Registrar(Matching, GlobalSolve, RefinementSchedule):
         if seed is not None:
             if not isinstance(seed, Seed):
                 raise TypeError(f"seed: expected a kneereg.outcome.Seed, got {type(seed).__name__}")
-            if not use_refine or starts:
-                raise ValueError("seed: tracking refines the seed alone: expected refine=True and no starts")
+            if not use_refine or starts or others_starts:
+                raise ValueError("seed: tracking refines the seed alone: expected refine=True and no starts or others_starts")
             if seed.first_level >= n_levels:
                 raise ValueError(f"seed.first_level: expected < {n_levels} (the refinement's pyramid levels), got {seed.first_level}")
             starts = [seed.pose]
@@ -311,6 +318,12 @@ class Registrar(Matching, GlobalSolve, RefinementSchedule):
         if len(rel) != len(images):
             raise ValueError(f"view_poses: expected {len(images) - 1} relative poses for {len(images)} views, got {len(rel) - 1}")
         known, others = self._known_others(ct, placed)
+        for name, m in (others_starts or {}).items():
+            a = np.asarray(m, dtype=np.float64)
+            if name not in [g for g, _ in ct.others]:
+                raise ValueError(f"others_starts: expected groups of ct.others ({[g for g, _ in ct.others]}), got {name!r}")
+            if a.ndim not in (2, 3) or a.shape[-2:] != (4, 4) or not a.size or not np.isfinite(a).all():
+                raise ValueError(f"others_starts[{name!r}]: expected finite (4, 4) or (k, 4, 4) placements, got shape {a.shape}")
         if tissue_with is not None and tissue_with not in (placed or {}):
             raise ValueError(f"tissue_with: expected a bone of placed ({sorted(placed or {})}), got {tissue_with!r}")
         for i, img in enumerate(images):
@@ -430,7 +443,7 @@ class Registrar(Matching, GlobalSolve, RefinementSchedule):
         def finish(r: Registration) -> None:
             # the last pass and the verification of the chosen hypothesis (in place)
             if use_refine:
-                self._refine_linearized(r, images, projectors, vol, rel, others, seed, known)
+                self._refine_linearized(r, images, projectors, vol, rel, others, seed, known, others_starts)
             if r.pose is not None:
                 r.pose_ct = Pose.from_matrix(r.pose.matrix @ ct.bone.ct_to_bone)
             tv = time.perf_counter()

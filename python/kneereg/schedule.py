@@ -83,7 +83,8 @@ class RefinementSchedule:
 
     def _refine_linearized(self, out: Registration, images: Sequence[np.ndarray], projectors: Sequence[Projector], vols: tuple[Volume, Volume | None], rel: Sequence[np.ndarray],
                            others: list[tuple[str, Volume]] | None = None, seed: Seed | None = None,
-                           known: list[tuple[Volume, Pose]] | None = None) -> None:
+                           known: list[tuple[Volume, Pose]] | None = None,
+                           others_starts: Mapping[str, np.ndarray] | None = None) -> None:
         """Undo the radiographs' display map and refine ``out`` again (in place).
 
         ``display_gamma="auto"`` estimates the map for radiographs (``refine_volume=
@@ -91,7 +92,9 @@ class RefinementSchedule:
         global poses the estimate was unreliable (measurements: docs/registration.md); a
         number uses it as given, None (or bone-only DRRs) skips it. A tracking ``seed``
         gives the other bones' starts, the map found before and the first level;
-        ``known`` (volume, pose) bones are rendered where they are, not placed.
+        ``known`` (volume, pose) bones are rendered where they are, not placed;
+        ``others_starts``: where the other groups start (:meth:`_refine_others`), unless
+        the seed carries placements.
         """
         from .display import estimate_display_gamma, linearize_display
 
@@ -117,7 +120,7 @@ class RefinementSchedule:
         lin = [linearize_display(a, 1.0 if g is None else float(g)) for a in images]  # gamma 1 only rescales
         levels = (seed.first_level, _refine_levels(self.schedule_options.refine_options)) if seed is not None and seed.first_level else None
         extra = dict(seed.refine_options) if seed is not None else {}
-        placed, report = self._refine_others(out.pose, others, lin, projectors, vols, rel, seed.others if seed is not None else None, levels, known,
+        placed, report = self._refine_others(out.pose, others, lin, projectors, vols, rel, seed.others if seed is not None else others_starts, levels, known,
                                              refine=seed is None or seed.place_others, options=extra)
         self._refine(out, lin, projectors, vols, rel, level_range=levels, fixed=known + placed, options={**self._last_pass_options(), **extra})
         second = out.refinement or {}
@@ -176,7 +179,9 @@ class RefinementSchedule:
                        options: Mapping[str, Any] | None = None) -> tuple[list[tuple[Volume, Pose]], dict]:
         """Place the other bones: each group refined in turn from the CT posture (relative
         to ``pose``) -- or from ``others_from[name]``, its placement relative to this
-        bone found before (the previous frame of a sequence) -- with this bone, its
+        bone found before (the previous frame of a sequence; a (k, 4, 4) stack: k starts,
+        e.g. the posture flexed, screened by the image similarity at each, the most
+        similar refined) -- with this bone, its
         context and the other groups held where they are; a group stays at its start
         when its refinement does not improve. ``level_range``: part of the pyramid;
         ``known``: (volume, pose) bones held where they are; ``refine=False`` keeps
@@ -184,10 +189,16 @@ class RefinementSchedule:
         ``options``: refinement keywords over the registrar's."""
         from .refine import refine_pose
 
-        starts = others_from or {}
-        placed = [(v, Pose.from_matrix(pose.matrix @ np.asarray(starts[name])) if name in starts else pose) for name, v in others]
+        starts = {name: np.asarray(m, dtype=np.float64).reshape(-1, 4, 4) for name, m in (others_from or {}).items()}
+        placed = [(v, Pose.from_matrix(pose.matrix @ starts[name][0]) if name in starts else pose) for name, v in others]
         report: dict[str, dict] = {}
         me = [(vols[0], pose)] + ([(vols[1], pose)] if vols[1] is not None else []) + list(known or ())
+        screen = {"level_range": level_range, **self.schedule_options.refine_options, **(options or {}), "max_iters": 0, "restarts_deg": 0.0}
+        for i, (name, v) in enumerate(others):
+            if refine and name in starts and len(starts[name]) > 1:  # the most similar start, the other groups at theirs
+                sims = [refine_pose(list(images), v, Pose.from_matrix(pose.matrix @ m), list(projectors), view_poses=list(rel) if len(images) > 1 else None,
+                                    fixed=me + placed[:i] + placed[i + 1 :], **screen).similarity_before for m in starts[name]]
+                placed[i] = (v, Pose.from_matrix(pose.matrix @ starts[name][int(np.argmax(np.where(np.isfinite(sims), sims, -np.inf)))]))
         for i, (name, v) in enumerate(others):
             if not refine:
                 report[name] = {"applied": False, "reason": "carried: placed on an earlier frame", "pose_from_posture": (np.linalg.inv(pose.matrix) @ placed[i][1].matrix).tolist()}
