@@ -269,6 +269,8 @@ def test_the_femurs_last_pass_places_the_others_from_flexion_starts(knee_ct) -> 
     assert abs(turned[1] - 50.0) < 5.0 and abs(turned[0] - 50.0) > abs(turned[1] - 50.0), turned
     sims = [o.refinement["linearized"]["similarity_after"] if o.refinement["linearized"]["applied"] else o.refinement["linearized"]["similarity_before"] for o in outs]
     assert sims[1] > sims[0], sims
+    assert len(outs[1].refinement["other_bones"]["tibia+fibula"]["start_similarities"]) == 3
+    assert "start_similarities" not in outs[0].refinement["other_bones"]["tibia+fibula"]
     with pytest.raises(ValueError, match="others_starts"):
         reg.register([image], [proj], prep, others_starts={"tibia": starts["tibia+fibula"]})
     with pytest.raises(ValueError, match="others_starts"):

@@ -194,11 +194,13 @@ class RefinementSchedule:
         report: dict[str, dict] = {}
         me = [(vols[0], pose)] + ([(vols[1], pose)] if vols[1] is not None else []) + list(known or ())
         screen = {"level_range": level_range, **self.schedule_options.refine_options, **(options or {}), "max_iters": 0, "restarts_deg": 0.0}
+        screened: dict[str, list[float]] = {}
         for i, (name, v) in enumerate(others):
             if refine and name in starts and len(starts[name]) > 1:  # the most similar start, the other groups at theirs
-                sims = [refine_pose(list(images), v, Pose.from_matrix(pose.matrix @ m), list(projectors), view_poses=list(rel) if len(images) > 1 else None,
-                                    fixed=me + placed[:i] + placed[i + 1 :], **screen).similarity_before for m in starts[name]]
+                sims = [float(refine_pose(list(images), v, Pose.from_matrix(pose.matrix @ m), list(projectors), view_poses=list(rel) if len(images) > 1 else None,
+                                          fixed=me + placed[:i] + placed[i + 1 :], **screen).similarity_before) for m in starts[name]]
                 placed[i] = (v, Pose.from_matrix(pose.matrix @ starts[name][int(np.argmax(np.where(np.isfinite(sims), sims, -np.inf)))]))
+                screened[name] = sims
         for i, (name, v) in enumerate(others):
             if not refine:
                 report[name] = {"applied": False, "reason": "carried: placed on an earlier frame", "pose_from_posture": (np.linalg.inv(pose.matrix) @ placed[i][1].matrix).tolist()}
@@ -209,6 +211,8 @@ class RefinementSchedule:
             if kept:
                 placed[i] = (v, rr.pose)
             report[name] = {"applied": kept, "reason": rr.reason, "pose_from_posture": (np.linalg.inv(pose.matrix) @ placed[i][1].matrix).tolist()}
+            if name in screened:
+                report[name]["start_similarities"] = screened[name]
         return placed, report
 
     def _refine(self, out: Registration, images: Sequence[np.ndarray], projectors: Sequence[Projector], vols: tuple[Volume, Volume | None], rel: Sequence[np.ndarray],
