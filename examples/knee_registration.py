@@ -45,6 +45,7 @@ from kneereg.geometry import Pose, Projector, rotation_matrix, sample_training_p
 from kneereg.io.ct import CT
 from kneereg.joints import joint_angles
 from kneereg.knee import JOINTS, KneeOptions, KneeRegistrar
+from kneereg.metrics import mean_point_distance_mm
 from kneereg.verify import FEATURES, setting_of
 from kneereg.phantom.articulate import bone_volumes, flexion_moves, render_posture
 
@@ -74,12 +75,6 @@ def bone_points(ct: CT, bone: str, n: int = 3000) -> np.ndarray:
     return grid @ ct.bone_to_world[:3, :3].T + ct.bone_to_world[:3, 3]
 
 
-def world_mtre(points: np.ndarray, est: np.ndarray, truth: np.ndarray) -> float:
-    """Mean distance (mm) between ``points`` (CT world) mapped by two world -> camera poses."""
-    h = np.c_[points, np.ones(len(points))]
-    return float(np.linalg.norm((h @ np.asarray(est).T - h @ np.asarray(truth).T)[:, :3], axis=1).mean())
-
-
 def bone_rows(res, points: dict, truth: dict, kid: str, views: int, deg: float, given: set, placed: bool) -> list[dict]:
     """One verification row per registered bone (``kneereg.calibrate`` rows: features,
     mTRE over the bone's ``points``, centroid error in the camera frame, reported SDs),
@@ -100,7 +95,7 @@ def bone_rows(res, points: dict, truth: dict, kid: str, views: int, deg: float, 
                "has_pose": r.world_to_camera is not None and reg.verification is not None}
         if row["has_pose"]:
             E, T = np.asarray(r.world_to_camera), truth[b]
-            row["mtre"] = world_mtre(pts, E, T)
+            row["mtre"] = mean_point_distance_mm(pts, E, T)
             c = np.append(pts.mean(0), 1.0)
             d = (E @ c - T @ c)[:3]
             row.update(err_x=float(d[0]), err_y=float(d[1]), err_z=float(d[2]), err_rot=Pose.from_matrix(E).rotation_error_deg(Pose.from_matrix(T)))

@@ -28,12 +28,13 @@ sys.path.insert(0, str(Path(__file__).parent))
 
 
 def run(a: argparse.Namespace) -> None:
-    from knee_registration import as_ct, bone_points, knee_case, knees, world_mtre
+    from knee_registration import as_ct, bone_points, knee_case, knees
 
     from kneereg.anatomy import anatomical_frames, knee_side
     from kneereg.data.bone import BONES
     from kneereg.geometry import Projector
     from kneereg.knee import KneeRegistrar
+    from kneereg.metrics import mean_point_distance_mm
     from kneereg.phantom.articulate import bone_volumes
     from kneereg.register import Registrar, default_model_path, shipped_models
 
@@ -56,7 +57,7 @@ def run(a: argparse.Namespace) -> None:
         points = {b: bone_points(ct, b) for b in singles}
 
         def mtre(bone: str, world_to_camera) -> float | None:
-            return None if world_to_camera is None else round(world_mtre(points[bone], world_to_camera, truth[bone]), 3)
+            return None if world_to_camera is None else round(mean_point_distance_mm(points[bone], world_to_camera, truth[bone]), 3)
 
         t = time.perf_counter()
         res = knee_reg.register(ct, images, [proj] * a.views, rel or None, side=side)

@@ -94,6 +94,11 @@ class KneeOptions:
 PATELLA_SHARE = 2.0 / 3.0  # the patella turns about this share of the knee's flexion (about 0.6-0.7 in vivo)
 
 
+def _flexion_share(name: str) -> float:
+    """The share of the knee's flexion a bone, or a ``+``-joined group, turns by."""
+    return PATELLA_SHARE if "patella" in name.split("+") else 1.0
+
+
 @dataclass
 class BoneResult:
     """One bone of a knee registration. ``follows`` names the bone whose pose it took."""
@@ -235,9 +240,8 @@ class KneeRegistrar:
         compete with the bone's own hypotheses by image similarity."""
         if bone not in ("tibia", "patella") or femur is None or femur.world_to_camera is None or "femur" not in frames:
             return []
-        share = PATELLA_SHARE if bone == "patella" else 1.0
         to_ct = ct.bone_to_world @ prepared.bone.bone_to_ct()
-        return [Pose.from_matrix(femur.world_to_camera @ flex(frames["femur"], share * d) @ to_ct) for d in self.options.flexion_starts_deg]
+        return [Pose.from_matrix(femur.world_to_camera @ flex(frames["femur"], _flexion_share(bone) * d) @ to_ct) for d in self.options.flexion_starts_deg]
 
     def _others_flexion_starts(self, bone: str, frames: Mapping[str, np.ndarray], ct: CT, prepared: PreparedCT) -> dict[str, np.ndarray] | None:
         """For the femur: ``{group: (k, 4, 4)}`` placements of the other groups relative to
@@ -247,8 +251,7 @@ class KneeRegistrar:
             return None
         to_world = ct.bone_to_world @ prepared.bone.bone_to_ct()  # prepared femur frame -> CT world
         back = np.linalg.inv(to_world)
-        return {name: np.stack([back @ flex(frames["femur"], (PATELLA_SHARE if "patella" in name.split("+") else 1.0) * d) @ to_world
-                                for d in self.options.flexion_starts_deg])
+        return {name: np.stack([back @ flex(frames["femur"], _flexion_share(name) * d) @ to_world for d in self.options.flexion_starts_deg])
                 for name, _ in prepared.others}
 
     def _joint_pass(self, bone: str, results: dict[str, BoneResult], prepared: dict[str, PreparedCT], images: list[np.ndarray],

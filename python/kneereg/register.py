@@ -318,10 +318,11 @@ class Registrar(Matching, GlobalSolve, RefinementSchedule):
         if len(rel) != len(images):
             raise ValueError(f"view_poses: expected {len(images) - 1} relative poses for {len(images)} views, got {len(rel) - 1}")
         known, others = self._known_others(ct, placed)
+        groups = [g for g, _ in ct.others]
         for name, m in (others_starts or {}).items():
             a = np.asarray(m, dtype=np.float64)
-            if name not in [g for g, _ in ct.others]:
-                raise ValueError(f"others_starts: expected groups of ct.others ({[g for g, _ in ct.others]}), got {name!r}")
+            if name not in groups:
+                raise ValueError(f"others_starts: expected groups of ct.others ({groups}), got {name!r}")
             if a.ndim not in (2, 3) or a.shape[-2:] != (4, 4) or not a.size or not np.isfinite(a).all():
                 raise ValueError(f"others_starts[{name!r}]: expected finite (4, 4) or (k, 4, 4) placements, got shape {a.shape}")
         if tissue_with is not None and tissue_with not in (placed or {}):
