@@ -32,7 +32,7 @@ import json
 import sys
 import time
 from pathlib import Path
-from typing import Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 
@@ -45,7 +45,7 @@ from kneereg.io.ct import CT
 from kneereg.phantom.articulate import FlexedKnee
 from kneereg.metrics import pose_errors
 from kneereg.models.model import CorrespondenceModel
-from kneereg.register import Registrar, default_model_path
+from kneereg.register import CALIBRATED_SCHEDULE, Registrar, default_model_path
 from kneereg.verify import CALIBRATION_DIR, FEATURES, SIDE_KEYS, Calibration, setting_of, side_refused
 
 SETS = {
@@ -98,11 +98,12 @@ def collect(args: argparse.Namespace) -> None:
     # --as-shipped: the shipped calibration decides, as in `kneereg register` (and the second
     # look at repeated view solves runs on what it refuses); rows then say what it decided
     common = dict(verification="auto" if args.as_shipped else None, threads=args.threads, check_side=args.check_side)
+    schedule = _schedule_of(args)  # the refined registrars' calibrated settings (CALIBRATED_SCHEDULE): rows record them
     regs = {
         ("drr", False): Registrar(model, refine=False, refine_volume="attenuation", **common),
-        ("drr", True): Registrar(model, refine=True, refine_volume="attenuation", refine_options={"jacobian": args.jacobian}, merge_mm=args.merge_mm, **common),
+        ("drr", True): Registrar(model, refine=True, refine_volume="attenuation", refine_options={"jacobian": args.jacobian}, **schedule, **common),
         ("radiograph", False): Registrar(model, refine=False, **common),
-        ("radiograph", True): Registrar(model, refine=True, refine_volume="tissue", refine_options={"psf_px": 1.0, "jacobian": args.jacobian}, merge_mm=args.merge_mm, **common),
+        ("radiograph", True): Registrar(model, refine=True, refine_volume="tissue", refine_options={"psf_px": 1.0, "jacobian": args.jacobian}, **schedule, **common),
     }
     wanted = set(args.settings or ())
 
@@ -112,9 +113,9 @@ def collect(args: argparse.Namespace) -> None:
     out_path = Path(args.out)
     out_path.parent.mkdir(parents=True, exist_ok=True)
     rows: list[dict] = read_rows(str(out_path)) if args.resume and out_path.exists() else []
-    was = _rows_merge(rows, str(out_path)) if rows else args.merge_mm
-    if was != args.merge_mm:
-        raise SystemExit(f"--resume: {out_path}'s rows were registered with merge_mm={was}, not --merge-mm {args.merge_mm}")
+    was = _rows_schedule(rows, str(out_path)) if rows else schedule
+    if was != schedule:
+        raise SystemExit(f"--resume: {out_path}'s rows were registered with {was}, not {schedule}")
     done = {r["knee"] for r in rows}
     prev = None
     t0 = time.perf_counter()
@@ -173,20 +174,36 @@ def collect(args: argparse.Namespace) -> None:
                 r["mtre"] = float("inf")  # no pose of another patient's bone is right
                 rows.append(r)
         prev = knee
-        for r in rows:  # how the hypotheses were finished: fit records it in the calibration
-            r.setdefault("merge_mm", "" if args.merge_mm is None else args.merge_mm)
+        for r in rows:  # how the refined registrations were made: fit records it in the calibration
+            for name, v in schedule.items():
+                r.setdefault(name, COLUMNS[name][0](v))
         _write(out_path, rows)
     print(f"wrote {len(rows)} rows to {out_path} in {time.perf_counter() - t0:.0f} s")
 
 
-def _rows_merge(rows: list[dict], what: str) -> float | None:
-    """The ``merge_mm`` the rows were registered with (their column; None when off, or
-    for rows collected before the column existed); several values are an error."""
-    values = {str(r.get("merge_mm", "")) for r in rows}
-    if len(values) > 1:
-        raise SystemExit(f"{what}: rows registered with different merge_mm ({sorted(values)}): fit them apart")
-    v = values.pop() if values else ""
-    return None if v in ("", "None", "nan") else float(v)
+# a calibrated schedule setting's CSV cell: (write, read); "" is off, as in rows from before its column
+COLUMNS: dict[str, tuple[Callable[[Any], str], Callable[[str], Any]]] = {
+    "merge_mm": (lambda v: "" if v is None else str(v), lambda c: None if c in ("", "None", "nan") else float(c)),
+    "others_flexion_deg": (lambda v: " ".join(f"{d:g}" for d in v), lambda c: tuple(float(d) for d in c.split())),
+}
+assert set(COLUMNS) == set(CALIBRATED_SCHEDULE)
+
+
+def _schedule_of(args: argparse.Namespace) -> dict[str, Any]:
+    """The calibrated schedule settings of the refined registrars, from the arguments."""
+    return {"merge_mm": args.merge_mm, "others_flexion_deg": tuple(args.others_flexion_deg or ())}
+
+
+def _rows_schedule(rows: list[dict], what: str) -> dict[str, Any]:
+    """The calibrated schedule settings the rows were registered with (their columns;
+    off for rows collected before a column existed); several values are an error."""
+    out = {}
+    for name, (_, read) in COLUMNS.items():
+        values = {str(r.get(name, "")) for r in rows}
+        if len(values) > 1:
+            raise SystemExit(f"{what}: rows registered with different {name} ({sorted(values)}): fit them apart")
+        out[name] = read(values.pop() if values else "")
+    return out
 
 
 def _write(path: Path, rows: list[dict]) -> None:
@@ -216,12 +233,13 @@ def fit(args: argparse.Namespace) -> None:
     meta = {"model_id": reg.model_id, "bone": args.bone, "model": str(Path(model_path).name), "rows": " ".join(args.csv)}
     if args.side_checked:
         meta["side_checked"] = True
-    merge = _rows_merge(rows, " ".join(args.csv))
+    sched = _rows_schedule(rows, " ".join(args.csv))
+    merge = sched["merge_mm"]
     if merge is not None and args.merge_mm is not None and merge != args.merge_mm:
         raise SystemExit(f"--merge-mm {args.merge_mm}: the rows were registered with merge_mm={merge}")
-    merge = args.merge_mm if merge is None else merge  # rows from before the column: as given
-    if merge is not None:
-        meta["merge_mm"] = float(merge)  # the registrar then finishes hypotheses as the rows' registrations did
+    sched["merge_mm"] = args.merge_mm if merge is None else merge  # rows from before the column: as given
+    # the registrar then registers as the rows' registrations did (CALIBRATED_SCHEDULE)
+    meta.update({name: (list(v) if isinstance(v, tuple) else float(v)) for name, v in sched.items() if v not in (None, ())})
     if oof is not None:
         meta["fit_on_out_of_fold"] = {k: {"right": v[0], "wrong": v[1]} for k, v in oof.items()}
     cal = fit_calibration(rows, precision=args.precision, meta=meta, fit_on=fit_on)
@@ -304,6 +322,8 @@ def main() -> None:
                    help="register with the side check (Registrar(check_side=True)): rows gain side_ok, side_similarity, mirror_similarity; fit them with fit --side-checked")
     c.add_argument("--merge-mm", type=float, default=None, metavar="MM",
                    help="the refined registrars' merge_mm (ScheduleOptions: finish one hypothesis per group the coarse screen brought within MM)")
+    c.add_argument("--others-flexion-deg", type=float, nargs="*", default=None, metavar="DEG",
+                   help="the refined registrars' others_flexion_deg (ScheduleOptions: the other bones also start at the CT's posture flexed by these angles)")
     c.add_argument("--jacobian", choices=["central", "analytic"], default="central",
                    help="the refined registrations' Jacobian (refine_pose's jacobian; central: the registrar's default)")
     c.add_argument("--as-shipped", action="store_true",

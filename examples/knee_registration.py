@@ -149,7 +149,7 @@ def run(a: argparse.Namespace) -> None:
         done = {(r["knee"], r.get("pose", 0), r["views"]) for r in map(json.loads, filter(str.strip, out.read_text().splitlines()))}
     restarts = KneeOptions().joint_pass_restarts_deg if a.joint_restarts is None else dict(a.joint_restarts)
     options = KneeOptions(place_registered=not a.no_place_registered, tissue_with={} if a.no_tissue_with else KneeOptions().tissue_with,
-                          joint_pass_restarts_deg=restarts, others_flexion_starts=a.others_flexion_starts)
+                          joint_pass_restarts_deg=restarts)
     reg = KneeRegistrar(options=options, refine_options={"psf_px": 1.0}, **({"verification": None} if a.set == "calibration" and not a.as_shipped else {}))
     proj = Projector()
     given = set(a.given or ()) | ({"femur"} if a.femur == "truth" else set())
@@ -315,8 +315,6 @@ def main() -> None:
     ap.add_argument("--as-shipped", action="store_true",
                     help="--set calibration: register with the shipped verification (and so the joint pass) instead of none, "
                          "to check on knees that are not the evaluation knees a choice made on them")
-    ap.add_argument("--others-flexion-starts", action="store_true",
-                    help="the femur's last pass places the other bones from flexion starts (KneeOptions.others_flexion_starts)")
     ap.add_argument("--no-tissue-with", action="store_true", help="every bone's soft tissue moves with it (KneeOptions.tissue_with={})")
     ap.add_argument("--set", choices=["evaluation", "calibration"], default="evaluation",
                     help="held-out knees, or the verification calibration knees (registered without a calibration, for fit-knee)")

@@ -133,15 +133,15 @@ def test_register_all_bones_from_the_command_line(knee_ct, tmp_path, capsys) -> 
     assert (tmp_path / "knee.png").stat().st_size > 0
 
 
-def _flexed_case(ct: CT, bone: str, deg: float):
-    """A registrar of ``bone`` (refined, one hypothesis), its prepared CT, and a
+def _flexed_case(ct: CT, bone: str, deg: float, **options):
+    """A registrar of ``bone`` (refined, one hypothesis, ``options`` laid over), its prepared CT, and a
     radiograph (line integrals) of the knee flexed ``deg`` away from the CT with ``bone``
     at a training pose ``truth``; also the femur's true pose (CT -> camera) there."""
     from kneereg.geometry import Projector, sample_training_pose
     from kneereg.phantom.articulate import FlexedKnee, flexion_moves
     from kneereg.register import Registrar, default_model_path
 
-    reg = Registrar(default_model_path(bone), refine=True, display_gamma=None, hypotheses=1, spin_deg=(), view_hypotheses=False)
+    reg = Registrar(default_model_path(bone), **{"refine": True, "display_gamma": None, "hypotheses": 1, "spin_deg": (), "view_hypotheses": False, **options})
     prep = reg.prepare_arrays(ct.hu, ct.labels, ct.spacing, ct.origin, bone)
     proj = Projector()
     truth = sample_training_pose(np.random.default_rng(5))
@@ -242,28 +242,31 @@ def test_the_joint_pass_verifies_with_the_knee_calibration(knee_ct) -> None:
 
 
 def test_the_femurs_last_pass_places_the_others_from_flexion_starts(knee_ct) -> None:
-    """``KneeOptions.others_flexion_starts``: the other groups' starts relative to the
+    """``ScheduleOptions.others_flexion_deg``: the other groups' starts relative to the
     femur are the CT's posture flexed about the femur's axis (closed form: the group
-    moves in CT world as ``flex`` moves it; the patella by ``PATELLA_SHARE``), and in a
-    radiograph flexed 50 deg away from the CT the femur's last pass, given them, places
-    the tibia + fibula near their flexion and explains the image better than from the
-    posture alone. Bad starts are clear errors."""
-    from kneereg.knee import PATELLA_SHARE
+    moves in CT world as ``flex`` moves it; the patella by ``PATELLA_RATIO``), and in a
+    radiograph flexed 50 deg away from the CT the femur's last pass places the tibia +
+    fibula near their flexion and explains the image better than from the posture
+    alone. A calibration fitted without the starts does not vouch for them."""
+    from kneereg.anatomy import PATELLA_RATIO
+    from kneereg.options import ScheduleOptions
 
     ct, _ = knee_ct
-    reg, prep, proj, truth, image, *_ = _flexed_case(ct, "femur", 50.0)
+    reg, prep, proj, truth, image, *_ = _flexed_case(ct, "femur", 50.0, others_flexion_deg=(0.0, 25.0, 50.0))
+    plain = _flexed_case(ct, "femur", 50.0)[0]
     frames = anatomical_frames(ct.labels, ct.affine, BONES, knee_side(ct.labels, ct.affine, BONES))
-    kr = KneeRegistrar(options=KneeOptions(others_flexion_starts=True, flexion_starts_deg=(0.0, 25.0, 50.0)))
-    starts = kr._others_flexion_starts("femur", frames, ct, prep)
+    starts = reg._others_flexion(prep, prep.others)
     assert starts is not None and set(starts) == {n for n, _ in prep.others}
-    assert kr._others_flexion_starts("tibia", frames, ct, prep) is None
+    assert reg._others_flexion(prep, []) is None
     to_world = ct.bone_to_world @ prep.bone.bone_to_ct()
     x = np.array([10.0, -20.0, 30.0, 1.0])
     for name, m in starts.items():
-        share = PATELLA_SHARE if "patella" in name else 1.0
+        share = PATELLA_RATIO if "patella" in name else 1.0
         assert m.shape == (3, 4, 4) and np.allclose(m[0], np.eye(4))
         assert np.allclose(to_world @ m[2] @ x, flex(frames["femur"], share * 50.0) @ to_world @ x)
-    outs = [reg.register([image], [proj], prep, starts=[truth], others_starts=s) for s in (None, starts)]
+    outs = [r.register([image], [proj], prep, starts=[truth]) for r in (plain, reg)]
+    assert [o.refinement["others_start"] for o in outs] == ["posture", "flexion"]
+    assert outs[1].refinement["others_flexion_deg"] == [0.0, 25.0, 50.0]
     turned = [Pose.from_matrix(np.asarray(o.refinement["other_bones"]["tibia+fibula"]["pose_from_posture"])).rotation_error_deg(Pose.from_matrix(np.eye(4)))
               for o in outs]
     assert abs(turned[1] - 50.0) < 5.0 and abs(turned[0] - 50.0) > abs(turned[1] - 50.0), turned
@@ -271,7 +274,9 @@ def test_the_femurs_last_pass_places_the_others_from_flexion_starts(knee_ct) -> 
     assert sims[1] > sims[0], sims
     assert len(outs[1].refinement["other_bones"]["tibia+fibula"]["start_similarities"]) == 3
     assert "start_similarities" not in outs[0].refinement["other_bones"]["tibia+fibula"]
-    with pytest.raises(ValueError, match="others_starts"):
-        reg.register([image], [proj], prep, others_starts={"tibia": starts["tibia+fibula"]})
-    with pytest.raises(ValueError, match="others_starts"):
-        reg.register([image], [proj], prep, others_starts={"patella": np.eye(3)})
+    # the shipped calibration's rows started the others at the posture: it refuses these
+    assert reg.calibration is not None and "others_flexion_deg" not in reg.calibration.meta
+    assert not outs[1].success and "others_flexion_deg" in outs[1].reason
+    assert "others_flexion_deg" not in outs[0].reason
+    with pytest.raises(ValueError, match="others_flexion_deg"):
+        ScheduleOptions(others_flexion_deg=(0.0, float("nan")))

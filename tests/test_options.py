@@ -39,6 +39,7 @@ def test_an_unknown_keyword_names_the_valid_ones(kw, match) -> None:
     (ScheduleOptions, {"finish": True}, "finish"),
     (ScheduleOptions, {"merge_mm": 0.0}, "merge_mm"),
     (ScheduleOptions, {"merge_mm": float("nan")}, "merge_mm"),
+    (ScheduleOptions, {"others_flexion_deg": (0.0, 200.0)}, "others_flexion_deg"),
     (ScheduleOptions, {"display_gamma": -1.0}, "display_gamma"),
     (ScheduleOptions, {"other_bones": "all"}, "other_bones"),
     (ScheduleOptions, {"context_voxel_mm": 0.0}, "context_voxel_mm"),

@@ -299,22 +299,25 @@ def test_merging_finishes_one_hypothesis_per_screened_group(setup):
     assert not out.success and "merge_mm" in out.reason and out.p_success is not None
 
 
-def test_a_calibration_fitted_with_merging_sets_the_registrars_merge(setup, tmp_path):
-    """The calibration's ``meta["merge_mm"]`` is the registrar's default (its features were
-    measured so); an explicit ``merge_mm`` wins."""
+@pytest.mark.parametrize("name, stored, value, off", [("merge_mm", 2.0, 2.0, None), ("others_flexion_deg", [-25, 0, 25], (-25.0, 0.0, 25.0), ())])
+def test_a_calibration_sets_the_registrars_calibrated_schedule(setup, tmp_path, name, stored, value, off):
+    """The calibration's ``meta`` settings of CALIBRATED_SCHEDULE are the registrar's
+    defaults (its features were measured so); an explicit value wins."""
+    from kneereg.register import CALIBRATED_SCHEDULE
     from kneereg.verify import CALIBRATION_DIR
 
+    assert name in CALIBRATED_SCHEDULE
     reg, _, _ = setup
     src = CALIBRATION_DIR / "femur.json"
     d = json.loads(src.read_text())
-    d["meta"]["merge_mm"] = 2.0
+    d["meta"][name] = stored
     f = tmp_path / "femur.json"
     f.write_text(json.dumps(d))
-    assert Registrar(reg.model, verification=f).schedule_options.merge_mm == 2.0
-    assert Registrar(reg.model, verification=f, merge_mm=None).schedule_options.merge_mm is None
-    del d["meta"]["merge_mm"]
+    assert getattr(Registrar(reg.model, verification=f).schedule_options, name) == value
+    assert getattr(Registrar(reg.model, verification=f, **{name: off}).schedule_options, name) == off
+    del d["meta"][name]
     f.write_text(json.dumps(d))
-    assert Registrar(reg.model, verification=f).schedule_options.merge_mm is None
+    assert getattr(Registrar(reg.model, verification=f).schedule_options, name) == off
 
 
 def _refined_with(setup, **options):

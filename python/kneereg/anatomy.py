@@ -22,15 +22,16 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Literal, Mapping
+from typing import Literal, Mapping, Sequence
 
 import numpy as np
 
 from .geometry import rotation_matrix
 
-__all__ = ["anatomical_frames", "flex", "knee_side", "read_landmarks", "END_MM"]
+__all__ = ["anatomical_frames", "femur_frame_of", "flex", "flexion_moves", "group_flexion", "knee_side", "read_landmarks", "END_MM", "PATELLA_RATIO"]
 
 END_MM = 20.0  # depth of the distal femur / proximal tibia slab whose centroid is the origin
+PATELLA_RATIO = 2.0 / 3.0  # the patella turns by this share of the tibia's flexion (about 0.6-0.7 in vivo)
 
 
 def read_landmarks(path: str | Path) -> dict[str, np.ndarray]:
@@ -146,3 +147,40 @@ def flex(femur_frame: np.ndarray, deg: float) -> np.ndarray:
     m[:3, :3] = r
     m[:3, 3] = femur_frame[:3, 3] - r @ femur_frame[:3, 3]
     return m
+
+
+def flexion_moves(femur_frame: np.ndarray, deg: float, held: str = "femur") -> dict[str, np.ndarray]:
+    """World -> world moves of each bone that flex the knee by ``deg`` away from the CT's
+    posture (the soft tissue goes with the femur), the ``held`` bone left where it is."""
+    tib = flex(femur_frame, deg)
+    moves = {"femur": np.eye(4), "tibia": tib, "fibula": tib, "patella": flex(femur_frame, PATELLA_RATIO * deg)}
+    if held not in moves:
+        raise ValueError(f"held: expected one of {sorted(moves)}, got {held!r}")
+    back = np.linalg.inv(moves[held])
+    return {b: back @ m for b, m in moves.items()}
+
+
+def group_flexion(femur_frame: np.ndarray, bone: str, group: str, deg: float) -> np.ndarray:
+    """(4, 4) world -> world move of a bone group (``"tibia+fibula"``: its members move
+    together) relative to ``bone`` held still, when the knee flexes by ``deg``
+    (:func:`flexion_moves`): where the group goes if the radiograph's knee is flexed
+    ``deg`` away from the CT's posture."""
+    return flexion_moves(femur_frame, deg, held=bone)[group.split("+")[0]]
+
+
+def femur_frame_of(labels: np.ndarray, spacing: Sequence[float] | float, origin: Sequence[float] | np.ndarray | None,
+                   values: Mapping[str, int] | None = None, to: np.ndarray | None = None) -> np.ndarray | None:
+    """The femur's anatomical frame of a label map on the grid ``origin + ijk * spacing``
+    (a RAS-oriented CT's bone frame), mapped by ``to`` (e.g. into a prepared bone's
+    frame); None where the label map holds no femur or cannot tell the knee's side."""
+    from .data.bone import BONES
+
+    table = dict(BONES if values is None else values)
+    sp = np.broadcast_to(np.asarray(spacing, dtype=np.float64), (3,))
+    affine = np.diag([*sp, 1.0])
+    affine[:3, 3] = -(np.asarray(labels.shape) - 1) / 2 * sp if origin is None else np.asarray(origin, dtype=np.float64).reshape(3)  # as prepare_bone
+    try:
+        frame = anatomical_frames(labels, affine, table, knee_side(labels, affine, table)).get("femur")
+    except ValueError:  # no fibula to tell the side, a bone too small to be segmented
+        return None
+    return None if frame is None else (frame if to is None else to @ frame)

@@ -22,7 +22,7 @@ from typing import Any, Callable, Literal, Mapping, Sequence
 
 import numpy as np
 
-from .anatomy import anatomical_frames, flex, knee_side
+from .anatomy import anatomical_frames, group_flexion, knee_side
 from .data.bone import BONES
 from .geometry import Pose, Projector
 from .io.ct import CT
@@ -50,7 +50,7 @@ class KneeOptions:
         model, plus the fibula as a follower of the tibia).
     joint_pass: refine each bone again with all the others at their registered poses.
     flexion_starts_deg: once the femur is registered, the tibia (and, by
-        ``PATELLA_SHARE`` of each angle, the patella) is also refined from the CT's
+        ``PATELLA_RATIO`` of each angle, the patella) is also refined from the CT's
         posture flexed by these angles about the femur's flexion axis -- hypotheses
         beside its own global solve's, competing by image similarity (a knee flexes
         mostly about that axis; one refinement's capture range is ~20-40 deg). ``()``
@@ -65,12 +65,6 @@ class KneeOptions:
         similarity (``refine_pose(restarts_deg=)``): on a small bone LM stops on the
         similarity's ripples short of its optimum, which the patellofemoral angles show;
         for the femur the restarts cost far more time than they gain (docs/knee.md).
-    others_flexion_starts: the femur's last pass places the tibia + fibula and the
-        patella from the CT's posture flexed by ``flexion_starts_deg`` (the patella by
-        ``PATELLA_SHARE``), the most similar refined, instead of from the posture alone:
-        on a knee flexed far from its CT the posture start can leave them off, and the
-        femur's verification reads the similarity with them in the image (docs/knee.md).
-        Off by default: the calibrations were fitted without it.
     tissue_with: bones whose soft-tissue context moves with another (verified) bone
         rather than their own (``Registrar.register(tissue_with=)``): the patella sits
         inside the thigh's tissue, and a context turning with the patella as the knee
@@ -83,20 +77,11 @@ class KneeOptions:
     place_registered: bool = True
     joint_pass_restarts_deg: Mapping[str, float] = field(default_factory=lambda: {"patella": 1.5})
     tissue_with: Mapping[str, str] = field(default_factory=lambda: {"patella": "femur"})
-    others_flexion_starts: bool = False
 
     def __post_init__(self) -> None:
         for bone, deg in self.joint_pass_restarts_deg.items():
             if bone not in BONES or not (isinstance(deg, (int, float)) and 0.0 <= deg <= 30.0):
                 raise ValueError(f"joint_pass_restarts_deg[{bone!r}] = {deg!r}: expected a bone of {sorted(BONES)} and an angle in [0, 30] degrees")
-
-
-PATELLA_SHARE = 2.0 / 3.0  # the patella turns about this share of the knee's flexion (about 0.6-0.7 in vivo)
-
-
-def _flexion_share(name: str) -> float:
-    """The share of the knee's flexion a bone, or a ``+``-joined group, turns by."""
-    return PATELLA_SHARE if "patella" in name.split("+") else 1.0
 
 
 @dataclass
@@ -207,9 +192,8 @@ class KneeRegistrar:
                       if self.options.place_registered and r.success and r.registration is not None and r.registration.pose_ct is not None}
             say(f"[{i + 1}/{len(todo)}] {bone}: registering" + (f" beside the {', '.join(placed)}" if placed else "") + " ...")
             carrier = self.options.tissue_with.get(bone)
-            others_starts = self._others_flexion_starts(bone, frames, ct, prepared[bone]) if self.options.others_flexion_starts else None
             out = reg.register(list(images), list(projectors), prepared[bone], view_poses=view_poses, starts=starts, placed=placed,
-                               tissue_with=carrier if carrier in placed else None, others_starts=others_starts,
+                               tissue_with=carrier if carrier in placed else None,
                                progress=None if progress is None else (lambda line: say(f"  {line}")))
             results[bone] = BoneResult(out, out.pose_world(ct.bone_to_world))
             timings[f"{bone}_ms"] = (time.perf_counter() - t) * 1e3
@@ -241,18 +225,7 @@ class KneeRegistrar:
         if bone not in ("tibia", "patella") or femur is None or femur.world_to_camera is None or "femur" not in frames:
             return []
         to_ct = ct.bone_to_world @ prepared.bone.bone_to_ct()
-        return [Pose.from_matrix(femur.world_to_camera @ flex(frames["femur"], _flexion_share(bone) * d) @ to_ct) for d in self.options.flexion_starts_deg]
-
-    def _others_flexion_starts(self, bone: str, frames: Mapping[str, np.ndarray], ct: CT, prepared: PreparedCT) -> dict[str, np.ndarray] | None:
-        """For the femur: ``{group: (k, 4, 4)}`` placements of the other groups relative to
-        its pose (its prepared frame), the CT's posture flexed by ``flexion_starts_deg``
-        about its flexion axis (a group with the patella by ``PATELLA_SHARE``)."""
-        if bone != "femur" or "femur" not in frames or not self.options.flexion_starts_deg:
-            return None
-        to_world = ct.bone_to_world @ prepared.bone.bone_to_ct()  # prepared femur frame -> CT world
-        back = np.linalg.inv(to_world)
-        return {name: np.stack([back @ flex(frames["femur"], _flexion_share(name) * d) @ to_world for d in self.options.flexion_starts_deg])
-                for name, _ in prepared.others}
+        return [Pose.from_matrix(femur.world_to_camera @ group_flexion(frames["femur"], "femur", bone, d) @ to_ct) for d in self.options.flexion_starts_deg]
 
     def _joint_pass(self, bone: str, results: dict[str, BoneResult], prepared: dict[str, PreparedCT], images: list[np.ndarray],
                     projectors: list[Projector], rel: list[np.ndarray]) -> None:

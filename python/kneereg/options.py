@@ -139,6 +139,14 @@ class ScheduleOptions:
         (tibia + fibula, the patella, the femur) placed by its own refinement before the
         last pass; ``"posture"``: they move with this bone at the CT's posture; None:
         left out.
+    others_flexion_deg: the last pass places each other group from the CT's posture
+        flexed by each of these angles about the femur's flexion axis (the patella by
+        ``PATELLA_RATIO`` of each; :func:`kneereg.anatomy.group_flexion`; 0 is the posture
+        itself), refining the start most similar to the image, instead of from the
+        posture alone: a knee flexed far from its CT leaves the posture start outside
+        one refinement's capture range, and the verification reads the similarity with
+        the other bones in the image. Needs the femur in the label map; ``()``: off.
+        Registrars follow their calibration's value (:data:`kneereg.register.CALIBRATED_SCHEDULE`).
     group_mates: the bones in a rigid group with this one (the fibula with the tibia,
         :func:`~kneereg.data.bone.group_mates`) keep their attenuation in the soft-tissue
         context, moving with the bone; off: they are water there (and, sharing the
@@ -167,6 +175,7 @@ class ScheduleOptions:
     finish: int | None = None
     merge_mm: float | None = None
     other_bones: str | None = "refine"
+    others_flexion_deg: tuple[float, ...] = ()
     group_mates: bool = True
     last_pass_options: Mapping[str, Any] = field(default_factory=dict)
     view_hypotheses: bool = True
@@ -196,6 +205,10 @@ class ScheduleOptions:
         f = self.finish
         if f is not None and not (isinstance(f, (int, np.integer)) and not isinstance(f, bool) and f >= 1):
             raise ValueError(f"finish: expected None or a number of hypotheses >= 1, got {f!r}")
+        flex = tuple(self.others_flexion_deg or ())
+        if not all(isinstance(d, (int, float)) and not isinstance(d, bool) and np.isfinite(d) and abs(d) <= 180.0 for d in flex):
+            raise ValueError(f"others_flexion_deg: expected angles in [-180, 180] degrees, got {self.others_flexion_deg!r}")
+        object.__setattr__(self, "others_flexion_deg", tuple(float(d) for d in flex))
         m = self.merge_mm
         if m is not None and not (isinstance(m, (int, float)) and not isinstance(m, bool) and np.isfinite(m) and m > 0):
             raise ValueError(f"merge_mm: expected None or a distance > 0 (mm), got {m!r}")

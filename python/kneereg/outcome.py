@@ -26,6 +26,7 @@ class PreparedCT:
     context: Volume | None = None  # soft tissue around the bone (refine_volume="tissue")
     others: list[tuple[str, Volume]] = field(default_factory=list)  # the other bones' contrast at the CT posture (other_bones)
     mirror: "PreparedCT | None" = None  # the CT mirrored left-right, prepared alike: the side check's rival (VerifyOptions.check_side)
+    femur_frame: np.ndarray | None = None  # (4, 4) the femur's anatomical frame in the prepared frame: the others' flexion starts (ScheduleOptions.others_flexion_deg)
 
 
 @dataclass(frozen=True)

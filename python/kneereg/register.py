@@ -31,6 +31,7 @@ from typing import Any, Callable, Iterator, Mapping, Sequence
 import numpy as np
 import torch
 
+from .anatomy import femur_frame_of
 from .data.bone import prepare_bone
 from .geometry import Pose, Projector
 from .hypotheses import GlobalSolve, _long_axis, _pick, _spun, _to_finish, _verified_similarity, in_view_share
@@ -42,7 +43,11 @@ from .options import LAST_PASS_FINE_SIGMA, REFINE_DEFAULTS, SPIN_DEFAULTS, Match
 from .schedule import RefinementSchedule, _refine_levels
 from .verify import check_side, verify
 
-__all__ = ["PreparedCT", "Registration", "Registrar", "default_model_path", "shipped_models", "model_id", "embedding_id", "REFINE_DEFAULTS", "SPIN_DEFAULTS", "LAST_PASS_FINE_SIGMA"]
+__all__ = ["PreparedCT", "Registration", "Registrar", "default_model_path", "shipped_models", "model_id", "embedding_id", "REFINE_DEFAULTS", "SPIN_DEFAULTS",
+           "LAST_PASS_FINE_SIGMA", "CALIBRATED_SCHEDULE"]
+
+# schedule settings a calibration records (meta) from its rows: a registrar follows them
+CALIBRATED_SCHEDULE: dict[str, Callable[[Any], Any]] = {"merge_mm": float, "others_flexion_deg": lambda v: tuple(float(d) for d in v)}
 
 _ASSETS = Path(__file__).parent / "assets" / "models"
 
@@ -114,9 +119,10 @@ class Registrar(Matching, GlobalSolve, RefinementSchedule):
             ``placed`` (the knee path's bones after the femur) are not checked. None (the
             default): on where the calibration was fitted on side-checked registrations
             (it vouches for no other kind), else off.
-            Likewise ``merge_mm`` (:class:`~kneereg.options.ScheduleOptions`) is the
-            calibration's (``meta["merge_mm"]``) unless given: its hypothesis features
-            were measured with it.
+            Likewise the schedule settings of :data:`CALIBRATED_SCHEDULE`
+            (``merge_mm``, ``others_flexion_deg``; :class:`~kneereg.options.ScheduleOptions`)
+            are the calibration's (its ``meta``) unless given: its features were
+            measured with them, and it vouches for no registration made otherwise.
         **options: any field of the three option classes, laid over them
             (``Registrar(path, refine=True, hypotheses=1, n_points=2048)``).
 
@@ -161,9 +167,10 @@ class Registrar(Matching, GlobalSolve, RefinementSchedule):
         if check_side is None:  # as the calibration was fitted: it vouches only for registrations made like its rows
             check_side = self.calibration is not None and bool(self.calibration.meta.get("side_checked"))
         self.verify_options = VerifyOptions(min_p=min_p, require_calibration=verification is not None, check_side=bool(check_side))
-        merge = None if self.calibration is None else self.calibration.meta.get("merge_mm")
-        if merge is not None and "merge_mm" not in options and schedule is None:  # hypotheses finished as for its rows
-            self.schedule_options = replace(self.schedule_options, merge_mm=float(merge))
+        meta = {} if self.calibration is None else self.calibration.meta
+        for name, parse in CALIBRATED_SCHEDULE.items():  # registered as the calibration's rows were
+            if meta.get(name) is not None and name not in options and schedule is None:
+                self.schedule_options = replace(self.schedule_options, **{name: parse(meta[name])})
         self.verify_options = replace(self.verify_options, merge_mm=self.schedule_options.merge_mm)
         # registrations with other bones placed (the knee path) have their own calibration where one ships
         self.placed_calibration = calibration_for(verification, f"{cfg.bone}-knee", self.model_id) if verification == "auto" else None
@@ -231,6 +238,8 @@ class Registrar(Matching, GlobalSolve, RefinementSchedule):
                                               keep_other_bones=self.schedule_options.other_bones == "posture", rigid_with=mates)
             if self.schedule_options.other_bones == "refine":
                 prepared.others = other_bones(hu, labels, spacing, origin, sample, label_values=label_values)
+                if prepared.others and self.schedule_options.others_flexion_deg:
+                    prepared.femur_frame = femur_frame_of(labels, spacing, origin, label_values, to=np.linalg.inv(sample.bone_to_ct()))
         self._memory[key] = prepared
         return self._with_mirror(prepared, hu, labels, spacing, origin, bone, label_values)
 
@@ -256,7 +265,6 @@ class Registrar(Matching, GlobalSolve, RefinementSchedule):
         seed: Seed | None = None,
         placed: Mapping[str, Pose] | None = None,
         tissue_with: str | None = None,
-        others_starts: Mapping[str, np.ndarray] | None = None,
         progress: Callable[[str], None] | None = None,
     ) -> Registration:
         """Register ``ct`` to one or more radiographs.
@@ -288,12 +296,6 @@ class Registrar(Matching, GlobalSolve, RefinementSchedule):
                 instead of this bone's: the patella is a small bone inside the thigh's
                 tissue, which a context moving with the patella misplaces as the knee
                 flexes (:class:`kneereg.knee.KneeOptions`).
-            others_starts: ``{group: (k, 4, 4)}``, starts of the other bone groups
-                (``ct.others`` names) the last pass places, relative to this bone's pose
-                in its prepared frame (as ``refinement["other_bones"][group]
-                ["pose_from_posture"]``): the most similar at its start is refined,
-                instead of the CT's posture -- e.g. the posture flexed about the femur's
-                axis (``KneeOptions.others_flexion_starts``). Not with ``seed``.
             progress: called with a line of text when the global solve is done and
                 the refinement starts (a refined registration takes seconds to a minute).
         """
@@ -309,8 +311,8 @@ class Registrar(Matching, GlobalSolve, RefinementSchedule):
         if seed is not None:
             if not isinstance(seed, Seed):
                 raise TypeError(f"seed: expected a kneereg.outcome.Seed, got {type(seed).__name__}")
-            if not use_refine or starts or others_starts:
-                raise ValueError("seed: tracking refines the seed alone: expected refine=True and no starts or others_starts")
+            if not use_refine or starts:
+                raise ValueError("seed: tracking refines the seed alone: expected refine=True and no starts")
             if seed.first_level >= n_levels:
                 raise ValueError(f"seed.first_level: expected < {n_levels} (the refinement's pyramid levels), got {seed.first_level}")
             starts = [seed.pose]
@@ -318,13 +320,7 @@ class Registrar(Matching, GlobalSolve, RefinementSchedule):
         if len(rel) != len(images):
             raise ValueError(f"view_poses: expected {len(images) - 1} relative poses for {len(images)} views, got {len(rel) - 1}")
         known, others = self._known_others(ct, placed)
-        groups = [g for g, _ in ct.others]
-        for name, m in (others_starts or {}).items():
-            a = np.asarray(m, dtype=np.float64)
-            if name not in groups:
-                raise ValueError(f"others_starts: expected groups of ct.others ({groups}), got {name!r}")
-            if a.ndim not in (2, 3) or a.shape[-2:] != (4, 4) or not a.size or not np.isfinite(a).all():
-                raise ValueError(f"others_starts[{name!r}]: expected finite (4, 4) or (k, 4, 4) placements, got shape {a.shape}")
+        others_starts = self._others_flexion(ct, others) if seed is None else None
         if tissue_with is not None and tissue_with not in (placed or {}):
             raise ValueError(f"tissue_with: expected a bone of placed ({sorted(placed or {})}), got {tissue_with!r}")
         for i, img in enumerate(images):

@@ -131,6 +131,21 @@ class RefinementSchedule:
             out.refinement["display_gamma_note"] = gamma_note
         if report:
             out.refinement["other_bones"] = report
+            # where the groups started: what a calibration's rows must share to vouch for it
+            out.refinement["others_start"] = "seed" if seed is not None else ("flexion" if others_starts else "posture")
+            out.refinement["others_flexion_deg"] = list(self.schedule_options.others_flexion_deg) if others_starts else []
+
+    def _others_flexion(self, ct: PreparedCT, others: Sequence[tuple[str, Volume]]) -> dict[str, np.ndarray] | None:
+        """``{group: (k, 4, 4)}``: the starts of :attr:`ScheduleOptions.others_flexion_deg`
+        relative to this bone, in its prepared frame -- the CT's posture flexed about the
+        femur's axis (:func:`kneereg.anatomy.group_flexion`); None when off, when nothing
+        is to be placed, or without the femur's frame (``ct.femur_frame``)."""
+        from .anatomy import group_flexion
+
+        degs, bone = self.schedule_options.others_flexion_deg, self.model.config.bone
+        if not degs or not others or ct.femur_frame is None or bone not in ("femur", "tibia", "fibula", "patella"):
+            return None
+        return {name: np.stack([group_flexion(ct.femur_frame, bone, name, d) for d in degs]) for name, _ in others}
 
     def _last_pass_runs(self, others: Sequence[tuple[str, Volume]]) -> bool:
         """Whether :meth:`_refine_linearized` refines again (a display map to undo, or

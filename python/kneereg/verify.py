@@ -91,6 +91,20 @@ class VerifyOptions:
 MIN_SUPPORT = 5  # a setting whose calibration accepted fewer registrations than this vouches for none
 
 
+def _others_flexion(reg: "Registration", calibration: Calibration) -> str | None:
+    """Why the calibration cannot vouch for where the other bones started (the rows'
+    ``others_flexion_deg`` differ from this registration's), or None when they agree."""
+    ref = reg.refinement or {}
+    if ref.get("others_start") not in ("posture", "flexion"):  # nothing placed, or a tracked frame's carried placements
+        return None
+    used = tuple(float(d) for d in ref.get("others_flexion_deg", ()))
+    fitted = tuple(float(d) for d in calibration.meta.get("others_flexion_deg", ()))
+    if used == fitted:
+        return None
+    return (f"unverified: this calibration was fitted on registrations whose other bones started at flexion {list(fitted) or 'posture only'}, "
+            f"this one's at {list(used) or 'posture only'}: its similarity is not the one the calibration saw (leave others_flexion_deg at the calibration's)")
+
+
 def setting_of(refined: bool, views: int) -> str:
     """The calibration group of a registration: 'global-1', 'refined-2', ..."""
     return f"{'refined' if refined else 'global'}-{min(int(views), 2)}"
@@ -387,6 +401,9 @@ def verify(
         reg.success = False
         reg.reason = (f"unverified: this calibration was fitted on registrations with merge_mm={calibration.meta.get('merge_mm')}, this one used "
                       f"merge_mm={options.merge_mm}: its hypothesis gap and runner-up are not those the calibration saw (leave merge_mm at the calibration's)")
+    elif (why := _others_flexion(reg, calibration)) is not None:
+        reg.success = False
+        reg.reason = why
     elif not calibration.scores(setting):
         reg.success = False
         reg.reason = (f"unverified: this calibration scores {', '.join(calibration.meta['fitted_on'])} registrations only, "

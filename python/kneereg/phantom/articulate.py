@@ -18,16 +18,13 @@ from typing import Mapping
 
 import numpy as np
 
-from ..anatomy import flex  # noqa: F401  (re-exported: the posture change the studies use)
+from ..anatomy import PATELLA_RATIO, flex, flexion_moves  # noqa: F401  (re-exported: the posture change the studies use)
 from ..drr import render_drr
 from ..geometry import Pose, Projector
 from ..io.ct import CT, MU_WATER, hu_to_mu
 from ..volume import Volume
 
-__all__ = ["FlexedKnee", "bone_volumes", "flex", "flexion_moves", "render_posture"]  # flex: kneereg.anatomy.flex
-
-PATELLA_RATIO = 2.0 / 3.0  # the patella turns by this share of the tibia's flexion
-
+__all__ = ["FlexedKnee", "bone_volumes", "flex", "flexion_moves", "render_posture", "PATELLA_RATIO"]  # flex, flexion_moves: kneereg.anatomy
 
 def bone_volumes(ct: CT, values: Mapping[str, int]) -> dict[str, Volume]:
     """``{"tissue": soft tissue, bone: contrast}`` in the CT frame (``ct.bone_to_world``)."""
@@ -50,17 +47,6 @@ def render_posture(ct: CT, volumes: Mapping[str, Volume], world_to_camera: Mappi
         pose = world_to_camera["femur" if name == "tissue" else name]
         img += render_drr(vol, Pose.from_matrix(pose @ ct.bone_to_world), projector)
     return img
-
-
-def flexion_moves(femur_frame: np.ndarray, deg: float, held: str = "femur") -> dict[str, np.ndarray]:
-    """World -> world moves of each bone that flex the knee by ``deg`` away from the CT's
-    posture (the soft tissue goes with the femur), the ``held`` bone left where it is."""
-    tib = flex(femur_frame, deg)
-    moves = {"femur": np.eye(4), "tibia": tib, "fibula": tib, "patella": flex(femur_frame, PATELLA_RATIO * deg)}
-    if held not in moves:
-        raise ValueError(f"held: expected one of {sorted(moves)}, got {held!r}")
-    back = np.linalg.inv(moves[held])
-    return {b: back @ m for b, m in moves.items()}
 
 
 class FlexedKnee:
