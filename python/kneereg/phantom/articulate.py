@@ -26,6 +26,7 @@ from ..volume import Volume
 
 __all__ = ["FlexedKnee", "bone_volumes", "flex", "flexion_moves", "render_posture", "PATELLA_RATIO"]  # flex, flexion_moves: kneereg.anatomy
 
+
 def bone_volumes(ct: CT, values: Mapping[str, int]) -> dict[str, Volume]:
     """``{"tissue": soft tissue, bone: contrast}`` in the CT frame (``ct.bone_to_world``)."""
     if ct.labels is None:
