@@ -117,3 +117,25 @@ def test_flexion_moves_hold_one_bone_and_flex_the_knee(knee_ct, held: str) -> No
     assert np.allclose(np.linalg.inv(m["femur"]) @ m["patella"], flex(fr["femur"], PATELLA_RATIO * 30.0), atol=1e-9)
     with pytest.raises(ValueError, match="held"):
         flexion_moves(fr["femur"], 10.0, held="skull")
+
+
+def test_the_femur_frame_of_a_grid_is_the_worlds_and_needs_no_fibula(knee_ct) -> None:
+    """``femur_frame_of`` on the CT's grid (origin + ijk * spacing; the world of an
+    axis-aligned CT) is ``anatomical_frames``' femur, mapped by ``to``; a label map
+    without the fibula still gives it (no side is needed), one without the femur gives
+    None, and a centred grid (origin None) is the one ``prepare_bone`` uses."""
+    from kneereg.anatomy import femur_frame_of
+
+    ct, k = knee_ct
+    want = anatomical_frames(ct.labels, ct.affine, BONES, knee_side(ct.labels, ct.affine, BONES))["femur"]
+    got = femur_frame_of(ct.labels, k.spacing, k.origin)
+    assert got is not None and np.allclose(got, want, atol=1e-9)
+    shift = np.eye(4)
+    shift[:3, 3] = [5.0, -7.0, 2.0]
+    assert np.allclose(femur_frame_of(ct.labels, k.spacing, k.origin, to=shift), shift @ want, atol=1e-9)
+    no_fibula = np.where(ct.labels == BONES["fibula"], 0, ct.labels)
+    assert np.allclose(femur_frame_of(no_fibula, k.spacing, k.origin), want, atol=1e-9)
+    assert femur_frame_of(np.where(ct.labels == BONES["femur"], 0, ct.labels), k.spacing, k.origin) is None
+    centre = -(np.asarray(ct.labels.shape) - 1) / 2 * np.asarray(k.spacing)
+    moved = femur_frame_of(ct.labels, k.spacing, None)
+    assert moved is not None and np.allclose(moved[:3, :3], want[:3, :3]) and np.allclose(moved[:3, 3], want[:3, 3] - np.asarray(k.origin) + centre)

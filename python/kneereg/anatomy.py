@@ -172,7 +172,8 @@ def femur_frame_of(labels: np.ndarray, spacing: Sequence[float] | float, origin:
                    values: Mapping[str, int] | None = None, to: np.ndarray | None = None) -> np.ndarray | None:
     """The femur's anatomical frame of a label map on the grid ``origin + ijk * spacing``
     (a RAS-oriented CT's bone frame), mapped by ``to`` (e.g. into a prepared bone's
-    frame); None where the label map holds no femur or cannot tell the knee's side."""
+    frame); None where the label map holds no femur. Without landmarks the frame does
+    not depend on the knee's side, so no fibula is needed to tell it."""
     from .data.bone import BONES
 
     table = dict(BONES if values is None else values)
@@ -180,7 +181,7 @@ def femur_frame_of(labels: np.ndarray, spacing: Sequence[float] | float, origin:
     affine = np.diag([*sp, 1.0])
     affine[:3, 3] = -(np.asarray(labels.shape) - 1) / 2 * sp if origin is None else np.asarray(origin, dtype=np.float64).reshape(3)  # as prepare_bone
     try:
-        frame = anatomical_frames(labels, affine, table, knee_side(labels, affine, table)).get("femur")
-    except ValueError:  # no fibula to tell the side, a bone too small to be segmented
+        frame = anatomical_frames(labels, affine, {"femur": table["femur"]} if "femur" in table else {}, "right").get("femur")
+    except ValueError:  # a femur of a few voxels
         return None
     return None if frame is None else (frame if to is None else to @ frame)
