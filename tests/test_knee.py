@@ -241,7 +241,7 @@ def test_the_joint_pass_verifies_with_the_knee_calibration(knee_ct) -> None:
         assert abs(mine.p_success - float(reg.calibration.p_success(x))) > 1e-3
 
 
-def test_the_femurs_last_pass_places_the_others_from_flexion_starts(knee_ct) -> None:
+def test_the_femurs_last_pass_places_the_others_from_flexion_starts(knee_ct, tmp_path) -> None:
     """``ScheduleOptions.others_flexion_deg``: the other groups' starts relative to the
     femur are the CT's posture flexed about the femur's axis (closed form: the group
     moves in CT world as ``flex`` moves it; the patella by ``PATELLA_RATIO``), and in a
@@ -251,9 +251,15 @@ def test_the_femurs_last_pass_places_the_others_from_flexion_starts(knee_ct) -> 
     from kneereg.anatomy import PATELLA_RATIO
     from kneereg.options import ScheduleOptions
 
+    from kneereg.verify import CALIBRATION_DIR
+
     ct, _ = knee_ct
-    reg, prep, proj, truth, image, *_ = _flexed_case(ct, "femur", 50.0, others_flexion_deg=(0.0, 25.0, 50.0))
-    plain = _flexed_case(ct, "femur", 50.0)[0]
+    doc = json.loads((CALIBRATION_DIR / "femur.json").read_text())
+    doc["meta"].pop("others_flexion_deg", None)  # rows registered with the others started at the posture
+    posture_rows = tmp_path / "femur.json"
+    posture_rows.write_text(json.dumps(doc))
+    reg, prep, proj, truth, image, *_ = _flexed_case(ct, "femur", 50.0, others_flexion_deg=(0.0, 25.0, 50.0), verification=posture_rows)
+    plain = _flexed_case(ct, "femur", 50.0, verification=posture_rows)[0]
     frames = anatomical_frames(ct.labels, ct.affine, BONES, knee_side(ct.labels, ct.affine, BONES))
     starts = reg._others_flexion(prep, prep.others)
     assert starts is not None and set(starts) == {n for n, _ in prep.others}
@@ -274,8 +280,8 @@ def test_the_femurs_last_pass_places_the_others_from_flexion_starts(knee_ct) -> 
     assert sims[1] > sims[0], sims
     assert len(outs[1].refinement["other_bones"]["tibia+fibula"]["start_similarities"]) == 3
     assert "start_similarities" not in outs[0].refinement["other_bones"]["tibia+fibula"]
-    # the shipped calibration's rows started the others at the posture: it refuses these
-    assert reg.calibration is not None and "others_flexion_deg" not in reg.calibration.meta
+    # a calibration whose rows started the others at the posture refuses these
+    assert reg.calibration is not None and plain.schedule_options.others_flexion_deg == ()
     assert not outs[1].success and "others_flexion_deg" in outs[1].reason
     assert "others_flexion_deg" not in outs[0].reason
     with pytest.raises(ValueError, match="others_flexion_deg"):
