@@ -69,3 +69,17 @@ def test_bad_film_folders_are_clear_errors(tmp_path, film_dir) -> None:
         read_films(tmp_path, "femur")
     with pytest.raises(ValueError, match="no film JSON"):
         read_films(film_dir, "patella")
+
+
+def test_the_loss_settings_default_to_the_models_recipe() -> None:
+    """FinetuneConfig's None settings are the model's training recipe
+    (``meta["train_config"]``), given ones win, and a model without a recipe gets the
+    early training defaults."""
+    from kneereg.finetune import RECIPE_FALLBACK, _resolved, recipe_settings
+
+    model = CorrespondenceModel.load(default_model_path("femur"))
+    tc = model.meta["train_config"]
+    cfg = _resolved(FinetuneConfig(), model)
+    assert (cfg.n_points, cfg.pixels_per_image, cfg.tau, cfg.fg_weight) == (tc["data"]["n_points"], tc["loss"]["pixels_per_image"], tc["loss"]["tau"], tc["loss"]["fg_weight"])
+    assert _resolved(FinetuneConfig(n_points=1000, tau=0.1), model).n_points == 1000
+    assert recipe_settings(object()) == RECIPE_FALLBACK

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
@@ -38,17 +38,39 @@ class Film:
 
 @dataclass(frozen=True)
 class FinetuneConfig:
-    """Fine-tuning options (the loss settings default to the training recipe's)."""
+    """Fine-tuning options. The loss and sampling settings left None are the model's own
+    training recipe's (its ``meta["train_config"]``, :func:`recipe_settings`): a model
+    trained against 32768 negatives drifts off when tuned against 2048."""
 
     steps: int = 150
     batch_size: int = 4  # films per step
     lr: float = 3.0e-4
-    n_points: int = 2048
-    pixels_per_image: int = 512
-    tau: float = 0.07
-    fg_weight: float = 0.5
+    n_points: int | None = None
+    pixels_per_image: int | None = None
+    tau: float | None = None
+    fg_weight: float | None = None
     seed: int = 0
     threads: int = 1
+
+
+# the recipe of models saved without one (the early training defaults)
+RECIPE_FALLBACK = {"n_points": 2048, "pixels_per_image": 512, "tau": 0.07, "fg_weight": 0.5, "variant": "logsumexp", "eval_points": 2048}
+
+
+def recipe_settings(model: Any) -> dict[str, Any]:
+    """The loss and sampling settings ``model`` was trained with (``meta["train_config"]``
+    as :func:`kneereg.train.train` saves it), :data:`RECIPE_FALLBACK` where it has none."""
+    tc = (getattr(model, "meta", None) or {}).get("train_config") or {}
+    loss, data = tc.get("loss") or {}, tc.get("data") or {}
+    found = {"n_points": data.get("n_points"), "pixels_per_image": loss.get("pixels_per_image"), "tau": loss.get("tau"),
+             "fg_weight": loss.get("fg_weight"), "variant": loss.get("variant"), "eval_points": tc.get("eval_points")}
+    return {k: (RECIPE_FALLBACK[k] if v is None else v) for k, v in found.items()}
+
+
+def _resolved(cfg: FinetuneConfig, model: Any) -> FinetuneConfig:
+    """``cfg`` with its None settings taken from the model's recipe."""
+    recipe = recipe_settings(model)
+    return replace(cfg, **{k: recipe[k] for k in ("n_points", "pixels_per_image", "tau", "fg_weight") if getattr(cfg, k) is None})
 
 
 def read_films(directory: str | Path, bone: str) -> list[Film]:
@@ -99,7 +121,7 @@ def read_films(directory: str | Path, bone: str) -> list[Film]:
 class _Prepared:
     """A film's frozen CT side: the prepared bone, its point pool and 3-D feature grid."""
 
-    def __init__(self, model: Any, film: Film, bone: str, pool: int = 20000) -> None:
+    def __init__(self, model: Any, film: Film, bone: str, pool: int = 20000) -> None:  # pool: >= the points drawn per step
         from .labels import sample_points
 
         ct = film.ct
@@ -118,9 +140,10 @@ def film_batch(model: Any, prepared: Sequence[_Prepared], films: Sequence[Film],
     from .drr import render_drr
     from .labels import positive_sets, project_points
 
+    cfg = _resolved(cfg, model)
     feats, samples = [], []
     for b, (p, film) in enumerate(zip(prepared, films)):
-        pick = np.sort(rng.choice(len(p.pool), size=min(cfg.n_points, len(p.pool)), replace=False))
+        pick = np.sort(rng.choice(len(p.pool), size=min(int(cfg.n_points or 0), len(p.pool)), replace=False))
         points = np.ascontiguousarray(p.pool[pick])
         uv, _, pixel = project_points(points, p.pose, film.projector)
         indptr, indices = positive_sets(points, p.pose, film.projector)
@@ -146,7 +169,7 @@ def film_accuracy(model: Any, films: Sequence[Film], bone: str, threshold_px: fl
     from .train import view_accuracy
 
     model.eval()
-    cfg = FinetuneConfig(seed=seed)
+    cfg = _resolved(FinetuneConfig(seed=seed, n_points=int(recipe_settings(model)["eval_points"])), model)  # the training's validation points
     rng = np.random.default_rng(seed)
     correct = total = 0
     with torch.no_grad():
@@ -169,6 +192,8 @@ def finetune(model: Any, films: Sequence[Film], cfg: FinetuneConfig = FinetuneCo
 
     if not films:
         raise ValueError("finetune: no films")
+    cfg = _resolved(cfg, model)
+    variant = str(recipe_settings(model)["variant"])
     if cfg.steps < 1 or cfg.batch_size < 1:
         raise ValueError(f"finetune: steps and batch_size must be >= 1, got {cfg.steps}, {cfg.batch_size}")
     old_threads = torch.get_num_threads()
@@ -177,7 +202,7 @@ def finetune(model: Any, films: Sequence[Film], cfg: FinetuneConfig = FinetuneCo
     try:
         bone = str(model.config.bone)
         model.eval()
-        prepared = [_Prepared(model, f, bone) for f in films]
+        prepared = [_Prepared(model, f, bone, pool=max(20000, 2 * int(cfg.n_points or 0))) for f in films]
         for p in model.encoder3d.parameters():
             p.requires_grad_(False)
         model.encoder2d.train()
@@ -188,9 +213,9 @@ def finetune(model: Any, films: Sequence[Film], cfg: FinetuneConfig = FinetuneCo
             pick = rng.choice(len(films), size=min(cfg.batch_size, len(films)), replace=False)
             batch = film_batch(model, [prepared[i] for i in pick], [films[i] for i in pick], cfg, rng)
             b, _, h, w = batch["drr"].shape
-            sel = select_pixels(batch["indptr"], batch["indices"], b, h * w, batch["n"], cfg.pixels_per_image, gen)
+            sel = select_pixels(batch["indptr"], batch["indices"], b, h * w, batch["n"], int(cfg.pixels_per_image or 0), gen)
             g, logit = model.encode_image(batch["drr"])
-            loss = correspondence_loss(g, batch["f"], sel, cfg.tau, "logsumexp") + cfg.fg_weight * foreground_bce(logit, batch["mask"])
+            loss = correspondence_loss(g, batch["f"], sel, float(cfg.tau or 0), variant) + float(cfg.fg_weight or 0) * foreground_bce(logit, batch["mask"])
             if not torch.isfinite(loss):
                 raise FloatingPointError(f"finetune: non-finite loss at step {step}")
             opt.zero_grad(set_to_none=True)
@@ -229,6 +254,6 @@ def _finetune_main(a) -> int:
     finetune(model, films, cfg, progress=lambda s, loss: print(f"step {s}/{cfg.steps}: loss {loss:.3f} ({time.perf_counter() - t0:.0f} s)", flush=True))
     meta = dict(model.meta) if getattr(model, "meta", None) else {}
     with atomic_path(a.out, suffix=".pt") as tmp:
-        model.save(tmp, **{**meta, "finetuned_on": [f.source for f in films], "finetune": vars(cfg)})
+        model.save(tmp, **{**meta, "finetuned_on": [f.source for f in films], "finetune": vars(_resolved(cfg, model))})
     print(f"fine-tuned the 2-D encoder on {len(films)} films in {time.perf_counter() - t0:.0f} s; wrote {a.out}")
     return 0

@@ -96,6 +96,7 @@ class Registration:
     verification: dict[str, float] | None = None  # the verification score's components (kneereg.verify)
     p_success: float | None = None  # calibrated P(mTRE < 5 mm); None without a calibration
     std_source: str = "pnp"  # where std_* come from: the PnP inlier scatter, or 'calibrated (<setting>)'
+    std_pnp: tuple[np.ndarray, np.ndarray] | None = None  # (translation mm, rotation deg): the PnP spread std_* held before a calibration replaced them (what the verification reads)
 
     def pose_world(self, bone_to_world: np.ndarray) -> np.ndarray | None:
         """The (4, 4) CT-world -> camera pose, given the CT's bone(CT)-frame -> world map."""
