@@ -22,7 +22,7 @@ import numpy as np
 
 from .geometry import Pose, Projector
 
-__all__ = ["Film", "FinetuneConfig", "read_films", "film_batch", "finetune", "film_accuracy"]
+__all__ = ["Film", "FinetuneConfig", "RECIPE_FALLBACK", "read_films", "recipe_settings", "film_batch", "finetune", "film_accuracy"]
 
 
 @dataclass
