@@ -141,9 +141,10 @@ class RefinementSchedule:
         femur's axis (:func:`kneereg.anatomy.group_flexion`); None when off, when nothing
         is to be placed, or without the femur's frame (``ct.femur_frame``)."""
         from .anatomy import group_flexion
+        from .data.bone import BONES
 
         degs, bone = self.schedule_options.others_flexion_deg, self.model.config.bone
-        if not degs or not others or ct.femur_frame is None or bone not in ("femur", "tibia", "fibula", "patella"):
+        if not degs or not others or ct.femur_frame is None or bone not in BONES:  # e.g. the label-free knee model
             return None
         return {name: np.stack([group_flexion(ct.femur_frame, bone, name, d) for d in degs]) for name, _ in others}
 

@@ -376,7 +376,7 @@ def verify(
     keys = std_groups(setting, bone_only)
     if reg.std_pnp is None and reg.std_translation_mm is not None and reg.std_rotation_deg is not None:
         reg.std_pnp = (np.asarray(reg.std_translation_mm, float), np.asarray(reg.std_rotation_deg, float))  # kept: a second verify (the joint pass) scales these again
-    raw_t, raw_r = reg.std_pnp if reg.std_pnp is not None else (reg.std_translation_mm, reg.std_rotation_deg)
+    raw_t, raw_r = reg.std_pnp or (reg.std_translation_mm, reg.std_rotation_deg)
     scale = None
     if raw_t is not None and raw_r is not None and np.all(np.isfinite(raw_t)) and np.all(np.isfinite(raw_r)):
         raw_r = np.asarray(raw_r, float)
