@@ -247,3 +247,30 @@ def test_zero_padding_changes_nothing(projector, oblique_pose):
         b = kneereg.render_drr(padded, oblique_pose, projector, method=method, step=step)
         tol = 2e-3 * a.max() if method == "trilinear" else 1e-5  # trilinear: sample positions shift
         np.testing.assert_allclose(b, a, atol=tol, rtol=0 if method == "trilinear" else 1e-4)
+
+
+def test_a_pixel_mask_renders_only_its_pixels_bit_for_bit(projector, oblique_pose):
+    # the masked pixels are the full render's exactly (also those left alone in their
+    # ray packet), the others 0; the Jacobian likewise; a bad mask is named
+    rng = np.random.default_rng(11)
+    data = np.pad(rng.random((14, 12, 16), dtype=np.float32) * 0.03, 1)
+    vol = kneereg.Volume(data, spacing=(1.5, 1.0, 2.0))
+    mask = rng.random(projector.shape) < 0.3
+    for method, step in (("siddon", None), ("trilinear", 0.5), ("slices", None), ("slabs", 2.0)):
+        full = kneereg.render_drr(vol, oblique_pose, projector, method=method, step=step)
+        part = kneereg.render_drr(vol, oblique_pose, projector, method=method, step=step, mask=mask)
+        assert (full[mask] > 0).any()
+        np.testing.assert_array_equal(part, np.where(mask, full, 0.0), err_msg=method)
+    from kneereg.drr import render_drr_jacobian
+
+    c = vol.origin + 0.5 * np.array(vol.shape) * vol.spacing
+    jf = render_drr_jacobian(vol, oblique_pose, projector, c)
+    jp = render_drr_jacobian(vol, oblique_pose, projector, c, mask=mask)
+    np.testing.assert_array_equal(jp, np.where(mask, jf, 0.0))
+    for bad, match in ((mask[:-1], "shape"), (mask.astype(np.uint8), "bool"), (mask.T[:, :-2], "shape")):
+        with pytest.raises(ValueError, match=f"mask: expected .*{match}"):
+            kneereg.render_drr(vol, oblique_pose, projector, mask=bad)
+    from kneereg import _core
+
+    with pytest.raises(ValueError, match="mask"):
+        _core.render_drr(*vol.core_args(), oblique_pose.matrix[None], *projector.core_args(), mask=mask[:, :3])

@@ -275,6 +275,64 @@ def test_compiled_features_give_the_reference_similarity(femur):
     assert not ok.any() and np.isfinite(z).all()
 
 
+def test_the_features_read_the_image_only_within_their_reach(femur):
+    """A DRR rendered only within ``_Features.reach`` of the mask gives the full DRR's
+    features bit for bit (detector blur, blur, gradient, local window); one pixel less
+    does not -- so the refinement's masked renders change nothing, and save the rest."""
+    from kneereg.refine import _reach_mask
+    from kneereg.similarity import SIMILARITIES, _Features
+
+    truth = _truth(femur, 0.3)
+    img = render_drr(femur, truth, PROJ)
+    roi = img > 0.3 * img.max()
+    rng = np.random.default_rng(2)
+    for kind in SIMILARITIES:
+        for blur, sigma, psf in ((1.0, 6.0, 0.0), (0.5, 1.5, 1.0), (0.0, 3.0, 0.5)):
+            f = _Features(kind, roi, blur, 1.0, sigma, compiled=True)
+            r = f.reach(psf)
+            want, _ = f(img[None], psf=psf)
+            near = _reach_mask(roi, r)
+            assert near is not None and near.mean() < 0.9
+            got, _ = f(render_drr(femur, truth, PROJ, mask=near)[None], psf=psf)
+            np.testing.assert_array_equal(got, want, err_msg=f"{kind} {blur} {sigma} {psf}")
+            # an image with no zeros outside the bone: the reach is exact and tight
+            noisy = img + rng.random(img.shape)
+            want, _ = f(noisy[None], psf=psf)
+            got, _ = f(np.where(near, noisy, 0.0)[None], psf=psf)
+            np.testing.assert_array_equal(got, want, err_msg=f"{kind} {blur} {sigma} {psf}")
+    # each term of the reach counts: one filter at a time, a pixel less changes the
+    # features (chained, the far tails' product is below float32's resolution)
+    for kind, blur, sigma, psf, r in (("ncc", 1.0, 0.0, 0.0, 4), ("ncc", 0.0, 0.0, 1.0, 4), ("gradncc", 0.0, 0.0, 0.0, 1), ("lgradncc", 0.0, 3.0, 0.0, 13)):
+        f = _Features(kind, roi, blur, 1.0, sigma, compiled=True) if sigma else _Features(kind, roi, blur, 1.0, compiled=True)
+        assert f.reach(psf) == r
+        want, _ = f(noisy[None], psf=psf)
+        got, _ = f(np.where(_reach_mask(roi, r), noisy, 0.0)[None], psf=psf)
+        short, _ = f(np.where(_reach_mask(roi, r - 1), noisy, 0.0)[None], psf=psf)
+        np.testing.assert_array_equal(got, want)
+        assert not np.array_equal(short, want), f"{kind} {blur} {sigma} {psf}: reach {r} is not tight"
+
+
+def test_masked_renders_leave_the_refinement_unchanged(femur, points, monkeypatch):
+    """refine_pose renders only the pixels that reach its features; with every pixel
+    rendered instead it takes the same path to the same pose."""
+    import kneereg.refine as refine
+
+    truth = _truth(femur, 0.0)
+    img = render_drr(femur, truth, PROJ)
+    start = _perturb(truth, _centre(femur), 4.0, 4.0, seed=3)
+    runs = []
+    for masked in (True, False):
+        if not masked:
+            monkeypatch.setattr(refine, "_reach_mask", lambda roi, reach: None)
+        for jac in ("central", "analytic"):
+            r = refine_pose(img, femur, start, PROJ, psf_px=1.0, jacobian=jac)
+            runs.append((r.pose.matrix, r.similarity_after, r.history))
+    for a, b in zip(runs[:2], runs[2:]):
+        np.testing.assert_array_equal(a[0], b[0])
+        assert a[1] == b[1] and a[2] == b[2]
+    assert _mtre(points, Pose.from_matrix(runs[0][0]), truth) < min(1.5, 0.2 * _mtre(points, start, truth))  # (the DRR has no blur: psf_px=1 costs some depth)
+
+
 def test_compiled_features_reject_bad_input_by_name():
     """``_core.similarity_features`` raises ValueError naming the argument and what it expected."""
     from kneereg import _core

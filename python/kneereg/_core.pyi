@@ -48,9 +48,11 @@ def render_drr(
     method: str = "siddon",
     step: float | None = None,
     slabs: npt.NDArray[np.float32] | None = None,
+    mask: npt.NDArray[np.bool_] | None = None,
 ) -> npt.NDArray[np.float32]:
     """``(B, H, W)`` line integrals; ``method`` is ``"siddon"``, ``"trilinear"``,
-    ``"slices"`` or ``"slabs"`` (which needs ``slabs``, the :func:`slab_stack` for ``step``)."""
+    ``"slices"`` or ``"slabs"`` (which needs ``slabs``, the :func:`slab_stack` for ``step``);
+    0 where the ``(H, W)`` ``mask`` is False (those rays are not cast)."""
 
 def render_drr_jacobian(
     volume: npt.NDArray[np.float32],
@@ -62,9 +64,11 @@ def render_drr_jacobian(
     shape: tuple[int, int],
     principal_point: tuple[float, float],
     centre: tuple[float, float, float],
+    mask: npt.NDArray[np.bool_] | None = None,
 ) -> npt.NDArray[np.float32]:
     """``(B, 6, H, W)``: the slice-march DRR's derivative per radian of rotation about
-    ``centre`` (volume frame, mm; camera axes) and per mm of translation (camera axes)."""
+    ``centre`` (volume frame, mm; camera axes) and per mm of translation (camera axes);
+    0 where the ``(H, W)`` ``mask`` is False."""
 
 def slab_stack(
     volume: npt.NDArray[np.float32],

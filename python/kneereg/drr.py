@@ -30,12 +30,25 @@ def _check(volume: Volume, projector: Projector) -> None:
         raise ValueError(f"projector: expected a kneereg.Projector, got {type(projector).__name__}")
 
 
+def _pixel_mask(mask: np.ndarray | None, projector: Projector) -> np.ndarray | None:
+    """``mask`` as the C-contiguous ``(H, W)`` bool array the core reads, checked."""
+    if mask is None:
+        return None
+    m = np.asarray(mask)
+    if m.dtype != np.bool_:
+        raise ValueError(f"mask: expected a bool array, got dtype {m.dtype}")
+    if m.shape != tuple(projector.shape):
+        raise ValueError(f"mask: expected the detector's shape {tuple(projector.shape)}, got {m.shape}")
+    return np.ascontiguousarray(m)
+
+
 def render_drr(
     volume: Volume,
     pose: Pose | np.ndarray | Sequence[Pose],
     projector: Projector,
     method: Literal["siddon", "trilinear", "slices", "slabs"] = "siddon",
     step: float | None = None,
+    mask: np.ndarray | None = None,
 ) -> np.ndarray:
     """Render DRRs of ``volume`` seen under ``pose`` by ``projector``.
 
@@ -53,6 +66,9 @@ def render_drr(
             each sample stands for: exact for axis-parallel rays, so far larger steps
             keep the accuracy; default step :meth:`Volume.slab_step`; the stack is
             built on first use and kept on the volume).
+        mask: ``(H, W)`` bool, the pixels to render; the others are 0 and cost no ray
+            (a caller that reads a region of interest). Each pixel's value is the
+            full render's, bit for bit.
 
     Returns:
         ``(H, W)`` float32 for one pose, ``(B, H, W)`` for a batch.
@@ -69,7 +85,7 @@ def render_drr(
     if method == "slabs":
         step = volume.slab_step(step)
         slabs = volume.slab_stack(step)
-    out = _core.render_drr(*volume.core_args(), poses, *projector.core_args(), method=method, step=step, slabs=slabs)
+    out = _core.render_drr(*volume.core_args(), poses, *projector.core_args(), method=method, step=step, slabs=slabs, mask=_pixel_mask(mask, projector))
     return out if batched else out[0]
 
 
@@ -78,6 +94,7 @@ def render_drr_jacobian(
     pose: Pose | np.ndarray | Sequence[Pose],
     projector: Projector,
     centre: Sequence[float] | np.ndarray,
+    mask: np.ndarray | None = None,
 ) -> np.ndarray:
     """How each pixel of the slice-march DRR (``method="slices"``, every plane) changes
     under a small rigid motion of ``volume``: points ``y`` (camera frame) moving to
@@ -94,7 +111,7 @@ def render_drr_jacobian(
     if c.shape != (3,) or not np.isfinite(c).all():
         raise ValueError(f"centre: expected three finite coordinates (mm), got {centre!r}")
     poses, batched = as_pose_array(pose)
-    out = _core.render_drr_jacobian(*volume.core_args(), poses, *projector.core_args(), tuple(float(x) for x in c))
+    out = _core.render_drr_jacobian(*volume.core_args(), poses, *projector.core_args(), tuple(float(x) for x in c), mask=_pixel_mask(mask, projector))
     return out if batched else out[0]
 
 

@@ -316,6 +316,7 @@ class _LevelView:
     psf: float = 0.0  # detector blur (Gaussian sigma, pixels of the render grid) applied to the DRR
     psf_counts: bool = True  # blur the photon counts exp(-L) (the detector's physics), else L
     background: np.ndarray | None = None  # (h, w) line integrals on the render grid of what does not move with the bone
+    render_mask: np.ndarray | None = None  # (h, w) pixels rendered on the level's own grid (the rest reach no feature); None: all
 
     def drr(self, volumes: list[Volume], poses: np.ndarray) -> np.ndarray:
         """``(B, h, w)`` DRRs (summed over ``volumes``: line integrals add) of ``(B, 4,
@@ -331,18 +332,20 @@ class _LevelView:
         features' fused kernel there; None otherwise)."""
         if self.render_projector is not None:
             return (*self.features(self.drr(volumes, poses)), None)
-        raw = _drr(volumes, self.view @ poses, self.projector, 0.0, background=self.background)
+        raw = _drr(volumes, self.view @ poses, self.projector, 0.0, background=self.background, mask=self.render_mask)
         return (*self.features(raw, psf=self.psf, psf_counts=self.psf_counts), raw)
 
 
-def _drr(volumes: list[Volume], poses: np.ndarray, projector: Projector, psf: float = 0.0, counts: bool = True, background: np.ndarray | None = None) -> np.ndarray:
+def _drr(volumes: list[Volume], poses: np.ndarray, projector: Projector, psf: float = 0.0, counts: bool = True, background: np.ndarray | None = None,
+         mask: np.ndarray | None = None) -> np.ndarray:
     """``(B, h, w)`` DRRs of ``(B, 4, 4)`` camera poses summed over ``volumes`` (line
     integrals add) plus the static ``background`` line integrals, blurred by the
-    detector's ``psf`` (pixels; of ``exp(-L)`` when ``counts``)."""
+    detector's ``psf`` (pixels; of ``exp(-L)`` when ``counts``); the volumes rendered
+    on ``mask``'s pixels only (:func:`~kneereg.drr.render_drr`)."""
     T = np.ascontiguousarray(poses)
-    out = np.asarray(render_drr(volumes[0], T, projector), dtype=np.float64)
+    out = np.asarray(render_drr(volumes[0], T, projector, mask=mask), dtype=np.float64)
     for v in volumes[1:]:
-        out = out + np.asarray(render_drr(v, T, projector), dtype=np.float64)
+        out = out + np.asarray(render_drr(v, T, projector, mask=mask), dtype=np.float64)
     if background is not None:
         out = out + background
     if psf > 0:
@@ -379,7 +382,7 @@ class _Objective:
                 return raws[j][b]
         lv = self.views[j]
         self.renders += 1
-        return _drr(self.volumes, (lv.view @ T)[None], lv.projector, 0.0, background=lv.background)[0]
+        return _drr(self.volumes, (lv.view @ T)[None], lv.projector, 0.0, background=lv.background, mask=lv.render_mask)[0]
 
     def linearizable(self) -> bool:
         """Whether :meth:`linearized` applies: every view rendered on its own grid."""
@@ -393,7 +396,7 @@ class _Objective:
         for j, lv in enumerate(self.views):
             P = lv.view @ T
             raw = self._raw_at(T, j)
-            J = sum(np.asarray(render_drr_jacobian(_zero_border(v), P, lv.projector, bone.centroid), dtype=np.float64) for v in self.volumes)
+            J = sum(np.asarray(render_drr_jacobian(_zero_border(v), P, lv.projector, bone.centroid, mask=lv.render_mask), dtype=np.float64) for v in self.volumes)
             Rv = lv.view[:3, :3]
             A = np.zeros((6, 6))
             A[:3, :3], A[3:, 3:] = Rv / bone.radius, Rv  # reference-camera (rho w, d) -> this view's (w, d)
@@ -403,6 +406,18 @@ class _Objective:
             res.append(f - lv.target)
             ok &= good
         return np.concatenate(res, axis=1), ok
+
+
+def _reach_mask(roi: np.ndarray, reach: int) -> np.ndarray | None:
+    """The pixels within ``reach`` (along rows and columns: the filters' square support)
+    of ``roi``: the only ones whose DRR values reach its features, so the only ones a
+    level renders. None when that is every pixel."""
+    m = np.asarray(roi, dtype=bool)
+    for axis in (0, 1):
+        c = np.cumsum(np.pad(m, [(reach + 1, reach) if a == axis else (0, 0) for a in (0, 1)]).astype(np.int32), axis=axis)
+        n = m.shape[axis]
+        m = (c.take(np.arange(2 * reach + 1, 2 * reach + 1 + n), axis=axis) - c.take(np.arange(n), axis=axis)) > 0
+    return None if m.all() else m
 
 
 def _zero_border(v: Volume) -> Volume:
@@ -676,7 +691,8 @@ def refine_pose(
                 raise _Fail(f"view {j}: the image is flat inside the region of interest at level {f}")
             rproj = projs[j] if area else lp
             bg = _static_drr(lstatic, V, rproj)
-            lviews.append(_LevelView(lp, V, feats, tgt[0], projs[j] if area else None, psf_px if area else psf_px * f, psf_counts, bg))
+            lviews.append(_LevelView(lp, V, feats, tgt[0], projs[j] if area else None, psf_px if area else psf_px * f, psf_counts, bg,
+                                     None if area else _reach_mask(keep, feats.reach(psf_px * f))))
         return _Objective(lvols, lviews), rois, foot
 
     T = T0.copy()

@@ -70,12 +70,18 @@ def _zscore(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return xc / np.where(ok, n, 1.0)[:, None], ok
 
 
+def _radius(sigma: float) -> int:
+    """Pixels a Gaussian of ``sigma`` reaches: its taps' half-width, ``round(4 sigma)``
+    (this module's, OpenCV's and the compiled core's truncation); 0 for no filter."""
+    return int(4.0 * sigma + 0.5) if sigma > 0 else 0
+
+
 def _gauss(x: np.ndarray, sigma: float) -> np.ndarray:
     """Gaussian filter of each image of a ``(B, h, w)`` batch (edges replicated, kernel
     truncated at 4 sigma): ``scipy.ndimage.gaussian_filter(x, (0, s, s), mode="nearest")``,
     computed by OpenCV with the batch as channels, 128 at a time (~5x faster; the filters were half of
     a local-NCC refinement's time)."""
-    r = int(4.0 * sigma + 0.5)
+    r = _radius(sigma)
     if r < 1:
         return x
     k = 2 * r + 1
@@ -122,6 +128,13 @@ class _Features:
         self.compiled = compiled
         self._core_args = (np.ascontiguousarray(mask, dtype=bool), self.kinds, [float(w) for w in self.weights],
                            float(blur), float(self.local_sigma), _LOCAL_FLOOR)
+
+    def reach(self, psf: float = 0.0) -> int:
+        """How far (pixels along rows and columns) a mask pixel's features read the
+        image, with the detector blur ``psf``: the Gaussians' half-widths and the
+        gradient's neighbour. Pixels farther from the mask than this do not matter."""
+        grad = any(k != "i" for k in self.kinds)
+        return _radius(psf) + _radius(self.blur) + int(grad) + _radius(self.local_sigma)
 
     def __call__(self, imgs: np.ndarray, psf: float = 0.0, psf_counts: bool = True) -> tuple[np.ndarray, np.ndarray]:
         if self.compiled:

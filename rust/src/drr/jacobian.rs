@@ -16,7 +16,7 @@
 //! frame; derivatives are per radian of `w` and per mm of `d`.
 
 use super::slices::dominant_axes;
-use super::{check_output, Clip, Pixels, RayFrame};
+use super::{check_mask, check_output, traced, Clip, PixelMask, Pixels, RayFrame};
 use crate::error::{Error, Result};
 use crate::geometry::{Pose, Projector};
 use crate::volume::VolumeView;
@@ -177,6 +177,7 @@ pub fn jacobian(
     poses: &[Pose],
     proj: &Projector,
     centre: [f64; 3],
+    mask: PixelMask,
     out: &mut [f32],
 ) -> Result<()> {
     let (h, w) = (proj.height, proj.width);
@@ -187,6 +188,7 @@ pub fn jacobian(
             actual: format!("{}", out.len()),
         });
     }
+    check_mask(mask, proj)?;
     if !centre.iter().all(|x| x.is_finite()) {
         return Err(Error::Invalid {
             name: "centre",
@@ -211,7 +213,11 @@ pub fn jacobian(
     (0..poses.len() * w).into_par_iter().for_each(|t| {
         let (b, x) = (t / w, t % w);
         for y in 0..h {
-            let j = pixel(vol, &clip, &frames[b], proj, x as f64, y as f64);
+            let j = if traced(mask, w, y, x) {
+                pixel(vol, &clip, &frames[b], proj, x as f64, y as f64)
+            } else {
+                Row6::zeros()
+            };
             for (c, &val) in j.iter().enumerate() {
                 // SAFETY: (b, c, y, x) is inside `out` (checked length) and only this
                 // task writes column x of pose b.
@@ -274,14 +280,22 @@ mod tests {
             pose.t += Vector3::new(2.0, -1.0, 5.0);
             let px = proj.n_pixels();
             let mut jac = vec![0f32; DOF * px];
-            jacobian(&vol, &[pose], &proj, centre.into(), &mut jac).unwrap();
+            jacobian(&vol, &[pose], &proj, centre.into(), None, &mut jac).unwrap();
             for c in 0..DOF {
                 let h = if c < 3 { 1e-3 } else { 0.05 };
                 let (mut plus, mut minus) = ([0.0; 6], [0.0; 6]);
                 (plus[c], minus[c]) = (h, -h);
                 let mut img = vec![0f32; 2 * px];
                 let poses = [moved(&pose, &centre, &plus), moved(&pose, &centre, &minus)];
-                render(&vol, &poses, &proj, Method::Slices { step: 0.9 }, &mut img).unwrap();
+                render(
+                    &vol,
+                    &poses,
+                    &proj,
+                    Method::Slices { step: 0.9 },
+                    None,
+                    &mut img,
+                )
+                .unwrap();
                 let (mut err, mut norm) = (0.0f64, 0.0f64);
                 for p in 0..px {
                     let fd = (img[p] - img[px + p]) as f64 / (2.0 * h);
@@ -304,7 +318,7 @@ mod tests {
         let proj = Projector::new(1000.0, (1.6, 1.6), (8, 8), None).unwrap();
         let pose = Pose::canonical_view(0.0, 700.0);
         let mut out = vec![0f32; DOF * 64];
-        assert!(jacobian(&vol, &[pose], &proj, [f64::NAN, 0.0, 0.0], &mut out).is_err());
-        assert!(jacobian(&vol, &[pose], &proj, [0.0; 3], &mut out[..10]).is_err());
+        assert!(jacobian(&vol, &[pose], &proj, [f64::NAN, 0.0, 0.0], None, &mut out).is_err());
+        assert!(jacobian(&vol, &[pose], &proj, [0.0; 3], None, &mut out[..10]).is_err());
     }
 }

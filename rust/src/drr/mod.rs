@@ -243,7 +243,34 @@ pub(crate) fn check_method(method: Method, vol: &VolumeView) -> Result<()> {
     Ok(())
 }
 
-/// Render `poses.len()` DRRs into `out`, laid out `(B, H, W)` row-major.
+/// The detector pixels a render traces: `None` all of them, else a `(H, W)` row-major
+/// flag per pixel; the others are 0 without a ray cast. What a caller that reads only
+/// some pixels (the refinement's region of interest and its filters' reach) passes.
+pub type PixelMask<'a> = Option<&'a [bool]>;
+
+/// `mask` checked against the detector: `H * W` flags or none.
+pub(crate) fn check_mask(mask: PixelMask, proj: &Projector) -> Result<()> {
+    match mask {
+        Some(m) if m.len() != proj.n_pixels() => Err(Error::Shape {
+            name: "mask",
+            expected: format!(
+                "({}, {}) pixel flags, the detector's",
+                proj.height, proj.width
+            ),
+            actual: format!("{} flags", m.len()),
+        }),
+        _ => Ok(()),
+    }
+}
+
+/// Whether pixel (row `v`, column `u`) of a `w`-wide detector is traced under `mask`.
+#[inline]
+pub(crate) fn traced(mask: PixelMask, w: usize, v: usize, u: usize) -> bool {
+    mask.is_none_or(|m| m[v * w + u])
+}
+
+/// Render `poses.len()` DRRs into `out`, laid out `(B, H, W)` row-major, the pixels
+/// `mask` leaves out set to 0 ([`PixelMask`]).
 ///
 /// Volume values are not scanned up front; if a NaN or inf voxel reaches a ray (or a
 /// line integral overflows float32) the render fails with [`Error::Invalid`].
@@ -252,6 +279,7 @@ pub fn render(
     poses: &[Pose],
     proj: &Projector,
     method: Method,
+    mask: PixelMask,
     out: &mut [f32],
 ) -> Result<()> {
     if let Method::Slabs { .. } = method {
@@ -263,7 +291,7 @@ pub fn render(
         });
     }
     check_method(method, vol)?;
-    render_on(vol, None, poses, proj, method, out)
+    render_on(vol, None, poses, proj, method, mask, out)
 }
 
 /// [`render`] with [`Method::Slabs`]: `stack` is [`slabs::stack`] of `vol` built for
@@ -274,6 +302,7 @@ pub fn render_slabs(
     poses: &[Pose],
     proj: &Projector,
     step: f64,
+    mask: PixelMask,
     out: &mut [f32],
 ) -> Result<()> {
     check_method(Method::Slabs { step }, vol)?;
@@ -294,6 +323,7 @@ pub fn render_slabs(
         poses,
         proj,
         Method::Slabs { step },
+        mask,
         out,
     )
 }
@@ -307,6 +337,7 @@ fn render_on(
     poses: &[Pose],
     proj: &Projector,
     method: Method,
+    mask: PixelMask,
     out: &mut [f32],
 ) -> Result<()> {
     let (h, w) = (proj.height, proj.width);
@@ -317,6 +348,7 @@ fn render_on(
             actual: format!("{}", out.len()),
         });
     }
+    check_mask(mask, proj)?;
     // the reach of each interpolant beyond the non-zero voxels; for slabs, enough
     // that an end sample's whole slab lies in the zeros when a ray starts or stops
     // at the clip box rather than at the grid's face (its slab covers only that part)
@@ -346,7 +378,11 @@ fn render_on(
     };
     let frames: Vec<RayFrame> = poses.iter().map(|p| RayFrame::new(p, vol, proj)).collect();
     let column = |b: usize, u: usize, v0: usize, out: &mut [f32]| {
-        let ray = |v: usize| frames[b].ray(&clip, u as f64, (v0 + v) as f64);
+        let ray = |v: usize| {
+            traced(mask, w, v0 + v, u)
+                .then(|| frames[b].ray(&clip, u as f64, (v0 + v) as f64))
+                .flatten()
+        };
         // Rays in packets of consecutive pixels: neighbours, so their gathers share
         // cache lines and their step counts nearly agree.
         match method {
@@ -596,7 +632,7 @@ mod tests {
     /// One `n x n` DRR of `vol` under `pose` by `method`.
     fn render_one(vol: &VolumeView, pose: Pose, n: usize, method: Method) -> Vec<f32> {
         let mut img = vec![0f32; n * n];
-        render(vol, &[pose], &projector(n), method, &mut img).unwrap();
+        render(vol, &[pose], &projector(n), method, None, &mut img).unwrap();
         img
     }
 
@@ -639,7 +675,7 @@ mod tests {
             Pose::from_axis_angle(Vector3::new(0.4, -0.7, 0.2), Vector3::new(3.0, -4.0, 700.0));
         let proj = projector(32);
         let mut img = vec![0f32; 32 * 32];
-        render(&vol, &[pose], &proj, Method::Siddon, &mut img).unwrap();
+        render(&vol, &[pose], &proj, Method::Siddon, None, &mut img).unwrap();
         let inv = pose.inverse();
         let lo = Vector3::new(-15.0, -24.0, -22.5);
         let hi = lo + Vector3::new(30.0, 48.0, 45.0);
@@ -665,6 +701,7 @@ mod tests {
             &[pose],
             &proj,
             Method::Trilinear { step: 0.7 },
+            None,
             &mut tri,
         )
         .unwrap();
@@ -675,7 +712,7 @@ mod tests {
         // samples stand for their part of the clipped segment, so the chord is exact
         for step in [1.0, 8.0, 13.0] {
             let mut sl = vec![0f32; 32 * 32];
-            render(&vol, &[pose], &proj, Method::Slices { step }, &mut sl).unwrap();
+            render(&vol, &[pose], &proj, Method::Slices { step }, None, &mut sl).unwrap();
             for (a, b) in sl.iter().zip(&img) {
                 assert_relative_eq!(*a, *b, epsilon = 1e-4, max_relative = 1e-5);
             }
@@ -732,7 +769,7 @@ mod tests {
             let fine = render_one(&vol, pose, 24, Method::Trilinear { step: 0.05 });
             let sl = render_one(&vol, pose, 24, Method::Slices { step: k });
             let mut sb = vec![0f32; 24 * 24];
-            render_slabs(&vol, &stack, &[pose], &proj, k, &mut sb).unwrap();
+            render_slabs(&vol, &stack, &[pose], &proj, k, None, &mut sb).unwrap();
             let (e_sl, e_sb) = (rel_l1(&sl, &fine), rel_l1(&sb, &fine));
             assert!(
                 e_sb < 1.5e-2 && e_sb * 5.0 < e_sl,
@@ -742,8 +779,16 @@ mod tests {
         // a stack of the wrong size, and slabs through `render`, are errors
         let mut img = vec![0f32; 24 * 24];
         let pose = Pose::canonical_view(0.0, 700.0);
-        assert!(render_slabs(&vol, &stack[1..], &[pose], &proj, k, &mut img).is_err());
-        assert!(render(&vol, &[pose], &proj, Method::Slabs { step: k }, &mut img).is_err());
+        assert!(render_slabs(&vol, &stack[1..], &[pose], &proj, k, None, &mut img).is_err());
+        assert!(render(
+            &vol,
+            &[pose],
+            &proj,
+            Method::Slabs { step: k },
+            None,
+            &mut img
+        )
+        .is_err());
     }
 
     #[test]
@@ -754,12 +799,81 @@ mod tests {
         let near = Pose::from_axis_angle(Vector3::zeros(), Vector3::new(0.0, 0.0, 700.0));
         let proj = projector(8);
         let mut out = vec![0f32; 2 * 64];
-        render(&vol, &[far, near], &proj, Method::Siddon, &mut out).unwrap();
+        render(&vol, &[far, near], &proj, Method::Siddon, None, &mut out).unwrap();
         assert!(out[..64].iter().all(|&x| x == 0.0));
         assert!(out[64..].iter().any(|&x| x > 0.0));
         let mut single = vec![0f32; 64];
-        render(&vol, &[near], &proj, Method::Siddon, &mut single).unwrap();
+        render(&vol, &[near], &proj, Method::Siddon, None, &mut single).unwrap();
         assert_eq!(&out[64..], &single[..]);
+    }
+
+    #[test]
+    fn masked_pixels_are_zero_and_the_rest_unchanged() {
+        let shape = [9, 10, 11];
+        let data: Vec<f32> = (0..990).map(|i| ((i * 37) % 11) as f32 * 0.01).collect();
+        let vol = VolumeView::new(&data, shape, [2.0, 1.5, 1.0], [-9.0, -7.5, -5.5]).unwrap();
+        let poses = [
+            Pose::canonical_view(0.3, 700.0),
+            Pose::canonical_view(1.9, 690.0),
+        ];
+        let proj = projector(16);
+        // a diamond of traced pixels, not aligned with the tiles
+        let mask: Vec<bool> = (0..256i32)
+            .map(|p| (p / 16 - 7).abs() + (p % 16 - 9).abs() < 6)
+            .collect();
+        let k = 2.0;
+        let planes = slabs::planes_per_sample(k, &vol.spacing);
+        let mut stack = vec![0f32; slabs::Layout::new(shape, planes).unwrap().len];
+        slabs::stack(&vol, planes, &mut stack).unwrap();
+        for m in [
+            Method::Siddon,
+            Method::Trilinear { step: 0.7 },
+            Method::Slices { step: 1.5 },
+            Method::Slabs { step: k },
+        ] {
+            let (mut full, mut part) = (vec![0f32; 512], vec![1f32; 512]);
+            if let Method::Slabs { step } = m {
+                render_slabs(&vol, &stack, &poses, &proj, step, None, &mut full).unwrap();
+                render_slabs(&vol, &stack, &poses, &proj, step, Some(&mask), &mut part).unwrap();
+            } else {
+                render(&vol, &poses, &proj, m, None, &mut full).unwrap();
+                render(&vol, &poses, &proj, m, Some(&mask), &mut part).unwrap();
+            }
+            for (i, (&a, &b)) in full.iter().zip(&part).enumerate() {
+                assert_eq!(b, if mask[i % 256] { a } else { 0.0 }, "{m:?} pixel {i}");
+            }
+            assert!(full
+                .iter()
+                .zip(&mask.repeat(2))
+                .any(|(&a, &t)| t && a > 0.0));
+        }
+        let mut jf = vec![0f32; 2 * jacobian::DOF * 256];
+        let mut jp = vec![1f32; 2 * jacobian::DOF * 256];
+        jacobian::jacobian(&vol, &poses, &proj, [0.0; 3], None, &mut jf).unwrap();
+        jacobian::jacobian(&vol, &poses, &proj, [0.0; 3], Some(&mask), &mut jp).unwrap();
+        for (i, (&a, &b)) in jf.iter().zip(&jp).enumerate() {
+            assert_eq!(b, if mask[i % 256] { a } else { 0.0 }, "jacobian value {i}");
+        }
+        // a mask of another detector's size is an error, not a panic
+        let mut img = vec![0f32; 256];
+        assert!(render(
+            &vol,
+            &poses[..1],
+            &proj,
+            Method::Siddon,
+            Some(&mask[1..]),
+            &mut img
+        )
+        .is_err());
+        assert!(jacobian::jacobian(
+            &vol,
+            &poses[..1],
+            &proj,
+            [0.0; 3],
+            Some(&mask[1..]),
+            &mut jf[..1536]
+        )
+        .is_err());
     }
 
     #[test]
@@ -771,7 +885,7 @@ mod tests {
         let pose = Pose::canonical_view(0.3, 700.0);
         let proj = projector(16);
         let mut full = vec![0f32; 256];
-        render(&vol, &[pose], &proj, Method::Siddon, &mut full).unwrap();
+        render(&vol, &[pose], &proj, Method::Siddon, None, &mut full).unwrap();
         let mut per = vec![0f32; 3 * 256];
         render_labels(&vol, &labels, &[0, 1, 2], &[pose], &proj, &mut per).unwrap();
         for p in 0..256 {
@@ -964,7 +1078,7 @@ mod tests {
         let proj = Projector::new(1000.0, (3.0, 3.0), (h, w), None).unwrap();
         let mut img = vec![0f32; 2 * h * w];
         let far = Pose::from_axis_angle(Vector3::zeros(), Vector3::new(9000.0, 0.0, 700.0));
-        render(&vol, &[far, pose], &proj, Method::Siddon, &mut img).unwrap();
+        render(&vol, &[far, pose], &proj, Method::Siddon, None, &mut img).unwrap();
         assert!(img[..h * w].iter().all(|&x| x == 0.0));
         let inv = pose.inverse();
         let lo = Vector3::new(-12.0, -14.0, -16.0);
@@ -994,7 +1108,7 @@ mod tests {
             data[21] = bad;
             let vol = VolumeView::new(&data, [4, 4, 4], [2.0; 3], [-3.0; 3]).unwrap();
             for m in [Method::Siddon, Method::Trilinear { step: 0.5 }] {
-                let err = render(&vol, &[pose], &proj, m, &mut out).unwrap_err();
+                let err = render(&vol, &[pose], &proj, m, None, &mut out).unwrap_err();
                 assert!(err.to_string().contains("non-finite"), "{err}");
             }
             assert!(render_labels(&vol, &lm, &[1], &[pose], &proj, &mut labels_out).is_err());
@@ -1013,6 +1127,7 @@ mod tests {
                 &[pose],
                 &projector(4),
                 Method::Trilinear { step },
+                None,
                 &mut out
             )
             .is_err());

@@ -167,11 +167,13 @@ pub(super) const LANES: usize = 64;
 
 /// Parametric line integrals (sum of voxel value x parametric length) of up to
 /// [`LANES`] walks, into `out[..walks.len()]`: the AVX2 packet loop where the CPU has
-/// it (and flat indices fit in i32), else the scalar loop per walk.
+/// it (and flat indices fit in i32), else the scalar loop per walk. A lone walk takes
+/// the packet loop too, so a pixel's value does not depend on which rays share its
+/// packet (a masked render equals the full one on its pixels).
 pub(super) fn integrate(data: &[f32], walks: &[Walk], out: &mut [f64]) {
     debug_assert!(walks.len() <= LANES && out.len() >= walks.len());
     #[cfg(target_arch = "x86_64")]
-    if walks.len() > 1 && data.len() <= i32::MAX as usize && super::has_avx2_fma() {
+    if !walks.is_empty() && data.len() <= i32::MAX as usize && super::has_avx2_fma() {
         // SAFETY: the CPU supports AVX2 and FMA (checked above).
         unsafe { avx2::integrate(data, walks, out) };
         return;

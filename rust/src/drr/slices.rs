@@ -183,7 +183,7 @@ pub(super) const LANES: usize = 16;
 pub(super) fn integrate(vol: &VolumeView, rays: &[Slices], out: &mut [f64]) {
     debug_assert!(rays.len() <= LANES && out.len() >= rays.len());
     #[cfg(target_arch = "x86_64")]
-    if rays.len() > 1 && vol.data.len() <= i32::MAX as usize && super::has_avx2_fma() {
+    if !rays.is_empty() && vol.data.len() <= i32::MAX as usize && super::has_avx2_fma() {
         // SAFETY: the CPU supports AVX2 and FMA (checked above).
         unsafe { avx2::integrate(vol, rays, out) };
         for (o, r) in out.iter_mut().zip(rays) {

@@ -61,7 +61,7 @@ pub(super) const LANES: usize = 16;
 pub(super) fn integrate(vol: &VolumeView, marches: &[March], out: &mut [f64]) {
     debug_assert!(marches.len() <= LANES && out.len() >= marches.len());
     #[cfg(target_arch = "x86_64")]
-    if marches.len() > 1 && vol.data.len() <= i32::MAX as usize && super::has_avx2_fma() {
+    if !marches.is_empty() && vol.data.len() <= i32::MAX as usize && super::has_avx2_fma() {
         // SAFETY: the CPU supports AVX2 and FMA (checked above).
         unsafe { avx2::integrate(vol, marches, out) };
         return;

@@ -98,10 +98,27 @@ fn method(name: &str, step: Option<f64>, spacing: (f64, f64, f64)) -> PyResult<M
     }
 }
 
-/// DRRs of `volume` under each pose: `(B, H, W)` float32. `method="slabs"` reads
-/// `slabs`, the volume's `slab_stack` for the same step.
+/// The `(H, W)` bool pixel mask of a render (`drr::PixelMask`), its shape the detector's.
+fn pixel_mask<'a>(
+    mask: &'a Option<PyReadonlyArrayDyn<'_, bool>>,
+    shape: (usize, usize),
+) -> PyResult<Option<&'a [bool]>> {
+    let Some(m) = mask else { return Ok(None) };
+    if m.shape() != [shape.0, shape.1] {
+        return Err(Error::Shape {
+            name: "mask",
+            expected: format!("({}, {}), the detector's shape", shape.0, shape.1),
+            actual: format!("{:?}", m.shape()),
+        }
+        .into());
+    }
+    Ok(Some(contiguous("mask", m)?))
+}
+
+/// DRRs of `volume` under each pose: `(B, H, W)` float32, 0 where `mask` is false.
+/// `method="slabs"` reads `slabs`, the volume's `slab_stack` for the same step.
 #[pyfunction]
-#[pyo3(signature = (volume, spacing, origin, poses, sdd, pixel_spacing, shape, principal_point, method="siddon", step=None, slabs=None))]
+#[pyo3(signature = (volume, spacing, origin, poses, sdd, pixel_spacing, shape, principal_point, method="siddon", step=None, slabs=None, mask=None))]
 #[allow(clippy::too_many_arguments)]
 fn render_drr<'py>(
     py: Python<'py>,
@@ -116,10 +133,12 @@ fn render_drr<'py>(
     method: &str,
     step: Option<f64>,
     slabs: Option<PyReadonlyArrayDyn<'py, f32>>,
+    mask: Option<PyReadonlyArrayDyn<'py, bool>>,
 ) -> PyResult<Bound<'py, PyArrayDyn<f32>>> {
     let vol = grid_view(&volume, spacing, origin)?;
     let (poses, _) = poses_from_array(&poses)?;
     let proj = projector(sdd, pixel_spacing, shape, principal_point)?;
+    let mask = pixel_mask(&mask, shape)?;
     let m = self::method(method, step, spacing)?;
     let mut out = vec![0f32; poses.len() * proj.n_pixels()];
     match (m, &slabs) {
@@ -133,7 +152,7 @@ fn render_drr<'py>(
                 .into());
             }
             let stack = contiguous("slabs", stack)?;
-            py.detach(|| drr::render_slabs(&vol, stack, &poses, &proj, step, &mut out))?
+            py.detach(|| drr::render_slabs(&vol, stack, &poses, &proj, step, mask, &mut out))?
         }
         (Method::Slabs { .. }, None) => {
             return Err(Error::Invalid {
@@ -151,7 +170,7 @@ fn render_drr<'py>(
             }
             .into())
         }
-        (_, None) => py.detach(|| drr::render(&vol, &poses, &proj, m, &mut out))?,
+        (_, None) => py.detach(|| drr::render(&vol, &poses, &proj, m, mask, &mut out))?,
     }
     let arr = ArrayD::from_shape_vec(IxDyn(&[poses.len(), shape.0, shape.1]), out)
         .map_err(|e| pyo3::exceptions::PyRuntimeError::new_err(e.to_string()))?;
@@ -214,9 +233,9 @@ fn render_drr_labels<'py>(
 
 /// The slice-march DRR's derivative with respect to a rigid motion of `volume` under
 /// each pose: `(B, 6, H, W)` float32, per radian of rotation about `centre` (volume
-/// frame, mm; camera axes) and per mm of translation (camera axes).
+/// frame, mm; camera axes) and per mm of translation (camera axes); 0 where `mask` is false.
 #[pyfunction]
-#[pyo3(signature = (volume, spacing, origin, poses, sdd, pixel_spacing, shape, principal_point, centre))]
+#[pyo3(signature = (volume, spacing, origin, poses, sdd, pixel_spacing, shape, principal_point, centre, mask=None))]
 #[allow(clippy::too_many_arguments)]
 fn render_drr_jacobian<'py>(
     py: Python<'py>,
@@ -229,14 +248,16 @@ fn render_drr_jacobian<'py>(
     shape: (usize, usize),
     principal_point: (f64, f64),
     centre: (f64, f64, f64),
+    mask: Option<PyReadonlyArrayDyn<'py, bool>>,
 ) -> PyResult<Bound<'py, PyArrayDyn<f32>>> {
     let vol = grid_view(&volume, spacing, origin)?;
     let (poses, _) = poses_from_array(&poses)?;
     let proj = projector(sdd, pixel_spacing, shape, principal_point)?;
+    let mask = pixel_mask(&mask, shape)?;
     let dof = drr::jacobian::DOF;
     let mut out = vec![0f32; poses.len() * dof * proj.n_pixels()];
     let c = [centre.0, centre.1, centre.2];
-    py.detach(|| drr::jacobian::jacobian(&vol, &poses, &proj, c, &mut out))?;
+    py.detach(|| drr::jacobian::jacobian(&vol, &poses, &proj, c, mask, &mut out))?;
     let arr = ArrayD::from_shape_vec(IxDyn(&[poses.len(), dof, shape.0, shape.1]), out)
         .map_err(|e| pyo3::exceptions::PyRuntimeError::new_err(e.to_string()))?;
     Ok(arr.into_pyarray(py))
