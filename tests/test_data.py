@@ -294,3 +294,50 @@ def test_real_ct_with_user_labels_diffdrr_chest() -> None:
     assert bone.grid.max() > 0.02 and bone.grid[0].max() == 0  # bone inside, empty border
     img = render_drr(bone.volume, Pose.canonical_view(0.0), Projector(shape=(64, 64)))
     assert img.max() > 0.5 and (img > 0).mean() < 0.5
+
+
+def test_reposed_groups_flex_the_other_bones_as_the_studies_radiographs(tmp_path) -> None:
+    """``p_articulate``: a training group's whole-CT DRRs with the other bones flexed
+    ``d`` deg away from the CT's posture equal an independent composition -- the CT with
+    those bones' voxels set to water at the view's pose, plus their contrast over water
+    moved by :func:`kneereg.anatomy.flexion_moves` -- while the model's bone, its mask
+    and labels stay; validation streams are never re-posed; bad settings are named."""
+    from pathlib import Path
+
+    from kneereg import Volume, render_drr
+    from kneereg.anatomy import femur_frame_of, flexion_moves
+    from kneereg.data.patients import load_patient_cache
+    from kneereg.io.ct import MU_WATER
+
+    deg = 40.0
+    cfgs = {p: small_cfg(cache_dir=str(tmp_path), render="full", views_per_volume=2, p_articulate=p, articulate_deg=(deg, deg), augment={"enabled": False})
+            for p in (0.0, 1.0)}
+    dirs = prepare_patients(cfgs[1.0], ["3"], "femur", 16, 3.0, workers=1, progress=False)
+    still = DrrDataset(dirs, cfgs[0.0], 2, seed=4, augment=True).batch_samples(0)
+    moved = DrrDataset(dirs, cfgs[1.0], 2, seed=4, augment=True).batch_samples(0)
+    b = load_patient_cache(Path(dirs[0])).bone
+    lab, full = np.asarray(b.full_label_map), b.full
+    frame = femur_frame_of(lab, full.spacing, full.origin)
+    assert frame is not None
+    pat = lab == 4  # the synthetic knee's patella
+    assert pat.any()
+    mu = np.asarray(full.data)
+    tissue = Volume(np.where(pat, np.float32(MU_WATER), mu).astype(np.float32), full.spacing, full.origin)
+    contrast = Volume(np.where(pat, np.maximum(mu - MU_WATER, 0), 0).astype(np.float32), full.spacing, full.origin)
+    move = flexion_moves(frame, deg)["patella"]
+    proj = cfgs[1.0].projector()
+    for s, m in zip(still, moved):
+        for k in ("pose", "mask", "uv", "points", "indices"):
+            assert torch.equal(s[k], m[k]), k
+        T = s["pose"].numpy()
+        want = render_drr(tissue, T, proj) + render_drr(contrast, T @ move, proj)
+        got = m["drr"][0].numpy()
+        np.testing.assert_allclose(got, want, atol=2e-4 * want.max())
+        assert np.abs(got - s["drr"][0].numpy()).max() > 0.05 * want.max()  # the patella moved
+    val = DrrDataset(dirs, cfgs[1.0], 2, seed=4, augment=False).batch_samples(0)
+    assert all(torch.equal(v["drr"], s["drr"]) for v, s in zip(val, still))
+    for bad in ({"p_articulate": 1.5}, {"articulate_deg": (50.0, 10.0)}, {"articulate_deg": (0.0, float("nan"))}, {"articulate_deg": 30.0}):
+        with pytest.raises(ValueError, match="p_articulate|articulate_deg"):
+            small_cfg(render="full", **bad)
+    with pytest.raises(ValueError, match="render='full'"):
+        small_cfg(render="bone", p_articulate=0.5)

@@ -100,7 +100,8 @@ def render_drr_jacobian(
     under a small rigid motion of ``volume``: points ``y`` (camera frame) moving to
     ``c + exp(w) (y - c) + d``, ``c`` the camera position of ``centre`` (mm, volume
     frame). One pass instead of twelve probe renders; the volume must vanish where the
-    rays enter and leave it (a zero border, as a cropped bone has).
+    rays enter and leave it (a zero border, as a cropped bone has). ``mask``: as
+    :func:`render_drr`'s (the derivatives of the other pixels are 0).
 
     Returns:
         ``(6, H, W)`` float32 for one pose, ``(B, 6, H, W)`` for a batch: the

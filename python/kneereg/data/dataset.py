@@ -87,6 +87,11 @@ class DataConfig:
     # integral instead (the bone-only DRR, from the same labelled traversal), so one
     # model serves both inputs
     p_bone_only: float = 0.0
+    # render=full, training stream: the share of groups (one CT's views) whose other
+    # bones are flexed away from the CT's posture by a uniform draw of articulate_deg
+    # (degrees, the model's bone and the soft tissue held; kneereg.data.posture)
+    p_articulate: float = 0.0
+    articulate_deg: tuple[float, float] = (-20.0, 80.0)
     method: str = "siddon"  # siddon | trilinear
     views_per_volume: int = 2  # consecutive samples sharing one patient (batch_size % this == 0)
     num_workers: int = 2  # data-loader processes (0: in the training process)
@@ -102,6 +107,14 @@ class DataConfig:
             raise ValueError(f"data.p_bone_only must be a probability in [0, 1], got {self.p_bone_only!r}")
         if self.p_bone_only > 0 and self.render != "full":
             raise ValueError(f"data.p_bone_only needs render='full' (bone-only views are drawn from its traversal), got render={self.render!r}")
+        if not 0.0 <= self.p_articulate <= 1.0:
+            raise ValueError(f"data.p_articulate must be a probability in [0, 1], got {self.p_articulate!r}")
+        if self.p_articulate > 0 and self.render != "full":
+            raise ValueError(f"data.p_articulate needs render='full' (the other bones come from the whole CT), got render={self.render!r}")
+        lo_hi = tuple(self.articulate_deg) if isinstance(self.articulate_deg, (list, tuple)) else ()
+        if len(lo_hi) != 2 or not all(isinstance(d, (int, float)) and np.isfinite(d) for d in lo_hi) or not -90.0 <= lo_hi[0] <= lo_hi[1] <= 150.0:
+            raise ValueError(f"data.articulate_deg must be [lo, hi] degrees with -90 <= lo <= hi <= 150, got {self.articulate_deg!r}")
+        self.articulate_deg = (float(lo_hi[0]), float(lo_hi[1]))
         if self.source not in ("phantom", "cohort", "synthetic"):
             raise ValueError(f"data.source must be 'phantom', 'cohort' or 'synthetic', got {self.source!r}")
         if self.n_points <= 0:
@@ -214,6 +227,7 @@ class DrrDataset(IterableDataset):
         self.augment = augment
         self.order = order
         self._patients: list[Patient] | None = None
+        self._postures: dict[int, Any] = {}  # patient index -> kneereg.data.posture.Posture (built on first use)
         #: set to a dict to accumulate seconds per stage (render, labels, augment, python)
         self.timings: dict[str, float] | None = None
 
@@ -227,6 +241,7 @@ class DrrDataset(IterableDataset):
     def __getstate__(self) -> dict[str, Any]:
         state = self.__dict__.copy()
         state["_patients"] = None if all(isinstance(s, str) for s in self.sources) else self._patients
+        state["_postures"] = {}
         return state
 
     def __len__(self) -> int:
@@ -250,6 +265,14 @@ class DrrDataset(IterableDataset):
         for j in range(groups):
             out.extend(self.group_samples(b * groups + j))
         return out
+
+    def _posture(self, pi: int) -> Any:
+        """Patient ``pi``'s :class:`~kneereg.data.posture.Posture` (kept per process)."""
+        if pi not in self._postures:
+            from .posture import Posture
+
+            self._postures[pi] = Posture(self.patients[pi])
+        return self._postures[pi]
 
     def group_samples(self, q: int) -> list[dict[str, torch.Tensor]]:
         """The ``views_per_volume`` samples of group ``q``: one patient, independent poses."""
@@ -282,6 +305,10 @@ class DrrDataset(IterableDataset):
             clean = chans.sum(1)  # (V, H, W)
             sel = [i for i, v in enumerate(labs) if v in pat.bone.labels]
             bone_path = chans[:, sel].sum(1)  # (V, H, W) in-grid bone only
+            if self.augment and cfg.p_articulate > 0:
+                ar = np.random.default_rng([self.seed, self.rank, q, 1 << 20])  # its own stream: other configs keep theirs
+                if ar.random() < cfg.p_articulate:
+                    clean = self._posture(pi).repose(clean, mats, proj, ar.uniform(*cfg.articulate_deg))
         t2 = time.perf_counter()
         t_labels = t_aug = 0.0
         volume = torch.from_numpy(np.array(pat.bone.grid, dtype=np.float32))[None]  # (1, G, G, G)
