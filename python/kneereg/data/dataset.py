@@ -43,7 +43,7 @@ import time
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -52,6 +52,9 @@ from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 from ..geometry import Projector, sample_training_pose
 from .augment import AugmentConfig, augment_image
 from .patients import Patient, PatientSpec, cohort_patients, ensure_cached, load_patient_cache
+
+if TYPE_CHECKING:
+    from .posture import Posture
 
 RENDERS = ("bone", "full")
 
@@ -227,7 +230,7 @@ class DrrDataset(IterableDataset):
         self.augment = augment
         self.order = order
         self._patients: list[Patient] | None = None
-        self._postures: dict[int, Any] = {}  # patient index -> kneereg.data.posture.Posture (built on first use)
+        self._postures: dict[int, Posture] = {}  # patient index -> its re-posing (built on first use)
         #: set to a dict to accumulate seconds per stage (render, labels, augment, python)
         self.timings: dict[str, float] | None = None
 
@@ -266,7 +269,7 @@ class DrrDataset(IterableDataset):
             out.extend(self.group_samples(b * groups + j))
         return out
 
-    def _posture(self, pi: int) -> Any:
+    def _posture(self, pi: int) -> Posture:
         """Patient ``pi``'s :class:`~kneereg.data.posture.Posture` (kept per process)."""
         if pi not in self._postures:
             from .posture import Posture
