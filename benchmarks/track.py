@@ -62,13 +62,10 @@ def main(argv: list[str] | None = None) -> int:
         os.environ[k] = str(a.threads)
     import numpy as np
 
-    from kneereg.anatomy import anatomical_frames, flex, knee_side
-    from kneereg.capture import degrade
-    from kneereg.data.bone import BONES
-    from kneereg.geometry import Pose, Projector, rotation_matrix, sample_training_pose
+    from kneereg.geometry import Pose, Projector
     from kneereg.io.ct import CT
     from kneereg.metrics import pose_errors
-    from kneereg.phantom.articulate import bone_volumes, render_posture
+    from kneereg.phantom.articulate import flexing_sequence
     from kneereg.phantom.llp26 import LLP26_HELD_OUT, make_llp26_knee
     from kneereg.register import Registrar, default_model_path
     from kneereg.track import TrackOptions, track
@@ -78,25 +75,12 @@ def main(argv: list[str] | None = None) -> int:
     load0 = os.getloadavg()
     knee = make_llp26_knee(a.subject, spacing=1.0, seed=a.subject)
     ct = CT.from_grid(knee.hu, knee.spacing, knee.origin, knee.labels, source=f"llp26-{a.subject}")
-    side = knee_side(ct.labels, ct.affine, BONES)
-    frames = anatomical_frames(ct.labels, ct.affine, BONES, side)
-    rng = np.random.default_rng(7)
-    T = sample_training_pose(rng, sod=700.0)
-    shift = np.eye(4)
-    shift[:3, 3] = -frames["femur"][:3, 3]
-    cams = [T.matrix @ shift, Pose(T.R @ rotation_matrix([0.0, 0.0, np.pi / 2]), T.t).matrix @ shift][: a.views]
-    rel = [cams[1] @ np.linalg.inv(cams[0])] if a.views == 2 else None
-    vols = bone_volumes(ct, BONES)
     proj = Projector()
-    degs = np.linspace(0.0, a.max_flexion, a.frames)
-    seq, truths = [], []
-    orbit = np.linspace(0.0, a.orbit_deg, a.frames)
-    for i, d in enumerate(degs):
-        turn = flex(frames["femur"] @ np.array([[0, 0, 1, 0], [0, 1, 0, 0], [-1, 0, 0, 0], [0, 0, 0, 1.0]]), orbit[i])  # about the femur's long axis (its frame's z)
-        moves = {"femur": turn, "tibia": turn @ flex(frames["femur"], d), "fibula": turn @ flex(frames["femur"], d), "patella": turn @ flex(frames["femur"], 2 / 3 * d)}
-        imgs = [degrade(render_posture(ct, vols, {b: c @ m for b, m in moves.items()}, proj), np.random.default_rng([i, j])) for j, c in enumerate(cams)]
-        seq.append((imgs, [proj] * a.views))
-        truths.append(cams[0] @ moves[a.bone])  # world -> first camera
+    sim = flexing_sequence(ct, a.frames, a.views, a.max_flexion, a.orbit_deg, proj)
+    side, degs, cams = sim.side, sim.flexion_deg, sim.cameras
+    rel = [cams[1] @ np.linalg.inv(cams[0])] if a.views == 2 else None
+    seq = [(imgs, [proj] * a.views) for imgs in sim.images]
+    truths = [sim.truth(i, a.bone) for i in range(a.frames)]  # world -> first camera
     reg = Registrar(default_model_path(a.bone), refine=True, threads=a.threads, refine_options={"psf_px": 1.0})
     t = time.perf_counter()
     prepared = reg.prepare_arrays(ct.hu, ct.labels, ct.spacing, ct.origin, a.bone)

@@ -139,3 +139,33 @@ def test_the_femur_frame_of_a_grid_is_the_worlds_and_needs_no_fibula(knee_ct) ->
     centre = -(np.asarray(ct.labels.shape) - 1) / 2 * np.asarray(k.spacing)
     moved = femur_frame_of(ct.labels, k.spacing, None)
     assert moved is not None and np.allclose(moved[:3, :3], want[:3, :3]) and np.allclose(moved[:3, 3], want[:3, 3] - np.asarray(k.origin) + centre)
+
+
+def test_a_flexing_sequence_flexes_and_turns_by_its_schedule(knee_ct) -> None:
+    """``flexing_sequence``: frame i's tibia is flexed ``flexion_deg[i]`` relative to the
+    femur (the joint angles read it back), the patella by two thirds of it, the femur
+    turned by its share of ``orbit_deg``; the cameras are the truth's."""
+    from kneereg.geometry import Projector
+    from kneereg.phantom.articulate import flexing_sequence
+
+    ct, _ = knee_ct
+    proj = Projector(shape=(48, 48), pixel_spacing=(4.0, 4.0))
+    sim = flexing_sequence(ct, frames=4, views=2, max_flexion=60.0, orbit_deg=30.0, projector=proj)
+    np.testing.assert_allclose(sim.flexion_deg, [0, 20, 40, 60])
+    assert len(sim.images) == 4 and all(len(v) == 2 and v[0].shape == (48, 48) for v in sim.images)
+    side = knee_side(ct.labels, ct.affine, BONES)
+    frames = anatomical_frames(ct.labels, ct.affine, BONES, side)
+    for i, d in enumerate(sim.flexion_deg):
+        m = sim.moves[i]
+        turn = np.degrees(np.arccos(np.clip((np.trace(m["femur"][:3, :3]) - 1) / 2, -1, 1)))
+        assert turn == pytest.approx(10.0 * i, abs=1e-6)
+        rel_t = np.linalg.inv(m["femur"]) @ m["tibia"]
+        rel_p = np.linalg.inv(m["femur"]) @ m["patella"]
+        a0, a = joint_angles(frames["femur"], frames["tibia"], side), joint_angles(frames["femur"], rel_t @ frames["tibia"], side)
+        assert a.flexion_deg - a0.flexion_deg == pytest.approx(d, abs=1e-6)
+        assert a.valgus_deg == pytest.approx(a0.valgus_deg, abs=1e-6)
+        ang_p = np.degrees(np.arccos(np.clip((np.trace(rel_p[:3, :3]) - 1) / 2, -1, 1)))
+        assert ang_p == pytest.approx(2 / 3 * d, abs=1e-6)
+        np.testing.assert_allclose(sim.truth(i, "tibia", 1), sim.cameras[1] @ m["tibia"])
+    with pytest.raises(ValueError, match="views"):
+        flexing_sequence(ct, frames=2, views=3, projector=proj)

@@ -14,6 +14,7 @@ evaluation states.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Mapping
 
 import numpy as np
@@ -24,7 +25,7 @@ from ..geometry import Pose, Projector
 from ..io.ct import CT, MU_WATER, hu_to_mu
 from ..volume import Volume
 
-__all__ = ["FlexedKnee", "bone_volumes", "flex", "flexion_moves", "render_posture", "PATELLA_RATIO"]  # flex, flexion_moves: kneereg.anatomy
+__all__ = ["FlexedKnee", "FlexingSequence", "bone_volumes", "flex", "flexing_sequence", "flexion_moves", "render_posture", "PATELLA_RATIO"]  # flex, flexion_moves: kneereg.anatomy
 
 
 def bone_volumes(ct: CT, values: Mapping[str, int]) -> dict[str, Volume]:
@@ -71,3 +72,56 @@ class FlexedKnee:
         cam = pose.matrix @ self.world_to_prepared
         moves = flexion_moves(self.femur_frame, flexion_deg, held=self.bone)
         return render_posture(self.ct, self.volumes, {b: cam @ m for b, m in moves.items()}, projector)
+
+
+@dataclass
+class FlexingSequence:
+    """A simulated kinematics sequence of one CT (:func:`flexing_sequence`)."""
+
+    side: str  # the knee's side ("left" / "right")
+    flexion_deg: np.ndarray  # (F,) the knee's flexion away from the CT's posture per frame
+    cameras: list[np.ndarray]  # per view: (4, 4) world -> camera
+    moves: list[dict[str, np.ndarray]]  # per frame: (4, 4) world -> world move of each bone
+    images: list[list[np.ndarray]]  # per frame, per view: the realistic radiograph (H, W)
+
+    def truth(self, frame: int, bone: str, view: int = 0) -> np.ndarray:
+        """(4, 4) world -> camera ``view`` of ``bone`` in ``frame`` (the CT's world frame)."""
+        return self.cameras[view] @ self.moves[frame][bone]
+
+
+def flexing_sequence(ct: CT, frames: int = 60, views: int = 2, max_flexion: float = 90.0, orbit_deg: float = 0.0,
+                     projector: Projector | None = None, values: Mapping[str, int] | None = None, seed: int = 7) -> FlexingSequence:
+    """A knee flexing 0 -> ``max_flexion`` deg in ``frames`` frames (tibia and fibula about
+    the femur's flexion axis, the patella by :data:`PATELLA_RATIO`; the soft tissue with the
+    femur), the whole leg turned 0 -> ``orbit_deg`` about the femur's long axis, seen in one
+    or two views (the second turned 90 deg about the CT's long axis through the femur; a training-range
+    pose of ``seed``) through the realistic detector (:func:`kneereg.capture.degrade`, a
+    seed per frame and view) -- the sequence the tracking benchmark registers."""
+    from ..anatomy import anatomical_frames, knee_side
+    from ..capture import degrade
+    from ..data.bone import BONES
+    from ..geometry import rotation_matrix, sample_training_pose
+
+    if views not in (1, 2):
+        raise ValueError(f"views: expected 1 or 2, got {views!r}")
+    if frames < 1:
+        raise ValueError(f"frames: expected at least 1, got {frames!r}")
+    table = dict(BONES if values is None else values)
+    proj = projector or Projector()
+    side = knee_side(ct.labels, ct.affine, table)
+    femur = anatomical_frames(ct.labels, ct.affine, table, side)["femur"]
+    T = sample_training_pose(np.random.default_rng(seed), sod=700.0)
+    shift = np.eye(4)
+    shift[:3, 3] = -femur[:3, 3]
+    cams = [T.matrix @ shift, Pose(T.R @ rotation_matrix([0.0, 0.0, np.pi / 2]), T.t).matrix @ shift][:views]
+    vols = bone_volumes(ct, table)
+    degs = np.linspace(0.0, max_flexion, frames)
+    orbit = np.linspace(0.0, orbit_deg, frames)
+    long_axis = femur @ np.array([[0, 0, 1, 0], [0, 1, 0, 0], [-1, 0, 0, 0], [0, 0, 0, 1.0]])  # turns about the femur frame's z
+    moves, images = [], []
+    for i, d in enumerate(degs):
+        turn = flex(long_axis, orbit[i])
+        m = {"femur": turn, "tibia": turn @ flex(femur, d), "fibula": turn @ flex(femur, d), "patella": turn @ flex(femur, PATELLA_RATIO * d)}
+        moves.append(m)
+        images.append([degrade(render_posture(ct, vols, {b: c @ mv for b, mv in m.items()}, proj), np.random.default_rng([i, j])) for j, c in enumerate(cams)])
+    return FlexingSequence(side, degs, cams, moves, images)
