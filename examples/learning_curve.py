@@ -1,6 +1,6 @@
 """Learning curves of the real-anatomy trainings: ``docs/learning_curves.png``.
 
-    python examples/learning_curve.py [--runs training/femur+training/femur-refine+training/femur-points32k+training/femur-mixed+training/femur-unet training/patella training/tibia+training/tibia-refine+training/tibia-points+training/tibia-points32k+training/tibia-mixed+training/tibia-unet training/fibula training/knee+training/knee-refine] [--heldout results/models/heldout_accuracy.json]
+    python examples/learning_curve.py [--runs training/femur+training/femur-refine+training/femur-points32k+training/femur-mixed+training/femur-unet+training/femur-posture training/patella training/tibia+training/tibia-refine+training/tibia-points+training/tibia-points32k+training/tibia-mixed+training/tibia-unet training/fibula training/knee+training/knee-refine] [--heldout results/models/heldout_accuracy.json]
 
 A run given as ``A+B`` is a run B that continued from A's weights (a later stage): both
 are drawn on one axis, B after A, with a line where B starts.
@@ -10,7 +10,8 @@ samples/s, on this project's shared 2-core CPU; the hours before a fine-tune sta
 from a shipped model are not counted). y: correspondence accuracy (< 3 px) -- the
 run's own validation shapes (eval.csv: shape-model samples never trained on, clean
 whole-knee renders) and, where measured by examples/heldout_accuracy.py, the held-out
-LLP26 subjects (bone-only / realistic radiographs), with step 0 = the shipped model.
+LLP26 subjects (bone-only / realistic radiographs, at the CT's posture), with step 0 =
+the shipped model.
 """
 
 from __future__ import annotations
@@ -64,7 +65,7 @@ def on_chain(model: str, parts: list[Path]) -> bool:
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--runs", nargs="+", default=["training/femur+training/femur-refine+training/femur-points32k+training/femur-mixed+training/femur-unet", "training/patella", "training/tibia+training/tibia-refine+training/tibia-points+training/tibia-points32k+training/tibia-mixed+training/tibia-unet", "training/fibula", "training/knee+training/knee-refine"])
+    ap.add_argument("--runs", nargs="+", default=["training/femur+training/femur-refine+training/femur-points32k+training/femur-mixed+training/femur-unet+training/femur-posture", "training/patella", "training/tibia+training/tibia-refine+training/tibia-points+training/tibia-points32k+training/tibia-mixed+training/tibia-unet", "training/fibula", "training/knee+training/knee-refine"])
     ap.add_argument("--heldout", default="results/models/heldout_accuracy.json")
     ap.add_argument("--out", default="docs/learning_curves.png")
     args = ap.parse_args()
@@ -84,7 +85,7 @@ def main() -> None:
             ax.axvline(h, color="0.7", lw=0.8)
         for cond, style in (("bone", "s--"), ("realistic", "^--")):
             pts = sorted((int(h.get("step", 0)), h["val_acc"]) for h in held if h.get("bone") == bone and h["condition"] == cond
-                         and h["set"] == "llp26" and on_chain(h["model"], parts))
+                         and h["set"] == "llp26" and not h.get("flexion_deg") and on_chain(h["model"], parts))
             if pts:
                 s = np.array([p[0] for p in pts])
                 ax.plot(np.interp(s, steps, hours, left=0.0), [p[1] for p in pts], style, label=f"held-out LLP26, {'bone-only' if cond == 'bone' else 'realistic'}")
