@@ -412,11 +412,7 @@ def _reach_mask(roi: np.ndarray, reach: int) -> np.ndarray | None:
     """The pixels within ``reach`` (along rows and columns: the filters' square support)
     of ``roi``: the only ones whose DRR values reach its features, so the only ones a
     level renders. None when that is every pixel."""
-    m = np.asarray(roi, dtype=bool)
-    for axis in (0, 1):
-        c = np.cumsum(np.pad(m, [(reach + 1, reach) if a == axis else (0, 0) for a in (0, 1)]).astype(np.int32), axis=axis)
-        n = m.shape[axis]
-        m = (c.take(np.arange(2 * reach + 1, 2 * reach + 1 + n), axis=axis) - c.take(np.arange(n), axis=axis)) > 0
+    m = ndimage.maximum_filter(np.asarray(roi, dtype=bool), size=2 * reach + 1, mode="constant", cval=False)
     return None if m.all() else m
 
 
