@@ -106,6 +106,7 @@ impl RayFrame {
 
     /// The ray of pixel `(u, v)` clipped to `clip` (a box inside the volume, shifted
     /// index space), or `None` if it misses.
+    #[inline(always)]
     fn ray(&self, clip: &Clip, u: f64, v: f64) -> Option<Ray> {
         let dir = self.d0 + self.du * u + self.dv * v;
         let p0 = self.p0;
@@ -386,25 +387,25 @@ fn render_on(
         // Rays in packets of consecutive pixels: neighbours, so their gathers share
         // cache lines and their step counts nearly agree.
         match method {
-            Method::Siddon => packet_column::<Walk, LANES>(
+            Method::Siddon => column_packets::<Walk, LANES>(
                 out,
                 ray,
                 |r| Walk::new(vol, r),
                 |ws, sums| siddon::integrate(vol.data, ws, sums),
             ),
-            Method::Trilinear { step } => packet_column::<March, { trilinear::LANES }>(
+            Method::Trilinear { step } => column_packets::<March, { trilinear::LANES }>(
                 out,
                 ray,
                 |r| March::new(r, step),
                 |ms, sums| trilinear::integrate(vol, ms, sums),
             ),
-            Method::Slices { .. } => packet_column::<Slices, { slices::LANES }>(
+            Method::Slices { .. } => column_packets::<Slices, { slices::LANES }>(
                 out,
                 ray,
                 |r| Slices::new(r, &plan, vol.shape),
                 |rs, sums| slices::integrate(vol, rs, sums),
             ),
-            Method::Slabs { .. } => packet_column::<Slices, { slices::LANES }>(
+            Method::Slabs { .. } => column_packets::<Slices, { slices::LANES }>(
                 out,
                 ray,
                 |r| {
@@ -419,9 +420,41 @@ fn render_on(
     check_output(out)
 }
 
+/// [`packet_column`], compiled for AVX2 + FMA where the CPU has them: the ray set-up
+/// (clipping, the march's lattice) is scalar f64 code, which the baseline x86-64
+/// target compiles to SSE2 only. The same operations in the same order (Rust never
+/// fuses a multiply and an add on its own), so the same bits.
+#[inline]
+fn column_packets<W: Copy + Default, const L: usize>(
+    out: &mut [f32],
+    ray: impl Fn(usize) -> Option<Ray>,
+    setup: impl Fn(&Ray) -> W,
+    integrate: impl Fn(&[W], &mut [f64]),
+) {
+    #[cfg(target_arch = "x86_64")]
+    if has_avx2_fma() {
+        // SAFETY: the CPU supports AVX2 and FMA (checked above).
+        unsafe { packet_column_avx2::<W, L>(out, ray, setup, integrate) };
+        return;
+    }
+    packet_column::<W, L>(out, ray, setup, integrate)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn packet_column_avx2<W: Copy + Default, const L: usize>(
+    out: &mut [f32],
+    ray: impl Fn(usize) -> Option<Ray>,
+    setup: impl Fn(&Ray) -> W,
+    integrate: impl Fn(&[W], &mut [f64]),
+) {
+    packet_column::<W, L>(out, ray, setup, integrate)
+}
+
 /// Fill a column segment `out` (pixel `v` has ray `ray(v)`, `None` = miss) in
 /// chunks of `L` rays: each hit is set up by `setup`, a chunk's parametric integrals
 /// come from `integrate`, and pixels get them times their ray's mm per unit parameter.
+#[inline(always)]
 fn packet_column<W: Copy + Default, const L: usize>(
     out: &mut [f32],
     ray: impl Fn(usize) -> Option<Ray>,

@@ -44,6 +44,7 @@ pub(super) struct Walk {
 }
 
 impl Walk {
+    #[inline(always)]
     pub(super) fn new(vol: &VolumeView, ray: &Ray) -> Walk {
         let n = vol.shape;
         let strides = [(n[1] * n[2]) as isize, n[2] as isize, 1isize];

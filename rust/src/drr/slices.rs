@@ -84,6 +84,7 @@ impl Plan {
 impl Slices {
     /// The ray's samples on every `plan.k[m]`-th plane of its dominant axis `m` of a
     /// volume of `shape`.
+    #[inline(always)]
     pub(super) fn new(ray: &Ray, plan: &Plan, shape: [usize; 3]) -> Slices {
         let d = ray.dir;
         let [m, a, b] = dominant_axes(&d);
@@ -123,6 +124,7 @@ impl Slices {
     /// The same ray sampling the slab stack laid out as `layout` (built for the same
     /// planes per sample): its copy of axis `m` keeps only the multiples of `k`, the
     /// planes this ray samples, so its plane index and step divide by `k`.
+    #[inline(always)]
     pub(super) fn on_stack(mut self, layout: &Layout) -> Slices {
         let m = self.axes[0];
         let k = layout.k[m] as i64;
@@ -215,9 +217,11 @@ mod avx2 {
         top_f: [__m256; 2],
         count: __m256i,
         slab: __m256i,
-        /// The end samples' weights relative to an interior one's, less one.
+        /// The end samples' weights relative to an interior one's, less one, and the
+        /// last sample's index (`count - 1`).
         first: __m256,
         last: __m256,
+        last_at: __m256i,
         sums: Sums,
     }
 
@@ -263,6 +267,7 @@ mod avx2 {
             slab: i(&it[9]),
             first: f(&fl[6]),
             last: f(&fl[7]),
+            last_at: _mm256_sub_epi32(i(&it[8]), _mm256_set1_epi32(1)),
             sums: Sums::new(),
         }
     }
@@ -303,30 +308,26 @@ mod avx2 {
         lerp(c0, c1, fr[0])
     }
 
-    /// Add sample `s` of every lane (lanes past their count add nothing).
+    /// Add sample `s` of every lane (lanes past their count add nothing), the first and
+    /// the last weighted as the part of their planes they stand for: folded into the
+    /// march, so the end samples cost no second gather (a short ray -- a slab march
+    /// takes ~10 samples -- spent a sixth of its gathers on them).
     #[inline]
     #[target_feature(enable = "avx2,fma")]
     fn sample(p: &mut Packet, data: &[f32], s: i32) {
         let si = _mm256_set1_epi32(s);
         let active = _mm256_castsi256_ps(_mm256_cmpgt_epi32(p.count, si));
         let v = value(p, data, si);
-        p.sums.add(_mm256_and_ps(v, active));
+        let at_last = _mm256_castsi256_ps(_mm256_cmpeq_epi32(p.last_at, si));
+        let mut w = _mm256_add_ps(_mm256_set1_ps(1.0), _mm256_and_ps(at_last, p.last));
+        if s == 0 {
+            w = _mm256_add_ps(w, p.first);
+        }
+        p.sums.add(_mm256_and_ps(_mm256_mul_ps(v, w), active));
     }
 
-    /// Add the end samples' corrections (their weights less an interior one's).
-    #[target_feature(enable = "avx2,fma")]
-    fn ends(p: &mut Packet, data: &[f32]) {
-        let first = value(p, data, _mm256_setzero_si256());
-        let last_i = _mm256_max_epi32(
-            _mm256_sub_epi32(p.count, _mm256_set1_epi32(1)),
-            _mm256_setzero_si256(),
-        );
-        let last = value(p, data, last_i);
-        p.sums
-            .add(_mm256_fmadd_ps(first, p.first, _mm256_mul_ps(last, p.last)));
-    }
-
-    /// Unweighted sums of every lane's samples into `out` (the caller weighs them).
+    /// Every lane's sum of samples in units of an interior one's weight into `out` (the
+    /// caller multiplies by that weight).
     #[target_feature(enable = "avx2,fma")]
     pub(super) fn integrate(vol: &VolumeView, rs: &[Slices], out: &mut [f64]) {
         const P: usize = LANES / 8;
@@ -345,8 +346,6 @@ mod avx2 {
         }
         let mut lanes = [0f64; LANES];
         for (p, dst) in packets.iter_mut().zip(lanes.chunks_mut(8)) {
-            p.sums.flush();
-            ends(p, vol.data);
             p.sums.store(dst);
         }
         out[..rs.len()].copy_from_slice(&lanes[..rs.len()]);
