@@ -265,7 +265,7 @@ pub(crate) fn check_mask(mask: PixelMask, proj: &Projector) -> Result<()> {
 }
 
 /// Whether pixel (row `v`, column `u`) of a `w`-wide detector is traced under `mask`.
-#[inline]
+#[inline(always)]
 pub(crate) fn traced(mask: PixelMask, w: usize, v: usize, u: usize) -> bool {
     mask.is_none_or(|m| m[v * w + u])
 }
@@ -379,40 +379,40 @@ fn render_on(
     };
     let frames: Vec<RayFrame> = poses.iter().map(|p| RayFrame::new(p, vol, proj)).collect();
     let column = |b: usize, u: usize, v0: usize, out: &mut [f32]| {
-        let ray = |v: usize| {
-            traced(mask, w, v0 + v, u)
-                .then(|| frames[b].ray(&clip, u as f64, (v0 + v) as f64))
-                .flatten()
+        let rays = ColumnRays {
+            frame: &frames[b],
+            clip: &clip,
+            mask,
+            w,
+            u,
+            v0,
         };
         // Rays in packets of consecutive pixels: neighbours, so their gathers share
         // cache lines and their step counts nearly agree.
         match method {
-            Method::Siddon => column_packets::<Walk, LANES>(
+            Method::Siddon => column_packets::<_, LANES>(out, &rays, &SiddonKernel { vol }),
+            Method::Trilinear { step } => column_packets::<_, { trilinear::LANES }>(
                 out,
-                ray,
-                |r| Walk::new(vol, r),
-                |ws, sums| siddon::integrate(vol.data, ws, sums),
+                &rays,
+                &TrilinearKernel { vol, step },
             ),
-            Method::Trilinear { step } => column_packets::<March, { trilinear::LANES }>(
+            Method::Slices { .. } => column_packets::<_, { slices::LANES }>(
                 out,
-                ray,
-                |r| March::new(r, step),
-                |ms, sums| trilinear::integrate(vol, ms, sums),
-            ),
-            Method::Slices { .. } => column_packets::<Slices, { slices::LANES }>(
-                out,
-                ray,
-                |r| Slices::new(r, &plan, vol.shape),
-                |rs, sums| slices::integrate(vol, rs, sums),
-            ),
-            Method::Slabs { .. } => column_packets::<Slices, { slices::LANES }>(
-                out,
-                ray,
-                |r| {
-                    let sl = Slices::new(r, &plan, vol.shape);
-                    layout.as_ref().map_or(sl, |l| sl.on_stack(l))
+                &rays,
+                &SlicesKernel {
+                    vol,
+                    plan,
+                    layout: None,
                 },
-                |rs, sums| slices::integrate(&src, rs, sums),
+            ),
+            Method::Slabs { .. } => column_packets::<_, { slices::LANES }>(
+                out,
+                &rays,
+                &SlicesKernel {
+                    vol: &src,
+                    plan,
+                    layout,
+                },
             ),
         }
     };
@@ -420,61 +420,136 @@ fn render_on(
     check_output(out)
 }
 
+/// The rays of one column segment: pixels `(v0 + v, u)` of one pose's detector.
+struct ColumnRays<'a> {
+    frame: &'a RayFrame,
+    clip: &'a Clip,
+    mask: PixelMask<'a>,
+    w: usize,
+    u: usize,
+    v0: usize,
+}
+
+impl ColumnRays<'_> {
+    /// The ray of pixel `v` of the segment, `None` where it misses or is masked out.
+    #[inline(always)]
+    fn ray(&self, v: usize) -> Option<Ray> {
+        if traced(self.mask, self.w, self.v0 + v, self.u) {
+            self.frame
+                .ray(self.clip, self.u as f64, (self.v0 + v) as f64)
+        } else {
+            None
+        }
+    }
+}
+
+/// One method's set-up of a ray and integration of a packet of them. Methods, not
+/// closures, so that they inline into the packet loop and compile with it.
+trait Kernel {
+    type Item: Copy + Default;
+    fn setup(&self, ray: &Ray) -> Self::Item;
+    fn integrate(&self, items: &[Self::Item], sums: &mut [f64]);
+}
+
+struct SiddonKernel<'a> {
+    vol: &'a VolumeView<'a>,
+}
+
+impl Kernel for SiddonKernel<'_> {
+    type Item = Walk;
+    #[inline(always)]
+    fn setup(&self, ray: &Ray) -> Walk {
+        Walk::new(self.vol, ray)
+    }
+    #[inline(always)]
+    fn integrate(&self, items: &[Walk], sums: &mut [f64]) {
+        siddon::integrate(self.vol.data, items, sums)
+    }
+}
+
+struct TrilinearKernel<'a> {
+    vol: &'a VolumeView<'a>,
+    step: f64,
+}
+
+impl Kernel for TrilinearKernel<'_> {
+    type Item = March;
+    #[inline(always)]
+    fn setup(&self, ray: &Ray) -> March {
+        March::new(ray, self.step)
+    }
+    #[inline(always)]
+    fn integrate(&self, items: &[March], sums: &mut [f64]) {
+        trilinear::integrate(self.vol, items, sums)
+    }
+}
+
+/// The slice march on `vol` itself, or on its slab stack (`vol` then holds the stack's
+/// values, `layout` its copies).
+struct SlicesKernel<'a> {
+    vol: &'a VolumeView<'a>,
+    plan: Plan,
+    layout: Option<slabs::Layout>,
+}
+
+impl Kernel for SlicesKernel<'_> {
+    type Item = Slices;
+    #[inline(always)]
+    fn setup(&self, ray: &Ray) -> Slices {
+        let sl = Slices::new(ray, &self.plan, self.vol.shape);
+        self.layout.as_ref().map_or(sl, |l| sl.on_stack(l))
+    }
+    #[inline(always)]
+    fn integrate(&self, items: &[Slices], sums: &mut [f64]) {
+        slices::integrate(self.vol, items, sums)
+    }
+}
+
 /// [`packet_column`], compiled for AVX2 + FMA where the CPU has them: the ray set-up
 /// (clipping, the march's lattice) is scalar f64 code, which the baseline x86-64
-/// target compiles to SSE2 only. The same operations in the same order (Rust never
-/// fuses a multiply and an add on its own), so the same bits.
+/// target compiles to SSE2 only; inlined here it compiles with the packet loop. The
+/// same operations in the same order (Rust never fuses a multiply and an add on its
+/// own), so the same bits.
 #[inline]
-fn column_packets<W: Copy + Default, const L: usize>(
-    out: &mut [f32],
-    ray: impl Fn(usize) -> Option<Ray>,
-    setup: impl Fn(&Ray) -> W,
-    integrate: impl Fn(&[W], &mut [f64]),
-) {
+fn column_packets<K: Kernel, const L: usize>(out: &mut [f32], rays: &ColumnRays, kernel: &K) {
     #[cfg(target_arch = "x86_64")]
     if has_avx2_fma() {
         // SAFETY: the CPU supports AVX2 and FMA (checked above).
-        unsafe { packet_column_avx2::<W, L>(out, ray, setup, integrate) };
+        unsafe { packet_column_avx2::<K, L>(out, rays, kernel) };
         return;
     }
-    packet_column::<W, L>(out, ray, setup, integrate)
+    packet_column::<K, L>(out, rays, kernel)
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-unsafe fn packet_column_avx2<W: Copy + Default, const L: usize>(
+unsafe fn packet_column_avx2<K: Kernel, const L: usize>(
     out: &mut [f32],
-    ray: impl Fn(usize) -> Option<Ray>,
-    setup: impl Fn(&Ray) -> W,
-    integrate: impl Fn(&[W], &mut [f64]),
+    rays: &ColumnRays,
+    kernel: &K,
 ) {
-    packet_column::<W, L>(out, ray, setup, integrate)
+    packet_column::<K, L>(out, rays, kernel)
 }
 
-/// Fill a column segment `out` (pixel `v` has ray `ray(v)`, `None` = miss) in
-/// chunks of `L` rays: each hit is set up by `setup`, a chunk's parametric integrals
-/// come from `integrate`, and pixels get them times their ray's mm per unit parameter.
+/// Fill a column segment `out` (pixel `v` has ray `rays.ray(v)`) in chunks of `L`
+/// rays: each hit is set up by the kernel, a chunk's parametric integrals come from
+/// its `integrate`, and pixels get them times their ray's mm per unit parameter.
 #[inline(always)]
-fn packet_column<W: Copy + Default, const L: usize>(
-    out: &mut [f32],
-    ray: impl Fn(usize) -> Option<Ray>,
-    setup: impl Fn(&Ray) -> W,
-    integrate: impl Fn(&[W], &mut [f64]),
-) {
+fn packet_column<K: Kernel, const L: usize>(out: &mut [f32], rays: &ColumnRays, kernel: &K) {
     for (c, chunk) in out.chunks_mut(L).enumerate() {
-        let mut items = [W::default(); L];
+        let mut items = [K::Item::default(); L];
         let mut at = [(0usize, 0f64); L];
         let mut k = 0;
         for (j, px) in chunk.iter_mut().enumerate() {
             *px = 0.0;
-            if let Some(r) = ray(c * L + j) {
-                items[k] = setup(&r);
+            if let Some(r) = rays.ray(c * L + j) {
+                items[k] = kernel.setup(&r);
                 at[k] = (j, r.length);
                 k += 1;
             }
         }
         let mut sums = [0f64; L];
-        integrate(&items[..k], &mut sums);
+        kernel.integrate(&items[..k], &mut sums);
         for (&(j, length), s) in at[..k].iter().zip(sums) {
             chunk[j] = (s * length) as f32;
         }

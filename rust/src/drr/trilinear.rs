@@ -22,7 +22,6 @@ pub(super) struct March {
 }
 
 impl March {
-    #[inline(always)]
     pub(super) fn new(ray: &Ray, step_mm: f64) -> March {
         let seg = (ray.a_max - ray.a_min) * ray.length;
         let count = super::ceil_nonneg(seg / step_mm).max(1);
