@@ -110,6 +110,11 @@ def test_the_analytic_jacobian_refines_like_the_probes():
     near = Pose.from_matrix(_moved(truth.matrix, np.array([0.02, -0.01, 0.02, 1.0, -1.0, 1.5])))
     fast = refine_pose(imgs, vol, near, [proj, proj], [np.eye(4), view], jacobian="analytic", candidates=1)
     assert fast.success and err(fast.pose) < 0.05, err(fast.pose)
+    # ... rendering the moving bone by the slab march (tracked frames) against Siddon images
+    slab = refine_pose(imgs, vol, near, [proj, proj], [np.eye(4), view], jacobian="analytic", candidates=1, render_method="slabs")
+    assert slab.success and err(slab.pose) < 0.1, err(slab.pose)  # measured 0.04 mm (Siddon 0.0003)
+    with pytest.raises(ValueError, match="render_method"):
+        refine_pose(imgs[0], vol, start, proj, render_method="raycast")
     with pytest.raises(ValueError, match="jacobian"):
         refine_pose(imgs[0], vol, start, proj, jacobian="forward")
     with pytest.raises(ValueError, match="candidates"):

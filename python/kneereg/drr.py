@@ -20,7 +20,10 @@ from . import _core
 from .geometry import Pose, Projector, as_pose_array
 from .volume import Volume
 
-__all__ = ["render_drr", "render_drr_jacobian", "render_drr_labels"]
+__all__ = ["DRR_METHODS", "DrrMethod", "render_drr", "render_drr_jacobian", "render_drr_labels"]
+
+DrrMethod = Literal["siddon", "trilinear", "slices", "slabs"]
+DRR_METHODS: tuple[str, ...] = ("siddon", "trilinear", "slices", "slabs")
 
 
 def _check(volume: Volume, projector: Projector) -> None:
@@ -46,7 +49,7 @@ def render_drr(
     volume: Volume,
     pose: Pose | np.ndarray | Sequence[Pose],
     projector: Projector,
-    method: Literal["siddon", "trilinear", "slices", "slabs"] = "siddon",
+    method: DrrMethod = "siddon",
     step: float | None = None,
     mask: np.ndarray | None = None,
 ) -> np.ndarray:
