@@ -372,6 +372,33 @@ def _register_sequence(a: argparse.Namespace, ct: object, view_poses: list[np.nd
     return 0
 
 
+def _angles_main(a: argparse.Namespace) -> int:
+    """``kneereg angles``: the joint-angle figure of a ``--bone all --csv`` session."""
+    import cv2
+
+    from .io.atomic import atomic_path
+    from .knee import read_angles_csv
+    from .viz import joint_angle_figure
+
+    if not str(a.out).lower().endswith(".png"):
+        raise ValueError(f"--out {a.out}: expected a .png path")
+    angles = read_angles_csv(a.csv)
+    rgb = joint_angle_figure(angles)
+    with atomic_path(a.out) as tmp:
+        if not cv2.imwrite(str(tmp), rgb[..., ::-1]):
+            raise ValueError(f"--out {a.out}: could not write the PNG")
+    n = max(len(v) for s in angles.values() for v in s.values())
+    print(f"wrote {a.out} ({', '.join(angles)} over {n} frame(s))")
+    return 0
+
+
+def _add_angles(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("angles", help=_HELP["angles"], description="Plot the joint angles of a `kneereg register --bone all --csv` session over its rows (frames).")
+    p.add_argument("csv", help="the session CSV (one row per knee registration)")
+    p.add_argument("--out", required=True, help="figure .png")
+    p.set_defaults(func=_angles_main)
+
+
 def _add_register(sub: argparse._SubParsersAction) -> None:
     from .similarity import SIMILARITIES
 
@@ -436,6 +463,7 @@ COMMANDS: tuple[tuple[str, str, str, str], ...] = (
     ("segment", "kneereg.segment", "add_segment_parser", "label a radiograph's bone pixels with the CT's label values, through the models (no 2-D labels)"),
     ("finetune", "kneereg.finetune", "add_finetune_parser", "adapt a model to your X-ray system: train its 2-D encoder on your registered films"),
     ("landmarks", "kneereg.landmarks", "add_landmarks_parser", "locate anatomical landmarks on a CT from the models' 3-D embedding (no clicking)"),
+    ("angles", "kneereg.cli", "_add_angles", "plot the joint angles of a register --bone all --csv session over its frames"),
 )
 _HELP = {name: text for name, _, _, text in COMMANDS}
 

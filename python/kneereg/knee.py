@@ -18,6 +18,7 @@ from __future__ import annotations
 import os
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Callable, Literal, Mapping, Sequence
 
 import numpy as np
@@ -29,7 +30,7 @@ from .io.ct import CT
 from .joints import JointAngles, joint_angles
 from .register import PreparedCT, Registrar, Registration, default_model_path, shipped_models
 
-__all__ = ["KneeOptions", "BoneResult", "KneeRegistration", "KneeRegistrar", "knee_joints", "knee_document", "csv_row", "FOLLOWERS", "JOINTS"]
+__all__ = ["KneeOptions", "BoneResult", "KneeRegistration", "KneeRegistrar", "knee_joints", "knee_document", "csv_row", "read_angles_csv", "ANGLE_FIELDS", "FOLLOWERS", "JOINTS"]
 
 FOLLOWERS: dict[str, str] = {"fibula": "tibia"}  # bone -> the bone whose pose it takes
 JOINTS: dict[str, tuple[str, str]] = {"tibiofemoral": ("femur", "tibia"), "patellofemoral": ("femur", "patella")}
@@ -359,3 +360,33 @@ def csv_row(knee: KneeRegistration, radiographs: Sequence[str]) -> dict[str, Any
         for k, v in ({} if a is None else a.as_dict()).items():
             row[f"{j}_{k}"] = round(v, 4)
     return {k: row.get(k, "") for k in CSV_FIELDS}
+
+
+# the joint angles a session CSV holds per joint, in the order figures show them
+ANGLE_FIELDS: tuple[str, ...] = ("flexion_deg", "valgus_deg", "external_rotation_deg")
+
+
+def read_angles_csv(path: str | os.PathLike) -> dict[str, dict[str, np.ndarray]]:
+    """The joint angles of a ``--csv`` session file, one array per joint and angle of
+    :data:`ANGLE_FIELDS` over its rows (NaN where the joint was not reported: a bone
+    not verified). Raises ValueError when the file has no joint-angle columns."""
+    import csv
+
+    p = Path(path)
+    with p.open(newline="") as f:
+        rows = list(csv.DictReader(f))
+    fields = set(rows[0]) if rows else set()
+    joints = [j for j in JOINTS if all(f"{j}_{k}" in fields for k in ANGLE_FIELDS)]
+    if not joints:
+        want = ", ".join(f"{j}_{k}" for j in JOINTS for k in ANGLE_FIELDS[:1])
+        raise ValueError(f"{p}: expected a kneereg register --bone all --csv file with joint-angle columns ({want}, ...), "
+                         f"got {'no rows' if not rows else 'columns ' + ', '.join(sorted(fields)[:6])}")
+
+    def value(text: str | None) -> float:
+        try:
+            return float(text) if text not in (None, "") else float("nan")
+        except ValueError:
+            raise ValueError(f"{p}: expected a number or an empty field for a joint angle, got {text!r}") from None
+
+    return {j: {k: np.array([value(r.get(f"{j}_{k}")) for r in rows]) for k in ANGLE_FIELDS} for j in joints}
+

@@ -7,7 +7,7 @@ from typing import Sequence
 
 import numpy as np
 
-__all__ = ["embedding_rgb", "silhouette_overlay", "save_case_figure", "knee_overlay", "BONE_COLOURS"]
+__all__ = ["embedding_rgb", "silhouette_overlay", "save_case_figure", "knee_overlay", "joint_angle_figure", "BONE_COLOURS", "ANGLE_COLOURS"]
 
 
 def embedding_rgb(features: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
@@ -202,3 +202,67 @@ def knee_overlay(image: np.ndarray, masks: dict[str, np.ndarray], verified: dict
     for i, (text, c) in enumerate(rows):
         cv2.putText(panel, text, (4, step * (i + 1)), cv2.FONT_HERSHEY_SIMPLEX, scale * 0.9, tuple(int(255 * x) for x in c), 1, cv2.LINE_AA)
     return np.concatenate([img, panel], axis=1)
+
+
+# curve colours of :func:`joint_angle_figure` (RGB in [0, 1])
+ANGLE_COLOURS: dict[str, tuple[float, float, float]] = {
+    "flexion_deg": (0.9, 0.3, 0.2), "valgus_deg": (0.3, 0.8, 0.3), "external_rotation_deg": (0.3, 0.55, 1.0)}
+_ANGLE_NAMES = {"flexion_deg": "flexion", "valgus_deg": "valgus", "external_rotation_deg": "ext. rotation"}
+
+
+def _nice_range(values: np.ndarray, pad: float = 5.0) -> tuple[float, float, float]:
+    """``(lo, hi, tick)`` of a y axis holding the finite ``values`` (degrees), padded
+    and rounded out to a tick of 5, 10, 20 or 45 deg (``(-10, 10, 5)`` with none)."""
+    v = values[np.isfinite(values)]
+    lo, hi = (float(v.min()) - pad, float(v.max()) + pad) if v.size else (-10.0, 10.0)
+    tick = next(t for t in (5.0, 10.0, 20.0, 45.0, 90.0) if (hi - lo) / t <= 8)
+    return float(np.floor(lo / tick) * tick), float(np.ceil(hi / tick) * tick), tick
+
+
+def joint_angle_figure(angles: dict[str, dict[str, np.ndarray]], width: int = 720, panel_height: int = 240) -> np.ndarray:
+    """The joint angles of a session over its frames (rows), one panel per joint
+    (:func:`kneereg.knee.read_angles_csv`'s output): each angle a curve in
+    :data:`ANGLE_COLOURS`, broken where the joint was not reported (NaN), a lone frame a
+    dot. ``(len(angles) * panel_height, width, 3)`` uint8 RGB."""
+    import cv2
+
+    if not angles:
+        raise ValueError("angles: expected at least one joint's angle series")
+    left, right, top, bottom = 56, 16, 34, 30
+    panels = []
+    for joint, series in angles.items():
+        n = max(len(v) for v in series.values())
+        img = np.full((panel_height, width, 3), 255, np.uint8)
+        lo, hi, tick = _nice_range(np.concatenate([np.asarray(v, float) for v in series.values()]))
+        x0, x1, y0, y1 = left, width - right, top, panel_height - bottom
+
+        def xy(i: int, v: float) -> tuple[int, int]:
+            x = x0 + (x1 - x0) * (i / max(n - 1, 1))
+            return int(round(x)), int(round(y1 - (y1 - y0) * (v - lo) / (hi - lo)))
+
+        for t in np.arange(lo, hi + tick / 2, tick):  # grid and y labels
+            y = xy(0, float(t))[1]
+            cv2.line(img, (x0, y), (x1, y), (225, 225, 225), 1)
+            cv2.putText(img, f"{t:g}", (4, y + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (80, 80, 80), 1, cv2.LINE_AA)
+        for i in sorted({0, n - 1, *range(0, n, max(1, int(np.ceil(n / 10))))}):  # x labels: frames
+            cv2.putText(img, str(i), (xy(i, lo)[0] - 4, panel_height - 10), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (80, 80, 80), 1, cv2.LINE_AA)
+        cv2.rectangle(img, (x0, y0), (x1, y1), (120, 120, 120), 1)
+        cv2.putText(img, f"{joint} (deg) over frames", (x0, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
+        lx = x1 - 330
+        for k, v in series.items():
+            c = tuple(int(255 * x) for x in ANGLE_COLOURS.get(k, (0.0, 0.0, 0.0)))
+            v = np.asarray(v, float)
+            ok = np.isfinite(v)
+            for i in range(n):
+                if not ok[i]:
+                    continue
+                if i + 1 < n and ok[i + 1]:
+                    cv2.line(img, xy(i, v[i]), xy(i + 1, v[i + 1]), c, 2, cv2.LINE_AA)
+                elif i == 0 or not ok[i - 1]:
+                    cv2.circle(img, xy(i, v[i]), 3, c, -1, cv2.LINE_AA)
+            cv2.line(img, (lx, 18), (lx + 18, 18), c, 2)
+            cv2.putText(img, _ANGLE_NAMES.get(k, k), (lx + 22, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+            lx += 110
+        panels.append(img)
+    return np.concatenate(panels, axis=0)
+
