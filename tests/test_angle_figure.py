@@ -70,6 +70,11 @@ def test_curves_lie_where_the_axes_put_them(tmp_path: Path) -> None:
     mean_row = np.array([flex[flex[:, 1] == c, 0].mean() for c in cols])
     assert np.corrcoef(cols, mean_row)[0, 1] < -0.99  # rising flexion: the curve climbs
     assert abs(mean_row[0] - y(0.0)) <= 2.0 and abs(mean_row[-1] - y(90.0)) <= 2.0
+    # a truth series: thin grey, where the same axes put it, beneath the curves
+    shown = joint_angle_figure(angles, width=720, panel_height=h, truth={"tibiofemoral": {"valgus_deg": np.full(N, 13.0)}})[:h]
+    grey = np.argwhere(np.all(shown == 150, axis=-1))
+    assert len(grey) > 300 and abs(np.median(grey[:, 0]) - y(13.0)) <= 1.0
+    assert len(_pixels(shown, "valgus_deg")) == len(_pixels(tf, "valgus_deg"))
     # patellofemoral: no curve between frames 3 and 5 (frame 4 not reported)
     x = lambda i: 56 + (720 - 16 - 56) * i / (N - 1)  # noqa: E731
     pf_cols = _pixels(pf, "flexion_deg")[:, 1]

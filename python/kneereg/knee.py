@@ -389,4 +389,3 @@ def read_angles_csv(path: str | os.PathLike) -> dict[str, dict[str, np.ndarray]]
             raise ValueError(f"{p}: expected a number or an empty field for a joint angle, got {text!r}") from None
 
     return {j: {k: np.array([value(r.get(f"{j}_{k}")) for r in rows]) for k in ANGLE_FIELDS} for j in joints}
-

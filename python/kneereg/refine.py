@@ -599,7 +599,7 @@ def refine_pose(
         render_method: the DRR method of the moving volumes' renders
             (:func:`~kneereg.drr.render_drr`): ``"siddon"`` (exact path lengths, the
             default) or a cheaper march, e.g. ``"slabs"`` (~3x fewer samples, ~3e-3
-            relative error; what tracked frames use). Held bones stay Siddon.
+            relative error). Held bones stay Siddon.
 
     Returns:
         :class:`RefineResult`; ``result.pose`` is bone -> reference camera.

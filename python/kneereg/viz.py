@@ -219,11 +219,13 @@ def _nice_range(values: np.ndarray, pad: float = 5.0) -> tuple[float, float, flo
     return float(np.floor(lo / tick) * tick), float(np.ceil(hi / tick) * tick), tick
 
 
-def joint_angle_figure(angles: dict[str, dict[str, np.ndarray]], width: int = 720, panel_height: int = 240) -> np.ndarray:
+def joint_angle_figure(angles: dict[str, dict[str, np.ndarray]], width: int = 720, panel_height: int = 240,
+                       truth: dict[str, dict[str, np.ndarray]] | None = None) -> np.ndarray:
     """The joint angles of a session over its frames (rows), one panel per joint
     (:func:`kneereg.knee.read_angles_csv`'s output): each angle a curve in
     :data:`ANGLE_COLOURS`, broken where the joint was not reported (NaN), a lone frame a
-    dot. ``(len(angles) * panel_height, width, 3)`` uint8 RGB."""
+    dot; ``truth`` (same layout, e.g. a simulation's) as thin grey lines beneath.
+    ``(len(angles) * panel_height, width, 3)`` uint8 RGB."""
     import cv2
 
     if not angles:
@@ -233,7 +235,8 @@ def joint_angle_figure(angles: dict[str, dict[str, np.ndarray]], width: int = 72
     for joint, series in angles.items():
         n = max(len(v) for v in series.values())
         img = np.full((panel_height, width, 3), 255, np.uint8)
-        lo, hi, tick = _nice_range(np.concatenate([np.asarray(v, float) for v in series.values()]))
+        known = (truth or {}).get(joint, {})
+        lo, hi, tick = _nice_range(np.concatenate([np.asarray(v, float) for v in [*series.values(), *known.values()]]))
         x0, x1, y0, y1 = left, width - right, top, panel_height - bottom
 
         def xy(i: int, v: float) -> tuple[int, int]:
@@ -247,7 +250,14 @@ def joint_angle_figure(angles: dict[str, dict[str, np.ndarray]], width: int = 72
         for i in sorted({0, n - 1, *range(0, n, max(1, int(np.ceil(n / 10))))}):  # x labels: frames
             cv2.putText(img, str(i), (xy(i, lo)[0] - 4, panel_height - 10), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (80, 80, 80), 1, cv2.LINE_AA)
         cv2.rectangle(img, (x0, y0), (x1, y1), (120, 120, 120), 1)
-        cv2.putText(img, f"{joint} (deg) over frames", (x0, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
+        cv2.putText(img, f"{joint} (deg) / frame", (x0, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
+        for v in known.values():
+            v = np.asarray(v, float)
+            for i in range(len(v) - 1):
+                if np.isfinite(v[i]) and np.isfinite(v[i + 1]):
+                    cv2.line(img, xy(i, v[i]), xy(i + 1, v[i + 1]), (150, 150, 150), 1, cv2.LINE_8)
+        if known:
+            cv2.putText(img, "grey: truth", (x0 + 200, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (120, 120, 120), 1, cv2.LINE_AA)
         lx = x1 - 330
         for k, v in series.items():
             c = tuple(int(255 * x) for x in ANGLE_COLOURS.get(k, (0.0, 0.0, 0.0)))
@@ -265,4 +275,3 @@ def joint_angle_figure(angles: dict[str, dict[str, np.ndarray]], width: int = 72
             lx += 110
         panels.append(img)
     return np.concatenate(panels, axis=0)
-
