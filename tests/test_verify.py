@@ -545,3 +545,25 @@ def test_a_calibration_fitted_on_other_features_scores_them_and_cannot_be_saved(
         w.writerows([{"knee": "a", "has_pose": True}, {"knee": "b", "has_pose": False}])
     assert [r["has_pose"] for r in read_rows(path)] == [True, False]
     assert [r["has_pose"] for r in read_rows([path, str(path)])] == [True, False, True, False]
+
+
+def test_a_feature_far_outside_the_calibration_cannot_buy_a_confident_p() -> None:
+    """Standardised features are clipped to +-Z_CLIP: a closed-form logit, and the
+    held-out knee sequence's 60-deg frame (examples/knee_sequence.py), whose tibia was 25
+    mm off yet scored p 0.98 because one feature (the depth spread of a hypothesis
+    without a PnP solve, 0.59) sat 25 SD outside the knee calibration's rows."""
+    from kneereg.verify import Z_CLIP, default_calibration
+
+    f = len(FEATURES)
+    cal = Calibration(np.zeros(f), np.ones(f), np.eye(f)[0], 0.0, 0.5)
+    assert float(cal.p_success(np.eye(f)[0] * 2.0)) == pytest.approx(1 / (1 + np.exp(-2.0)))
+    assert float(cal.p_success(np.eye(f)[0] * 50.0)) == pytest.approx(1 / (1 + np.exp(-Z_CLIP)))
+    assert cal.contributions(np.eye(f)[0] * -50.0)[FEATURES[0]] == -Z_CLIP
+    frame6 = {"inlier_share": 0.0112, "min_view_inlier_share": 0.0037, "silhouette_iou": 0.2797, "feature_agreement": -0.0449,
+              "similarity": 0.2866, "hypothesis_gap": 0.0154, "runner_up_mm": 28.86, "log_depth_sd": 0.5895, "refined": 1.0,
+              "two_views": 1.0, "bone_only": 0.0, "similarity_bone_only": 0.0}
+    knee = default_calibration("tibia-knee")
+    assert knee is not None
+    x = np.array([frame6[k] for k in FEATURES])
+    p = float(knee.p_success(x))
+    assert p < knee.threshold, p  # measured 0.28 (0.98 unclipped)

@@ -21,7 +21,7 @@ import numpy as np
 from scipy.optimize import minimize
 
 from .metrics import SUCCESS_MM
-from .verify import FEATURES, Calibration, _lookup, side_refused, std_groups
+from .verify import FEATURES, Calibration, _lookup, side_refused, standardised, std_groups
 
 Z95 = 1.959964
 Z68 = 0.994458
@@ -55,7 +55,7 @@ def fit_logistic(x: np.ndarray, y: np.ndarray, l2: float = 1.0) -> tuple[np.ndar
     mean = x.mean(axis=0)
     scale = x.std(axis=0)
     scale[scale < 1e-9] = 1.0
-    z = (x - mean) / scale
+    z = standardised(x, mean, scale)
 
     def loss(w: np.ndarray) -> tuple[float, np.ndarray]:
         s = z @ w[:-1] + w[-1]

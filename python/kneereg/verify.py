@@ -48,7 +48,7 @@ from .metrics import mean_point_distance_mm, reprojection_errors
 if TYPE_CHECKING:
     from .register import PreparedCT, Registration
 
-__all__ = ["FEATURES", "Calibration", "VerifyOptions", "calibration_for", "default_calibration", "verification_features", "verify", "setting_of", "std_groups",
+__all__ = ["FEATURES", "Z_CLIP", "standardised", "Calibration", "VerifyOptions", "calibration_for", "default_calibration", "verification_features", "verify", "setting_of", "std_groups",
            "refined_similarity", "check_side", "side_refused", "SIDE_KEYS"]
 
 FEATURES = (
@@ -89,6 +89,15 @@ class VerifyOptions:
 
 
 MIN_SUPPORT = 5  # a setting whose calibration accepted fewer registrations than this vouches for none
+# standardised features are clipped to +-Z_CLIP before the logistic model weighs them: a
+# feature far outside every calibration row (e.g. one the calibration never saw vary)
+# must not buy a confident p by extrapolation (docs/verification.md)
+Z_CLIP = 4.0
+
+
+def standardised(x: np.ndarray, mean: np.ndarray, scale: np.ndarray) -> np.ndarray:
+    """``(x - mean) / scale``, clipped to +-:data:`Z_CLIP` (the fit's and the score's)."""
+    return np.clip((np.asarray(x, dtype=np.float64) - mean) / scale, -Z_CLIP, Z_CLIP)
 
 
 def _others_flexion(reg: "Registration", calibration: Calibration) -> str | None:
@@ -168,15 +177,14 @@ class Calibration:
         return hit[0], np.hypot(np.asarray(raw, float) * np.asarray(hit[1], float), f)
 
     def logit(self, x: np.ndarray) -> np.ndarray:
-        z = (np.asarray(x, dtype=np.float64) - self.mean) / self.scale
-        return z @ self.coef + self.intercept
+        return standardised(x, self.mean, self.scale) @ self.coef + self.intercept
 
     def p_success(self, x: np.ndarray) -> np.ndarray:
         return 1.0 / (1.0 + np.exp(-np.clip(self.logit(x), -40, 40)))
 
     def contributions(self, x: np.ndarray) -> dict[str, float]:
         """Each feature's share of the logit relative to an average calibration case."""
-        z = (np.asarray(x, dtype=np.float64) - self.mean) / self.scale
+        z = standardised(x, self.mean, self.scale)
         return {f: float(c) for f, c in zip(FEATURES, z * self.coef)}
 
     def to_dict(self) -> dict[str, Any]:
