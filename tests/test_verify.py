@@ -317,6 +317,32 @@ def test_a_right_two_view_registration_is_verified(calibrated_case) -> None:
     assert good.std_source.startswith("calibrated") and np.all(np.asarray(good.std_translation_mm) > 0)
 
 
+def test_verifying_again_reads_and_reports_the_same(calibrated_case) -> None:
+    """A second verify (the knee call's joint pass) of the same pose gives the same
+    features, p and SDs -- also for a pose without a PnP solve (a flexion start), whose
+    SDs are the calibration's defaults: those are neither read back as a depth spread nor
+    scaled again as if they were one."""
+    from dataclasses import replace
+
+    from kneereg.verify import verify
+
+    reg, knee, ct, proj, truth, imgs, rel, good = calibrated_case
+    views = [np.eye(4)] + rel
+    for pnp in (True, False):
+        out = replace(good, success=True, reason="ok (refined)", p_success=None, std_source="pnp", std_pnp=None,
+                      **({} if pnp else {"std_translation_mm": None, "std_rotation_deg": None}))
+        seen = []
+        for _ in range(2):
+            out.success = True
+            verify(out, [proj] * 2, ct, views, reg.solve_options.threshold_px, reg.calibration, reg.verify_options, bone_only=True)
+            seen.append((dict(out.verification), out.p_success, np.asarray(out.std_translation_mm, float).copy(), np.asarray(out.std_rotation_deg, float).copy()))
+        assert seen[0][0] == seen[1][0] and seen[0][1] == seen[1][1], pnp
+        np.testing.assert_allclose(seen[1][2], seen[0][2])
+        np.testing.assert_allclose(seen[1][3], seen[0][3])
+        if not pnp:
+            assert seen[1][0]["log_depth_sd"] == 0.0 and out.std_source.startswith("calibrated")
+
+
 def test_a_setting_the_calibration_does_not_vouch_for_is_reported_unverified(calibrated_case) -> None:
     """The same right two-view registration scored by the shipped calibration limited to
     one-view settings (``meta["vouches_for"]``): p stays high, but success is false with
