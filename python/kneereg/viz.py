@@ -256,9 +256,7 @@ def joint_angle_figure(angles: dict[str, dict[str, np.ndarray]], width: int = 72
             for i in range(len(v) - 1):
                 if np.isfinite(v[i]) and np.isfinite(v[i + 1]):
                     cv2.line(img, xy(i, v[i]), xy(i + 1, v[i + 1]), (150, 150, 150), 1, cv2.LINE_8)
-        if known:
-            cv2.putText(img, "grey: truth", (x0 + 200, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (120, 120, 120), 1, cv2.LINE_AA)
-        lx = x1 - 330
+        legend = []
         for k, v in series.items():
             c = tuple(int(255 * x) for x in ANGLE_COLOURS.get(k, (0.0, 0.0, 0.0)))
             v = np.asarray(v, float)
@@ -270,8 +268,14 @@ def joint_angle_figure(angles: dict[str, dict[str, np.ndarray]], width: int = 72
                     cv2.line(img, xy(i, v[i]), xy(i + 1, v[i + 1]), c, 2, cv2.LINE_AA)
                 elif i == 0 or not ok[i - 1]:
                     cv2.circle(img, xy(i, v[i]), 3, c, -1, cv2.LINE_AA)
-            cv2.line(img, (lx, 18), (lx + 18, 18), c, 2)
-            cv2.putText(img, _ANGLE_NAMES.get(k, k), (lx + 22, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
-            lx += 110
+            legend.append((_ANGLE_NAMES.get(k, k), c, 2))
+        if known:
+            legend.append(("truth", (150, 150, 150), 1))
+        lx = x1  # the legend, right-aligned on the title's line
+        for name, c, thick in reversed(legend):
+            lx -= cv2.getTextSize(name, cv2.FONT_HERSHEY_SIMPLEX, 0.45, 1)[0][0] + 22
+            cv2.line(img, (lx, 18), (lx + 16, 18), c, thick, cv2.LINE_8)
+            cv2.putText(img, name, (lx + 20, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+            lx -= 14
         panels.append(img)
     return np.concatenate(panels, axis=0)
