@@ -13,13 +13,16 @@ recorded features.
 from __future__ import annotations
 
 import argparse
-import csv
-import json
+import sys
 from pathlib import Path
 
 import numpy as np
 
+from kneereg.calibrate import read_rows
 from kneereg.verify import CALIBRATION_DIR, FEATURES, Z_CLIP, Calibration
+
+sys.path.insert(0, str(Path(__file__).parent))
+from knee_registration import _placed_rows  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 V = ROOT / "results" / "verification"
@@ -34,15 +37,10 @@ SETS = {  # calibration file: (its rows, the held-out evaluation rows)
 
 
 def _rows(names: list[str], bone: str) -> list[dict]:
-    out: list[dict] = []
-    for n in names:
-        if n.endswith(".jsonl"):  # knee rows: the bone registered beside the femur
-            for line in (ROOT / "results" / n).read_text().splitlines():
-                if line.strip():
-                    out += [r for r in json.loads(line)["bone_rows"] if r["bone"] == bone and r.get("placed")]
-        else:
-            out += list(csv.DictReader((V / n).open()))
-    return out
+    """Collected CSV rows, or a knee file's rows of ``bone`` registered beside the femur."""
+    if names[0].endswith(".jsonl"):
+        return [r for n in names for r in _placed_rows(str(ROOT / "results" / n), bone)]
+    return read_rows([V / n for n in names])
 
 
 def _num(v: object) -> float:
@@ -67,7 +65,7 @@ def main() -> None:
         scored = cal.meta.get("fitted_on") or cal.meta.get("vouches_for")
         bone = name.split("-")[0]
         for tag, names in (("calibration", cal_rows), ("evaluation", eval_rows)):
-            rows = [r for r in _rows(names, bone) if str(r.get("has_pose")) in ("True", "true", "1", "1.0") and (not scored or r["setting"] in scored)]
+            rows = [r for r in _rows(names, bone) if r.get("has_pose") in (True, "True", "true", "1", "1.0") and (not scored or r["setting"] in scored)]
             x = np.array([[_num(r[f]) for f in FEATURES] for r in rows])
             ok = np.isfinite(x).all(1)
             x, mtre = x[ok], np.array([_num(r["mtre"]) for r in rows])[ok]

@@ -312,7 +312,7 @@ def _pose_document(a: argparse.Namespace, reg, ct, out, xray: list[str], rads: l
     if out.pose_ct is not None:
         world = out.pose_world(ct.bone_to_world)
         wp = Pose.from_matrix(world)
-        calibrated = out.std_source.startswith("calibrated")
+        calibrated = out.std_calibrated
         # a pose that failed verification is kept for inspection under another name, so
         # that no pipeline reading "matrix" takes it for a registration
         doc.update({

@@ -98,6 +98,11 @@ class Registration:
     std_source: str = "pnp"  # where std_* come from: the PnP inlier scatter, or 'calibrated (<setting>)'
     std_pnp: tuple[np.ndarray, np.ndarray] | None = None  # (translation mm, rotation deg): the PnP spread std_* held before a calibration replaced them (what the verification reads)
 
+    @property
+    def std_calibrated(self) -> bool:
+        """Whether std_* are a calibration's (scaled PnP spreads or its defaults), not the PnP's own."""
+        return self.std_source.startswith("calibrated")
+
     def pose_world(self, bone_to_world: np.ndarray) -> np.ndarray | None:
         """The (4, 4) CT-world -> camera pose, given the CT's bone(CT)-frame -> world map."""
         if self.pose_ct is None:

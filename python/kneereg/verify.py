@@ -315,7 +315,7 @@ def verification_features(
             runner = mean_point_distance_mm(pts, np.asarray(top["pose_ct"]), reg.pose_ct.matrix)
     # the PnP's spread, also when verified again; none for a pose without a PnP solve,
     # whose reported SDs are the calibration's defaults, not a measurement
-    sd = reg.std_pnp[0] if reg.std_pnp is not None else (None if reg.std_source.startswith("calibrated") else reg.std_translation_mm)
+    sd = reg.std_pnp[0] if reg.std_pnp is not None else (None if reg.std_calibrated else reg.std_translation_mm)
     depth_sd = float(sd[2]) if sd is not None and np.isfinite(sd[2]) else 0.0
     return {
         "inlier_share": n_in / n_all if n_all else 0.0,
@@ -384,7 +384,7 @@ def verify(
     p = float(calibration.p_success(x))
     reg.p_success = p if calibration.scores(setting) else None
     keys = std_groups(setting, bone_only)
-    if reg.std_pnp is None and not reg.std_source.startswith("calibrated") and reg.std_translation_mm is not None and reg.std_rotation_deg is not None:
+    if reg.std_pnp is None and not reg.std_calibrated and reg.std_translation_mm is not None and reg.std_rotation_deg is not None:
         reg.std_pnp = (np.asarray(reg.std_translation_mm, float), np.asarray(reg.std_rotation_deg, float))  # kept: a second verify (the joint pass) scales these again
     raw_t, raw_r = reg.std_pnp if reg.std_pnp is not None else (None, None)  # (a default from an earlier verify is not raw)
     scale = None

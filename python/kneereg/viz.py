@@ -212,11 +212,27 @@ _ANGLE_NAMES = {"flexion_deg": "flexion", "valgus_deg": "valgus", "external_rota
 
 def _nice_range(values: np.ndarray, pad: float = 5.0) -> tuple[float, float, float]:
     """``(lo, hi, tick)`` of a y axis holding the finite ``values`` (degrees), padded
-    and rounded out to a tick of 5, 10, 20 or 45 deg (``(-10, 10, 5)`` with none)."""
+    and rounded out to a tick of 5, 10, 20, 45 or 90 deg (``(-10, 10, 5)`` with none)."""
     v = values[np.isfinite(values)]
     lo, hi = (float(v.min()) - pad, float(v.max()) + pad) if v.size else (-10.0, 10.0)
     tick = next(t for t in (5.0, 10.0, 20.0, 45.0, 90.0) if (hi - lo) / t <= 8)
     return float(np.floor(lo / tick) * tick), float(np.ceil(hi / tick) * tick), tick
+
+
+def _draw_series(img: np.ndarray, v: np.ndarray, xy, colour: tuple[int, int, int], thick: int, line_type: int, dots: bool) -> None:
+    """Segments between consecutive finite values of ``v`` at ``xy(i, v[i])``, broken at
+    NaN; with ``dots`` a lone finite value is drawn as a dot."""
+    import cv2
+
+    v = np.asarray(v, float)
+    ok = np.isfinite(v)
+    for i in range(len(v)):
+        if not ok[i]:
+            continue
+        if i + 1 < len(v) and ok[i + 1]:
+            cv2.line(img, xy(i, v[i]), xy(i + 1, v[i + 1]), colour, thick, line_type)
+        elif dots and (i == 0 or not ok[i - 1]):
+            cv2.circle(img, xy(i, v[i]), 3, colour, -1, cv2.LINE_AA)
 
 
 def joint_angle_figure(angles: dict[str, dict[str, np.ndarray]], width: int = 720, panel_height: int = 240,
@@ -252,22 +268,11 @@ def joint_angle_figure(angles: dict[str, dict[str, np.ndarray]], width: int = 72
         cv2.rectangle(img, (x0, y0), (x1, y1), (120, 120, 120), 1)
         cv2.putText(img, f"{joint} (deg) / frame", (x0, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
         for v in known.values():
-            v = np.asarray(v, float)
-            for i in range(len(v) - 1):
-                if np.isfinite(v[i]) and np.isfinite(v[i + 1]):
-                    cv2.line(img, xy(i, v[i]), xy(i + 1, v[i + 1]), (150, 150, 150), 1, cv2.LINE_8)
+            _draw_series(img, v, xy, (150, 150, 150), 1, cv2.LINE_8, dots=False)
         legend = []
         for k, v in series.items():
             c = tuple(int(255 * x) for x in ANGLE_COLOURS.get(k, (0.0, 0.0, 0.0)))
-            v = np.asarray(v, float)
-            ok = np.isfinite(v)
-            for i in range(n):
-                if not ok[i]:
-                    continue
-                if i + 1 < n and ok[i + 1]:
-                    cv2.line(img, xy(i, v[i]), xy(i + 1, v[i + 1]), c, 2, cv2.LINE_AA)
-                elif i == 0 or not ok[i - 1]:
-                    cv2.circle(img, xy(i, v[i]), 3, c, -1, cv2.LINE_AA)
+            _draw_series(img, v, xy, c, 2, cv2.LINE_AA, dots=True)
             legend.append((_ANGLE_NAMES.get(k, k), c, 2))
         if known:
             legend.append(("truth", (150, 150, 150), 1))
