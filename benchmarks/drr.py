@@ -274,6 +274,7 @@ def worker_nanodrr(threads: int, repeat_nanodrr: int, repeat_kneereg: int, sizes
                    azimuth: float = 0.0) -> list[dict]:
     import kneereg
     from kneereg.baselines.nanodrr import render, to_nanodrr
+    from kneereg.drr import view_directions
 
     rows = []
     for name, vol, src, base in cases:
@@ -311,10 +312,10 @@ def worker_nanodrr(threads: int, repeat_nanodrr: int, repeat_kneereg: int, sizes
                     break
                 settings["slabs"] = (k * h, e)
             t_stack = None
-            if "slabs" in settings:  # the one-off stack build, timed on a fresh copy of the volume
+            if "slabs" in settings:  # the one-off stack build (for this view's direction), on a fresh copy
                 fresh = kneereg.Volume(vol.data, vol.spacing, vol.origin)
                 t0 = time.perf_counter()
-                fresh.slab_stack(settings["slabs"][0])
+                fresh.slab_stack(settings["slabs"][0], view_directions(pose, proj))
                 t_stack = time.perf_counter() - t0
                 del fresh
             err_s = rel_l1(kneereg.render_drr(vol, pose, proj, method="siddon"), ref)
@@ -468,8 +469,10 @@ def main() -> None:
             f"{', '.join(map(str, NANODRR_SAMPLES))} samples/ray; kneereg trilinear: largest step of "
             f"{', '.join(f'{f:g}' for f in STEP_FACTORS)} x the finest spacing; slices: most planes per sample of "
             f"{', '.join(map(str, SLICE_PLANES))}; slabs: of {', '.join(map(str, SLAB_PLANES))}, on the volume's slab "
-            "stack, built once per volume and step like nanodrr's Subject (its build time is in the method column, "
-            "not in the render times); each scan stops at its first miss). "
+            "stack, its planes averaged along the view's rays (shear-warp; axis-aligned at AP), built once "
+            "per volume, step and view direction like nanodrr's Subject (its build time is in the method column, "
+            "not in the render times; render_drr reuses it for every pose whose slopes round to the same 1/64); "
+            "each scan stops at its first miss). "
             "kneereg's Siddon image is compared with the same reference and timed only where it is within tolerance. "
             "The rel. L1 columns are against the reference; kneereg's converged trilinear image sits ~2e-4 from it (the "
             "interpolants differ in the outer half-voxel: nanodrr zero-pads, kneereg clamps to the box face). "

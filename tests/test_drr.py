@@ -233,11 +233,113 @@ def test_the_slab_stack_is_built_once_and_is_the_exact_slab_mean():
             np.testing.assert_allclose(got[q], want, rtol=1e-4, atol=1e-6, err_msg=f"axis {axis}, plane {c}")
     assert at == stack.size
 
+def test_slab_shear_follows_the_rays_of_each_copy_in_index_units():
+    vol = kneereg.Volume(np.zeros((4, 5, 6), np.float32), spacing=(1.0, 2.0, 0.5))
+    # (0.3, 1, -0.2) mm is (0.3, 0.5, -0.4) index units: dominant along axis 1, whose
+    # copy gets the slopes (0.6, -0.8) rounded to 1/64; no ray samples the other copies
+    got = vol.slab_shear([0.3, 1.0, -0.2])
+    assert got == ((0.0, 0.0), (round(0.6 * 64) / 64, round(-0.8 * 64) / 64), (0.0, 0.0))
+    # a view between axes 0 and 1 (isotropic here): each copy the mean of its own rays,
+    # whichever way along the axis they run
+    iso = kneereg.Volume(np.zeros((4, 5, 6), np.float32))
+    rays = [[1.0, 0.5, 0.25], [-1.0, -0.75, 0.25], [0.5, 1.0, 0.0]]
+    assert iso.slab_shear(rays) == ((0.625, 0.0), (0.5, 0.0), (0.0, 0.0))
+    assert vol.slab_shear([0.0, -3.0, 0.0]) == ((0.0, 0.0),) * 3
+    assert vol.slab_shear(None) == ((0.0, 0.0),) * 3
+    for bad in ([0, 0, 0], [1.0, np.nan, 0.0], [1.0, 2.0]):
+        with pytest.raises(ValueError, match="rays"):
+            vol.slab_shear(bad)
+    # a view's rays: the principal ray first, then the detector's edge midpoints and corners
+    proj = kneereg.Projector(shape=(32, 48))
+    pose = kneereg.Pose.canonical_view(30.0, 700.0)
+    d = kneereg.drr.view_directions(pose, proj)
+    np.testing.assert_allclose(d[0] / np.linalg.norm(d[0]), pose.R.T @ [0.0, 0.0, 1.0], atol=1e-12)
+    corner = proj.K @ (pose.R @ d[1])
+    np.testing.assert_allclose(corner[:2] / corner[2], [-0.5, -0.5], atol=1e-9)
+
+
+def test_a_sheared_slab_stack_is_the_mean_along_its_tilted_line():
+    # each value of copy a: the mean over its slab [c - k/2, c + k/2] (cut to the box) of
+    # the piecewise-linear interpolation, between the slab's planes c + j, of the
+    # trilinear interpolant at (plane c + j, in-plane position p + j * slopes), the
+    # interpolant clamped at the grid's faces: by a fine midpoint sum in numpy
+    from scipy.ndimage import map_coordinates
+
+    rng = np.random.default_rng(4)
+    vol = kneereg.Volume(rng.random((6, 7, 9), dtype=np.float32), spacing=(1.0, 2.0, 0.5))
+    rays = [[0.9, 0.3, 0.2], [0.3, 1.0, -0.2], [0.1, 0.15, 0.4]]  # one dominant along each axis
+    shear = vol.slab_shear(rays)
+    assert all(t != (0.0, 0.0) for t in shear)
+    stack = vol.slab_stack(2.0, rays)  # planes per sample: 2, 1, 4
+    assert vol.slab_stack(2.0, np.array(rays) * 1.0001) is stack  # the same rounded shear: cached
+    assert vol.slab_stack(2.0) is not stack
+    d64 = vol.data.astype(np.float64)
+    at = 0
+    for axis, k in enumerate((2, 1, 4)):
+        n = vol.shape[axis]
+        others = [a for a in range(3) if a != axis]
+        centres = np.arange(0, -(-(n - 1) // k) * k + 1, k)
+        shape = list(vol.shape)
+        shape[axis] = len(centres)
+        size = int(np.prod(shape))
+        got = np.moveaxis(stack[at : at + size].reshape(shape), axis, 0)
+        at += size
+        grid = np.meshgrid(*[np.arange(vol.shape[a], dtype=float) for a in others], indexing="ij")
+
+        def on_line(c: float, j: int) -> np.ndarray:
+            """The interpolant on plane c + j (clamped) at the in-plane grid moved by j * slopes."""
+            coords = [None] * 3
+            coords[axis] = np.full(grid[0].shape, float(np.clip(c + j, 0, n - 1)))
+            for q, a in enumerate(others):
+                coords[a] = np.clip(grid[q] + j * shear[axis][q], 0, vol.shape[a] - 1)
+            return map_coordinates(d64, coords, order=1)
+
+        for q, c in enumerate(centres):
+            lo, hi = max(c - k / 2, -0.5), min(c + k / 2, n - 0.5)
+            if hi <= lo:
+                continue
+            s = lo + (np.arange(2000) + 0.5) / 2000 * (hi - lo) - c
+            j0 = np.floor(s).astype(int)
+            planes = {j: on_line(c, j) for j in range(j0.min(), j0.max() + 2)}
+            want = np.mean([(1 - (x - j)) * planes[j] + (x - j) * planes[j + 1] for x, j in zip(s, j0)], axis=0)
+            np.testing.assert_allclose(got[q], want, rtol=1e-4, atol=1e-5, err_msg=f"axis {axis}, plane {c}")
+    assert at == stack.size
+
+
+def test_slabs_sheared_along_an_oblique_view_keep_their_accuracy():
+    # a smooth block seen 30 deg off AP at 8 planes a sample: the stack sheared along the
+    # view is several times closer to a fine trilinear march than the axis-aligned one
+    # (measured ~5x), which render_drr picks by itself
+    from scipy.ndimage import gaussian_filter
+
+    rng = np.random.default_rng(8)
+    vol = kneereg.Volume(gaussian_filter(rng.random((48, 48, 48)), 1.5).astype(np.float32) * 0.05, spacing=1.0)
+    proj = kneereg.Projector(shape=(48, 48))
+    pose = kneereg.Pose.canonical_view(30.0, 700.0)
+    fine = kneereg.render_drr(vol, pose, proj, method="trilinear", step=0.1)
+    err = lambda img: np.abs(img - fine).sum() / np.abs(fine).sum()
+    sheared = kneereg.render_drr(vol, pose, proj, method="slabs", step=8.0)
+    aligned = _core_slabs(vol, pose, proj, 8.0)
+    assert err(sheared) * 3 < err(aligned), (err(sheared), err(aligned))
+    # at AP the view's shear is none: the same stack and image as the axis-aligned one
+    ap = kneereg.Pose.canonical_view(0.0, 700.0)
+    np.testing.assert_array_equal(kneereg.render_drr(vol, ap, proj, method="slabs", step=8.0), _core_slabs(vol, ap, proj, 8.0))
+    # a batch of both views renders each on its own stack
+    both = kneereg.render_drr(vol, [pose, ap], proj, method="slabs", step=8.0)
+    np.testing.assert_array_equal(both[0], sheared)
+
+
+def _core_slabs(vol: kneereg.Volume, pose: kneereg.Pose, proj: kneereg.Projector, step: float) -> np.ndarray:
+    """The slab march on the axis-aligned stack, through the core."""
+    return kneereg._core.render_drr(*vol.core_args(), pose.matrix[None], *proj.core_args(), method="slabs", step=step, slabs=vol.slab_stack(step))[0]
+
+
 def test_zero_padding_changes_nothing(projector, oblique_pose):
     # rays are clipped to the non-zero voxels' box: padding with air must not matter
-    # (a one-voxel zero rim first, so both volumes have the same trilinear interpolant;
-    # without it the outer half-voxel is edge-clamped in one and ramps in the other)
-    data = np.pad(np.random.default_rng(5).random((10, 12, 14), dtype=np.float32) * 0.03, 1)
+    # (a zero rim first, so both volumes have the same trilinear interpolant -- without
+    # it the outer half-voxel is edge-clamped in one and ramps in the other -- two voxels
+    # wide, as a slab sheared along the view reaches a voxel sideways at one plane a sample)
+    data = np.pad(np.random.default_rng(5).random((10, 12, 14), dtype=np.float32) * 0.03, 2)
     vol = kneereg.Volume(data, spacing=(1.5, 1.0, 2.0))
     padded = kneereg.Volume(np.pad(data, ((7, 3), (0, 9), (4, 4))), vol.spacing, vol.origin - np.array([7, 0, 4]) * vol.spacing)
     for method in ("siddon", "trilinear", "slices", "slabs"):

@@ -75,9 +75,12 @@ def slab_stack(
     spacing: tuple[float, float, float],
     origin: tuple[float, float, float],
     step: float,
+    shear: tuple[tuple[float, float], tuple[float, float], tuple[float, float]] | None = None,
 ) -> npt.NDArray[np.float32]:
     """Flat: per axis ``a``, the planes ``0, k_a, 2 k_a, ...`` along it, each averaged
-    over the planes a slab-march sample at ``step`` mm stands for."""
+    over the planes a slab-march sample at ``step`` mm stands for, along the line that
+    moves ``shear[a]`` index units on the two other axes (in order) per plane along
+    ``a`` (slopes within +-1; default none: along the axis)."""
 
 def render_drr_labels(
     volume: npt.NDArray[np.float32],

@@ -20,7 +20,7 @@ from . import _core
 from .geometry import Pose, Projector, as_pose_array
 from .volume import Volume
 
-__all__ = ["DRR_METHODS", "DrrMethod", "render_drr", "render_drr_jacobian", "render_drr_labels"]
+__all__ = ["DRR_METHODS", "DrrMethod", "render_drr", "render_drr_jacobian", "render_drr_labels", "view_directions"]
 
 DrrMethod = Literal["siddon", "trilinear", "slices", "slabs"]
 DRR_METHODS: tuple[str, ...] = ("siddon", "trilinear", "slices", "slabs")
@@ -66,9 +66,10 @@ def render_drr(
             k-th voxel-centre plane of its dominant axis, k = ``step`` / that axis's
             spacing rounded, default 1: bilinear there, half the gathers) or ``"slabs"``
             (that march on :meth:`Volume.slab_stack`, pre-averaged over the k planes
-            each sample stands for: exact for axis-parallel rays, so far larger steps
-            keep the accuracy; default step :meth:`Volume.slab_step`; the stack is
-            built on first use and kept on the volume).
+            each sample stands for along the view's central ray: exact for rays
+            parallel to it, so far larger steps keep the accuracy; default step
+            :meth:`Volume.slab_step`; a stack is built on first use per step and view
+            direction and kept on the volume).
         mask: ``(H, W)`` bool, the pixels to render; the others are 0 and cost no ray
             (a caller that reads a region of interest). Each pixel's value is the
             full render's, bit for bit.
@@ -84,12 +85,31 @@ def render_drr(
     """
     _check(volume, projector)
     poses, batched = as_pose_array(pose)
-    slabs = None
-    if method == "slabs":
-        step = volume.slab_step(step)
-        slabs = volume.slab_stack(step)
-    out = _core.render_drr(*volume.core_args(), poses, *projector.core_args(), method=method, step=step, slabs=slabs, mask=_pixel_mask(mask, projector))
+    mask = _pixel_mask(mask, projector)
+    if method != "slabs":
+        out = _core.render_drr(*volume.core_args(), poses, *projector.core_args(), method=method, step=step, mask=mask)
+        return out if batched else out[0]
+    step = volume.slab_step(step)
+    # one stack per view's shear (rounded): the poses that share it render together
+    groups: dict[tuple, list[int]] = {}
+    for b, m in enumerate(poses):
+        groups.setdefault(volume.slab_shear(view_directions(m, projector)), []).append(b)
+    out = np.empty((len(poses), *projector.shape), np.float32)
+    for index in groups.values():
+        stack = volume.slab_stack(step, view_directions(poses[index[0]], projector))
+        out[index] = _core.render_drr(*volume.core_args(), np.ascontiguousarray(poses[index]), *projector.core_args(), method=method, step=step, slabs=stack, mask=mask)
     return out if batched else out[0]
+
+
+def view_directions(pose: Pose | np.ndarray, projector: Projector) -> np.ndarray:
+    """``(9, 3)`` bone-frame directions of the rays through the detector's centre, edge
+    midpoints and corners under ``pose`` (bone -> camera): where a view's rays point,
+    for :meth:`Volume.slab_stack`'s shear."""
+    m = pose.matrix if isinstance(pose, Pose) else np.asarray(pose, dtype=np.float64)
+    h, w = projector.shape
+    u, v = np.meshgrid([-0.5, (w - 1) / 2, w - 0.5], [-0.5, (h - 1) / 2, h - 0.5])
+    pix = np.stack([u.ravel(), v.ravel(), np.ones(9)], 1)[[4, 0, 1, 2, 3, 5, 6, 7, 8]]  # the centre first
+    return np.linalg.solve(projector.K, pix.T).T @ m[:3, :3]
 
 
 def render_drr_jacobian(

@@ -2,14 +2,22 @@
 
 from __future__ import annotations
 
+from collections import OrderedDict
 from typing import Sequence
 
 import numpy as np
 
-__all__ = ["Volume", "SLAB_PLANES"]
+__all__ = ["Volume", "SLAB_PLANES", "SHEAR_QUANTUM", "SLAB_STACKS_KEPT"]
 
 SLAB_PLANES = 4
 """The ``"slabs"`` DRR method's default planes per sample along the finest axis."""
+
+SHEAR_QUANTUM = 1.0 / 64
+"""Slab shears are rounded to this (index units per plane): nearby views share a stack,
+and the rounding's tilt (<= 1/128) is far below a detector cone's spread (~0.1)."""
+
+SLAB_STACKS_KEPT = 8
+"""Slab stacks a volume keeps (the most recently used)."""
 
 
 class Volume:
@@ -56,7 +64,7 @@ class Volume:
         self.data = arr
         self.spacing = sp
         self.origin = org
-        self._slabs: dict[tuple[int, ...], np.ndarray] = {}
+        self._slabs: OrderedDict[tuple, np.ndarray] = OrderedDict()
 
     @property
     def shape(self) -> tuple[int, int, int]:
@@ -89,21 +97,54 @@ class Volume:
             raise ValueError(f"step: expected a finite step > 0 mm, got {step!r}")
         return float(step)
 
-    def slab_stack(self, step: float | None = None) -> np.ndarray:
+    def slab_shear(self, rays: Sequence[Sequence[float]] | np.ndarray | None) -> tuple[tuple[float, float], ...]:
+        """Per axis ``a``, the slopes (index units of the two other axes, in order, per
+        plane along ``a``) of the line the slab stack's copy ``a`` is averaged along for a
+        view whose rays run along the bone-frame directions ``rays`` (``(N, 3)`` mm, e.g.
+        :func:`kneereg.drr.view_directions`): the mean slopes of the rays dominant along
+        ``a`` (those that sample copy ``a``); zero where no ray is, and for ``None``;
+        rounded to :data:`SHEAR_QUANTUM`."""
+        if rays is None:
+            return ((0.0, 0.0),) * 3
+        d = np.asarray(rays, dtype=np.float64)
+        d = d.reshape(1, -1) if d.ndim == 1 else d
+        if d.ndim != 2 or d.shape[1] != 3 or len(d) == 0 or not np.isfinite(d).all() or not np.any(d, axis=1).all():
+            raise ValueError(f"rays: expected (N, 3) finite non-zero directions, got {np.shape(rays)} {rays!r}")
+        d = d / self.spacing  # index units
+        dominant = np.argmax(np.abs(d), axis=1)
+        out = []
+        for a in range(3):
+            mine = d[dominant == a]
+            if len(mine) == 0:
+                out.append((0.0, 0.0))
+                continue
+            t = np.clip((np.delete(mine, a, axis=1) / mine[:, a:a + 1]).mean(0), -1.0, 1.0)  # the rays' mean slopes
+            out.append(tuple(float(x) for x in np.round(t / SHEAR_QUANTUM) * SHEAR_QUANTUM + 0.0))
+        return tuple(out)
+
+    def slab_stack(self, step: float | None = None, rays: Sequence[Sequence[float]] | np.ndarray | None = None) -> np.ndarray:
         """The slab stack the ``"slabs"`` DRR method samples for ``step`` mm
         (:meth:`slab_step`), flat: per axis ``a`` a copy of the planes ``0, k, 2k, ...``
         along it (``k = round(step / spacing[a])``, up to the first at or past the last
-        plane), each the mean over the ``k`` planes a sample stands for. Built once per
-        planes-per-sample and kept (read-only, about ``3 / k`` of the volume's memory),
+        plane), each the mean over the ``k`` planes a sample stands for -- along the axis,
+        or, for a view whose bone-frame ray directions are ``rays``, along the line of
+        :meth:`slab_shear` (shear-warp: an oblique view then keeps an axis-parallel
+        one's accuracy). Built once per planes-per-sample and shear and kept (read-only,
+        about ``3 / k`` of the volume's memory each, the last :data:`SLAB_STACKS_KEPT`),
         so ``data`` is taken as immutable."""
         from . import _core
 
         step = self.slab_step(step)
-        key = tuple(max(1, int(step / s + 0.5)) for s in self.spacing)
-        if key not in self._slabs:
-            stack = _core.slab_stack(*self.core_args(), step=step)
+        shear = self.slab_shear(rays)
+        key = (tuple(max(1, int(step / s + 0.5)) for s in self.spacing), shear)
+        if key in self._slabs:
+            self._slabs.move_to_end(key)
+        else:
+            stack = _core.slab_stack(*self.core_args(), step=step, shear=shear)
             stack.flags.writeable = False
             self._slabs[key] = stack
+            while len(self._slabs) > SLAB_STACKS_KEPT:
+                self._slabs.popitem(last=False)
         return self._slabs[key]
 
     def block_mean(self, k: int) -> "Volume":

@@ -352,16 +352,17 @@ fn render_on(
     check_mask(mask, proj)?;
     // the reach of each interpolant beyond the non-zero voxels; for slabs, enough
     // that an end sample's whole slab lies in the zeros when a ray starts or stops
-    // at the clip box rather than at the grid's face (its slab covers only that part)
+    // at the clip box rather than at the grid's face (its slab covers only that part,
+    // and a sheared slab reaches up to k/2 + 1 planes sideways)
     let margin = match method {
         Method::Siddon => 0,
         Method::Trilinear { .. } | Method::Slices { .. } => 1,
         Method::Slabs { step } => {
-            slabs::planes_per_sample(step, &vol.spacing)
+            let k = slabs::planes_per_sample(step, &vol.spacing)
                 .into_iter()
                 .max()
-                .unwrap_or(1)
-                + 2
+                .unwrap_or(1);
+            k + 2 + k / 2 + 1
         }
     };
     let Some(clip) = Clip::occupied(vol, margin) else {
@@ -871,7 +872,7 @@ mod tests {
         let k = 4.0;
         let planes = slabs::planes_per_sample(k, &vol.spacing);
         let mut stack = vec![0f32; slabs::Layout::new(shape, planes).unwrap().len];
-        slabs::stack(&vol, planes, &mut stack).unwrap();
+        slabs::stack(&vol, planes, &slabs::NO_SHEAR, &mut stack).unwrap();
         for azimuth in [0.0, std::f64::consts::FRAC_PI_2] {
             let pose = Pose::canonical_view(azimuth, 700.0);
             let fine = render_one(&vol, pose, 24, Method::Trilinear { step: 0.05 });
@@ -884,6 +885,22 @@ mod tests {
                 "azimuth {azimuth}: slabs {e_sb}, slices {e_sl}"
             );
         }
+        // a view 30 deg off an axis: a stack sheared along its central ray keeps the
+        // accuracy, the axis-aligned one loses it to the rays' tilt within their slabs
+        // (random voxels, k = 4: measured 2.7x closer)
+        let pose = Pose::canonical_view(std::f64::consts::PI / 6.0, 700.0);
+        let d = pose.r.transpose() * Vector3::z();
+        let [m, a, b] = slices::dominant_axes(&d);
+        let mut shear = slabs::NO_SHEAR;
+        shear[m] = [d[a] / d[m], d[b] / d[m]];
+        let mut sheared = vec![0f32; stack.len()];
+        slabs::stack(&vol, planes, &shear, &mut sheared).unwrap();
+        let fine = render_one(&vol, pose, 24, Method::Trilinear { step: 0.05 });
+        let (mut sa, mut ss) = (vec![0f32; 24 * 24], vec![0f32; 24 * 24]);
+        render_slabs(&vol, &stack, &[pose], &proj, k, None, &mut sa).unwrap();
+        render_slabs(&vol, &sheared, &[pose], &proj, k, None, &mut ss).unwrap();
+        let (e_a, e_s) = (rel_l1(&sa, &fine), rel_l1(&ss, &fine));
+        assert!(e_s * 2.0 < e_a, "30 deg: sheared {e_s}, axis-aligned {e_a}");
         // a stack of the wrong size, and slabs through `render`, are errors
         let mut img = vec![0f32; 24 * 24];
         let pose = Pose::canonical_view(0.0, 700.0);
@@ -932,7 +949,7 @@ mod tests {
         let k = 2.0;
         let planes = slabs::planes_per_sample(k, &vol.spacing);
         let mut stack = vec![0f32; slabs::Layout::new(shape, planes).unwrap().len];
-        slabs::stack(&vol, planes, &mut stack).unwrap();
+        slabs::stack(&vol, planes, &slabs::NO_SHEAR, &mut stack).unwrap();
         for m in [
             Method::Siddon,
             Method::Trilinear { step: 0.7 },
@@ -1080,7 +1097,7 @@ mod tests {
             let k = slabs::planes_per_sample(step, &vol.spacing);
             let layout = slabs::Layout::new(vol.shape, k).unwrap();
             let mut stack = vec![0f32; layout.len];
-            slabs::stack(&vol, k, &mut stack).unwrap();
+            slabs::stack(&vol, k, &slabs::NO_SHEAR, &mut stack).unwrap();
             let on_stack = VolumeView {
                 data: &stack,
                 ..vol

@@ -12,6 +12,12 @@
 //! keeps only those planes, up to the first at or past the last voxel plane ([`Layout`]):
 //! the three copies together hold about `3 / k` of the volume.
 //!
+//! A copy may also be *sheared* ([`Shear`]): each of its planes averaged along a line
+//! tilted like the view's rays rather than along the axis (the shear-warp idea). A ray
+//! whose tilt matches then sees its slab's mean along its own path, so an oblique view
+//! keeps the accuracy an axis-parallel one has; what is left is the rays' spread about
+//! the shear (the cone's few degrees).
+//!
 //! [`VolumeView::trilinear`]: crate::volume::VolumeView::trilinear
 
 use crate::error::{Error, Result};
@@ -110,17 +116,151 @@ fn weights(c: usize, k: usize, n: usize) -> Vec<f32> {
         .collect()
 }
 
+/// Per copy `a`, the slopes of the line its planes are averaged along: index units of
+/// its two other axes (in axis order) per plane along `a`. Plane `c` of the copy holds,
+/// at in-plane position `p`, the mean over `s` in `[-k/2, k/2]` of the interpolant at
+/// plane `c + s`, position `p + s * shear[a]`. All zero: the axis-aligned stack.
+pub type Shear = [[f64; 2]; 3];
+
+/// The axis-aligned stack's shear.
+pub const NO_SHEAR: Shear = [[0.0; 2]; 3];
+
+/// `shear`, checked: finite slopes within +-1 (a ray is dominant on its copy's axis,
+/// so its own slopes never exceed 1).
+pub fn check_shear(shear: &Shear) -> Result<()> {
+    match shear
+        .iter()
+        .flatten()
+        .find(|t| !(t.is_finite() && t.abs() <= 1.0))
+    {
+        Some(bad) => Err(Error::Invalid {
+            name: "shear",
+            expected: "finite slopes within -1 to 1".into(),
+            actual: format!("{bad}"),
+        }),
+        None => Ok(()),
+    }
+}
+
 /// Clamped index `c + i - r` on an axis of `n` planes.
 #[inline]
 fn at(c: usize, i: usize, r: usize, n: usize) -> usize {
     (c + i).saturating_sub(r).min(n - 1)
 }
 
-/// Write the stack of `vol` for `k` planes per sample per axis into `out`
-/// (`Layout::new(vol.shape, k).len` values).
-pub fn stack(vol: &VolumeView, k: [usize; 3], out: &mut [f32]) -> Result<()> {
+/// Copy `a` of the stack sheared by `slopes` into `dst` (its [`Layout::copy_shape`],
+/// C-order): each value the `w[q]`-weighted sum, over the planes `qk + j` of its slab,
+/// of the bilinear interpolant of plane `qk + j` at the in-plane position moved by
+/// `j * slopes` (clamped to the grid like the interpolant). With no shear it is the
+/// axis-aligned copy.
+fn sheared_copy(
+    vol: &VolumeView,
+    a: usize,
+    lay: &Layout,
+    slopes: [f64; 2],
+    w: &[Vec<f32>],
+    dst: &mut [f32],
+) {
+    let n = vol.shape;
+    let d = vol.data;
+    let (k, r) = (lay.k[a], lay.k[a] / 2 + 1);
+    let [b, c] = match a {
+        0 => [1, 2],
+        1 => [0, 2],
+        _ => [0, 1],
+    };
+    let stride = [n[1] * n[2], n[2], 1];
+    let s = lay.copy_shape(a);
+    // per plane offset j = i - r: the whole and fractional shift on each in-plane axis
+    let taps: Vec<[(i64, f32); 2]> = (0..=2 * r)
+        .map(|i| {
+            slopes.map(|t| {
+                let x = t * (i as f64 - r as f64);
+                let f = x.floor();
+                (f as i64, (x - f) as f32)
+            })
+        })
+        .collect();
+    let clamp = |x: i64, len: usize| x.clamp(0, len as i64 - 1) as usize;
+    let lerp = |p: f32, q: f32, t: f32| p + t * (q - p);
+    if a < 2 {
+        // axis 2 (contiguous) is in-plane: whole output rows, the taps' interior
+        // stretches as plain slices the compiler vectorises, the clamped ends apart
+        let nc = n[2];
+        dst.par_chunks_mut(s[1] * s[2])
+            .enumerate()
+            .for_each(|(e0, chunk)| {
+                for (e1, row) in chunk.chunks_mut(nc).enumerate() {
+                    let (q, pb) = if a == 0 { (e0, e1) } else { (e1, e0) };
+                    row.iter_mut().for_each(|x| *x = 0.0);
+                    for (i, &wi) in w[q].iter().enumerate() {
+                        if wi == 0.0 {
+                            continue;
+                        }
+                        let base = at(q * k, i, r, n[a]) * stride[a];
+                        let [(sb, fb), (sc, fc)] = taps[i];
+                        let [r0, r1] =
+                            [clamp(pb as i64 + sb, n[b]), clamp(pb as i64 + sb + 1, n[b])]
+                                .map(|x| &d[base + x * stride[b]..][..nc]);
+                        let value = |x0: usize, x1: usize| {
+                            lerp(lerp(r0[x0], r0[x1], fc), lerp(r1[x0], r1[x1], fc), fb)
+                        };
+                        // pc + sc and pc + sc + 1 both in the row for pc in lo..hi
+                        let lo = (-sc).clamp(0, nc as i64) as usize;
+                        let hi = ((nc as i64 - 1 - sc).clamp(0, nc as i64) as usize).max(lo);
+                        for pc in (0..lo).chain(hi..nc) {
+                            let x = pc as i64 + sc;
+                            row[pc] += wi * value(clamp(x, nc), clamp(x + 1, nc));
+                        }
+                        if hi > lo {
+                            let o = (lo as i64 + sc) as usize;
+                            let len = hi - lo;
+                            let (a0, a1) = (&r0[o..o + len], &r0[o + 1..o + 1 + len]);
+                            let (b0, b1) = (&r1[o..o + len], &r1[o + 1..o + 1 + len]);
+                            for ((((x, &p0), &p1), &q0), &q1) in
+                                row[lo..hi].iter_mut().zip(a0).zip(a1).zip(b0).zip(b1)
+                            {
+                                *x += wi * lerp(lerp(p0, p1, fc), lerp(q0, q1, fc), fb);
+                            }
+                        }
+                    }
+                }
+            });
+        return;
+    }
+    dst.par_chunks_mut(s[1] * s[2])
+        .enumerate()
+        .for_each(|(e0, chunk)| {
+            for (e12, x) in chunk.iter_mut().enumerate() {
+                let e = [e0, e12 / s[2], e12 % s[2]];
+                let q = e[a];
+                let (pb, pc) = (e[b] as i64, e[c] as i64);
+                let mut acc = 0f32;
+                for (i, &wi) in w[q].iter().enumerate() {
+                    if wi == 0.0 {
+                        continue;
+                    }
+                    let base = at(q * k, i, r, n[a]) * stride[a];
+                    let [(sb, fb), (sc, fc)] = taps[i];
+                    let rows = [clamp(pb + sb, n[b]), clamp(pb + sb + 1, n[b])]
+                        .map(|x| base + x * stride[b]);
+                    let cols =
+                        [clamp(pc + sc, n[c]), clamp(pc + sc + 1, n[c])].map(|x| x * stride[c]);
+                    let lo = lerp(d[rows[0] + cols[0]], d[rows[0] + cols[1]], fc);
+                    let hi = lerp(d[rows[1] + cols[0]], d[rows[1] + cols[1]], fc);
+                    acc += wi * lerp(lo, hi, fb);
+                }
+                *x = acc;
+            }
+        });
+}
+
+/// Write the stack of `vol` for `k` planes per sample per axis, its copies sheared by
+/// `shear`, into `out` (`Layout::new(vol.shape, k).len` values).
+pub fn stack(vol: &VolumeView, k: [usize; 3], shear: &Shear, out: &mut [f32]) -> Result<()> {
     let n = vol.shape;
     let lay = Layout::new(n, k)?;
+    check_shear(shear)?;
     if out.len() != lay.len {
         return Err(Error::Shape {
             name: "out",
@@ -139,7 +279,14 @@ pub fn stack(vol: &VolumeView, k: [usize; 3], out: &mut [f32]) -> Result<()> {
     });
     let (s0, rest) = out.split_at_mut(lay.offset[1]);
     let (s1, s2) = rest.split_at_mut(lay.offset[2] - lay.offset[1]);
+    // sheared copies by the general rule, the others by whole planes or rows
+    for (a, dst) in [&mut *s0, &mut *s1, &mut *s2].into_iter().enumerate() {
+        if shear[a] != [0.0; 2] {
+            sheared_copy(vol, a, &lay, shear[a], &w[a], dst);
+        }
+    }
     // copy 0: plane q is a weighted sum of whole planes
+    let s0: &mut [f32] = if shear[0] == [0.0; 2] { s0 } else { &mut [] };
     s0.par_chunks_mut(plane).enumerate().for_each(|(q, dst)| {
         dst.iter_mut().for_each(|x| *x = 0.0);
         for (i, &wi) in w[0][q].iter().enumerate() {
@@ -148,6 +295,7 @@ pub fn stack(vol: &VolumeView, k: [usize; 3], out: &mut [f32]) -> Result<()> {
         }
     });
     // copy 1: within each plane of axis 0, row q is a weighted sum of rows
+    let s1: &mut [f32] = if shear[1] == [0.0; 2] { s1 } else { &mut [] };
     s1.par_chunks_mut(lay.planes[1] * n[2])
         .enumerate()
         .for_each(|(p, dst)| {
@@ -161,6 +309,7 @@ pub fn stack(vol: &VolumeView, k: [usize; 3], out: &mut [f32]) -> Result<()> {
             }
         });
     // copy 2: each contiguous row reduced to its kept planes
+    let s2: &mut [f32] = if shear[2] == [0.0; 2] { s2 } else { &mut [] };
     s2.par_chunks_mut(n[1] * lay.planes[2])
         .enumerate()
         .for_each(|(p, dst)| {
@@ -227,7 +376,7 @@ mod tests {
         assert_eq!(lay.planes, [3, 3, 4]);
         assert_eq!(lay.len, 3 * 6 * 7 + 5 * 3 * 7 + 5 * 6 * 4);
         let mut out = vec![0f32; lay.len];
-        stack(&vol, k, &mut out).unwrap();
+        stack(&vol, k, &NO_SHEAR, &mut out).unwrap();
         // copies 0 and 1 average along axes where the data is constant: the value is
         // the position along axis 2 (also on copy 1's plane past the grid, cut to it)
         for (a, copy) in [
@@ -247,7 +396,62 @@ mod tests {
         for (x, w) in row.iter().zip(want) {
             assert!((x - w).abs() < 1e-5, "{row:?}");
         }
-        assert!(stack(&vol, k, &mut out[1..]).is_err());
+        assert!(stack(&vol, k, &NO_SHEAR, &mut out[1..]).is_err());
         assert!(Layout::new(n, [0, 1, 1]).is_err());
+    }
+
+    #[test]
+    fn a_sheared_copy_averages_along_its_tilted_line() {
+        // f = position along axis 0 times position along axis 1 (bilinear, so exact on
+        // every plane): on copy 1, sheared by (t0, t2), an interior value at (x, c, z) is
+        // the weighted sum over its slab's planes c + j of (x + t0 j)(c + j), i.e.
+        // x c + t0 * sum_j w_j j^2 (the weights are symmetric), with sum_j w_j j^2 the
+        // mean of the interpolated j^2 over the slab: k^2 / 12 + 1 / 6
+        let n = [12, 14, 9];
+        let data: Vec<f32> = (0..n[0] * n[1] * n[2])
+            .map(|i| ((i / (n[1] * n[2])) * ((i / n[2]) % n[1])) as f32)
+            .collect();
+        let vol = VolumeView::new(&data, n, [1.0; 3], [0.0; 3]).unwrap();
+        let k = [2, 4, 3];
+        let (t0, t2) = (0.37, -0.8);
+        let lay = Layout::new(n, k).unwrap();
+        let mut sheared = vec![0f32; lay.len];
+        let mut plain = vec![0f32; lay.len];
+        let shear = [[0.0; 2], [t0, t2], [0.0; 2]];
+        stack(&vol, k, &shear, &mut sheared).unwrap();
+        stack(&vol, k, &NO_SHEAR, &mut plain).unwrap();
+        let s = lay.copy_shape(1);
+        let m2 = (k[1] * k[1]) as f64 / 12.0 + 1.0 / 6.0;
+        for x in 3..8 {
+            for q in 1..3 {
+                for z in 0..n[2] {
+                    let i = lay.offset[1] + (x * s[1] + q) * s[2] + z;
+                    let c = (q * k[1]) as f64;
+                    let want = x as f64 * c + t0 * m2;
+                    assert!(
+                        (sheared[i] as f64 - want).abs() < 1e-3,
+                        "{} vs {want}",
+                        sheared[i]
+                    );
+                    assert!((plain[i] as f64 - x as f64 * c).abs() < 1e-3);
+                }
+            }
+        }
+        // the unsheared copies are the axis-aligned ones, bit for bit
+        assert_eq!(sheared[..lay.offset[1]], plain[..lay.offset[1]]);
+        assert_eq!(sheared[lay.offset[2]..], plain[lay.offset[2]..]);
+        // the general rule with no shear is the axis-aligned copy too
+        let w: Vec<Vec<f32>> = (0..lay.planes[1])
+            .map(|q| weights(q * k[1], k[1], n[1]))
+            .collect();
+        let mut copy = vec![0f32; lay.offset[2] - lay.offset[1]];
+        sheared_copy(&vol, 1, &lay, [0.0; 2], &w, &mut copy);
+        for (a, b) in copy.iter().zip(&plain[lay.offset[1]..lay.offset[2]]) {
+            assert!((a - b).abs() <= 1e-4 * b.abs().max(1.0), "{a} vs {b}");
+        }
+        for bad in [1.5, f64::NAN] {
+            let shear = [[0.0; 2], [bad, 0.0], [0.0; 2]];
+            assert!(stack(&vol, k, &shear, &mut sheared).is_err());
+        }
     }
 }

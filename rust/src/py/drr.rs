@@ -179,16 +179,20 @@ fn render_drr<'py>(
 
 /// The slab stack of `volume` for the slab march at `step` mm, flat: copy `a` holds the
 /// multiples of `k_a` planes along axis `a`, each averaged over the planes a sample of
-/// a ray dominant along `a` stands for (`drr::slabs::Layout`).
+/// a ray dominant along `a` stands for (`drr::slabs::Layout`), along the line of slopes
+/// `shear[a]` (`drr::slabs::Shear`; default none).
 #[pyfunction]
-#[pyo3(signature = (volume, spacing, origin, step))]
+#[pyo3(signature = (volume, spacing, origin, step, shear=None))]
 fn slab_stack<'py>(
     py: Python<'py>,
     volume: PyReadonlyArrayDyn<'py, f32>,
     spacing: (f64, f64, f64),
     origin: (f64, f64, f64),
     step: f64,
+    shear: Option<[[f64; 2]; 3]>,
 ) -> PyResult<Bound<'py, PyArray1<f32>>> {
+    let shear = shear.unwrap_or(drr::slabs::NO_SHEAR);
+    drr::slabs::check_shear(&shear)?;
     let vol = grid_view(&volume, spacing, origin)?;
     drr::check_method(Method::Slabs { step }, &vol)?;
     let k = drr::slabs::planes_per_sample(step, &vol.spacing);
@@ -198,7 +202,7 @@ fn slab_stack<'py>(
     {
         let mut rw = arr.readwrite();
         let out = rw.as_slice_mut()?;
-        py.detach(|| drr::slabs::stack(&vol, k, out))?;
+        py.detach(|| drr::slabs::stack(&vol, k, &shear, out))?;
     }
     Ok(arr)
 }
