@@ -2,9 +2,11 @@
 
     python benchmarks/profile_register.py [--bone femur] [--subject 4] [--poses 2] [--md benchmarks/results/register_profile.md]
     python benchmarks/profile_register.py --merge-mm 0 2 --md benchmarks/results/register_profile_merge.md
+    python benchmarks/profile_register.py --render siddon slabs --md benchmarks/results/register_profile_slabs.md
 
-``--merge-mm``: arms of ``Registrar(merge_mm=)`` run case by case in one process, so
-their times compare (this machine's speed drifts within the hour).
+``--merge-mm`` / ``--render``: arms of ``Registrar(merge_mm=)`` / of the refinement's DRR
+method (``refine_pose(render_method=)``) run case by case in one process, so their times
+compare (this machine's speed drifts within the hour).
 
 One held-out LLP26 knee (``make_llp26_knee(subject)``, 1 mm), ``--poses`` training-range
 poses, each registered from one and two views, as a bone-only DRR and as a realistic
@@ -114,6 +116,8 @@ def main() -> None:
     ap.add_argument("--jacobian", default="central", choices=["central", "analytic"], help="the refinement's Jacobian (refine_pose's jacobian)")
     ap.add_argument("--merge-mm", nargs="+", type=float, default=[0.0], metavar="MM",
                     help="arms, interleaved case by case: the registrars' merge_mm (0: every hypothesis finished)")
+    ap.add_argument("--render", nargs="+", default=["siddon"], choices=["siddon", "trilinear", "slices", "slabs"], metavar="METHOD",
+                    help="arms, interleaved case by case: the refinement's DRR method for the moving volumes")
     ap.add_argument("--md", default=str(Path(__file__).parent / "results" / "register_profile.md"))
     a = ap.parse_args()
     import torch
@@ -123,10 +127,14 @@ def main() -> None:
     knee = make_llp26_knee(a.subject, spacing=1.0, seed=a.subject)
     whole = kneereg.Volume(hu_to_mu(knee.hu), knee.spacing, knee.origin)
     jac = {"jacobian": a.jacobian}
-    arms = [m or None for m in a.merge_mm]
+    arms = [(m or None, r) for m in a.merge_mm for r in a.render]
     kinds = {"bone-only DRR": dict(refine_volume="attenuation", refine_options=jac), "realistic radiograph": dict(refine_options={"psf_px": 1.0, **jac})}
-    regs = {(kind, m): Registrar(default_model_path(a.bone), refine=True, merge_mm=m, **kw) for kind, kw in kinds.items() for m in arms}
-    cts = {k: regs[(k, arms[0])].prepare_arrays(knee.hu, knee.labels, knee.spacing, knee.origin, a.bone) for k in kinds}
+
+    def options(kw: dict, render: str) -> dict:
+        return {**kw, "refine_options": {**kw["refine_options"], **({} if render == "siddon" else {"render_method": render})}}
+
+    regs = {(kind, m, r): Registrar(default_model_path(a.bone), refine=True, merge_mm=m, **options(kw, r)) for kind, kw in kinds.items() for m, r in arms}
+    cts = {k: regs[(k, *arms[0])].prepare_arrays(knee.hu, knee.labels, knee.spacing, knee.origin, a.bone) for k in kinds}
     proj = kneereg.Projector()
     rng = np.random.default_rng(a.seed)
     rows = []
@@ -137,7 +145,7 @@ def main() -> None:
         ct0 = cts["bone-only DRR"]
         imgs = {"bone-only DRR": [kneereg.render_drr(ct0.bone.volume, p, proj) for p in poses],
                 "realistic radiograph": [realistic_radiograph(whole, kneereg.Pose.from_matrix(p.matrix @ ct0.bone.ct_to_bone), proj, np.random.default_rng([a.seed, k, j])) for j, p in enumerate(poses)]}
-        for (kind, merge), reg in regs.items():
+        for (kind, merge, render), reg in regs.items():
             for views in (1, 2):
                 box: dict = {}
 
@@ -147,22 +155,22 @@ def main() -> None:
                 wall, stages, renders, refines = profile(call)
                 out = box["out"]
                 err = float("nan") if out.pose is None else float(np.linalg.norm((out.pose.apply(ct0.points[:500]) - truth.apply(ct0.points[:500])), axis=1).mean())
-                rows.append({"kind": kind, "merge": merge, "views": views, "wall": wall, "stages": stages, "renders": renders, "refines": refines,
+                rows.append({"kind": kind, "merge": merge, "render": render, "views": views, "wall": wall, "stages": stages, "renders": renders, "refines": refines,
                              "hyp": len(out.hypotheses or [1]), "fin": sum(bool(h["finished"]) for h in out.hypotheses) if out.hypotheses else 1, "mtre": err, "ok": out.success})
-                print(f"pose {k} {kind} merge {merge} {views}v: {wall:.1f} s, {renders} renders, {refines} refinements, mTRE {err:.2f} mm, "
+                print(f"pose {k} {kind} merge {merge} {render} {views}v: {wall:.1f} s, {renders} renders, {refines} refinements, mTRE {err:.2f} mm, "
                       + ", ".join(f"{s} {v:.2f}" for s, v in stages.items()), flush=True)
     md = [f"# Where a registration's seconds go (`benchmarks/profile_register.py`, {a.bone})", "",
           f"Held-out LLP26 subject {a.subject}, {a.poses} poses, `--refine` as the CLI runs it; cProfile, one torch thread; "
           f"1-min load average {load[0]:.1f} at the start, {os.getloadavg()[0]:.1f} at the end (2 cores; above 1, other work shared them: the shares matter more than the seconds).", "",
-          "| image | merge_mm | views | median s | " + " | ".join(STAGES) + " | renders | refine_pose calls | hypotheses (finished) | median mTRE (mm) |",
-          "|---|---|---|---|" + "---|" * len(STAGES) + "---|---|---|---|"]
-    for kind, merge in regs:
+          "| image | merge_mm | render | views | median s | " + " | ".join(STAGES) + " | renders | refine_pose calls | hypotheses (finished) | median mTRE (mm) | mTRE per pose (mm) |",
+          "|---|---|---|---|---|" + "---|" * len(STAGES) + "---|---|---|---|---|"]
+    for kind, merge, render in regs:
         for views in (1, 2):
-            sub = [r for r in rows if r["kind"] == kind and r["merge"] == merge and r["views"] == views]
+            sub = [r for r in rows if r["kind"] == kind and r["merge"] == merge and r["render"] == render and r["views"] == views]
             wall = float(np.median([r["wall"] for r in sub]))
             shares = [np.median([r["stages"][s] / r["wall"] for r in sub]) for s in STAGES]
-            md.append(f"| {kind} | {merge or '-'} | {views} | {wall:.1f} | " + " | ".join(f"{x:.0%}" for x in shares)
-                      + f" | {int(np.median([r['renders'] for r in sub]))} | {int(np.median([r['refines'] for r in sub]))} | {int(np.median([r['hyp'] for r in sub]))} ({int(np.median([r['fin'] for r in sub]))}) | {np.median([r['mtre'] for r in sub]):.2f} |")
+            md.append(f"| {kind} | {merge or '-'} | {render} | {views} | {wall:.1f} | " + " | ".join(f"{x:.0%}" for x in shares)
+                      + f" | {int(np.median([r['renders'] for r in sub]))} | {int(np.median([r['refines'] for r in sub]))} | {int(np.median([r['hyp'] for r in sub]))} ({int(np.median([r['fin'] for r in sub]))}) | {np.median([r['mtre'] for r in sub]):.2f} | {' / '.join(f"{r['mtre']:.2f}" for r in sub)} |")
     Path(a.md).write_text("\n".join(md) + "\n")
     print("\n".join(md))
 
