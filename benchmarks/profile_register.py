@@ -169,8 +169,9 @@ def main() -> None:
             sub = [r for r in rows if r["kind"] == kind and r["merge"] == merge and r["render"] == render and r["views"] == views]
             wall = float(np.median([r["wall"] for r in sub]))
             shares = [np.median([r["stages"][s] / r["wall"] for r in sub]) for s in STAGES]
+            per_pose = " / ".join(f"{r['mtre']:.2f}" for r in sub)
             md.append(f"| {kind} | {merge or '-'} | {render} | {views} | {wall:.1f} | " + " | ".join(f"{x:.0%}" for x in shares)
-                      + f" | {int(np.median([r['renders'] for r in sub]))} | {int(np.median([r['refines'] for r in sub]))} | {int(np.median([r['hyp'] for r in sub]))} ({int(np.median([r['fin'] for r in sub]))}) | {np.median([r['mtre'] for r in sub]):.2f} | {' / '.join(f"{r['mtre']:.2f}" for r in sub)} |")
+                      + f" | {int(np.median([r['renders'] for r in sub]))} | {int(np.median([r['refines'] for r in sub]))} | {int(np.median([r['hyp'] for r in sub]))} ({int(np.median([r['fin'] for r in sub]))}) | {np.median([r['mtre'] for r in sub]):.2f} | {per_pose} |")
     Path(a.md).write_text("\n".join(md) + "\n")
     print("\n".join(md))
 

@@ -327,6 +327,13 @@ def test_slabs_sheared_along_an_oblique_view_keep_their_accuracy():
     # a batch of both views renders each on its own stack
     both = kneereg.render_drr(vol, [pose, ap], proj, method="slabs", step=8.0)
     np.testing.assert_array_equal(both[0], sheared)
+    # slab_rays: every pose on the stack of the given rays (a refinement's one per view)
+    rays = kneereg.drr.view_directions(pose, proj)
+    np.testing.assert_array_equal(kneereg.render_drr(vol, [pose, ap], proj, method="slabs", step=8.0, slab_rays=rays)[1],
+                                  kneereg._core.render_drr(*vol.core_args(), ap.matrix[None], *proj.core_args(), method="slabs", step=8.0,
+                                                           slabs=vol.slab_stack(8.0, rays))[0])
+    with pytest.raises(ValueError, match="slab_rays"):
+        kneereg.render_drr(vol, pose, proj, slab_rays=rays)
 
 
 def _core_slabs(vol: kneereg.Volume, pose: kneereg.Pose, proj: kneereg.Projector, step: float) -> np.ndarray:

@@ -52,6 +52,7 @@ def render_drr(
     method: DrrMethod = "siddon",
     step: float | None = None,
     mask: np.ndarray | None = None,
+    slab_rays: np.ndarray | None = None,
 ) -> np.ndarray:
     """Render DRRs of ``volume`` seen under ``pose`` by ``projector``.
 
@@ -73,6 +74,10 @@ def render_drr(
         mask: ``(H, W)`` bool, the pixels to render; the others are 0 and cost no ray
             (a caller that reads a region of interest). Each pixel's value is the
             full render's, bit for bit.
+        slab_rays: ``"slabs"`` only: the bone-frame ray directions
+            (:func:`view_directions`) whose shear every pose's stack takes, instead of
+            each pose's own: a caller rendering many nearby poses of one view (a
+            refinement) keeps one stack for them.
 
     Returns:
         ``(H, W)`` float32 for one pose, ``(B, H, W)`` for a batch.
@@ -86,17 +91,20 @@ def render_drr(
     _check(volume, projector)
     poses, batched = as_pose_array(pose)
     mask = _pixel_mask(mask, projector)
+    if slab_rays is not None and method != "slabs":
+        raise ValueError(f"slab_rays: only for method='slabs', got method={method!r}")
     if method != "slabs":
         out = _core.render_drr(*volume.core_args(), poses, *projector.core_args(), method=method, step=step, mask=mask)
         return out if batched else out[0]
     step = volume.slab_step(step)
     # one stack per view's shear (rounded): the poses that share it render together
     groups: dict[tuple, list[int]] = {}
-    for b, m in enumerate(poses):
-        groups.setdefault(volume.slab_shear(view_directions(m, projector)), []).append(b)
+    rays = [view_directions(m, projector) if slab_rays is None else slab_rays for m in poses]
+    for b, r in enumerate(rays):
+        groups.setdefault(volume.slab_shear(r), []).append(b)
     out = np.empty((len(poses), *projector.shape), np.float32)
     for index in groups.values():
-        stack = volume.slab_stack(step, view_directions(poses[index[0]], projector))
+        stack = volume.slab_stack(step, rays[index[0]])
         out[index] = _core.render_drr(*volume.core_args(), np.ascontiguousarray(poses[index]), *projector.core_args(), method=method, step=step, slabs=stack, mask=mask)
     return out if batched else out[0]
 

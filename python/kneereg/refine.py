@@ -89,7 +89,7 @@ from typing import Callable, Sequence
 import numpy as np
 from scipy import ndimage
 
-from .drr import DRR_METHODS, DrrMethod, render_drr, render_drr_jacobian
+from .drr import DRR_METHODS, DrrMethod, render_drr, render_drr_jacobian, view_directions
 from .geometry import Pose, Projector, rotation_matrix
 from .similarity import _EPS_STD, SIMILARITIES, Similarity, _check_local_sigma, _Features, _gauss, _resample, similarity
 from .volume import Volume
@@ -318,13 +318,14 @@ class _LevelView:
     background: np.ndarray | None = None  # (h, w) line integrals on the render grid of what does not move with the bone
     render_mask: np.ndarray | None = None  # (h, w) pixels rendered on the level's own grid (the rest reach no feature); None: all
     method: DrrMethod = "siddon"  # the moving volumes' DRR method (:func:`~kneereg.drr.render_drr`)
+    slab_rays: np.ndarray | None = None  # "slabs": the level's start pose's rays, one stack for all its renders
 
     def drr(self, volumes: list[Volume], poses: np.ndarray) -> np.ndarray:
         """``(B, h, w)`` DRRs (summed over ``volumes``: line integrals add) of ``(B, 4,
         4)`` reference-camera poses on the level's grid, through the same resampling as
         the image when ``render_projector`` is set."""
         proj = self.projector if self.render_projector is None else self.render_projector
-        out = _drr(volumes, self.view @ poses, proj, self.psf, self.psf_counts, self.background, method=self.method)  # blurred on the render grid, like the detector
+        out = _drr(volumes, self.view @ poses, proj, self.psf, self.psf_counts, self.background, method=self.method, slab_rays=self.slab_rays)  # blurred on the render grid, like the detector
         return out if self.render_projector is None else _resample(out, self.projector.shape)
 
     def drr_features(self, volumes: list[Volume], poses: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
@@ -333,20 +334,22 @@ class _LevelView:
         features' fused kernel there; None otherwise)."""
         if self.render_projector is not None:
             return (*self.features(self.drr(volumes, poses)), None)
-        raw = _drr(volumes, self.view @ poses, self.projector, 0.0, background=self.background, mask=self.render_mask, method=self.method)
+        raw = _drr(volumes, self.view @ poses, self.projector, 0.0, background=self.background, mask=self.render_mask, method=self.method, slab_rays=self.slab_rays)
         return (*self.features(raw, psf=self.psf, psf_counts=self.psf_counts), raw)
 
 
 def _drr(volumes: list[Volume], poses: np.ndarray, projector: Projector, psf: float = 0.0, counts: bool = True, background: np.ndarray | None = None,
-         mask: np.ndarray | None = None, method: DrrMethod = "siddon") -> np.ndarray:
+         mask: np.ndarray | None = None, method: DrrMethod = "siddon", slab_rays: np.ndarray | None = None) -> np.ndarray:
     """``(B, h, w)`` DRRs of ``(B, 4, 4)`` camera poses summed over ``volumes`` (line
     integrals add) plus the static ``background`` line integrals, blurred by the
     detector's ``psf`` (pixels; of ``exp(-L)`` when ``counts``); the volumes rendered
-    by ``method`` on ``mask``'s pixels only (:func:`~kneereg.drr.render_drr`)."""
+    by ``method`` on ``mask``'s pixels only (:func:`~kneereg.drr.render_drr`, its
+    ``slab_rays`` for ``"slabs"``)."""
     T = np.ascontiguousarray(poses)
-    out = np.asarray(render_drr(volumes[0], T, projector, method=method, mask=mask), dtype=np.float64)
+    rays = slab_rays if method == "slabs" else None
+    out = np.asarray(render_drr(volumes[0], T, projector, method=method, mask=mask, slab_rays=rays), dtype=np.float64)
     for v in volumes[1:]:
-        out = out + np.asarray(render_drr(v, T, projector, method=method, mask=mask), dtype=np.float64)
+        out = out + np.asarray(render_drr(v, T, projector, method=method, mask=mask, slab_rays=rays), dtype=np.float64)
     if background is not None:
         out = out + background
     if psf > 0:
@@ -383,7 +386,7 @@ class _Objective:
                 return raws[j][b]
         lv = self.views[j]
         self.renders += 1
-        return _drr(self.volumes, (lv.view @ T)[None], lv.projector, 0.0, background=lv.background, mask=lv.render_mask, method=lv.method)[0]
+        return _drr(self.volumes, (lv.view @ T)[None], lv.projector, 0.0, background=lv.background, mask=lv.render_mask, method=lv.method, slab_rays=lv.slab_rays)[0]
 
     def linearizable(self) -> bool:
         """Whether :meth:`linearized` applies: every view rendered on its own grid."""
@@ -599,7 +602,8 @@ def refine_pose(
         render_method: the DRR method of the moving volumes' renders
             (:func:`~kneereg.drr.render_drr`): ``"siddon"`` (exact path lengths, the
             default) or a cheaper march, e.g. ``"slabs"`` (~3x fewer samples, ~3e-3
-            relative error). Held bones stay Siddon.
+            relative error; one stack per view and level, sheared along the level's
+            start pose's rays). Held bones stay Siddon.
 
     Returns:
         :class:`RefineResult`; ``result.pose`` is bone -> reference camera.
@@ -696,7 +700,8 @@ def refine_pose(
             rproj = projs[j] if area else lp
             bg = _static_drr(lstatic, V, rproj)
             lviews.append(_LevelView(lp, V, feats, tgt[0], projs[j] if area else None, psf_px if area else psf_px * f, psf_counts, bg,
-                                     None if area else _reach_mask(keep, feats.reach(psf_px * f)), render_method))
+                                     None if area else _reach_mask(keep, feats.reach(psf_px * f)), render_method,
+                                     view_directions(V @ T, projs[j] if area else lp) if render_method == "slabs" else None))
         return _Objective(lvols, lviews), rois, foot
 
     T = T0.copy()
