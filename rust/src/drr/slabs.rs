@@ -268,9 +268,6 @@ pub fn stack(vol: &VolumeView, k: [usize; 3], shear: &Shear, out: &mut [f32]) ->
             actual: format!("{} values", out.len()),
         });
     }
-    let d = vol.data;
-    let plane = n[1] * n[2];
-    let r = k.map(|ka| ka / 2 + 1);
     // per copy, the weights of each kept plane q (centre q k)
     let w: [Vec<Vec<f32>>; 3] = std::array::from_fn(|a| {
         (0..lay.planes[a])
@@ -279,52 +276,62 @@ pub fn stack(vol: &VolumeView, k: [usize; 3], shear: &Shear, out: &mut [f32]) ->
     });
     let (s0, rest) = out.split_at_mut(lay.offset[1]);
     let (s1, s2) = rest.split_at_mut(lay.offset[2] - lay.offset[1]);
-    // sheared copies by the general rule, the others by whole planes or rows
-    for (a, dst) in [&mut *s0, &mut *s1, &mut *s2].into_iter().enumerate() {
-        if shear[a] != [0.0; 2] {
+    for (a, dst) in [s0, s1, s2].into_iter().enumerate() {
+        if shear[a] == [0.0; 2] {
+            aligned_copy(vol, a, &lay, &w[a], dst);
+        } else {
             sheared_copy(vol, a, &lay, shear[a], &w[a], dst);
         }
     }
-    // copy 0: plane q is a weighted sum of whole planes
-    let s0: &mut [f32] = if shear[0] == [0.0; 2] { s0 } else { &mut [] };
-    s0.par_chunks_mut(plane).enumerate().for_each(|(q, dst)| {
-        dst.iter_mut().for_each(|x| *x = 0.0);
-        for (i, &wi) in w[0][q].iter().enumerate() {
-            let src = &d[at(q * k[0], i, r[0], n[0]) * plane..][..plane];
-            dst.iter_mut().zip(src).for_each(|(x, &v)| *x += wi * v);
-        }
-    });
-    // copy 1: within each plane of axis 0, row q is a weighted sum of rows
-    let s1: &mut [f32] = if shear[1] == [0.0; 2] { s1 } else { &mut [] };
-    s1.par_chunks_mut(lay.planes[1] * n[2])
-        .enumerate()
-        .for_each(|(p, dst)| {
-            let src = &d[p * plane..][..plane];
-            for (q, row) in dst.chunks_mut(n[2]).enumerate() {
-                row.iter_mut().for_each(|x| *x = 0.0);
-                for (i, &wi) in w[1][q].iter().enumerate() {
-                    let s = &src[at(q * k[1], i, r[1], n[1]) * n[2]..][..n[2]];
-                    row.iter_mut().zip(s).for_each(|(x, &v)| *x += wi * v);
-                }
-            }
-        });
-    // copy 2: each contiguous row reduced to its kept planes
-    let s2: &mut [f32] = if shear[2] == [0.0; 2] { s2 } else { &mut [] };
-    s2.par_chunks_mut(n[1] * lay.planes[2])
-        .enumerate()
-        .for_each(|(p, dst)| {
-            let src = &d[p * plane..][..plane];
-            for (row, s) in dst.chunks_mut(lay.planes[2]).zip(src.chunks(n[2])) {
-                for (q, x) in row.iter_mut().enumerate() {
-                    *x = w[2][q]
-                        .iter()
-                        .enumerate()
-                        .map(|(i, &wi)| wi * s[at(q * k[2], i, r[2], n[2])])
-                        .sum();
-                }
-            }
-        });
     Ok(())
+}
+
+/// Copy `a` of the axis-aligned stack into `dst`, by whole planes (axis 0), rows
+/// (axis 1) or within rows (axis 2) of the volume.
+fn aligned_copy(vol: &VolumeView, a: usize, lay: &Layout, w: &[Vec<f32>], dst: &mut [f32]) {
+    let (n, d, k) = (vol.shape, vol.data, lay.k[a]);
+    let plane = n[1] * n[2];
+    let r = k / 2 + 1;
+    match a {
+        // plane q is a weighted sum of whole planes
+        0 => dst.par_chunks_mut(plane).enumerate().for_each(|(q, dst)| {
+            dst.iter_mut().for_each(|x| *x = 0.0);
+            for (i, &wi) in w[q].iter().enumerate() {
+                let src = &d[at(q * k, i, r, n[0]) * plane..][..plane];
+                dst.iter_mut().zip(src).for_each(|(x, &v)| *x += wi * v);
+            }
+        }),
+        // within each plane of axis 0, row q is a weighted sum of rows
+        1 => dst
+            .par_chunks_mut(lay.planes[1] * n[2])
+            .enumerate()
+            .for_each(|(p, dst)| {
+                let src = &d[p * plane..][..plane];
+                for (q, row) in dst.chunks_mut(n[2]).enumerate() {
+                    row.iter_mut().for_each(|x| *x = 0.0);
+                    for (i, &wi) in w[q].iter().enumerate() {
+                        let s = &src[at(q * k, i, r, n[1]) * n[2]..][..n[2]];
+                        row.iter_mut().zip(s).for_each(|(x, &v)| *x += wi * v);
+                    }
+                }
+            }),
+        // each contiguous row reduced to its kept planes
+        _ => dst
+            .par_chunks_mut(n[1] * lay.planes[2])
+            .enumerate()
+            .for_each(|(p, dst)| {
+                let src = &d[p * plane..][..plane];
+                for (row, s) in dst.chunks_mut(lay.planes[2]).zip(src.chunks(n[2])) {
+                    for (q, x) in row.iter_mut().enumerate() {
+                        *x = w[q]
+                            .iter()
+                            .enumerate()
+                            .map(|(i, &wi)| wi * s[at(q * k, i, r, n[2])])
+                            .sum();
+                    }
+                }
+            }),
+    }
 }
 
 #[cfg(test)]
