@@ -67,10 +67,10 @@ def render_drr(
             k-th voxel-centre plane of its dominant axis, k = ``step`` / that axis's
             spacing rounded, default 1: bilinear there, half the gathers) or ``"slabs"``
             (that march on :meth:`Volume.slab_stack`, pre-averaged over the k planes
-            each sample stands for along the view's central ray: exact for rays
-            parallel to it, so far larger steps keep the accuracy; default step
-            :meth:`Volume.slab_step`; a stack is built on first use per step and view
-            direction and kept on the volume).
+            each sample stands for along the mean slope of the view's rays that sample
+            it: exact for rays of that slope, so far larger steps keep the accuracy;
+            default step :meth:`Volume.slab_step`; a stack is built on first use per
+            step and view direction and kept on the volume).
         mask: ``(H, W)`` bool, the pixels to render; the others are 0 and cost no ray
             (a caller that reads a region of interest). Each pixel's value is the
             full render's, bit for bit.

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import threading
 from collections import OrderedDict
 from typing import Sequence
 
@@ -18,6 +19,8 @@ and the rounding's tilt (<= 1/128) is far below a detector cone's spread (~0.1).
 
 SLAB_STACKS_KEPT = 8
 """Slab stacks a volume keeps (the most recently used)."""
+
+_SLABS_LOCK = threading.Lock()  # the volumes' stack caches, shared by threads that render
 
 
 class Volume:
@@ -137,15 +140,18 @@ class Volume:
         step = self.slab_step(step)
         shear = self.slab_shear(rays)
         key = (tuple(max(1, int(step / s + 0.5)) for s in self.spacing), shear)
-        if key in self._slabs:
-            self._slabs.move_to_end(key)
-        else:
-            stack = _core.slab_stack(*self.core_args(), step=step, shear=shear)
-            stack.flags.writeable = False
+        with _SLABS_LOCK:
+            stack = self._slabs.get(key)
+            if stack is not None:
+                self._slabs.move_to_end(key)
+                return stack
+        stack = _core.slab_stack(*self.core_args(), step=step, shear=shear)
+        stack.flags.writeable = False
+        with _SLABS_LOCK:
             self._slabs[key] = stack
             while len(self._slabs) > SLAB_STACKS_KEPT:
                 self._slabs.popitem(last=False)
-        return self._slabs[key]
+        return stack
 
     def block_mean(self, k: int) -> "Volume":
         """The mean over ``k^3`` voxel blocks (zero-padded at the far edges): voxels ``k``

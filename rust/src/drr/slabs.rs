@@ -118,8 +118,9 @@ fn weights(c: usize, k: usize, n: usize) -> Vec<f32> {
 
 /// Per copy `a`, the slopes of the line its planes are averaged along: index units of
 /// its two other axes (in axis order) per plane along `a`. Plane `c` of the copy holds,
-/// at in-plane position `p`, the mean over `s` in `[-k/2, k/2]` of the interpolant at
-/// plane `c + s`, position `p + s * shear[a]`. All zero: the axis-aligned stack.
+/// at in-plane position `p`, the mean over `s` in `[-k/2, k/2]` of the interpolant on
+/// the line `(plane c + s, position p + s * shear[a])`, taken on the voxel planes and
+/// linear between them (exact for no shear). All zero: the axis-aligned stack.
 pub type Shear = [[f64; 2]; 3];
 
 /// The axis-aligned stack's shear.
