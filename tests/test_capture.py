@@ -56,3 +56,22 @@ def test_flexed_knee_keeps_the_femur_and_moves_the_tibia() -> None:
     assert rel(femur, drr(flexed, 1, moved)) < 0.1  # measured 0.06
     assert rel(femur, drr(flexed, 1, T)) > 0.5  # the offset is needed (measured 1.7)
     assert rel(drr(knee, 2, T), drr(flexed, 2, moved)) > 0.3  # the tibia turned 15 deg (measured 0.84)
+
+
+def test_the_peers_run_the_same_protocol_on_the_same_starts() -> None:
+    """DiffDRR and nanodrr are one mechanism (``capture.PEERS``): each runs on the starts
+    the refinement gets, capped by ``peer_max_steps``; an unknown method is refused."""
+    import pytest
+
+    from kneereg.capture import METHODS, PEERS
+
+    assert set(PEERS) == {"diffdrr", "nanodrr"} and set(PEERS) < set(METHODS)
+    cfg = CaptureConfig(deltas=(2.0,), trials=1, trials_peers=1, deltas_peers=None, methods=("kneereg", "nanodrr", "diffdrr"),
+                        conditions=("clean",), peer_max_steps=2, verbose=False)
+    rows = run_capture_study(cfg)["rows"]
+    assert {r["method"] for r in rows} == {"kneereg", "nanodrr", "diffdrr"}
+    starts = {r["method"]: r["start_mtre"] for r in rows}
+    assert starts["nanodrr"] == starts["diffdrr"] == starts["kneereg"] > 0.5
+    assert all(1 <= r["steps"] <= 2 for r in rows if r["method"] in PEERS)
+    with pytest.raises(ValueError, match="elastix"):
+        run_capture_study(CaptureConfig(methods=("elastix",), verbose=False))

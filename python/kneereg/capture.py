@@ -24,11 +24,14 @@ Protocol (issue 7; DESIGN.md "Metrics"):
   patella and the leg's soft tissue no longer sit where the CT has them.
 * **Bone volume** (what every method renders): the bone's attenuation in excess of
   water inside its label (:func:`kneereg.refine.bone_contrast`) -- its contrast against
-  soft tissue. The same volume goes to kneereg and DiffDRR.
+  soft tissue. The same volume goes to kneereg and the peers.
 * **Methods.** ``kneereg``: :func:`kneereg.refine.refine_pose` from the start.
-  ``diffdrr``: :func:`kneereg.baselines.diffdrr_registration.register_diffdrr` (NCC +
-  Adam, Euler ZXY, lr 0.1 rad / 5 mm, stop at NCC > 0.999 or 250 steps, rotation
-  about the bone centroid). ``global``: a ``global_solver(images, projectors,
+  The intensity peers (:data:`PEERS`, those installed), one protocol (NCC + Adam, lr
+  0.1 rad / 5 mm, stop at NCC > 0.999 or 250 steps, :mod:`kneereg.baselines.protocol`):
+  ``diffdrr``, :func:`kneereg.baselines.diffdrr_registration.register_diffdrr` (Euler
+  ZXY, rotation about the bone centroid); ``nanodrr``,
+  :func:`kneereg.baselines.nanodrr_registration.register_nanodrr` (its ``Registration``
+  module: ``so3_log`` about the volume's isocentre, 128 samples per ray). ``global``: a ``global_solver(images, projectors,
   view_poses, condition=...) -> Pose`` callable (the lead wires
   :class:`kneereg.register.Registrar`, whose refinement renders the bone volume above
   for ``clean`` and the bone over the CT's soft tissue for ``realistic``,
@@ -67,6 +70,8 @@ from .volume import Volume
 
 __all__ = [
     "CaptureConfig",
+    "METHODS",
+    "PEERS",
     "add_capture_args",
     "capture_main",
     "perturb_pose",
@@ -77,6 +82,9 @@ __all__ = [
 
 GlobalSolver = Callable[..., Pose]
 BONE_LABELS = {"femur": 1, "tibia": 2, "fibula": 3, "patella": 4}
+PEERS = ("diffdrr", "nanodrr")
+"""The intensity-registration peers the study runs where installed (the ``dev`` extra)."""
+METHODS = ("kneereg", *PEERS, "global")
 
 
 @dataclass
@@ -84,17 +92,17 @@ class CaptureConfig:
     """Settings of :func:`run_capture_study`.
 
     Defaults: kneereg ~2 min on 2 idle cores (6 trials x 6 Deltas x 2 conditions, ~1 s
-    each); DiffDRR dominates (1 trial at 3 Deltas x 2 conditions, 20 s to several
-    minutes each: 250 steps at ~0.4-4 s a step depending on load).
+    each); the peers dominate (1 trial each at 3 Deltas x 2 conditions, 20 s to several
+    minutes each: 250 steps at ~0.2-4 s a step depending on load).
     """
 
     deltas: tuple[float, ...] = (2, 5, 10, 20, 40, 80)  # start offsets: deg and mm
     trials: int = 6  # kneereg trials per Delta and condition
-    trials_diffdrr: int = 1  # DiffDRR trials per Delta and condition (~20-90 s each)
-    deltas_diffdrr: tuple[float, ...] | None = (5, 20, 40)  # Deltas DiffDRR runs at (None: all)
+    trials_peers: int = 1  # each peer's trials per Delta and condition (~20-90 s each)
+    deltas_peers: tuple[float, ...] | None = (5, 20, 40)  # Deltas the peers run at (None: all)
     trials_global: int = 6  # global + refine trials per condition
     global_two_views: bool = True  # also global + refine from two views
-    methods: tuple[str, ...] = ("kneereg", "diffdrr", "global")  # those available run
+    methods: tuple[str, ...] = METHODS  # those available run
     conditions: tuple[str, ...] = ("clean", "realistic")
     seed: int = 0  # poses, perturbations, noise
     patient_seed: int = 0  # make_knee seed
@@ -111,9 +119,9 @@ class CaptureConfig:
     flexion_deg: float = 0.0  # realistic: the radiograph's knee is flexed this much more than the CT's (the femur's pose is the truth)
     n_points: int = 2000  # mTRE points
     refine: dict[str, Any] = field(default_factory=dict)  # extra refine_pose kwargs
-    diffdrr_max_steps: int = 250
-    diffdrr_patience: int | None = None  # stall stop (not the protocol); None = off
-    threads: int | None = None  # torch threads for DiffDRR (None: leave as is)
+    peer_max_steps: int = 250
+    peer_patience: int | None = None  # the peers' stall stop (not the protocol); None = off
+    threads: int | None = None  # torch threads for the peers (None: leave as is)
     out_dir: str = "results"
     verbose: bool = True
 
@@ -171,19 +179,31 @@ def _truth(rng: np.random.Generator, centre: np.ndarray, cfg: CaptureConfig) -> 
 def _methods(cfg: CaptureConfig, global_solver: GlobalSolver | None) -> list[str]:
     out = []
     for m in cfg.methods:
-        if m == "diffdrr":
+        if m not in METHODS:
+            raise ValueError(f"methods: unknown method {m!r}; expected one of {', '.join(METHODS)}")
+        if m in PEERS:
             try:
-                from .baselines import diffdrr_registration  # noqa: F401
+                _peer(m)
             except ImportError as e:
                 if cfg.verbose:
-                    print(f"[capture] skipping diffdrr: {e}")
+                    print(f"[capture] skipping {m}: {e}")
                 continue
         if m == "global" and global_solver is None:
             continue
-        if m not in ("kneereg", "diffdrr", "global"):
-            raise ValueError(f"methods: unknown method {m!r}; expected kneereg, diffdrr, global")
         out.append(m)
     return out
+
+
+def _peer(name: str) -> Callable[..., Any]:
+    """The peer's registration ``(image, volume, start, projector, centre, cfg) -> PeerResult``
+    (ImportError where it is not installed)."""
+    if name == "diffdrr":
+        from .baselines.diffdrr_registration import register_diffdrr
+
+        return lambda img, vol, start, proj, centre, cfg: register_diffdrr(img, vol, start, proj, max_steps=cfg.peer_max_steps, centre=centre, patience=cfg.peer_patience)
+    from .baselines.nanodrr_registration import register_nanodrr
+
+    return lambda img, vol, start, proj, centre, cfg: register_nanodrr(img, vol, start, proj, max_steps=cfg.peer_max_steps, patience=cfg.peer_patience)
 
 
 def flexed_knee(patient_seed: int, flexion_deg: float, spacing: float, knee: Any = None) -> tuple[Volume, np.ndarray]:
@@ -256,7 +276,8 @@ def run_capture_study(cfg: CaptureConfig | None = None, global_solver: GlobalSol
             out["realistic"] = realistic_radiograph(knee_vol, Pose(truth.R, truth.t - truth.R @ offset), proj, noise_rng, cfg.photons, cfg.blur_px, cfg.gamma)
         return out
 
-    n_max = max(cfg.trials, cfg.trials_diffdrr if "diffdrr" in methods else 0)
+    peers = {m: _peer(m) for m in methods if m in PEERS}
+    n_max = max(cfg.trials, cfg.trials_peers if peers else 0)
     for delta in cfg.deltas:
         for trial in range(n_max):
             truth = _truth(rng, centre, cfg)
@@ -268,13 +289,12 @@ def run_capture_study(cfg: CaptureConfig | None = None, global_solver: GlobalSol
                     res = refine_pose(img, bone, start, proj, **cfg.refine)
                     record("kneereg", cond, delta, trial, truth, start, res.pose, time.perf_counter() - t0,
                            reported_success=res.success, reason=res.reason)
-                if "diffdrr" in methods and trial < cfg.trials_diffdrr and (cfg.deltas_diffdrr is None or delta in cfg.deltas_diffdrr):
-                    from .baselines.diffdrr_registration import register_diffdrr
-
-                    t0 = time.perf_counter()
-                    dres = register_diffdrr(img, bone, start, proj, max_steps=cfg.diffdrr_max_steps, centre=centre, patience=cfg.diffdrr_patience)
-                    record("diffdrr", cond, delta, trial, truth, start, dres.pose, time.perf_counter() - t0,
-                           steps=dres.steps, converged=dres.converged)
+                if trial < cfg.trials_peers and (cfg.deltas_peers is None or delta in cfg.deltas_peers):
+                    for name, register in peers.items():
+                        t0 = time.perf_counter()
+                        pres = register(img, bone, start, proj, centre, cfg)
+                        record(name, cond, delta, trial, truth, start, pres.pose, time.perf_counter() - t0,
+                               steps=pres.steps, converged=pres.converged)
     if "global" in methods:
         # one view, then (global_two_views) two calibrated views -- the second turned
         # 90 deg about the long axis through the bone centroid: the depth one view
@@ -320,7 +340,7 @@ def summarize_capture(rows: Sequence[dict]) -> list[dict]:
 def _markdown(result: dict) -> str:
     cfg = result["config"]
     lines = [
-        "# Capture range: kneereg refinement vs DiffDRR",
+        "# Capture range: kneereg refinement vs DiffDRR and nanodrr",
         "",
         f"Procedural knee seed {cfg['patient_seed']}, {cfg['bone']} at {cfg['spacing']} mm, detector "
         f"{cfg['projector']['shape'][0]}x{cfg['projector']['shape'][1]} px, {cfg['projector']['pixel_spacing'][0]} mm, "
@@ -350,7 +370,7 @@ def _plot(result: dict, path: Path) -> None:
 
     conds = sorted({s["condition"] for s in result["summary"]}, key=["clean", "realistic"].index)
     fig, axes = plt.subplots(1, len(conds), figsize=(5.5 * len(conds), 4), squeeze=False, sharey=True)
-    styles = {"kneereg": ("C0", "o"), "diffdrr": ("C1", "s"), "global": ("C2", "--"), "global, 2 views": ("C3", ":")}
+    styles = {"kneereg": ("C0", "o"), "diffdrr": ("C1", "s"), "nanodrr": ("C4", "^"), "global": ("C2", "--"), "global, 2 views": ("C3", ":")}
     for ax, cond in zip(axes[0], conds):
         for m in styles:
             sel = [s for s in result["summary"] if s["method"] == m and s["condition"] == cond]
@@ -401,30 +421,30 @@ def add_capture_args(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("capture range")
     g.add_argument("--deltas", type=float, nargs="+", default=list(d.deltas), help="start offsets, deg and mm (default %(default)s)")
     g.add_argument("--trials", type=int, default=d.trials, help="kneereg trials per Delta and condition (default %(default)s)")
-    g.add_argument("--trials-diffdrr", type=int, default=d.trials_diffdrr, help="DiffDRR trials per Delta and condition (default %(default)s)")
-    g.add_argument("--deltas-diffdrr", type=float, nargs="+", default=list(d.deltas_diffdrr or d.deltas), help="Deltas DiffDRR runs at (default %(default)s)")
+    g.add_argument("--trials-peers", "--trials-diffdrr", type=int, default=d.trials_peers, help="each peer's (DiffDRR, nanodrr) trials per Delta and condition (default %(default)s)")
+    g.add_argument("--deltas-peers", "--deltas-diffdrr", type=float, nargs="+", default=list(d.deltas_peers or d.deltas), help="Deltas the peers run at (default %(default)s)")
     g.add_argument("--trials-global", type=int, default=d.trials_global, help="global + refine trials per condition (default %(default)s)")
-    g.add_argument("--methods", nargs="+", default=list(d.methods), choices=["kneereg", "diffdrr", "global"], help="methods to run")
+    g.add_argument("--methods", nargs="+", default=list(d.methods), choices=list(METHODS), help="methods to run")
     g.add_argument("--conditions", nargs="+", default=list(d.conditions), choices=["clean", "realistic"])
     g.add_argument("--seed", type=int, default=d.seed)
     g.add_argument("--patient-seed", type=int, default=d.patient_seed)
     g.add_argument("--spacing", type=float, default=d.spacing, help="phantom voxel size, mm (default %(default)s)")
     g.add_argument("--flexion-deg", type=float, default=d.flexion_deg, help="realistic radiographs of the knee flexed this much more than the CT's (default %(default)s)")
     g.add_argument("--bone", default=d.bone, choices=sorted(BONE_LABELS))
-    g.add_argument("--diffdrr-max-steps", type=int, default=d.diffdrr_max_steps)
-    g.add_argument("--diffdrr-patience", type=int, default=d.diffdrr_patience, help="stop DiffDRR after this many steps without NCC gain (off by default: the protocol)")
+    g.add_argument("--peer-max-steps", "--diffdrr-max-steps", type=int, default=d.peer_max_steps)
+    g.add_argument("--peer-patience", "--diffdrr-patience", type=int, default=d.peer_patience, help="stop a peer after this many steps without NCC gain (off by default: the protocol)")
     g.add_argument("--similarity", default="gradncc", choices=list(SIMILARITIES), help="similarity of the refinement-alone rows (the global rows use the registrar's, kneereg.register.REFINE_DEFAULTS)")
-    g.add_argument("--threads", type=int, default=None, help="torch threads for DiffDRR")
+    g.add_argument("--threads", type=int, default=None, help="torch threads for the peers")
     g.add_argument("--out-dir", default=None, help=f"where the results go (default {d.out_dir}; `kneereg evaluate`: Table 1's too, over its config's out_dir)")
     g.add_argument("--quiet", action="store_true")
 
 
 def config_from_args(a: argparse.Namespace) -> CaptureConfig:
     return CaptureConfig(
-        deltas=tuple(a.deltas), trials=a.trials, trials_diffdrr=a.trials_diffdrr,
-        deltas_diffdrr=None if a.deltas_diffdrr is None else tuple(a.deltas_diffdrr), trials_global=a.trials_global,
+        deltas=tuple(a.deltas), trials=a.trials, trials_peers=a.trials_peers,
+        deltas_peers=None if a.deltas_peers is None else tuple(a.deltas_peers), trials_global=a.trials_global,
         methods=tuple(a.methods), conditions=tuple(a.conditions), seed=a.seed, patient_seed=a.patient_seed,
-        spacing=a.spacing, flexion_deg=a.flexion_deg, bone=a.bone, diffdrr_max_steps=a.diffdrr_max_steps, diffdrr_patience=a.diffdrr_patience,
+        spacing=a.spacing, flexion_deg=a.flexion_deg, bone=a.bone, peer_max_steps=a.peer_max_steps, peer_patience=a.peer_patience,
         refine={"similarity": a.similarity}, threads=a.threads, out_dir=a.out_dir or CaptureConfig.out_dir, verbose=not a.quiet,
     )
 

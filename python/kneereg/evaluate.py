@@ -367,7 +367,7 @@ def add_evaluate_parser(sub: argparse._SubParsersAction) -> None:
 
     p.add_argument("--config", help="YAML evaluation config (configs/eval-femur.yaml)")
     p.add_argument("overrides", nargs="*", help="key=value overrides of the config")
-    p.add_argument("--capture-range", action="store_true", help="run the capture-range study (refinement vs DiffDRR vs global + refinement) instead")
+    p.add_argument("--capture-range", action="store_true", help="run the capture-range study (refinement vs DiffDRR and nanodrr vs global + refinement) instead")
     add_capture_args(p)
     p.set_defaults(func=_evaluate_main)
 

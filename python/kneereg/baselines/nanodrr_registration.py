@@ -42,6 +42,7 @@ def register_nanodrr(
     stop_ncc: float = 0.999,
     n_samples: int = 128,
     similarity: str = "ncc",
+    patience: int | None = None,
 ) -> PeerResult:
     """Register ``volume`` to ``image`` with nanodrr (NCC + Adam), from ``init_pose``.
 
@@ -55,6 +56,8 @@ def register_nanodrr(
         n_samples: samples per ray (nanodrr's accuracy / speed knob; 128 is within
             rel. L1 5e-3 of its converged image on knee and chest CT, ``benchmarks/drr.py``).
         similarity: ``"ncc"`` (the protocol) or ``"gradncc"`` (nanodrr's gradient NCC).
+        patience: also stop once the best NCC has not risen by 1e-4 for this many steps
+            (a compute budget, not the protocol; :func:`~kneereg.baselines.protocol.adam_ncc`).
 
     Returns:
         the outcome (pose in kneereg's convention, last NCC, steps, time).
@@ -70,7 +73,7 @@ def register_nanodrr(
     criterion = NormalizedCrossCorrelation2d() if similarity == "ncc" else GradientNormalizedCrossCorrelation2d()
     optimizer = torch.optim.Adam([{"params": [reg._rot], "lr": lr_rotation}, {"params": [reg._xyz], "lr": lr_translation}], maximize=True)
     target = torch.as_tensor(img)[None, None]  # (1, 1, H, W)
-    history, steps, converged = adam_ncc(lambda: criterion(target, reg(n_samples=n_samples)).mean(), optimizer, max_steps, stop_ncc)
+    history, steps, converged = adam_ncc(lambda: criterion(target, reg(n_samples=n_samples)).mean(), optimizer, max_steps, stop_ncc, patience)
     with torch.no_grad():
         pose = pose_from_nanodrr(reg.pose)[0]
     return PeerResult(pose, history[-1], steps, converged, time.perf_counter() - t0, history)
