@@ -256,6 +256,14 @@ def test_slab_shear_follows_the_rays_of_each_copy_in_index_units():
     np.testing.assert_allclose(d[0] / np.linalg.norm(d[0]), pose.R.T @ [0.0, 0.0, 1.0], atol=1e-12)
     corner = proj.K @ (pose.R @ d[1])
     np.testing.assert_allclose(corner[:2] / corner[2], [-0.5, -0.5], atol=1e-9)
+    # the stacks of the last SLAB_STACKS_KEPT shears are kept, the oldest dropped
+    from kneereg.volume import SLAB_STACKS_KEPT
+
+    views = [[0.1 * i, 1.0, 0.0] for i in range(SLAB_STACKS_KEPT + 1)]
+    stacks = [vol.slab_stack(2.0, r) for r in views]
+    assert all(vol.slab_stack(2.0, r) is st for r, st in zip(views[1:], stacks[1:]))
+    assert vol.slab_stack(2.0, views[0]) is not stacks[0]
+    np.testing.assert_array_equal(vol.slab_stack(2.0, views[0]), stacks[0])
 
 
 def test_a_sheared_slab_stack_is_the_mean_along_its_tilted_line():

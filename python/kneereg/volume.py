@@ -17,8 +17,10 @@ SHEAR_QUANTUM = 1.0 / 64
 """Slab shears are rounded to this (index units per plane): nearby views share a stack,
 and the rounding's tilt (<= 1/128) is far below a detector cone's spread (~0.1)."""
 
-SLAB_STACKS_KEPT = 8
-"""Slab stacks a volume keeps (the most recently used)."""
+SLAB_STACKS_KEPT = 4
+"""Slab stacks a volume keeps (the most recently used; each ~3/k of the volume's memory,
+so at the default 4 planes a sample the four hold ~3x the volume): a two-view
+registration's views fit, a sweep of many views rebuilds."""
 
 _SLABS_LOCK = threading.Lock()  # the volumes' stack caches, shared by threads that render
 
