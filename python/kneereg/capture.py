@@ -31,8 +31,8 @@ Protocol (issue 7; DESIGN.md "Metrics"):
   ``diffdrr``, :func:`kneereg.baselines.diffdrr_registration.register_diffdrr` (Euler
   ZXY, rotation about the bone centroid); ``nanodrr``,
   :func:`kneereg.baselines.nanodrr_registration.register_nanodrr` (its ``Registration``
-  module: ``so3_log`` about the volume's isocentre, 128 samples per ray). ``global``: a ``global_solver(images, projectors,
-  view_poses, condition=...) -> Pose`` callable (the lead wires
+  module: ``so3_log`` about the volume's isocentre, 128 samples per ray). ``global``:
+  a ``global_solver(images, projectors, view_poses, condition=...) -> Pose`` callable (the lead wires
   :class:`kneereg.register.Registrar`, whose refinement renders the bone volume above
   for ``clean`` and the bone over the CT's soft tissue for ``realistic``,
   ``refine_volume="tissue"``) followed by ``refine_pose``; it needs no start, so it is

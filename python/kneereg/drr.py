@@ -98,13 +98,16 @@ def render_drr(
         return out if batched else out[0]
     step = volume.slab_step(step)
     # one stack per view's shear (rounded): the poses that share it render together
-    groups: dict[tuple, list[int]] = {}
-    rays = [view_directions(m, projector) if slab_rays is None else slab_rays for m in poses]
-    for b, r in enumerate(rays):
-        groups.setdefault(volume.slab_shear(r), []).append(b)
+    groups: dict[tuple, tuple[np.ndarray, list[int]]] = {}
+    if slab_rays is not None:
+        groups[()] = (slab_rays, list(range(len(poses))))
+    else:
+        for b, m in enumerate(poses):
+            rays = view_directions(m, projector)
+            groups.setdefault(volume.slab_shear(rays), (rays, []))[1].append(b)
     out = np.empty((len(poses), *projector.shape), np.float32)
-    for index in groups.values():
-        stack = volume.slab_stack(step, rays[index[0]])
+    for rays, index in groups.values():
+        stack = volume.slab_stack(step, rays)
         out[index] = _core.render_drr(*volume.core_args(), np.ascontiguousarray(poses[index]), *projector.core_args(), method=method, step=step, slabs=stack, mask=mask)
     return out if batched else out[0]
 

@@ -102,7 +102,7 @@ class Volume:
             raise ValueError(f"step: expected a finite step > 0 mm, got {step!r}")
         return float(step)
 
-    def slab_shear(self, rays: Sequence[Sequence[float]] | np.ndarray | None) -> tuple[tuple[float, float], ...]:
+    def slab_shear(self, rays: Sequence[Sequence[float]] | np.ndarray | None) -> tuple[tuple[float, float], tuple[float, float], tuple[float, float]]:
         """Per axis ``a``, the slopes (index units of the two other axes, in order, per
         plane along ``a``) of the line the slab stack's copy ``a`` is averaged along for a
         view whose rays run along the bone-frame directions ``rays`` (``(N, 3)`` mm, e.g.
@@ -110,22 +110,22 @@ class Volume:
         ``a`` (those that sample copy ``a``); zero where no ray is, and for ``None``;
         rounded to :data:`SHEAR_QUANTUM`."""
         if rays is None:
-            return ((0.0, 0.0),) * 3
+            return ((0.0, 0.0), (0.0, 0.0), (0.0, 0.0))
         d = np.asarray(rays, dtype=np.float64)
         d = d.reshape(1, -1) if d.ndim == 1 else d
         if d.ndim != 2 or d.shape[1] != 3 or len(d) == 0 or not np.isfinite(d).all() or not np.any(d, axis=1).all():
             raise ValueError(f"rays: expected (N, 3) finite non-zero directions, got {np.shape(rays)} {rays!r}")
         d = d / self.spacing  # index units
         dominant = np.argmax(np.abs(d), axis=1)
-        out = []
-        for a in range(3):
+        def slopes(a: int) -> tuple[float, float]:
             mine = d[dominant == a]
             if len(mine) == 0:
-                out.append((0.0, 0.0))
-                continue
+                return (0.0, 0.0)
             t = np.clip((np.delete(mine, a, axis=1) / mine[:, a:a + 1]).mean(0), -1.0, 1.0)  # the rays' mean slopes
-            out.append(tuple(float(x) for x in np.round(t / SHEAR_QUANTUM) * SHEAR_QUANTUM + 0.0))
-        return tuple(out)
+            q = np.round(t / SHEAR_QUANTUM) * SHEAR_QUANTUM + 0.0
+            return (float(q[0]), float(q[1]))
+
+        return (slopes(0), slopes(1), slopes(2))
 
     def slab_stack(self, step: float | None = None, rays: Sequence[Sequence[float]] | np.ndarray | None = None) -> np.ndarray:
         """The slab stack the ``"slabs"`` DRR method samples for ``step`` mm
